@@ -1,0 +1,27 @@
+"""The two-body needle model: modes, Galerkin tables, force laws, simulator."""
+
+from .forces import cutting_components_N, cutting_force_N, entry_factor, lugre_response, lugre_steady_N_m
+from .modes import MAX_MODES, ModeSet, beta_roots, mode_set
+from .profile import InsertionProfile, RotationSchedule
+from .result import SimulationResult
+from .settings import DEFAULT_STEP_M, SimulationSettings
+from .simulator import simulate, simulate_constant_velocity
+
+__all__ = [
+    "MAX_MODES",
+    "ModeSet",
+    "beta_roots",
+    "mode_set",
+    "InsertionProfile",
+    "RotationSchedule",
+    "SimulationResult",
+    "SimulationSettings",
+    "DEFAULT_STEP_M",
+    "simulate",
+    "simulate_constant_velocity",
+    "cutting_force_N",
+    "cutting_components_N",
+    "entry_factor",
+    "lugre_response",
+    "lugre_steady_N_m",
+]
