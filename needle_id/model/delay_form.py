@@ -33,7 +33,7 @@ from .forces import cutting_components_N, cutting_force_N, entry_factor, lugre_r
 from .modes import mode_set
 from .profile import RotationSchedule
 from .settings import SimulationSettings
-from .tables import galerkin_tables, hermite_eval
+from .tables import galerkin_tables, hermite_eval, mass_stiffness
 
 __all__ = ["simulate_delay_form"]
 
@@ -60,8 +60,8 @@ def simulate_delay_form(needle: NeedleParams, tissue: TissueParams, velocity_m_s
     tabs = galerkin_tables(n, l, settings.table_step_m)
     b = modes.wavenumber_1_m
     c = modes.tip_kernel_coefficients()
-    M = needle.mass_per_length_kg_m * l / 4.0
-    K = needle.bending_stiffness_Nm2 * (l / 4.0) * b**4
+    Mm, Km = mass_stiffness(needle.mass_per_length_kg_m, needle.bending_stiffness_Nm2, modes)
+    M, K = float(Mm[0, 0]), np.diag(Km)
     dWl = modes.dW(l)
     Q0 = tabs.Q0
     Ks, Cs = tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2

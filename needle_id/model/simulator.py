@@ -23,7 +23,7 @@ from .modes import mode_set
 from .profile import InsertionProfile, RotationSchedule
 from .result import SimulationResult
 from .settings import SimulationSettings
-from .tables import galerkin_tables, hermite_eval
+from .tables import galerkin_tables, hermite_eval, mass_stiffness
 
 __all__ = ["simulate", "simulate_constant_velocity"]
 
@@ -133,8 +133,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     else:
         Tk = np.zeros(Xs.shape + (n, n))
 
-    M = rhoA * (l / 4.0) * np.eye(n)
-    K = EI * (l / 4.0) * np.diag(modes.wavenumber_1_m**4)
+    M, K = mass_stiffness(rhoA, EI, modes)
     dWl = modes.dW(l)
     ccoef = modes.tip_kernel_coefficients()
     out = run_kernel(M, K, np.ascontiguousarray(tabs.Q0), dWl, ccoef, modes.wavenumber_1_m, l,

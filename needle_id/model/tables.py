@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from .modes import ModeSet, mode_set
 
-__all__ = ["GalerkinTables", "galerkin_tables", "hermite_eval"]
+__all__ = ["GalerkinTables", "galerkin_tables", "hermite_eval", "mass_stiffness"]
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(10)
 
@@ -113,3 +113,17 @@ def hermite_eval(values: NDArray, derivs: NDArray, step: float, x: NDArray) -> N
     h01 = t**2 * (3 - 2 * t)
     h11 = t**2 * (t - 1)
     return (h00 * values[k] + h10 * step * derivs[k] + h01 * values[k + 1] + h11 * step * derivs[k + 1])
+
+
+def mass_stiffness(mass_per_length_kg_m: float, bending_stiffness_Nm2: float,
+                   modes: ModeSet) -> tuple[NDArray, NDArray]:
+    """Mass ``M = rho A int W_i W_j`` and stiffness ``K = E I int W_i W_j''''`` of (19).
+
+    Both are diagonal: the clamped-free modes are orthogonal with
+    ``int_0^l W_i^2 dx = l / 4`` under the ``W_i(l) = 1`` normalisation, and
+    ``W_i'''' = (beta_i / l)^4 W_i``.
+    """
+    l = modes.length_m
+    M = mass_per_length_kg_m * (l / 4.0) * np.eye(modes.n)
+    K = bending_stiffness_Nm2 * (l / 4.0) * np.diag(modes.wavenumber_1_m**4)
+    return M, K
