@@ -11,6 +11,9 @@ __all__ = [
     "ParameterError",
     "ProfileError",
     "ImplausibleForceError",
+    "DatasetError",
+    "DataWarning",
+    "StageError",
     "PresetWarning",
     "ImplausibleForceWarning",
 ]
@@ -30,6 +33,25 @@ class ProfileError(NeedleIdError, ValueError):
 
 class ImplausibleForceError(NeedleIdError, ValueError):
     """A derived force (e.g. the fracture cutting force) is physically implausible."""
+
+
+class DatasetError(NeedleIdError, ValueError):
+    """A raw dataset file or manifest is unreadable or invalid.
+
+    The message always names the file (and row or column where it applies).
+    """
+
+    def __init__(self, message: str, *, path: object = None) -> None:
+        super().__init__(f"{path}: {message}" if path is not None else message)
+        self.path = path
+
+
+class StageError(NeedleIdError, RuntimeError):
+    """A pipeline stage failed; the message names the stage and its input."""
+
+
+class DataWarning(UserWarning):
+    """Suspicious but usable data (saturation, large offset, clipped frames...)."""
 
 
 class PresetWarning(UserWarning):

@@ -491,3 +491,18 @@ def test_settings_refined():
     s = SimulationSettings(step_m=4e-4).refined(2.0)
     assert s.step_m == pytest.approx(2e-4)
     assert s.n_modes == 4
+
+
+# ---------------------------------------------------------------------------
+# known validation gaps (see the report of the test author); remove the marker when fixed
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("n", [0, -3])
+def test_settings_reject_non_positive_slope_iterations(n):
+    with pytest.raises(ParameterError, match="max_slope_iterations"):
+        SimulationSettings(max_slope_iterations=n)
+
+
+@pytest.mark.parametrize("g", [math.nan, math.inf])
+def test_carrier_rejects_non_finite_gravity(g):
+    with pytest.raises(ParameterError, match="carrier.gravity_m_s2"):
+        CarrierParams(gravity_m_s2=g)

@@ -23,8 +23,18 @@ def atomic_output_dir(target: str | os.PathLike) -> Iterator[Path]:
     exactly as it was, so a crash never leaves a half-written result.
     """
     target = Path(target).resolve()
+    if target.exists() and not target.is_dir():
+        raise NotADirectoryError(f"{target}: output path exists and is not a folder")
+    for parent in target.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(f"{parent}: is a file, cannot create the output folder {target}")
+            break
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)
     try:
         yield tmp
     except BaseException:

@@ -71,7 +71,8 @@ class SimulationSettings:
     slope_tolerance: float = 1e-12
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.n_modes, int) and 1 <= self.n_modes <= MAX_MODES):
+        if not (isinstance(self.n_modes, int) and not isinstance(self.n_modes, bool)
+                and 1 <= self.n_modes <= MAX_MODES):
             raise ParameterError(f"settings.n_modes = {self.n_modes!r}: must be an integer in 1..{MAX_MODES}")
         if not (self.step_m > 0 and self.step_m <= 0.01):
             raise ParameterError(f"settings.step_m = {self.step_m!r} m: must lie in (0, 0.01] m")
@@ -88,6 +89,12 @@ class SimulationSettings:
             raise ParameterError("settings.grading_growth must be > 1")
         if not (isinstance(self.quadrature_points, int) and 2 <= self.quadrature_points <= 8):
             raise ParameterError("settings.quadrature_points must be an integer in 2..8")
+        if not (isinstance(self.max_slope_iterations, int) and not isinstance(self.max_slope_iterations, bool)
+                and 1 <= self.max_slope_iterations <= 100):
+            raise ParameterError(f"settings.max_slope_iterations = {self.max_slope_iterations!r}: "
+                                 "must be an integer in 1..100")
+        if not (self.slope_tolerance > 0):
+            raise ParameterError(f"settings.slope_tolerance = {self.slope_tolerance!r}: must be > 0")
         if not (0 < self.table_step_m <= 1e-3):
             raise ParameterError("settings.table_step_m must lie in (0, 1e-3] m")
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+from ..errors import ParameterError
 from ._validate import require_nonnegative, require_positive
 
 __all__ = ["TemplateParams", "CarrierParams"]
@@ -61,3 +63,5 @@ class CarrierParams:
 
     def __post_init__(self) -> None:
         require_nonnegative("carrier", "mass_kg", self.mass_kg)
+        if isinstance(self.gravity_m_s2, bool) or not math.isfinite(self.gravity_m_s2):
+            raise ParameterError(f"carrier.gravity_m_s2 = {self.gravity_m_s2!r}: must be a finite number")

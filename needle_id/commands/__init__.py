@@ -1,0 +1,8 @@
+"""The sub-commands of ``needle-id``; each module registers its parsers."""
+
+from . import simulate
+
+#: modules whose ``add_parsers(subparsers)`` is called, in --help order
+COMMAND_MODULES = (simulate,)
+
+__all__ = ["COMMAND_MODULES"]
