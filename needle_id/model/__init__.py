@@ -1,5 +1,6 @@
 """The two-body needle model: modes, Galerkin tables, force laws, simulator."""
 
+from .bicycle import BicycleFit, bicycle_deflection, fit_bicycle
 from .forces import cutting_components_N, cutting_force_N, entry_factor, lugre_response, lugre_steady_N_m
 from .modes import MAX_MODES, ModeSet, beta_roots, mode_set
 from .profile import InsertionProfile, RotationSchedule
@@ -24,4 +25,7 @@ __all__ = [
     "entry_factor",
     "lugre_response",
     "lugre_steady_N_m",
+    "BicycleFit",
+    "bicycle_deflection",
+    "fit_bicycle",
 ]
