@@ -1,0 +1,375 @@
+"""Identification of the fracture-mechanics cutting force (paper eqs. 20-22, Fig. 4).
+
+A cutting test inserts a shortened, rigid needle at constant velocity. The base
+force sensor measures the **axial** component of the cutting force plus friction
+(docs/model.md point 2), so the measured cutting force is
+``F_ax(V) = sin(alpha) w_c K_I0^2 / (E' (1 - (V/V_l)^m)^2)``, ``E' = E/(1-nu^2)``,
+whereas :func:`needle_id.model.forces.cutting_force_N` gives the magnitude
+``F_c = F_ax / sin(alpha)``.
+
+Steady window of a trial: velocity within 5 % of its plateau (median velocity
+of the moving part), tip deeper than the bevel length ``l_b`` plus a margin,
+and the last ``end_margin_m`` of travel left out. The sensor offset is the median
+force before motion. Friction is removed as ``L q_ss(V)`` with ``q_ss`` the
+steady LuGre law of the friction fit; without a friction fit, friction is taken
+as proportional to the inserted length and the cutting force is the intercept at
+``L = 0`` of a straight line fitted to the window.
+
+``V_l`` is constrained above the fastest tested velocity by ``V_l = v_max (1 + e^u)``.
+A parameter is reported **not identifiable** (no number) when its 95 % profile-
+likelihood interval (lmfit ``conf_interval``) is open, its relative standard error
+exceeds 100 %, or the data have fewer than four distinct velocities (then only
+the velocity-independent apparent K_I0 is given, and V_l and m are not identifiable).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import lmfit
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..errors import ParameterError
+from ..model.forces import lugre_steady_N_m
+from ..params import LuGreParams
+from ._fitresult import (
+    FitResult,
+    ParameterEstimate,
+    _check_series,
+    _savgol,
+    _uniform_dt,
+    correlation_from_covariance,
+)
+
+if TYPE_CHECKING:  # pragma: no cover
+    import pandas as pd
+    from matplotlib.axes import Axes
+
+__all__ = [
+    "CuttingData",
+    "CuttingFit",
+    "CuttingTrial",
+    "axial_cutting_force_N",
+    "cutting_force_from_trials",
+    "fit_cutting",
+]
+
+#: Bevel length of the 18G brachytherapy needle, w_c / tan(20 deg) [m].
+DEFAULT_BEVEL_LENGTH_M = 1.26e-3 / math.tan(math.radians(20.0))
+
+
+@dataclass(frozen=True, eq=False)
+class CuttingTrial:
+    """One constant-velocity cutting trial (SI units, one time base).
+
+    ``position_m`` is the tip depth below the tissue surface (0 at contact);
+    ``axial_force_N`` the sensor ``Fx``; ``velocity_m_s`` the set velocity.
+    """
+
+    time_s: NDArray
+    position_m: NDArray
+    axial_force_N: NDArray
+    velocity_m_s: float
+    label: str = ""
+    needle_length_m: float = math.inf
+
+
+@dataclass(frozen=True, eq=False)
+class CuttingData:
+    """Cutting force per velocity (mean, std over trials) and the per-trial values."""
+
+    velocity_m_s: NDArray
+    mean_N: NDArray
+    std_N: NDArray
+    n_trials: NDArray
+    trials: tuple[dict, ...]
+    friction_method: str
+
+    def to_pandas(self) -> pd.DataFrame:
+        """Per-velocity table."""
+        import pandas as pd
+
+        return pd.DataFrame({"velocity_m_s": self.velocity_m_s, "mean_N": self.mean_N,
+                                 "std_N": self.std_N, "n_trials": self.n_trials})
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class CuttingFit(FitResult):
+    """Result of :func:`fit_cutting` (frozen); forces are the measured axial component."""
+
+    data: CuttingData = field(repr=False)
+    best_fit: dict = field(repr=False)
+    geometry: dict
+
+    def predict_axial_N(self, velocity_m_s: ArrayLike) -> NDArray:
+        """Axial cutting force of the best fit (also used where parameters are not identifiable)."""
+        b = self.best_fit
+        return axial_cutting_force_N(velocity_m_s, b["K_I0_Pa_sqrt_m"], b["limiting_crack_speed_m_s"],
+                                     b["crack_exponent_m"], **self.geometry)
+
+    def plot(self, ax: Axes | None = None) -> Axes:
+        """Mean +- std of the axial cutting force against velocity with the model (cf. Fig. 4)."""
+        import matplotlib.pyplot as plt
+
+        if ax is None:
+            _, ax = plt.subplots(figsize=(6, 4))
+        d = self.data
+        ax.errorbar(1e3 * d.velocity_m_s, d.mean_N, yerr=d.std_N, fmt="o", capsize=3,
+                    label="experiment (mean +- std over trials)")
+        vv = np.linspace(0.0, d.velocity_m_s.max() * 1.05, 300)
+        ax.plot(1e3 * vv, self.predict_axial_N(vv), "-", label="fracture model (20)-(22)")
+        ax.set_xlabel("insertion velocity [mm/s]")
+        ax.set_ylabel("axial cutting force [N]")
+        ax.set_title(f"cutting force (RMSE {self.rmse:.3g} N)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        return ax
+
+
+def axial_cutting_force_N(velocity_m_s: ArrayLike, K_I0: float, V_l: float, m: float, *,
+                          youngs_modulus_Pa: float, poisson_ratio: float, cutting_width_m: float,
+                          bevel_angle_deg: float) -> NDArray:
+    """Axial component ``sin(alpha) F_c(V)`` of the cutting force of (20)-(22) [N]."""
+    v = np.abs(np.asarray(velocity_m_s, dtype=float))
+    e_prime = youngs_modulus_Pa / (1.0 - poisson_ratio**2)
+    kid = K_I0 / (1.0 - (v / V_l) ** m)
+    return math.sin(math.radians(bevel_angle_deg)) * cutting_width_m * kid**2 / e_prime
+
+
+# ---- trials -> cutting force per velocity ---------------------------------------------
+
+def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m: float,
+                 end_margin_m: float, min_window_s: float, tolerance: float) -> dict:
+    name = f"cutting trial {tr.label or '?'}"
+    t, x, F = _check_series(name, 20, time_s=tr.time_s, position_m=tr.position_m,
+                            axial_force_N=tr.axial_force_N)
+    if not (tr.velocity_m_s > 0 and math.isfinite(tr.velocity_m_s)):
+        raise ParameterError(f"{name}: velocity setting {tr.velocity_m_s!r} must be > 0")
+    dt = _uniform_dt(name, t)
+    v = _savgol(x, dt, 0.05, 1)
+    moving = v > 0.5 * tr.velocity_m_s
+    if moving.sum() < 10:
+        raise ParameterError(f"{name}: the needle hardly moves (set {1e3 * tr.velocity_m_s:g} mm/s)")
+    plateau = float(np.median(v[moving]))
+    ok = (np.abs(v - plateau) <= tolerance * plateau) & (x >= bevel_length_m + 0.5e-3) \
+        & (x <= x.max() - end_margin_m)
+    # longest contiguous run
+    edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
+    runs = edges.reshape(-1, 2)
+    if runs.size == 0:
+        raise ParameterError(f"{name}: no steady window (velocity within {100 * tolerance:g} % of "
+                             f"the plateau beyond the bevel length {1e3 * bevel_length_m:.3g} mm)")
+    i0, i1 = runs[np.argmax(runs[:, 1] - runs[:, 0])]
+    if (i1 - i0) * dt < min_window_s:
+        raise ParameterError(f"{name}: the steady window lasts {(i1 - i0) * dt:.3g} s, shorter than "
+                             f"{min_window_s:g} s: the trial is too short (depth "
+                             f"{1e3 * x.max():.3g} mm at {1e3 * plateau:.3g} mm/s)")
+    pre = np.flatnonzero((np.abs(v) < 0.05 * plateau) & (x <= 1e-4))
+    pre = pre[pre < np.argmax(moving)]
+    offset = float(np.median(F[pre])) if pre.size >= 20 else 0.0
+    w = slice(i0, i1)
+    L = np.clip(np.minimum(x[w], tr.needle_length_m), 0.0, None)
+    fw = F[w] - offset
+    if friction is not None:
+        fc = fw - L * lugre_steady_N_m(v[w], friction)
+        force, spread = float(np.mean(fc)), float(np.std(fc))
+    else:
+        A = np.column_stack([np.ones_like(L), L])
+        coef, *_ = np.linalg.lstsq(A, fw, rcond=None)
+        force, spread = float(coef[0]), float(np.std(fw - A @ coef))
+    return {"label": tr.label, "velocity_setting_m_s": float(tr.velocity_m_s),
+                "plateau_velocity_m_s": plateau, "cutting_force_N": force, "window_std_N": spread,
+                "window_start_s": float(t[i0]), "window_end_s": float(t[i1 - 1]), "n_samples": int(i1 - i0),
+                "offset_N": offset, "offset_from_pre_contact": bool(pre.size >= 20)}
+
+
+def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGreParams | None, *,
+                              bevel_length_m: float = DEFAULT_BEVEL_LENGTH_M,
+                              end_margin_m: float = 1e-3, min_window_s: float = 0.2,
+                              velocity_tolerance: float = 0.05) -> CuttingData:
+    """Axial cutting force per tested velocity from constant-velocity trials.
+
+    Parameters
+    ----------
+    trials : sequence of CuttingTrial
+        The trials; trials with the same velocity setting (to 1 um/s) are grouped.
+    friction : LuGreParams or None
+        Friction per unit length from :func:`~needle_id.identify.fit_lugre`; ``None``
+        removes friction by the intercept method (module docstring).
+    bevel_length_m : float
+        Bevel length ``l_b``; the window starts 0.5 mm deeper.
+    end_margin_m : float
+        Travel left out at the end of a trial.
+    min_window_s : float
+        Shortest acceptable steady window.
+    velocity_tolerance : float
+        Relative velocity band around the plateau (0.05 = 5 %).
+
+    Returns
+    -------
+    CuttingData
+
+    Raises
+    ------
+    ParameterError
+        No trials, bad series, or a trial without a long enough steady window.
+    """
+    if len(trials) == 0:
+        raise ParameterError("cutting_force_from_trials: no trials given")
+    rows = [_trial_force(tr, friction, bevel_length_m, end_margin_m, min_window_s,
+                         velocity_tolerance) for tr in trials]
+    keys = np.round(np.array([r["velocity_setting_m_s"] for r in rows]) * 1e6).astype(np.int64)
+    vel, mean, std, n = [], [], [], []
+    for k in np.unique(keys):
+        f = np.array([r["cutting_force_N"] for r, kk in zip(rows, keys) if kk == k])
+        vp = np.array([r["plateau_velocity_m_s"] for r, kk in zip(rows, keys) if kk == k])
+        vel.append(float(vp.mean()))
+        mean.append(float(f.mean()))
+        std.append(float(f.std(ddof=1)) if f.size > 1 else math.nan)
+        n.append(int(f.size))
+    return CuttingData(velocity_m_s=np.array(vel), mean_N=np.array(mean), std_N=np.array(std),
+                       n_trials=np.array(n), trials=tuple(rows),
+                       friction_method="steady LuGre x inserted length" if friction is not None
+                       else "intercept at zero inserted length")
+
+
+# ---- the fit ---------------------------------------------------------------------------
+
+_UNITS = {"K_I0_Pa_sqrt_m": "Pa sqrt(m)", "limiting_crack_speed_m_s": "m/s", "crack_exponent_m": "-"}
+
+
+def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: float,
+                cutting_width_m: float, bevel_angle_deg: float) -> CuttingFit:
+    """Fit K_I0, V_l and m of (20)-(22) to the mean axial cutting force per velocity.
+
+    Unweighted least squares on the per-velocity means (the paper's RMSE);
+    standard errors from the scaled covariance, intervals by profile likelihood.
+
+    Returns
+    -------
+    CuttingFit
+        Parameters not identifiable from the tested velocity range have ``value=None``.
+    """
+    geom = {"youngs_modulus_Pa": float(youngs_modulus_Pa), "poisson_ratio": float(poisson_ratio),
+                "cutting_width_m": float(cutting_width_m), "bevel_angle_deg": float(bevel_angle_deg)}
+    if youngs_modulus_Pa <= 0 or not 0 <= poisson_ratio < 0.5 or cutting_width_m <= 0 \
+            or not 0 < bevel_angle_deg < 90:
+        raise ParameterError(f"fit_cutting: invalid geometry/material {geom}")
+    V, Fm = np.asarray(data.velocity_m_s, float), np.asarray(data.mean_N, float)
+    if np.any(Fm <= 0):
+        raise ParameterError("fit_cutting: non-positive mean cutting force at "
+                             f"{1e3 * V[Fm <= 0]} mm/s; check the friction removal")
+    scale = axial_cutting_force_N(0.0, 1.0, 1.0, 1.0, **geom)  # F = scale * K_ID^2
+    vmax = float(V.max())
+    notes = [(f"{V.size} velocities {1e3 * V.min():.3g}..{1e3 * vmax:.3g} mm/s, "
+             f"{int(np.sum(data.n_trials))} trials; friction removed by {data.friction_method}"),
+             "forces are the axial component sin(alpha) F_c measured at the base"]
+    if V.size < 4:
+        k0 = float(np.sqrt(np.mean(Fm) / scale))
+        rmse = float(np.sqrt(np.mean((Fm - scale * k0**2) ** 2)))
+        why = f"only {V.size} distinct velocit{'y' if V.size == 1 else 'ies'} tested"
+        params = (ParameterEstimate("K_I0_Pa_sqrt_m", k0, None, _UNITS["K_I0_Pa_sqrt_m"],
+                                    identifiable=False,
+                                    note=f"apparent velocity-independent value (upper bound of K_I0); {why}"),
+                  ParameterEstimate("limiting_crack_speed_m_s", None, None, "m/s", identifiable=False,
+                                    note=f"not identifiable: {why}"),
+                  ParameterEstimate("crack_exponent_m", None, None, "-", identifiable=False,
+                                    note=f"not identifiable: {why}"))
+        return CuttingFit(model="fracture cutting force (20)-(22), axial component",
+                          parameters=params, correlation_names=(), correlation=np.zeros((0, 0)),
+                          rmse=rmse, rmse_unit="N", n_points=int(V.size), success=True,
+                          message="velocity-independent fallback",
+                          notes=tuple(notes + [f"V_l and m are not identifiable: {why}"]),
+                          data=data, best_fit={"K_I0_Pa_sqrt_m": k0, "limiting_crack_speed_m_s": math.inf,
+                                                   "crack_exponent_m": 1.0}, geometry=geom)
+
+    def kid2(vl: float, m: float) -> NDArray:
+        return 1.0 / (1.0 - (V / vl) ** m) ** 2
+
+    # start: grid over (V_l, m) with K_I0 in closed form
+    best = (math.inf, 0.0, 0.0, 0.0)
+    for vl in vmax * (1.0 + np.geomspace(1e-2, 1e2, 41)):
+        for m in np.linspace(0.3, 4.0, 38):
+            h = scale * kid2(vl, m)
+            k2 = float(h @ Fm / (h @ h))
+            sse = float(np.sum((k2 * h - Fm) ** 2))
+            if sse < best[0]:
+                best = (sse, math.sqrt(k2), vl, m)
+    pars = lmfit.Parameters()
+    pars.add("K_I0_Pa_sqrt_m", value=best[1], min=0.0)
+    pars.add("u", value=math.log(best[2] / vmax - 1.0), min=-30.0, max=30.0)
+    pars.add("crack_exponent_m", value=best[3], min=0.05, max=20.0)
+
+    def res(p: lmfit.Parameters) -> NDArray:
+        vl = vmax * (1.0 + math.exp(p["u"].value))
+        return scale * p["K_I0_Pa_sqrt_m"].value**2 * kid2(vl, p["crack_exponent_m"].value) - Fm
+
+    mini = lmfit.Minimizer(res, pars)
+    r = mini.minimize(method="leastsq")
+    k0, u, m = (r.params[n].value for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m"))
+    vl = vmax * (1.0 + math.exp(u))
+    rmse = float(np.sqrt(np.mean(r.residual**2)))
+    # covariance in physical parameters: J = d(K, V_l, m)/d(K, u, m)
+    order = [r.var_names.index(n) for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m")]
+    cov = None
+    if r.covar is not None:
+        J = np.diag([1.0, vmax * math.exp(u), 1.0])
+        cov = J @ r.covar[np.ix_(order, order)] @ J.T
+    ci: dict = {}
+    ci_msg = ""
+    if cov is not None and V.size > 3:
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                ci = lmfit.conf_interval(mini, r, sigmas=[2], maxiter=60)
+            if caught:
+                ci_msg = "; ".join(sorted({str(w.message).split(" with")[0] for w in caught}))
+        except Exception as exc:  # noqa: BLE001 - lmfit raises assorted errors on flat profiles
+            ci_msg = f"profile likelihood failed: {type(exc).__name__}: {exc}"
+    if ci_msg:
+        notes.append(f"conf_interval: {ci_msg}")
+    if cov is None:
+        notes.append("covariance not available (singular Jacobian): stderr unknown")
+    to_phys = {"K_I0_Pa_sqrt_m": lambda z: z, "crack_exponent_m": lambda z: z,
+               "u": lambda z: vmax * (1.0 + math.exp(min(z, 700.0))) if math.isfinite(z) else
+               (math.inf if z > 0 else vmax)}
+    params = []
+    for j, (name, iname, val) in enumerate((("K_I0_Pa_sqrt_m", "K_I0_Pa_sqrt_m", k0),
+                                            ("limiting_crack_speed_m_s", "u", vl),
+                                            ("crack_exponent_m", "crack_exponent_m", m))):
+        se = float(math.sqrt(cov[j, j])) if cov is not None and cov[j, j] >= 0 else None
+        lo = hi = None
+        if iname in ci:
+            lo, hi = (to_phys[iname](float(c[1])) for c in (ci[iname][0], ci[iname][-1]))
+        reasons = []
+        if se is None or not math.isfinite(se):
+            reasons.append("no standard error")
+        elif se > abs(val):
+            reasons.append(f"relative stderr {100 * se / abs(val):.0f} % > 100 %")
+        p_int = r.params[iname]
+        if iname in ci and (not math.isfinite(float(ci[iname][0][1])) or
+                            not math.isfinite(float(ci[iname][-1][1])) or
+                            any(abs(float(c[1]) - b) < 1e-6 * max(1.0, abs(b))
+                                for c in (ci[iname][0], ci[iname][-1]) for b in (p_int.min, p_int.max))):
+            reasons.append("95 % profile-likelihood interval reaches a bound")
+        ok = not reasons
+        params.append(ParameterEstimate(
+            name, float(val) if ok else None, se if ok else None, _UNITS[name],
+            ci95=(lo, hi), identifiable=ok,
+            note="" if ok else "not identifiable from the tested velocity range: " + "; ".join(reasons)))
+    bad = [p.name for p in params if not p.identifiable]
+    if bad:
+        notes.append(f"not identifiable from {1e3 * V.min():.3g}..{1e3 * vmax:.3g} mm/s: {', '.join(bad)}")
+    return CuttingFit(model="fracture cutting force (20)-(22), axial component",
+                      parameters=tuple(params),
+                      correlation_names=("K_I0_Pa_sqrt_m", "limiting_crack_speed_m_s", "crack_exponent_m"),
+                      correlation=correlation_from_covariance(cov, 3), rmse=rmse, rmse_unit="N",
+                      n_points=int(V.size), success=bool(r.success), message=str(r.message),
+                      notes=tuple(notes), data=data,
+                      best_fit={"K_I0_Pa_sqrt_m": k0, "limiting_crack_speed_m_s": vl, "crack_exponent_m": m},
+                      geometry=geom)

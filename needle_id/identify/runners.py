@@ -1,0 +1,173 @@
+"""Dataset-level runners: friction, cutting and relaxation identification of a dataset.
+
+Each runner reads a :class:`needle_id.data.Dataset` (read-only), fits, and writes
+atomically into its own output folder: ``parameters.json`` (values,
+uncertainties, units, provenance with input file hashes), ``report.md`` and
+the plots (PNG). Missing experiments, too short trials or a single velocity give
+a :class:`~needle_id.errors.StageError` naming the stage and the input.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..errors import NeedleIdError, StageError
+from ..io import atomic_output_dir, provenance, write_json
+from ..params import LuGreParams
+from ._fitresult import markdown_report
+from .cutting import CuttingFit, CuttingTrial, cutting_force_from_trials, fit_cutting
+from .friction import FrictionFit, fit_lugre
+from .relaxation import (
+    RelaxationFit,
+    fit_relaxation,
+    start_values_for_tissue,
+    write_tissue_start_file,
+)
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..data import Dataset, Experiment
+
+__all__ = ["run_cutting", "run_friction", "run_relaxation"]
+
+
+def _experiments(dataset: Dataset, kind: str, stage: str) -> list[Experiment]:
+    exps = dataset.experiments(kind=kind)
+    if not exps:
+        raise StageError(f"{stage}: dataset '{dataset.name}' ({dataset.root}) has no '{kind}' experiment")
+    return exps
+
+
+def _inputs(exps: list[Experiment], keys: tuple[str, ...]) -> list[Path]:
+    return [Path(e.file(k)) for e in exps for k in keys]
+
+
+def _robot_ft(exp: Experiment) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robot time, position [m] and the F/T axial force interpolated to the robot clock."""
+    robot, ft = exp.load_robot(), exp.load_ft()
+    t = robot["time_s"].to_numpy(float)
+    keep = (t >= ft["time_s"].iloc[0]) & (t <= ft["time_s"].iloc[-1])
+    t = t[keep]
+    x = 1e-3 * robot["position_mm"].to_numpy(float)[keep]
+    f = np.interp(t, ft["time_s"].to_numpy(float), ft["Fx_N"].to_numpy(float))
+    return t, x, f
+
+
+def _save(fig_owner: Any, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    ax = fig_owner.plot()
+    ax.figure.tight_layout()
+    ax.figure.savefig(path, dpi=120)
+    plt.close(ax.figure)
+    return path.name
+
+
+def _write(out: Path, title: str, fits: dict, payload: dict, inputs: list[Path],
+           plots: dict[str, Any]) -> None:
+    for name, owner in plots.items():
+        _save(owner, out / name)
+    write_json(out / "parameters.json", dict(payload, provenance=provenance(inputs)))
+    extra = ["## Inputs", ""] + [f"- `{p}`" for p in inputs] + ["", "## Plots", ""] + \
+        [f"![{n}]({n})" for n in plots]
+    (out / "report.md").write_text(markdown_report(title, fits, extra=extra))
+
+
+def run_friction(dataset: Dataset, out_dir: str | os.PathLike) -> FrictionFit:
+    """Fit LuGre friction to every ``friction`` experiment; report the first one's plot.
+
+    Inserted length is the carrier position (tip depth below the surface).
+    """
+    stage = "friction identification"
+    exps = _experiments(dataset, "friction", stage)
+    fits: dict[str, FrictionFit] = {}
+    for e in exps:
+        try:
+            t, x, f = _robot_ft(e)
+            fits[e.id] = fit_lugre(t, x, f, np.clip(x, 0.0, None))
+        except NeedleIdError as exc:
+            raise StageError(f"{stage}: experiment '{e.id}' of '{dataset.name}': {exc}") from exc
+    with atomic_output_dir(out_dir) as out:
+        first = next(iter(fits.values()))
+        _write(out, f"Friction identification: {dataset.name}", fits,
+               {"stage": "friction", "dataset": dataset.name,
+                    "fits": {k: v.to_dict() for k, v in fits.items()},
+                    "lugre": {k: vars(v.lugre_params()) for k, v in fits.items()}},
+               _inputs(exps, ("ft", "robot")), {"friction_velocity_map.png": first})
+    return first
+
+
+def run_cutting(dataset: Dataset, out_dir: str | os.PathLike, *,
+                friction: LuGreParams | FrictionFit | None = None) -> CuttingFit:
+    """Cutting force per velocity and the fracture-model fit of the ``cutting`` experiments."""
+    stage = "cutting identification"
+    exps = _experiments(dataset, "cutting", stage)
+    needle = dataset.needle()
+    ph = dataset.phantom
+    if not ph.get("youngs_modulus_Pa"):
+        raise StageError(f"{stage}: dataset '{dataset.name}' gives no phantom youngs_modulus_Pa")
+    fr = friction.lugre_params() if isinstance(friction, FrictionFit) else friction
+    trials = []
+    for e in exps:
+        t, x, f = _robot_ft(e)
+        s = e.settings
+        trials.append(CuttingTrial(t, x, f, 1e-3 * float(s["velocity_mm_s"]), label=e.id,
+                                   needle_length_m=1e-3 * float(s.get("needle_length_mm", np.inf))))
+    try:
+        data = cutting_force_from_trials(trials, fr, bevel_length_m=needle.bevel_length_m)
+        fit = fit_cutting(data, float(ph["youngs_modulus_Pa"]), float(ph.get("poisson_ratio") or 0.49),
+                          needle.effective_cutting_width_m, needle.bevel_angle_deg)
+    except NeedleIdError as exc:
+        raise StageError(f"{stage}: dataset '{dataset.name}': {exc}") from exc
+    if data.velocity_m_s.size < 2:
+        raise StageError(f"{stage}: dataset '{dataset.name}' tests a single velocity "
+                         f"({1e3 * data.velocity_m_s[0]:g} mm/s): V_l and m are not identifiable")
+    with atomic_output_dir(out_dir) as out:
+        data.to_pandas().to_csv(out / "cutting_force_per_velocity.csv", index=False)
+        _write(out, f"Cutting identification: {dataset.name}", {"cutting": fit},
+               {"stage": "cutting", "dataset": dataset.name, "fit": fit.to_dict(),
+                    "per_velocity": data.to_pandas().to_dict(orient="list"), "trials": list(data.trials)},
+               _inputs(exps, ("ft", "robot")), {"cutting_force_vs_velocity.png": fit})
+    return fit
+
+
+def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike) -> list[RelaxationFit]:
+    """Kelvin-Voigt and SLS fits of the ``relaxation`` experiments, and the K_s/C_s start file."""
+    stage = "relaxation identification"
+    exps = _experiments(dataset, "relaxation", stage)
+    fits: dict[str, RelaxationFit] = {}
+    for e in exps:
+        try:
+            d = e.load_force()
+            s = e.settings
+            radius = (0.5e-3 * float(s["indenter_diameter_mm"])
+                      if s.get("indenter", "flat") == "flat" and s.get("indenter_diameter_mm") else None)
+            fits[e.id] = fit_relaxation(d["time_s"].to_numpy(float),
+                                        1e-3 * d["indenter_position_mm"].to_numpy(float),
+                                        d["force_N"].to_numpy(float), indenter_radius_m=radius,
+                                        poisson_ratio=float(dataset.phantom.get("poisson_ratio") or 0.49))
+        except NeedleIdError as exc:
+            raise StageError(f"{stage}: experiment '{e.id}' of '{dataset.name}': {exc}") from exc
+    inputs = _inputs(exps, ("force",))
+    try:
+        sv = start_values_for_tissue(list(fits.values()), tissue=dataset.phantom.get("tissue"),
+                                     youngs_modulus_Pa=dataset.phantom.get("youngs_modulus_Pa"))
+    except NeedleIdError as exc:
+        raise StageError(f"{stage}: dataset '{dataset.name}': {exc}") from exc
+    with atomic_output_dir(out_dir) as out:
+        plots = {f"relaxation_{k}.png": v for k, v in fits.items()}
+        sections = {f"{k} Kelvin-Voigt": v for k, v in fits.items()}
+        sections.update({f"{k} {v.sls.model}": v.sls for k, v in fits.items()})
+        _write(out, f"Relaxation identification: {dataset.name}", sections,
+               {"stage": "relaxation", "dataset": dataset.name,
+                    "fits": {k: {"kelvin_voigt": v.to_dict(), "sls": v.sls.to_dict(), "rmse_ratio": v.rmse_ratio}
+                          for k, v in fits.items()}, "tissue_start_values": sv},
+               inputs, plots)
+        write_tissue_start_file(out / "tissue_start.toml", sv, inputs=inputs)
+    return list(fits.values())

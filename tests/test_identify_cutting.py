@@ -1,0 +1,134 @@
+"""Cutting-force identification on synthetic constant-velocity trials."""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+
+import matplotlib
+import numpy as np
+import pytest
+
+from needle_id.errors import ParameterError
+from needle_id.identify.cutting import (
+    CuttingTrial,
+    axial_cutting_force_N,
+    cutting_force_from_trials,
+    fit_cutting,
+)
+from needle_id.model.forces import (
+    cutting_components_N,
+    cutting_force_N,
+    entry_factor,
+    lugre_response,
+)
+from needle_id.params import LuGreParams, NeedleParams, TissueParams
+
+matplotlib.use("Agg")
+
+FRICTION = LuGreParams(coulomb_N_m=1.5, static_N_m=2.0, stribeck_velocity_m_s=2e-3,
+                       viscous_Ns_m2=30.0, bristle_stiffness_N_m2=2e4, bristle_damping_Ns_m2=50.0)
+TISSUE = TissueParams("gelatin-truth", 1.583e5, 8.569e3, 59.9e3, 0.49, 0.145, 6000.0, 1.117,
+                      friction=FRICTION)
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    NEEDLE = NeedleParams("shortened-18G", 200e9, 0.06, 8000.0, 0.63e-3, 0.4e-3, 20.0,
+                          cutting_width_m=1.26e-3)
+GEOM = (59.9e3, 0.49, 1.26e-3, 20.0)
+TRUTH = {"K_I0_Pa_sqrt_m": 6000.0, "limiting_crack_speed_m_s": 0.145, "crack_exponent_m": 1.117}
+
+
+def trial(v: float, seed: int, depth: float = 0.04, fs: float = 500.0, spread: float = 0.005,
+          ) -> CuttingTrial:
+    """Rest, 50 ms acceleration, constant v to ``depth``; ramped bevel entry; LuGre friction."""
+    rng = np.random.default_rng(seed)
+    ta = 0.05
+    t = np.arange(0.0, 0.3 + depth / v + ta + 0.3, 1.0 / fs)
+    tt = t - 0.3
+    x = np.minimum(np.where(tt < 0, 0.0, np.where(tt < ta, 0.5 * v / ta * tt**2,
+                                                    0.5 * v * ta + v * (tt - ta))), depth)
+    q = lugre_response(t, t, np.diff(x) / np.diff(t), FRICTION)
+    f_ax = cutting_components_N(cutting_force_N(v, TISSUE, NEEDLE), NEEDLE)[0]
+    f_ax = f_ax * math.exp(rng.normal(0.0, spread))                   # trial-to-trial scatter
+    force = (0.03 + x * q + f_ax * entry_factor(x, NEEDLE.bevel_length_m, "ramped")
+             + rng.normal(0.0, 0.01, t.size))
+    return CuttingTrial(t, np.round(x / 1e-6) * 1e-6, force, v, label=f"v{1e3 * v:g}-s{seed}")
+
+
+def trials(seed: int, n_vel: int = 12, **kw) -> list[CuttingTrial]:
+    vs = np.linspace(5e-3, 40e-3, n_vel)
+    return [trial(v, 1000 * seed + 10 * i + k, **kw) for i, v in enumerate(vs) for k in range(3)]
+
+
+def test_axial_model_is_sin_alpha_times_forward_magnitude():
+    v = np.linspace(0.0, 0.1, 7)
+    expect = cutting_components_N(cutting_force_N(v, TISSUE, NEEDLE), NEEDLE)[0]
+    got = axial_cutting_force_N(v, 6000.0, 0.145, 1.117, youngs_modulus_Pa=59.9e3, poisson_ratio=0.49,
+                                cutting_width_m=1.26e-3, bevel_angle_deg=20.0)
+    np.testing.assert_allclose(got, expect, rtol=1e-12)
+
+
+@pytest.mark.parametrize("friction", [FRICTION, None], ids=["lugre", "intercept"])
+def test_recovers_cutting_parameters(friction):
+    data = cutting_force_from_trials(trials(0), friction)
+    assert data.velocity_m_s.size == 12 and np.all(data.n_trials == 3)
+    fit = fit_cutting(data, *GEOM)
+    assert fit.value("K_I0_Pa_sqrt_m") == pytest.approx(6000.0, rel=0.05)
+    assert fit.value("limiting_crack_speed_m_s") == pytest.approx(0.145, rel=0.05)
+    assert fit.value("crack_exponent_m") == pytest.approx(1.117, rel=0.10)
+    assert fit.value("limiting_crack_speed_m_s") > data.velocity_m_s.max()
+    assert all(fit.identifiable.values())
+    lo, hi = fit["limiting_crack_speed_m_s"].ci95
+    assert lo < 0.145 < hi
+    assert fit.rmse < 0.01
+    assert abs(fit.correlation[1, 2]) > 0.9        # V_l and m trade off strongly
+    json.dumps(fit.to_dict())
+    assert fit.plot() is not None
+
+
+def test_single_velocity_is_not_identifiable():
+    data = cutting_force_from_trials([trial(0.01, k) for k in range(3)], FRICTION)
+    fit = fit_cutting(data, *GEOM)
+    for name in ("limiting_crack_speed_m_s", "crack_exponent_m"):
+        assert not fit[name].identifiable and fit[name].value is None
+        assert "not identifiable" in fit[name].note
+        with pytest.raises(ParameterError, match="not identifiable"):
+            fit.value(name)
+    assert fit.to_dict()["parameters"]["crack_exponent_m"]["value"] is None
+
+
+def test_narrow_low_velocity_range_flags_vl():
+    """5..8 mm/s with 2 % scatter: K_ID hardly changes, so V_l cannot be pinned down."""
+    vs = np.linspace(5e-3, 8e-3, 5)
+    tr = [trial(v, 10 * i + k, spread=0.02) for i, v in enumerate(vs) for k in range(3)]
+    fit = fit_cutting(cutting_force_from_trials(tr, FRICTION), *GEOM)
+    assert not fit["limiting_crack_speed_m_s"].identifiable
+    assert fit["limiting_crack_speed_m_s"].value is None
+
+
+def test_bad_trials_give_clear_errors():
+    good = trial(0.01, 1)
+    short = trial(0.02, 2, depth=0.006)
+    with pytest.raises(ParameterError, match="too short|no steady window"):
+        cutting_force_from_trials([good, short], FRICTION)
+    f = good.axial_force_N.copy()
+    f[5] = np.nan
+    with pytest.raises(ParameterError, match="NaN"):
+        cutting_force_from_trials([CuttingTrial(good.time_s, good.position_m, f, 0.01)], FRICTION)
+    with pytest.raises(ParameterError, match="same length"):
+        cutting_force_from_trials([CuttingTrial(good.time_s, good.position_m[:-3],
+                                                good.axial_force_N, 0.01)], FRICTION)
+    with pytest.raises(ParameterError, match="no trials"):
+        cutting_force_from_trials([], FRICTION)
+
+
+@pytest.mark.slow
+def test_uncertainty_covers_truth_in_most_seeds():
+    covered = dict.fromkeys(TRUTH, 0)
+    for seed in range(10):
+        fit = fit_cutting(cutting_force_from_trials(trials(100 + seed, n_vel=10), FRICTION), *GEOM)
+        for name, truth in TRUTH.items():
+            covered[name] += fit[name].covers(truth)
+    print(f"cutting 2-sigma coverage over 10 seeds: {covered}")
+    assert all(c >= 7 for c in covered.values()), covered
