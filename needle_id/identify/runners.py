@@ -90,6 +90,10 @@ def run_friction(dataset: Dataset, out_dir: str | os.PathLike) -> FrictionFit:
     for e in exps:
         try:
             t, x, f = _robot_ft(e)
+            # friction only: the needle moves inside its own path once it has reached
+            # its deepest point (a pre-insertion before the sine cuts tissue)
+            i0 = int(np.argmax(x >= x.max() - 1e-6))
+            t, x, f = t[i0:], x[i0:], f[i0:]
             fits[e.id] = fit_lugre(t, x, f, np.clip(x, 0.0, None))
         except NeedleIdError as exc:
             raise StageError(f"{stage}: experiment '{e.id}' of '{dataset.name}': {exc}") from exc
