@@ -1,0 +1,325 @@
+"""Frame-by-frame needle tip tracker (image pixels; see :mod:`.sync` for mm).
+
+Each frame is cropped to a multiple of the working downsampling factor, reduced
+(``INTER_AREA``), normalised by its illumination and compared with the background
+(:mod:`.segmentation`).  The line response is viewed in *canonical* orientation
+(insertion along increasing rows).  Without a track the needle is detected as the
+strongest elongated component starting at the entry side; with a track only a
+band around the predicted centreline is examined, up to a gate ahead of the
+predicted tip (prediction = last tip + recent advance), which keeps the tracker
+off static or remote distractors and rejects jumps.  The tip is then refined to
+sub-pixel precision on the full-resolution frame (:mod:`.tip`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .centerline import Centerline, detect_initial, fit_centerline, tip_from_profile, trace_band
+from .segmentation import BackgroundModel, darkness, line_filter, noise_level, normalise
+from .tip import refine_tip
+
+__all__ = ["TrackerSettings", "FrameTip", "TipTracker", "AXES", "parse_axis"]
+
+#: insertion directions in the image: name -> (unit vector x, y)
+AXES: dict[str, tuple[int, int]] = {"+x": (1, 0), "-x": (-1, 0), "+y": (0, 1), "-y": (0, -1)}
+_ALIASES = {"right": "+x", "left": "-x", "down": "+y", "up": "-y", "x": "+x", "y": "+y"}
+
+
+def parse_axis(axis: str) -> str:
+    """Normalise an axis name (``+x``, ``-x``, ``+y``, ``-y``, ``left`` ... or ``auto``)."""
+    a = _ALIASES.get(axis.strip().lower(), axis.strip().lower())
+    if a != "auto" and a not in AXES:
+        raise ValueError(f"axis must be auto, +x, -x, +y, -y (or right, left, down, up), got {axis!r}")
+    return a
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """Tuning of :class:`TipTracker` (pixel values refer to the full-resolution frame).
+
+    Attributes
+    ----------
+    axis : str
+        Direction the needle advances in the image (``+x``, ``-x``, ``+y``, ``-y``)
+        or ``auto`` (decided on the first detection).
+    downsample : int or None
+        Working-image reduction; ``None`` picks ``ceil(max(h, w) / 720)``.
+    needle_width_px : float
+        Approximate needle width.
+    background : str
+        ``leading`` (needle-free leading frames are the background), ``none``
+        (morphological background of each frame, for sequences whose first frame
+        already shows the needle) or ``auto`` (resolved by the caller:
+        :func:`needle_id.tracking.track` uses ``none`` for image folders and
+        ``leading`` for videos and experiments; the tracker itself treats it as
+        ``leading``).
+    k_noise, level_fraction : float
+        Response threshold: ``max(k_noise * noise, level_fraction * needle level)``.
+    max_gap_px, min_length_px : float
+        Gap along the needle that ends it; minimum traced length.
+    gate_px : float or None
+        Largest tip change per frame beyond the predicted advance (``None``: adaptive).
+    entry_margin : float
+        A first detection must start within this fraction of the image from the
+        entry side (the needle comes in from outside the field of view).
+    min_darkness : float
+        A first detection must be at least this much darker than the background
+        (fraction of the local brightness), and not brighter on either side.
+    lost_frames : int
+        Frames without the needle before the track is dropped.
+    n_shape : int
+        Shape samples per frame.
+    """
+
+    axis: str = "auto"
+    downsample: int | None = None
+    needle_width_px: float = 5.0
+    background: str = "auto"
+    k_noise: float = 4.0
+    level_fraction: float = 0.2
+    max_gap_px: float = 16.0
+    min_length_px: float = 12.0
+    gate_px: float | None = None
+    entry_margin: float = 0.05
+    min_darkness: float = 0.1
+    lost_frames: int = 5
+    n_shape: int = 20
+
+
+@dataclass(frozen=True)
+class FrameTip:
+    """Tracking result of one frame in image pixels.
+
+    ``x``/``y`` are NaN and ``reason`` says why when no tip was found.
+    """
+
+    frame: int
+    x: float
+    y: float
+    quality: float
+    reason: str
+    shape_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    @property
+    def found(self) -> bool:
+        """True when the frame has a tip."""
+        return bool(np.isfinite(self.x))
+
+
+@dataclass
+class _Track:
+    line: Centerline
+    level: float
+    tips: list[float]
+    lost: int = 0
+
+
+class TipTracker:
+    """Stateful tracker: feed frames in order with :meth:`process`.
+
+    Parameters
+    ----------
+    shape : (int, int)
+        Frame ``(height, width)``.
+    settings : TrackerSettings, optional
+    """
+
+    def __init__(self, shape: tuple[int, int], settings: TrackerSettings | None = None) -> None:
+        self.settings = settings or TrackerSettings()
+        h, w = shape
+        self.f = self.settings.downsample or int(np.ceil(max(h, w) / 720))
+        self.hc, self.wc = (h // self.f) * self.f, (w // self.f) * self.f
+        self.axis: str | None = None if parse_axis(self.settings.axis) == "auto" else parse_axis(self.settings.axis)
+        self.width_w = self.settings.needle_width_px / self.f
+        self.sigma = max(0.8, 0.35 * self.width_w)
+        self.bg = BackgroundModel(scale_px=max(20.0, 8 * self.width_w))
+        self.mode: str | None = None if self.settings.background == "auto" else self.settings.background
+        self.track: _Track | None = None
+        self.ever_found = False
+        self.entry_row: float | None = None
+        self._canon_width = 0
+        self.noise = 0.0
+
+    # -- orientation -------------------------------------------------------------------------
+    def _canon(self, img: np.ndarray, axis: str) -> np.ndarray:
+        v = {"+y": img, "-y": img[::-1], "+x": img.T, "-x": img.T[::-1]}[axis]
+        return np.ascontiguousarray(v)
+
+    def to_image(self, s: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Canonical full-resolution ``(s, c)`` to image ``(x, y)``."""
+        a = self.axis
+        if a == "+y":
+            return c, s
+        if a == "-y":
+            return c, self.hc - 1 - s
+        if a == "+x":
+            return s, c
+        return self.wc - 1 - s, c
+
+    def _full(self, v: np.ndarray | float) -> np.ndarray:
+        return self.f * np.asarray(v, float) + 0.5 * (self.f - 1)
+
+    def _work(self, v: np.ndarray | float) -> np.ndarray:
+        return (np.asarray(v, float) - 0.5 * (self.f - 1)) / self.f
+
+    # -- per frame ---------------------------------------------------------------------------
+    def _response(self, gray: np.ndarray, box: tuple[int, int, int, int] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Normalised working frame, line response and signed background difference.
+
+        With ``box = (r0, r1, c0, c1)`` (working image, original orientation) the
+        response is computed inside the box only (zero elsewhere): the fast path
+        while a track exists.
+        """
+        g = gray[: self.hc, : self.wc]
+        work = g.astype(np.float32) if self.f == 1 else cv2.resize(
+            g, (self.wc // self.f, self.hc // self.f), interpolation=cv2.INTER_AREA).astype(np.float32)
+        norm = normalise(work, self.bg.scale_px)
+        h, w = norm.shape
+        pad = int(np.ceil(3 * self.sigma + 3 * self.width_w + 3))
+        r0, r1, c0, c1 = (0, h, 0, w) if box is None else (
+            max(0, box[0] - pad), min(h, box[1] + pad), max(0, box[2] - pad), min(w, box[3] + pad))
+        sub = norm[r0:r1, c0:c1]
+        diff = None
+        if self.mode == "leading" and self.bg.image is not None:
+            diff = self.bg.image[r0:r1, c0:c1] - sub
+            r_sub = line_filter(np.maximum(diff, 0.0), self.sigma)
+        else:
+            r_sub = line_filter(darkness(sub, None, self.width_w), self.sigma)
+        if box is None:
+            return norm, r_sub, diff
+        resp = np.zeros_like(norm)
+        resp[r0:r1, c0:c1] = r_sub
+        return norm, resp, None
+
+    def _box(self, s_lo: float, s_hi: float, c_lo: float, c_hi: float, shape: tuple[int, int]
+             ) -> tuple[int, int, int, int]:
+        """Canonical working box to ``(r0, r1, c0, c1)`` in the original working orientation."""
+        h, w = shape
+        a = self.axis
+        s_lo, s_hi, c_lo, c_hi = int(np.floor(s_lo)), int(np.ceil(s_hi)), int(np.floor(c_lo)), int(np.ceil(c_hi))
+        if a == "+y":
+            return s_lo, s_hi + 1, c_lo, c_hi + 1
+        if a == "-y":
+            return h - 1 - s_hi, h - s_lo, c_lo, c_hi + 1
+        if a == "+x":
+            return c_lo, c_hi + 1, s_lo, s_hi + 1
+        return c_lo, c_hi + 1, w - 1 - s_hi, w - s_lo
+
+    def _plausible(self, s: np.ndarray, c: np.ndarray, diff: np.ndarray | None) -> bool:
+        """A needle is clearly and only darker than the background along its length.
+
+        Rejects e.g. a bright old track that shifted slightly (it darkens on one side
+        and brightens on the other).
+        """
+        margin = 2 * self.width_w + 2
+        if not margin <= float(np.median(c)) <= self._canon_width - 1 - margin:
+            return False  # hugging the image border across the axis: a frame edge, not a needle
+        if diff is None:
+            return True
+        hw = int(np.ceil(2 * self.width_w + 2))
+        rows = s.astype(int)[:, None]
+        cols = np.clip(np.rint(c).astype(int)[:, None] + np.arange(-hw, hw + 1)[None, :], 0, diff.shape[1] - 1)
+        band = diff[rows, cols]
+        dark, bright = float(np.median(band.max(axis=1))), float(np.median((-band).max(axis=1)))
+        return dark >= self.settings.min_darkness and bright <= 0.5 * dark
+
+    def _detect(self, resp: np.ndarray, diff: np.ndarray | None, thr: float, axes: list[str]):
+        best = None
+        for a in axes:
+            R = self._canon(resp, a)
+            self._canon_width = R.shape[1]
+            max_entry = self.settings.entry_margin * R.shape[0] + 2.0 if self.entry_row is None \
+                else self.entry_row + 0.05 * R.shape[0] + 2.0
+            det = detect_initial(R, thr, self.settings.min_length_px / self.f, max_entry)
+            if det is None or not self._plausible(det[0], det[1], None if diff is None else self._canon(diff, a)):
+                continue
+            if best is None or det[3] > best[1][3]:
+                best = (a, det, R)
+        return best
+
+    def process(self, index: int, gray: np.ndarray) -> FrameTip:
+        """Track one gray frame (frames must come in time order)."""
+        st = self.settings
+        if self.mode is None:
+            self.mode = "leading"
+        tr = self.track
+        box = None
+        if tr is not None and self.axis is not None:
+            adv = float(np.median(np.diff(tr.tips[-4:]))) if len(tr.tips) >= 2 else 0.0
+            gate = st.gate_px / self.f if st.gate_px else (
+                np.inf if len(tr.tips) < 2 else 3.0 * abs(adv) + 4.0 * self.width_w + 4.0)
+            hw_w = (self.hc if self.axis in ("+y", "-y") else self.wc) // self.f
+            s_hi = float(min(hw_w, tr.line.s1 + adv + gate + 1))
+            ss = np.linspace(max(0.0, tr.line.s0 - 5), s_hi, 16)
+            cc = tr.line(ss)
+            hw = 2.0 * self.width_w + 2.0 + 0.1 * max(0.0, s_hi - tr.line.s1)
+            box = self._box(ss[0], s_hi, cc.min() - hw, cc.max() + hw,
+                            (self.hc // self.f, self.wc // self.f))
+        norm, resp, diff = self._response(gray, box)
+        if self.mode == "leading" and not self.bg.ready:
+            self.bg.update(norm)
+            return FrameTip(index, np.nan, np.nan, 0.0, "no needle yet")
+        if tr is None:
+            self.noise = noise_level(resp)
+        thr = st.k_noise * self.noise
+        if tr is not None:
+            thr = max(thr, st.level_fraction * tr.level)
+        if tr is None:
+            axes = [self.axis] if self.axis else list(AXES)
+            best = self._detect(resp, diff, thr, axes)
+            if best is None:
+                if self.mode == "leading" and not self.ever_found:
+                    self.bg.update(norm)
+                return FrameTip(index, np.nan, np.nan, 0.0, "occluded" if self.ever_found else "no needle yet")
+            self.axis, (s, c, w, _), R = best
+            line = fit_centerline(s, c, w)
+            level = float(np.median(R[s.astype(int), np.clip(np.rint(c).astype(int), 0, R.shape[1] - 1)]))
+            valid_frac = 1.0
+            tips: list[float] = []
+        else:
+            assert self.axis is not None
+            R = self._canon(resp, self.axis)
+            line, level, tips = tr.line, tr.level, tr.tips
+            adv = float(np.median(np.diff(tips[-4:]))) if len(tips) >= 2 else 0.0
+            gate = st.gate_px / self.f if st.gate_px else (
+                R.shape[0] if len(tips) < 2 else 3.0 * abs(adv) + 4.0 * self.width_w + 4.0)
+            pred = line.s1 + adv
+            s_hi = int(min(R.shape[0], pred + gate + 1))
+            s_arr = np.arange(max(0, int(line.s0) - 5), s_hi)
+            hw = 2.0 * self.width_w + 2.0 + 0.1 * np.clip(s_arr - line.s1, 0, None)
+            s, peak, c = trace_band(R, line, s_arr[0], s_hi, hw)
+            valid = peak > thr
+            k = tip_from_profile(valid, int(st.max_gap_px / self.f))
+            n_ok = int(valid[: k + 1].sum()) if k >= 0 else 0
+            if k < 0 or n_ok < st.min_length_px / self.f or s[k] < pred - gate:
+                tr.lost += 1
+                if tr.lost > st.lost_frames:
+                    self.track = None
+                reason = "ambiguous" if k >= 0 and n_ok >= st.min_length_px / self.f else "occluded"
+                return FrameTip(index, np.nan, np.nan, 0.0, reason)
+            sel = valid & (s <= s[k])
+            line = fit_centerline(s[sel], c[sel], peak[sel])
+            valid_frac = float(sel.sum()) / max(1.0, s[k] - s[0] + 1)
+            level = 0.8 * level + 0.2 * float(np.median(peak[sel]))
+        # sub-pixel refinement on the full-resolution frame
+        f, o = self.f, 0.5 * (self.f - 1)
+        est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
+                         lambda q: line.slope((q - o) / f), float(self._full(line.s1)), st.needle_width_px,
+                         back_px=max(20.0, 6 * st.needle_width_px), ahead_px=max(8.0, 2 * st.needle_width_px))
+        s_tip, c_tip = est.s, est.c
+        if not np.isfinite(s_tip) or abs(s_tip - self._full(line.s1)) > 3 * f + 2 * st.needle_width_px:
+            s_tip, c_tip = float(self._full(line.s1)), float(f * line(line.s1) + o)
+        self.ever_found = True
+        if self.entry_row is None:
+            self.entry_row = line.s0
+        self.track = _Track(line, level, (tips + [self._work(s_tip).item()])[-8:])
+        ss = np.linspace(line.s0, self._work(s_tip), st.n_shape)
+        sx, sy = self.to_image(self._full(ss), self._full(line(ss)))
+        x, y = self.to_image(np.array(s_tip), np.array(c_tip))
+        q = float(np.clip((est.snr - 3.0) / 12.0, 0.0, 1.0) * min(1.0, valid_frac))
+        return FrameTip(index, float(x), float(y), q, "", np.c_[sx, sy])
