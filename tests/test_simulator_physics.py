@@ -184,3 +184,22 @@ def test_nitinol_wire_runs_and_bends_more(needle, gelatin):
     b = simulate(needle, gelatin, prof)
     assert isinstance(wire, NeedleParams)
     assert abs(a.final_tip_deflection_m) > abs(b.tip_deflection_at_depth(0.12))
+
+
+def test_carrier_inertia_has_no_spikes_at_velocity_changes(needle, gelatin):
+    """m_c a enters Fx with the profile's own acceleration: a ramp gives m_c a, a jump no spike."""
+    from needle_id.params import CarrierParams
+
+    t = np.linspace(0, 0.5, 501)                      # 0.5 s ramp to 10 mm/s at 20 mm/s^2, then cruise
+    x = 0.5 * 0.02 * t**2
+    t2 = np.concatenate([t, 0.5 + np.arange(1, 301) * 0.01])
+    x2 = np.concatenate([x, x[-1] + 0.01 * np.arange(1, 301) * 0.01])
+    prof = InsertionProfile.from_samples(t2, x2)
+    heavy = CarrierParams(mass_kg=10.0)
+    r = simulate(needle, gelatin, prof, carrier=heavy)
+    light = simulate(needle, gelatin, prof, carrier=CarrierParams(mass_kg=0.0))
+    inertia = r.Fx_N - light.Fx_N
+    mid = (r.time_s > 0.05) & (r.time_s < 0.45)
+    assert np.allclose(inertia[mid], 10.0 * 0.02, rtol=0.02)
+    assert np.abs(inertia[r.time_s > 0.6]).max() < 1e-6
+    assert np.abs(inertia).max() < 10.0 * 0.02 * 1.5

@@ -119,6 +119,21 @@ class InsertionProfile:
         seg = np.clip(np.searchsorted(self.time_s, t, side="left") - 1, 0, self.time_s.size - 2)
         return self.segment_velocity_m_s[seg]
 
+    def acceleration(self, t: ArrayLike) -> NDArray[np.float64]:
+        """d2X/dt2 [m/s^2], finite-volume estimate from the knot velocities.
+
+        A velocity change at a knot is spread over the half-intervals on both
+        sides (so densely sampled ramps give their true acceleration and a
+        single jump gives no spike), then interpolated linearly in time.
+        """
+        v = self.segment_velocity_m_s
+        kt = self.time_s
+        a = np.zeros(kt.size)
+        if v.size > 1:
+            dt = np.diff(kt)
+            a[1:-1] = np.diff(v) / (0.5 * (dt[:-1] + dt[1:]))
+        return np.interp(np.asarray(t, float), kt, a)
+
     def breakpoints_s(self, rel_change: float = 0.01) -> NDArray[np.float64]:
         """Interior knot times where the velocity jumps by more than ``rel_change`` of the max."""
         v = self.segment_velocity_m_s

@@ -153,7 +153,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
 
     Fxi_n, Feta_n, qf_n = at_nodes(Fxi), at_nodes(Feta), at_nodes(qf)
     V_n = profile.velocity(t)
-    acc_n = np.gradient(V_n, t) if t.size > 2 else np.zeros_like(t)
+    acc_n = profile.acceleration(t)
     w_tip = phi.sum(axis=1)
     psi = phi @ dWl
     Ks, Cs = tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2
