@@ -163,7 +163,22 @@ def _find_board(img: np.ndarray, inner: tuple[int, int], square_mm: float, board
         raise DatasetError(f"checkerboard with {inner[0]}x{inner[1]} inner corners not found", path=path)
     gx, gy = np.meshgrid(np.arange(inner[0]), np.arange(inner[1]))
     obj = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)] * square_mm
-    return corners.reshape(-1, 2).astype(np.float64), obj
+    return _canonical_order(corners.reshape(-1, 2).astype(np.float64), inner), obj
+
+
+def _canonical_order(corners: np.ndarray, inner: tuple[int, int]) -> np.ndarray:
+    """Order checkerboard corners so board x runs toward image right and y toward image bottom.
+
+    OpenCV's detectors may return the grid from either end (a plain checkerboard
+    has no marked origin); this fixes the convention of ``docs/datasets.md``:
+    the board origin is the inner corner nearest the image's top-left.
+    """
+    g = corners.reshape(inner[1], inner[0], 2)
+    if np.mean(g[:, -1, 0] - g[:, 0, 0]) < 0:
+        g = g[:, ::-1]
+    if np.mean(g[-1, :, 1] - g[0, :, 1]) < 0:
+        g = g[::-1]
+    return np.ascontiguousarray(g).reshape(-1, 2)
 
 
 def calibrate_board(images: Sequence[str | os.PathLike], inner_corners: tuple[int, int], square_mm: float,

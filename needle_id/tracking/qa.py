@@ -138,7 +138,8 @@ def track(input: Any, out_dir: str | os.PathLike, calibration: Calibration | str
         name = str(getattr(input, "id", "experiment"))
         times = np.asarray(input.frame_times()["time_s"], float)
         robot = input.load_robot()
-    if background == "auto":
+    auto = background == "auto"
+    if auto:
         background = "none" if isinstance(source, ImageFolderSource) else "leading"
     st = settings or TrackerSettings()
     st = dataclasses.replace(st, axis=parse_axis(axis) if axis else st.axis, background=background)
@@ -147,6 +148,14 @@ def track(input: Any, out_dir: str | os.PathLike, calibration: Calibration | str
         cal_path = Path(calibration)
         calibration = Calibration.load(cal_path)
     tips, sheet, shape, tracker = track_frames(source, st)
+    if auto and background == "leading" and sum(t.found for t in tips) < 0.5 * len(tips):
+        # the needle is already in view in the leading frames (e.g. a template in front
+        # of the phantom): those frames are no background, so model each frame on its own
+        again = open_frame_source(input) if isinstance(input, (str, os.PathLike)) else input.open_frames()
+        st2 = dataclasses.replace(st, background="none")
+        tips2, sheet2, shape2, tracker2 = track_frames(again, st2)
+        if sum(t.found for t in tips2) > sum(t.found for t in tips):
+            tips, sheet, shape, tracker, st = tips2, sheet2, shape2, tracker2, st2
     if calibration is not None:
         calibration.check_image_size(shape, cal_path or name)
     elif grid_pitch_mm is not None:
