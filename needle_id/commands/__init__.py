@@ -1,8 +1,8 @@
 """The sub-commands of ``needle-id``; each module registers its parsers."""
 
-from . import dataset, identify, simulate, track
+from . import dataset, fit, identify, simulate, track
 
 #: modules whose ``add_parsers(subparsers)`` is called, in --help order
-COMMAND_MODULES = (simulate, dataset, identify, track)
+COMMAND_MODULES = (fit, simulate, dataset, identify, track)
 
 __all__ = ["COMMAND_MODULES"]

@@ -108,14 +108,23 @@ def run_friction(dataset: Dataset, out_dir: str | os.PathLike) -> FrictionFit:
 
 
 def run_cutting(dataset: Dataset, out_dir: str | os.PathLike, *,
-                friction: LuGreParams | FrictionFit | None = None) -> CuttingFit:
-    """Cutting force per velocity and the fracture-model fit of the ``cutting`` experiments."""
+                friction: LuGreParams | FrictionFit | None = None,
+                youngs_modulus_Pa: float | None = None) -> CuttingFit:
+    """Cutting force per velocity and the fracture-model fit of the ``cutting`` experiments.
+
+    E comes from the manifest's ``[phantom] youngs_modulus_Pa``; when the manifest
+    has none, ``youngs_modulus_Pa`` (e.g. from the relaxation fits) is used.  E
+    only scales the reported K_I0: the cutting force depends on K_I0^2 / E'.
+    """
     stage = "cutting identification"
     exps = _experiments(dataset, "cutting", stage)
     needle = dataset.needle()
-    ph = dataset.phantom
+    ph = dict(dataset.phantom)
+    e_source = "manifest"
     if not ph.get("youngs_modulus_Pa"):
-        raise StageError(f"{stage}: dataset '{dataset.name}' gives no phantom youngs_modulus_Pa")
+        if youngs_modulus_Pa is None:
+            raise StageError(f"{stage}: dataset '{dataset.name}' gives no phantom youngs_modulus_Pa")
+        ph["youngs_modulus_Pa"], e_source = float(youngs_modulus_Pa), "relaxation fits"
     fr = friction.lugre_params() if isinstance(friction, FrictionFit) else friction
     trials = []
     for e in exps:
@@ -136,6 +145,7 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike, *,
         data.to_pandas().to_csv(out / "cutting_force_per_velocity.csv", index=False)
         _write(out, f"Cutting identification: {dataset.name}", {"cutting": fit},
                {"stage": "cutting", "dataset": dataset.name, "fit": fit.to_dict(),
+                "youngs_modulus_Pa": float(ph["youngs_modulus_Pa"]), "youngs_modulus_source": e_source,
                     "per_velocity": data.to_pandas().to_dict(orient="list"), "trials": list(data.trials)},
                _inputs(exps, ("ft", "robot")), {"cutting_force_vs_velocity.png": fit})
     return fit

@@ -147,9 +147,9 @@ def _loads(plan: MotionPlan, prof: InsertionProfile, res: SimulationResult,
            mass_kg: float, needle_mass_per_length: float) -> dict[str, NDArray]:
     """Carrier loads at 1 kHz; the simulator's grid inertia is replaced by the plan's acceleration."""
     t = res.time_s
-    # simulate() differentiates the piecewise-constant velocity on its graded grid, which
-    # gives impulses at every velocity change; swap them for the plan's true acceleration
-    acc_n = np.gradient(prof.velocity(t), t)
+    # replace the simulator's carrier acceleration (the profile's knot estimate) by the
+    # plan's exact 1 kHz acceleration
+    acc_n = prof.acceleration(t)
     acc_1k = plan.acceleration_m_s2
     fx = res.Fx_N - mass_kg * acc_n
     xs = np.linspace(0.0, res.modes.length_m, 801)

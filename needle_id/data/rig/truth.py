@@ -294,12 +294,20 @@ class Truth:
 
     # ---- resolved model parameter sets ---------------------------------------
     def needle_params(self, length_mm: float | None = None) -> NeedleParams:
-        """The needle preset (optionally shortened to ``length_mm``)."""
+        """The needle preset, or the cutting-test needle when ``length_mm`` is given.
+
+        The cutting test of the protocol uses a shortened needle that is rigid
+        (a rod with the needle's diameter and bevel), so that its base axial force
+        is the axial cutting component plus friction; a flexible one would add
+        ``F_c_eta * w'(l)`` (about 15 % for a 60 mm 18G needle in gelatin).
+        """
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             n = needle_preset(self.needle)
             if length_mm is not None:
-                n = dataclasses.replace(n, length_m=1e-3 * length_mm)
+                n = dataclasses.replace(n, length_m=1e-3 * length_mm,
+                                        youngs_modulus_Pa=1e4 * n.youngs_modulus_Pa,
+                                        printed_area_m2=None, printed_second_moment_m4=None)
         return n
 
     def tissue_params(self) -> TissueParams:

@@ -1,0 +1,119 @@
+"""Declarative pipeline files (``pipelines/*.toml``): which experiments calibrate, solver settings."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import DatasetError
+from ..identify.problem import FITTABLE_PARAMETERS
+
+__all__ = ["PipelineConfig", "load_pipeline", "DEFAULT_PIPELINE"]
+
+#: The pipeline used when none is given.
+DEFAULT_PIPELINE = Path(__file__).resolve().parents[2] / "pipelines" / "paper-protocol.toml"
+
+_SCHEMA = "needle-id pipeline 1"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """A parsed pipeline file (see ``pipelines/paper-protocol.toml``)."""
+
+    name: str
+    description: str
+    calibration_velocities_mm_s: tuple[float, ...]
+    calibration_rotations: bool = False
+    calibration_template: bool = False
+    free: tuple[str, ...] = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
+    n_modes: int = 6
+    step_mm: float = 0.2
+    entry: str = "ramped"
+    n_starts: int = 3
+    seed: int = 0
+    profile_intervals: bool = True
+    grid_step_mm: float = 1.0
+    min_depth_mm: float = 3.0
+    tracking_axis: str = "auto"
+    source: str = ""
+    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    def as_settings(self) -> dict[str, Any]:
+        """Everything that changes results (part of the stage cache keys)."""
+        return {k: v for k, v in self.__dict__.items() if k not in ("raw", "source", "description")}
+
+
+def _get(table: dict, key: str, kind: type | tuple, path: Path, where: str, default: Any = None,
+         required: bool = False) -> Any:
+    if key not in table:
+        if required:
+            raise DatasetError(f"missing key {where}{key}", path=path)
+        return default
+    v = table[key]
+    if kind is float and isinstance(v, int) and not isinstance(v, bool):
+        v = float(v)
+    if not isinstance(v, kind) or (kind is not bool and isinstance(v, bool)):
+        names = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
+        raise DatasetError(f"{where}{key} = {v!r}: must be {names}", path=path)
+    return v
+
+
+def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
+    """Read and check a pipeline file; an invalid file raises DatasetError naming the key."""
+    path = Path(path) if path is not None else DEFAULT_PIPELINE
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise DatasetError(f"cannot read pipeline file: {exc.strerror or exc}", path=path) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise DatasetError(f"not valid TOML: {exc}", path=path) from None
+    allowed = {"schema", "name", "description", "calibration", "fit", "tracking"}
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise DatasetError(f"unknown top-level key(s) {unknown}; allowed {sorted(allowed)}", path=path)
+    if raw.get("schema") != _SCHEMA:
+        raise DatasetError(f"schema = {raw.get('schema')!r}: expected {_SCHEMA!r}", path=path)
+    cal = _get(raw, "calibration", dict, path, "", required=True)
+    fit = _get(raw, "fit", dict, path, "", default={})
+    trk = _get(raw, "tracking", dict, path, "", default={})
+    for tname, table, keys in (("calibration.", cal, {"velocities_mm_s", "rotations", "template"}),
+                               ("fit.", fit, {"free", "n_modes", "step_mm", "entry", "n_starts", "seed",
+                                              "profile_intervals", "grid_step_mm", "min_depth_mm"}),
+                               ("tracking.", trk, {"axis"})):
+        extra = sorted(set(table) - keys)
+        if extra:
+            raise DatasetError(f"unknown key(s) {[tname + k for k in extra]}", path=path)
+    vel = _get(cal, "velocities_mm_s", list, path, "calibration.", required=True)
+    if not vel or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in vel):
+        raise DatasetError("calibration.velocities_mm_s must be a non-empty list of positive numbers", path=path)
+    free = tuple(_get(fit, "free", list, path, "fit.", default=["stiffness_Ks_N_m2", "damping_Cs_Ns_m2"]))
+    bad = [f for f in free if f not in FITTABLE_PARAMETERS]
+    if bad or not free:
+        raise DatasetError(f"fit.free = {list(free)}: choose from {list(FITTABLE_PARAMETERS)}", path=path)
+    n_modes = _get(fit, "n_modes", int, path, "fit.", default=6)
+    if not 1 <= n_modes <= 8:
+        raise DatasetError(f"fit.n_modes = {n_modes}: must be in 1..8", path=path)
+    entry = _get(fit, "entry", str, path, "fit.", default="ramped")
+    if entry not in ("ramped", "literal"):
+        raise DatasetError(f"fit.entry = {entry!r}: must be 'ramped' or 'literal'", path=path)
+    step = _get(fit, "step_mm", float, path, "fit.", default=0.2)
+    if not 0 < step <= 10:
+        raise DatasetError(f"fit.step_mm = {step}: must lie in (0, 10]", path=path)
+    n_starts = _get(fit, "n_starts", int, path, "fit.", default=3)
+    if n_starts < 1:
+        raise DatasetError("fit.n_starts must be >= 1", path=path)
+    return PipelineConfig(
+        name=_get(raw, "name", str, path, "", default=path.stem),
+        description=_get(raw, "description", str, path, "", default=""),
+        calibration_velocities_mm_s=tuple(float(v) for v in vel),
+        calibration_rotations=_get(cal, "rotations", bool, path, "calibration.", default=False),
+        calibration_template=_get(cal, "template", bool, path, "calibration.", default=False),
+        free=free, n_modes=n_modes, step_mm=step, entry=entry, n_starts=n_starts,
+        seed=_get(fit, "seed", int, path, "fit.", default=0),
+        profile_intervals=_get(fit, "profile_intervals", bool, path, "fit.", default=True),
+        grid_step_mm=_get(fit, "grid_step_mm", float, path, "fit.", default=1.0),
+        min_depth_mm=_get(fit, "min_depth_mm", float, path, "fit.", default=3.0),
+        tracking_axis=_get(trk, "axis", str, path, "tracking.", default="auto"),
+        source=str(path), raw=raw)
