@@ -1,0 +1,157 @@
+"""End to end: `needle-id fit` on virtual-rig datasets (issue 6)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from needle_id.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "datasets" / "demo-gelatin"
+
+TINY = """
+name = "tiny-gelatin"
+[tissue]
+preset = "gelatin"
+K_I0_Pa_sqrt_m = 6000.0
+[protocol]
+insertion_depth_mm = 30.0
+pre_s = 0.8
+post_s = 0.3
+[protocol.friction]
+trials = 1
+duration_s = 30.0
+amplitude_mm = 5.0
+mean_depth_mm = 15.0
+[protocol.cutting]
+velocities_mm_s = [5.0, 15.0, 25.0, 40.0]
+trials = 1
+depth_mm = 15.0
+[protocol.relaxation]
+depths_mm = [5.0]
+hold_s = 5.0
+[[protocol.insertions]]
+velocity_mm_s = 10.0
+repeats = 1
+[[protocol.insertions]]
+velocity_mm_s = 50.0
+repeats = 1
+[[protocol.insertions]]
+velocity_mm_s = 10.0
+rotations_mm = [15.0]
+repeats = 1
+[board]
+n_poses = 4
+"""
+
+PIPE = """
+schema = "needle-id pipeline 1"
+name = "tiny"
+[calibration]
+velocities_mm_s = [10.0, 50.0]
+[fit]
+n_modes = 4
+n_starts = 1
+profile_intervals = false
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from needle_id.data.rig import synthesize_dataset
+
+    base = tmp_path_factory.mktemp("fit")
+    (base / "tiny.toml").write_text(TINY)
+    (base / "pipe.toml").write_text(PIPE)
+    ds = synthesize_dataset(base / "tiny.toml", base / "ds", seed=5)
+    return base, ds
+
+
+def test_fit_writes_report_and_reuses_stages(tiny, capsys):
+    base, ds = tiny
+    out = base / "rep"
+    assert main(["fit", str(ds), "--pipeline", str(base / "pipe.toml"), "--out", str(out), "--quiet"]) == 0
+    for name in ("report.md", "report.html", "params.json", "provenance.json", "table1.csv", "table1.md",
+                 "table1.tex", "table3.csv", "table3.md", "table3.tex", "table4.csv"):
+        assert (out / name).stat().st_size > 0, name
+    params = json.loads((out / "params.json").read_text())
+    names = {p["parameter"] for p in params["parameters"]}
+    assert {"stiffness_Ks_N_m2", "damping_Cs_Ns_m2", "K_I0_Pa_sqrt_m", "coulomb_N_m"} <= names
+    assert all("obtained" in p for p in params["parameters"])
+    prov = json.loads((out / "provenance.json").read_text())
+    assert prov["package_version"] and len(prov["inputs"]) > 10
+    assert "truth.toml" not in " ".join(prov["inputs"])          # no pipeline reads the truth
+    assert "<img src=\"data:image/png;base64," in (out / "report.html").read_text()
+    capsys.readouterr()
+    assert main(["fit", str(ds), "--pipeline", str(base / "pipe.toml"), "--out", str(out), "--quiet"]) == 0
+    assert "stage(s) reused" in capsys.readouterr().out
+    stages = json.loads((out / "params.json").read_text())["stages"]
+    assert set(stages.values()) == {"cached"}
+
+
+def test_failing_stage_is_named_and_the_rest_still_runs(tiny, tmp_path, capsys):
+    base, ds = tiny
+    broken = tmp_path / "broken"
+    shutil.copytree(ds, broken)
+    f = next((broken / "friction").glob("*_ft.csv.gz"))
+    f.write_bytes(b"not a csv")
+    code = main(["fit", str(broken), "--pipeline", str(base / "pipe.toml"), "--out", str(tmp_path / "r"),
+                 "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "stage 'friction' failed" in err and f.name in err
+    stages = json.loads((tmp_path / "r" / "params.json").read_text())["stages"]
+    assert stages["friction"] == "failed" and stages["cutting"] == "skipped"
+    assert stages["relaxation"] == "done" and stages["camera"] == "done"
+    assert all(v == "done" for k, v in stages.items() if k.startswith("track-"))
+    assert not list((tmp_path / "r" / "stages").glob(".*tmp*"))    # nothing half-written
+
+
+def test_invalid_pipeline_file_is_a_clear_error(tiny, tmp_path, capsys):
+    base, ds = tiny
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PIPE.replace("n_modes = 4", "n_modes = 12"))
+    assert main(["fit", str(ds), "--pipeline", str(bad), "--out", str(tmp_path / "r")]) == 2
+    assert "fit.n_modes" in capsys.readouterr().err
+    bad.write_text(PIPE + "\n[extra]\nx = 1\n")
+    assert main(["fit", str(ds), "--pipeline", str(bad), "--out", str(tmp_path / "r")]) == 2
+    assert "unknown top-level key" in capsys.readouterr().err
+
+
+def test_table1_across_datasets(tiny, tmp_path, capsys):
+    base, ds = tiny
+    out = tmp_path / "t1"
+    assert main(["report", "table1", str(ds), "--reports", str(base / "rep_t1"), "--out", str(out)]) == 2
+    assert "run 'needle-id fit" in capsys.readouterr().err
+    assert main(["fit", str(ds), "--pipeline", str(base / "pipe.toml"), "--out",
+                 str(base / "rep_t1" / "tiny-gelatin"), "--quiet"]) == 0
+    assert main(["report", "table1", str(ds), str(ds), "--reports", str(base / "rep_t1"), "--out", str(out)]) == 0
+    text = (out / "table1.md").read_text()
+    assert text.count("tiny-gelatin") == 2 and "K_s" in text
+    assert (out / "table1.tex").read_text().startswith("\\begin{table}")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (DEMO / "manifest.toml").exists(), reason="demo dataset not present")
+def test_demo_dataset_recovers_truth(tmp_path):
+    """The bundled rig dataset (n = 8, 0.05 mm steps, noise, per-trial scatter) through the
+    paper protocol (n = 7): K_s and C_s within 5 % and validation RMSE within the repeat spread."""
+    out = tmp_path / "demo"
+    assert main(["fit", str(DEMO), "--out", str(out), "--quiet"]) == 0
+    truth = tomllib.loads((DEMO / "truth.toml").read_text())["tissue"]
+    params = {p["parameter"]: p for p in json.loads((out / "params.json").read_text())["parameters"]}
+    assert params["stiffness_Ks_N_m2"]["value"] == pytest.approx(truth["stiffness_Ks_N_m2"], rel=0.05)
+    assert params["damping_Cs_Ns_m2"]["value"] == pytest.approx(truth["damping_Cs_Ns_m2"], rel=0.05)
+    assert params["limiting_crack_speed_m_s"]["value"] == pytest.approx(truth["limiting_crack_speed_m_s"], rel=0.1)
+    import pandas as pd
+
+    t3 = pd.read_csv(out / "table3.csv")
+    val = t3[t3.role == "validation"]
+    assert len(val) >= 7
+    rmse = float((val["RMSE [mm]"] ** 2).mean() ** 0.5)
+    assert rmse < float(t3["sigma(l) [mm]"].mean())
