@@ -58,21 +58,34 @@ def test_calibration_of_the_rig_camera(rig):
     assert calib.mm_per_px == pytest.approx(0.141, rel=0.03)
 
 
+def _summary(exp_id, px_err, w_err):
+    rms_px = float(np.sqrt(np.mean((px_err**2).sum(axis=1))))
+    rms_mm = float(np.sqrt(np.mean(w_err**2)))
+    print(f"{exp_id}: tip error {rms_px:.3f} px RMS (along {np.sqrt(np.mean(px_err[:, 0]**2)):.3f}, "
+          f"across {np.sqrt(np.mean(px_err[:, 1]**2)):.3f}), deflection error {rms_mm:.4f} mm RMS")
+    return rms_px, rms_mm
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("exp_id", ["ins-v05-r1", "ins-v50-r1"])
+@pytest.mark.parametrize("exp_id", ["ins-v05-r1", "ins-v50-r1", "ins-v05-rot40-80-r1"])
 def test_tip_error_on_rig_frames(rig, exp_id, tmp_path):
     df, px_err, w_err, res = _errors(rig, exp_id, tmp_path)
     assert df.tip_x_px.notna().mean() > 0.9
-    rms_px = float(np.sqrt(np.mean((px_err**2).sum(axis=1))))
-    rms_mm = float(np.sqrt(np.mean(w_err**2)))
-    print(f"{exp_id}: tip error {rms_px:.3f} px RMS, deflection error {rms_mm:.4f} mm RMS")
+    rms_px, rms_mm = _summary(exp_id, px_err, w_err)
     assert rms_px <= 0.5
     assert rms_mm <= 0.1
 
 
 @pytest.mark.slow
 def test_template_insertion_is_tracked(rig, tmp_path):
-    """The needle is in view from the first frame (template in front): auto background falls back."""
+    """The needle is in view from the first frame (template in front): auto background falls back.
+
+    The template edge and the needle stub between template and gel are in view from frame 0;
+    every tracked frame is compared with the true tip projected at the same time (the last
+    frames are taken during the rest after the insertion, not at the final depth only).
+    """
     df, px_err, w_err, res = _errors(rig, "ins-v05-tpl-r1", tmp_path)
     assert df.tip_x_px.notna().mean() > 0.9
-    assert abs(df.tip_deflection_mm.dropna().iloc[-1] - 1e3 * res.tip_deflection_at_depth(0.14)) < 0.15
+    rms_px, rms_mm = _summary("ins-v05-tpl-r1", px_err, w_err)
+    assert rms_px <= 0.5
+    assert rms_mm <= 0.1

@@ -2,11 +2,21 @@
 
 Around the coarse tip, a band following the centreline is resampled (bilinear,
 ``cv2.remap``) from the full-resolution frame: one row per 0.5 px of arc length,
-one column per pixel across.  The local background of every row is the mean of
-the band's outer columns, so no full-resolution background image is needed.
-The lateral darkness centroid refines the centreline, and the tip is where the
-across-integrated darkness (proportional to the needle's coverage) falls to half
-of its value along the shaft -- the edge position of a blurred flat end.
+columns every 0.5 px across.  Each row's local background is taken from the
+band's outer columns on *either side separately* (a lateral brightness gradient
+does not shift the needle), so no full-resolution background image is needed.
+
+Across the needle, every row behind the tip is a *station*: its two needle edges
+are located where the darkness crosses half of the row's depth (each side
+against its own background), and the station centre is their midpoint.  A
+contrast-weighted, outlier-resistant low-order polynomial of the station centres
+against arc length is extrapolated to the tip -- the lateral tip position then
+rests on tens of stations instead of the few rows nearest the (blurred) end.
+
+Along the needle, the band is re-sampled around the refined centreline and the
+darkness integrated across the measured needle width (proportional to the
+needle's coverage); the tip is where it falls half way from its shaft value to
+the level ahead of the needle -- the edge position of a blurred flat end.
 """
 
 from __future__ import annotations
@@ -34,6 +44,11 @@ class TipEstimate:
         Noise of the same quantity estimated from the background columns.
     shaft_s, shaft_c : ndarray
         Refined centreline samples behind the tip (canonical full resolution).
+    width : float
+        Needle width measured from the edges of the stations [px] (NaN if unknown).
+    overrun : bool
+        The coarse tip had run on beyond the needle's end (the end was searched within
+        the assumed shaft); the refined tip may then lie far behind the coarse one.
     """
 
     s: float
@@ -42,6 +57,8 @@ class TipEstimate:
     noise: float
     shaft_s: np.ndarray
     shaft_c: np.ndarray
+    width: float = float("nan")
+    overrun: bool = False
 
     @property
     def snr(self) -> float:
@@ -49,9 +66,88 @@ class TipEstimate:
         return self.contrast / max(self.noise, 1e-6)
 
 
+def _band(image: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, ns: np.ndarray,
+          nc: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    S = s[:, None] + ns[:, None] * offs[None, :]
+    C = c[:, None] + nc[:, None] * offs[None, :]
+    X, Y = to_image(S, C)
+    return cv2.remap(image, np.asarray(X, np.float32), np.asarray(Y, np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def _edges(dark_l: np.ndarray, dark_r: np.ndarray, offs: np.ndarray, core: slice
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half-depth edge crossings of every row (left against left background, right against right).
+
+    Returns left edge, right edge (in ``offs`` units) and the row depth (min of both sides).
+    """
+    n, m = dark_l.shape
+    rows = np.arange(n)
+    jc = np.arange(m)
+    # the needle core: deepest point of the row inside the central window
+    sub = dark_l[:, core] + dark_r[:, core]
+    jmax = core.start + np.argmax(sub, axis=1)
+    depth_l = dark_l[rows, jmax]
+    depth_r = dark_r[rows, jmax]
+    hl, hr = 0.5 * depth_l, 0.5 * depth_r
+    # left edge: last column left of the core still below half depth, crossing to the next one
+    above_l = (dark_l >= hl[:, None]) | (jc[None, :] > jmax[:, None])
+    jl = np.argmax(above_l, axis=1)  # first column at/above half depth from the left
+    jl = np.clip(jl, 1, m - 1)
+    a0, a1 = dark_l[rows, jl - 1], dark_l[rows, jl]
+    fl = np.clip((hl - a0) / np.where(a1 != a0, a1 - a0, 1.0), 0.0, 1.0)
+    xl = np.interp(jl - 1 + fl, jc, offs)
+    above_r = (dark_r >= hr[:, None]) | (jc[None, :] < jmax[:, None])
+    jr = m - 1 - np.argmax(above_r[:, ::-1], axis=1)  # last column at/above half depth
+    jr = np.clip(jr, 0, m - 2)
+    b0, b1 = dark_r[rows, jr], dark_r[rows, jr + 1]
+    fr = np.clip((b0 - hr) / np.where(b0 != b1, b0 - b1, 1.0), 0.0, 1.0)
+    xr = np.interp(jr + fr, jc, offs)
+    return xl, xr, np.minimum(depth_l, depth_r)
+
+
+def _stations(img: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, ns: np.ndarray,
+              nc: np.ndarray, half: float, width_px: float, n_back: int, step: float,
+              s_min: float | None, lstep: float = 0.5):
+    """Cross profiles of every band row: edges, centre, depth; median width behind the tip."""
+    offs = np.arange(-half, half + 1e-9, lstep)
+    band = _band(img, to_image, s, c, ns, nc, offs)
+    n_out = max(2, int(round(1.5 / lstep)))
+    bg_l = np.median(band[:, :n_out], axis=1)
+    bg_r = np.median(band[:, -n_out:], axis=1)
+    m = offs.size
+    core = slice(n_out + 1, m - n_out - 1)
+    xl, xr, depth = _edges(bg_l[:, None] - band, bg_r[:, None] - band, offs, core)
+    centre, wid = 0.5 * (xl + xr), xr - xl
+    shaft_depth = float(np.median(depth[: max(4, n_back - int(2 * width_px / step))]))
+    ok = (depth > 0.5 * shaft_depth) & (wid > 0.3 * width_px) & (wid < 2 * half - 2.0) \
+        & (xl > offs[0] + 1.0) & (xr < offs[-1] - 1.0)
+    if s_min is not None:
+        ok &= s > s_min + 2.0 * width_px
+    w_meas = float(np.median(wid[:n_back][ok[:n_back]])) if ok[:n_back].sum() >= 5 else float("nan")
+    return offs, band, bg_l, bg_r, n_out, centre, wid, depth, ok, w_meas
+
+
+def _robust_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, deg: int, n_iter: int = 3) -> np.ndarray:
+    keep = w > 0
+    p = np.zeros(deg + 1)
+    for _ in range(n_iter + 1):
+        if keep.sum() <= deg + 1:
+            break
+        p = np.polyfit(x[keep], y[keep], deg, w=np.sqrt(w[keep]))
+        res = y - np.polyval(p, x)
+        sig = 1.4826 * np.median(np.abs(res[keep])) + 0.02
+        new = (np.abs(res) < 3.0 * sig) & (w > 0)
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return p
+
+
 def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
                line_s: Callable[[np.ndarray], np.ndarray], slope_s: Callable[[np.ndarray], np.ndarray],
-               s_tip: float, width_px: float, back_px: float = 30.0, ahead_px: float = 12.0) -> TipEstimate:
+               s_tip: float, width_px: float, back_px: float = 30.0, ahead_px: float = 12.0,
+               s_min: float | None = None) -> TipEstimate:
     """Refine the tip near ``s_tip`` on the full-resolution gray ``image``.
 
     Parameters
@@ -65,10 +161,13 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     s_tip : float
         Coarse tip row.
     width_px : float
-        Needle width [full-resolution px].
+        Needle width [full-resolution px] (approximate; the stations measure it).
     back_px, ahead_px : float
         Band length behind and ahead of the coarse tip [px of arc].
+    s_min : float, optional
+        First row where the needle is visible (stations stay behind it).
     """
+    img = np.asarray(image, np.float32)
     step = 0.5
     slope_tip = float(slope_s(np.array([s_tip]))[0])
     ds = step / np.hypot(1.0, slope_tip)
@@ -77,49 +176,92 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     g = slope_s(s)
     norm = np.hypot(1.0, g)
     ns, nc = -g / norm, 1.0 / norm  # unit normal in (s, c)
-    half = int(np.ceil(width_px + 3))
-    offs = np.arange(-half, half + 1, dtype=np.float64)
-    S = s[:, None] + ns[:, None] * offs[None, :]
-    C = c[:, None] + nc[:, None] * offs[None, :]
-    X, Y = to_image(S, C)
-    band = cv2.remap(np.asarray(image, np.float32), X.astype(np.float32), Y.astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    outer = np.abs(offs) >= half - 1.5
-    bg = np.median(band[:, outer], axis=1)
-    dark = bg[:, None] - band
-    inner = np.abs(offs) <= max(1.0, 0.75 * width_px + 1.0)
-    profile = dark[:, inner].sum(axis=1)
-    # lateral refinement: darkness centroid across the needle
-    wts = np.clip(dark[:, inner], 0, None)
-    lat = (wts * offs[inner][None, :]).sum(axis=1) / (wts.sum(axis=1) + 1e-9)
-    n_back = int(back_px / step)
-    shaft = slice(0, max(4, n_back - int(2 * width_px / step)))
-    level = float(np.median(profile[shaft]))
-    resid = band[:, outer] - bg[:, None]
-    noise = float(1.4826 * np.median(np.abs(resid))) * np.sqrt(inner.sum()) + 1e-6
     idx = np.arange(s.size)
-    half_level = 0.5 * level
-    below = profile < half_level
-    # first index after the shaft from which the profile stays below half for >= 3 px
-    start = shaft.stop
-    run = max(2, int(3.0 / step))
-    k_tip = s.size - 1
-    for k in range(start, s.size - run + 1):  # short loop (< 100 samples)
-        if below[k:k + run].all():
-            k_tip = k
+    n_back = int(round(back_px / step))
+    # lateral stations: the band must hold the needle and some background on either side;
+    # a needle wider than announced (edges reaching the band border) gets a wider band
+    half = float(np.ceil(width_px + 3.0))
+    for _ in range(2):
+        st_ = _stations(img, to_image, s, c, ns, nc, half, width_px, n_back, step, s_min)
+        w_meas = st_[-1]
+        if 0.5 * w_meas + 5.0 <= half or not np.isfinite(w_meas):
             break
-    if k_tip > 0 and level > 0:
-        p0, p1 = profile[k_tip - 1], profile[k_tip]
-        frac = (p0 - half_level) / (p0 - p1) if p0 != p1 else 0.0
-        t = (k_tip - 1) + float(np.clip(frac, 0.0, 1.0))
-    else:
-        t = float(k_tip)
-    # tip position along the sampled curve, plus the refined lateral offset near it
-    near = (idx > t - 2 * width_px / step) & (idx < t - 0.5 * width_px / step)
-    lat_tip = float(np.median(lat[near])) if near.any() else 0.0
+        half = float(np.ceil(0.5 * w_meas + 6.0))
+    offs, band, bg_l, bg_r, n_out, centre, wid, depth, ok, w_meas = st_
+    m = offs.size
+    if not np.isfinite(w_meas):
+        w_meas = float(width_px)
+    w_meas = float(np.clip(w_meas, 0.3 * width_px, 2.0 * half - 4.0))
+    lstep = float(offs[1] - offs[0])
+    # along: darkness integrated across the needle around the station centres
+    inner = np.abs(offs[None, :] - np.where(ok, centre, 0.0)[:, None]) <= 0.5 * w_meas + 2.0
+    bg = 0.5 * (bg_l + bg_r)
+    dark = bg[:, None] - band
+    profile = np.where(inner, dark, 0.0).sum(axis=1) * lstep
+    shaft = slice(0, max(4, n_back - int(max(2 * width_px, 1.5 * w_meas) / step)))
+    level = float(np.median(profile[shaft]))
+    outer = np.zeros(m, bool)
+    outer[:n_out], outer[-n_out:] = True, True
+    resid = band[:, outer] - np.where(offs[outer] < 0, bg_l[:, None], bg_r[:, None])
+    noise = float(1.4826 * np.median(np.abs(resid))) * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
+    # the level ahead of the needle (compression and blur leave a small offset)
+    start = shaft.stop
+    k_t = _half_crossing(profile, 0.5 * level, start, step)
+    ahead = idx > k_t + (0.75 * w_meas + 3.0) / step
+    zero = float(np.median(profile[ahead])) if ahead.sum() >= 4 else 0.0
+    zero = float(np.clip(zero, -0.2 * level, 0.2 * level))
+    t = _half_crossing(profile, 0.5 * (level + zero), start, step, subpixel=True)
+    overrun = False
+    if t <= start and ok[:start].sum() >= 4:
+        # already below half where the search starts: the coarse tip ran on over dark clutter
+        # ahead of the needle, so the end lies within the assumed shaft -- search it from the
+        # point where one needle width of shaft is behind
+        n_need = max(4, int(w_meas / step))
+        cum = np.cumsum(ok)
+        early = int(np.searchsorted(cum, n_need)) + 1 if cum[-1] >= n_need else start
+        if early < start:
+            lev_e = float(np.median(profile[:early][ok[:early]]))
+            t_e = _half_crossing(profile, 0.5 * (lev_e + zero), early, step, subpixel=True)
+            gap = slice(int(t_e + 2.0 / step), start)
+            # only a clean end counts: no needle-like cross profiles between it and the search
+            # start (a dip of a thin, glinting needle is not an end)
+            if gap.stop - gap.start >= 2.0 / step and ok[gap].mean() < 0.2 \
+                    and (profile[gap] < 0.5 * (lev_e + zero)).mean() > 0.8:
+                t, level, overrun = t_e, lev_e, True
+    # lateral: polynomial of the station centres against arc, extrapolated to the tip
+    st = ok & (idx < t - 1.0 / step) & (idx >= t - (back_px - 2.0) / step)
+    lat_tip, lat = 0.0, np.zeros(s.size)
+    if st.sum() >= 6:
+        x_arc = (idx[st] - t) * step
+        span = float(-x_arc.min())
+        deg = 1 if span >= max(10.0, 2.0 * w_meas) else 0
+        p = _robust_polyfit(x_arc, centre[st], depth[st].clip(1e-3, None), deg)
+        lat = np.polyval(p, (idx - t) * step)
+        lat_tip = float(np.polyval(p, 0.0))
     s_t = float(np.interp(t, idx, s))
     c_t = float(np.interp(t, idx, c))
     ns_t, nc_t = float(np.interp(t, idx, ns)), float(np.interp(t, idx, nc))
     keep = idx < t
     return TipEstimate(s_t + ns_t * lat_tip, c_t + nc_t * lat_tip, level, noise,
-                       (s + ns * lat)[keep], (c + nc * lat)[keep])
+                       (s + ns * lat)[keep], (c + nc * lat)[keep], w_meas, overrun)
+
+
+def _half_crossing(profile: np.ndarray, half_level: float, start: int, step: float,
+                   subpixel: bool = False) -> float:
+    """First index after ``start`` from which ``profile`` stays below ``half_level`` for >= 3 px."""
+    below = profile < half_level
+    run = max(2, int(3.0 / step))
+    n = profile.size
+    k_tip = n - 1
+    if n - run + 1 > start:
+        win = np.lib.stride_tricks.sliding_window_view(below, run)[start:]
+        hit = np.nonzero(win.all(axis=1))[0]
+        if hit.size:
+            k_tip = start + int(hit[0])
+    if not subpixel:
+        return float(k_tip)
+    if k_tip > 0:
+        p0, p1 = profile[k_tip - 1], profile[k_tip]
+        frac = (p0 - half_level) / (p0 - p1) if p0 != p1 else 0.0
+        return (k_tip - 1) + float(np.clip(frac, 0.0, 1.0))
+    return float(k_tip)

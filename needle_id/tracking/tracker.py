@@ -242,6 +242,21 @@ class TipTracker:
                 best = (a, det, R)
         return best
 
+    def _flank_clutter(self, R: np.ndarray, line: Centerline, s_arr: np.ndarray, hw: np.ndarray) -> float:
+        """90th percentile of the response flanking the band (both sides, 3 widths wide)."""
+        h, w = R.shape
+        if s_arr.size == 0:
+            return np.inf
+        step = max(1, s_arr.size // 200)
+        ss = s_arr[::step]
+        hh = np.asarray(hw, float)[::step]
+        flank = np.arange(1.0, 3.0 * self.width_w + 2.0)
+        offs = np.concatenate([-(hh[:, None] + flank[None, :]), hh[:, None] + flank[None, :]], axis=1)
+        cols = np.rint(line(ss.astype(float))[:, None] + offs).astype(int)
+        inside = (cols >= 0) & (cols < w)
+        vals = R[np.broadcast_to(ss[:, None], cols.shape)[inside], cols[inside]]
+        return float(np.percentile(vals, 90.0)) + 1e-6 if vals.size >= 20 else np.inf
+
     def process(self, index: int, gray: np.ndarray) -> FrameTip:
         """Track one gray frame (frames must come in time order)."""
         st = self.settings
@@ -293,6 +308,12 @@ class TipTracker:
             s_arr = np.arange(max(0, int(line.s0) - 5), s_hi)
             hw = 2.0 * self.width_w + 2.0 + 0.1 * np.clip(s_arr - line.s1, 0, None)
             s, peak, c = trace_band(R, line, s_arr[0], s_hi, hw)
+            if self.mode == "none":
+                # the frame's own background leaves static clutter everywhere (template, box
+                # edges, bubbles): the full-frame clutter level overstates what lies beside the
+                # needle, so the threshold follows the clutter flanking the predicted centreline
+                thr = max(st.k_noise * min(self.noise, self._flank_clutter(R, line, s_arr, hw)),
+                          st.level_fraction * level)
             valid = peak > thr
             k = tip_from_profile(valid, int(st.max_gap_px / self.f))
             n_ok = int(valid[: k + 1].sum()) if k >= 0 else 0
@@ -308,11 +329,22 @@ class TipTracker:
             level = 0.8 * level + 0.2 * float(np.median(peak[sel]))
         # sub-pixel refinement on the full-resolution frame
         f, o = self.f, 0.5 * (self.f - 1)
+        back = max(40.0, 8 * st.needle_width_px)
         est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
                          lambda q: line.slope((q - o) / f), float(self._full(line.s1)), st.needle_width_px,
-                         back_px=max(20.0, 6 * st.needle_width_px), ahead_px=max(8.0, 2 * st.needle_width_px))
+                         back_px=back, ahead_px=max(16.0, 3 * st.needle_width_px),
+                         s_min=float(self._full(line.s0)))
         s_tip, c_tip = est.s, est.c
-        if not np.isfinite(s_tip) or abs(s_tip - self._full(line.s1)) > 3 * f + 2 * st.needle_width_px:
+        overrun = est.overrun
+        if overrun and np.isfinite(s_tip) and s_tip < float(self._full(line.s1)) - back / 3:
+            # the coarse tip ran on over clutter ahead of the needle: refine again around the end
+            est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
+                             lambda q: line.slope((q - o) / f), s_tip, st.needle_width_px, back_px=back,
+                             ahead_px=max(16.0, 3 * st.needle_width_px), s_min=float(self._full(line.s0)))
+            s_tip, c_tip = est.s, est.c
+        d_tip = s_tip - float(self._full(line.s1))
+        lim = 3 * f + 2 * st.needle_width_px
+        if not np.isfinite(s_tip) or d_tip > lim or d_tip < (-back + 2 * st.needle_width_px if overrun else -lim):
             s_tip, c_tip = float(self._full(line.s1)), float(f * line(line.s1) + o)
         self.ever_found = True
         if self.entry_row is None:
