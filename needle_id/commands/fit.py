@@ -57,7 +57,7 @@ def _cmd_table1(args: argparse.Namespace) -> int:
                          m=val("crack_exponent_m"), E_Pa=val("youngs_modulus_Pa"),
                          K_s_N_m2=val("stiffness_Ks_N_m2"), C_s_Ns_m2=val("damping_Cs_Ns_m2"),
                          deflection_rmse_m=(pj.get("final_fit") or {}).get("rmse_m"),
-                         cutting_rmse_N=None))
+                         cutting_rmse_N=(pj.get("cutting") or {}).get("rmse_N")))
     df = table1(rows)
     out = Path(args.out)
     with atomic_output_dir(out) as tmp:

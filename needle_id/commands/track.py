@@ -13,9 +13,33 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from ..tracking import track
     from ..tracking.tracker import TrackerSettings
 
+    from pathlib import Path
+
     settings = TrackerSettings(needle_width_px=args.needle_width)
-    res = track(args.input, args.out, calibration=args.calibration, axis=args.axis,
-                grid_pitch_mm=args.grid_pitch, background=args.background, settings=settings)
+    source, calibration, extra = args.input, args.calibration, {}
+    if (Path(args.input) / "manifest.toml").exists():
+        # an insertion experiment of a dataset: calibration and insertion frame from the manifest
+        from ..data import open_dataset
+        from ..errors import DatasetError
+        from ..tracking.calibration import calibrate_board
+
+        ds = open_dataset(args.input)
+        if not args.experiment:
+            ids = ", ".join(e.id for e in ds.experiments(kind="insertion"))
+            raise DatasetError(f"give --experiment ID for a dataset; insertions: {ids}", path=ds.root)
+        source = ds.experiment(args.experiment)
+        if source.kind != "insertion":
+            raise DatasetError(f"experiment '{source.id}' is a {source.kind} experiment, not an insertion",
+                               path=ds.root)
+        if calibration is None and ds.calibration() is not None:
+            cal = ds.calibration()
+            st = cal.settings
+            calibration = calibrate_board(cal.images(), tuple(st["inner_corners"]), float(st["square_mm"]),
+                                          cal.plane_image(), board=st.get("board", "checkerboard"))
+        cam = ds.manifest.camera
+        extra = dict(entry_mm=cam.entry_point_mm, direction=cam.insertion_direction)
+    res = track(source, args.out, calibration=calibration, axis=args.axis,
+                grid_pitch_mm=args.grid_pitch, background=args.background, settings=settings, **extra)
     n = int(res.found.sum())
     k = res.path_curvature_per_mm()
     print(f"tracked {n} of {len(res.tips)} frames -> {args.out}"
@@ -26,9 +50,12 @@ def _cmd_track(args: argparse.Namespace) -> int:
 def add_parsers(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     """Register ``track INPUT --out DIR [--calibration FILE] [--axis ...]``."""
     p = sub.add_parser("track", help="track the needle tip in camera frames",
-                       description="Track the needle tip in a video file or a folder of images; writes "
+                       description="Track the needle tip in a video file, a folder of images or an insertion experiment of a dataset; writes "
                                    "tip_track.csv, shapes.csv, track.json and QA pictures (atomically).")
-    p.add_argument("input", metavar="INPUT", help="video file or folder of images")
+    p.add_argument("input", metavar="INPUT",
+                   help="video file, folder of images, or a dataset folder (with --experiment)")
+    p.add_argument("--experiment", metavar="ID", default=None,
+                   help="insertion experiment of the dataset INPUT (calibrated from its calibration images)")
     p.add_argument("--out", required=True, metavar="DIR", help="result folder (written atomically)")
     p.add_argument("--calibration", metavar="FILE", default=None, help="calibration JSON (needle-id format)")
     p.add_argument("--axis", default=None, choices=("auto", "+x", "-x", "+y", "-y", "right", "left", "down", "up"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any, Callable
 
 import numpy as np
@@ -80,7 +81,9 @@ def validation_stage(ds: Dataset, cfg: PipelineConfig, make_model: Callable, mea
             row: dict[str, Any] = {"condition": c.name, "role": roles[c.name], "repeats": len(rec)}
             curves[c.name] = dict(depth_mm=1e3 * grid)
             for col, label, unit in _FORCES:
-                meas_mean = np.nanmean(np.array([r[col] for r in rec]), axis=0)
+                with warnings.catch_warnings():   # depths no repeat reached are NaN
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    meas_mean = np.nanmean(np.array([r[col] for r in rec]), axis=0)
                 simv = np.interp(grid, sim.depth_m[adv], getattr(sim, col)[adv])
                 ok = np.isfinite(meas_mean)
                 row[f"{col} RMSE"] = float(np.sqrt(np.mean((simv[ok] - meas_mean[ok]) ** 2)))

@@ -121,7 +121,10 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
                 stage_seconds={o.name: o.seconds for o in outcomes.values()})
     write_json(tmp / "provenance.json", prov)
     ff = _res(outcomes, "final-fit")
+    cu = _res(outcomes, "cutting")
     write_json(tmp / "params.json", dict(dataset=dataset.name, pipeline=cfg.name, parameters=recs,
+                                         cutting=None if cu is None else dict(rmse_N=cu["rmse_N"],
+                                                                              E_source=cu["E_source"]),
                                          final_fit=None if ff is None else dict(
                                              rmse_m=ff["fit"]["rmse_m"], n_calls=ff["fit"]["n_calls"],
                                              fit_time_s=ff["fit"]["fit_time_s"], multistart=ff["fit"]["multistart"],
