@@ -62,7 +62,15 @@ def _cmd_cutting(args: argparse.Namespace) -> int:
         elif ds.experiments(kind="friction"):
             friction = run_friction(ds, default_out(ds.name, "friction")).lugre_params()
             note = "friction fitted first"
-    fit = run_cutting(ds, out, friction=friction)
+    e_fb = None
+    if not ds.phantom.get("youngs_modulus_Pa") and ds.experiments(kind="relaxation"):
+        # as the paper, E from indentation: the relaxation tests' long-time modulus
+        from ..identify import run_relaxation
+        from ..identify.runners import relaxation_long_time_modulus
+
+        e_fb = relaxation_long_time_modulus(ds, run_relaxation(ds, default_out(ds.name, "relaxation")))
+        note += "; E from the relaxation tests"
+    fit = run_cutting(ds, out, friction=friction, youngs_modulus_Pa=e_fb)
     rows = ", ".join(f"{p.name} = {p.value:.4g}" if p.identifiable and p.value is not None
                      else f"{p.name}: not identifiable" for p in fit.parameters)
     print(f"cutting of '{ds.name}' ({note}): {rows}; RMSE {fit.rmse:.3g} N; wrote {out}")

@@ -243,7 +243,8 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
     pars.add("dstatic_N_m", value=0.2 * max(c0[1], 1e-3), min=0.0)
     pars.add("static_N_m", expr="coulomb_N_m + dstatic_N_m")
     pars.add("stribeck_velocity_m_s", value=0.2 * vmax, min=1e-6, max=10 * vmax)
-    pars.add("viscous_Ns_m2", value=max(c0[2], 0.0), min=0.0)
+    # never start on the bound: a bounded lmfit parameter cannot leave it
+    pars.add("viscous_Ns_m2", value=max(c0[2], 0.05 * max(c0[1], 1e-3) / vmax), min=0.0)
     pars.add("offset_N", value=c0[0] if offset_N is None else offset_N, vary=offset_N is None)
 
     def steady_res(p: lmfit.Parameters) -> NDArray:

@@ -31,7 +31,7 @@ from .relaxation import (
 if TYPE_CHECKING:  # pragma: no cover
     from ..data import Dataset, Experiment
 
-__all__ = ["run_cutting", "run_friction", "run_relaxation"]
+__all__ = ["run_cutting", "run_friction", "run_relaxation", "relaxation_long_time_modulus"]
 
 
 def _experiments(dataset: Dataset, kind: str, stage: str) -> list[Experiment]:
@@ -140,7 +140,7 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike, *,
         raise StageError(f"{stage}: dataset '{dataset.name}': {exc}") from exc
     if data.velocity_m_s.size < 2:
         raise StageError(f"{stage}: dataset '{dataset.name}' tests a single velocity "
-                         f"({1e3 * data.velocity_m_s[0]:g} mm/s): V_l and m are not identifiable")
+                         f"({1e3 * data.velocity_m_s[0]:.3g} mm/s): V_l and m are not identifiable")
     with atomic_output_dir(out_dir) as out:
         data.to_pandas().to_csv(out / "cutting_force_per_velocity.csv", index=False)
         _write(out, f"Cutting identification: {dataset.name}", {"cutting": fit},
@@ -185,3 +185,19 @@ def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike) -> list[Relaxat
                inputs, plots)
         write_tissue_start_file(out / "tissue_start.toml", sv, inputs=inputs)
     return list(fits.values())
+
+
+def relaxation_long_time_modulus(dataset: Dataset, fits: list[RelaxationFit]) -> float | None:
+    """Mean long-time Young's modulus [Pa] of the SLS fits (Sneddon, flat indenter).
+
+    Used as E of the cutting model when the manifest gives none, as the paper
+    takes E from indentation.  ``None`` when no indenter diameter is known.
+    """
+    nu = float(dataset.phantom.get("poisson_ratio") or 0.49)
+    vals = []
+    for exp, f in zip(dataset.experiments(kind="relaxation"), fits):
+        dia = exp.settings.get("indenter_diameter_mm")
+        k_inf = next((p.value for p in f.sls.parameters if p.name == "k_inf_N_m"), None)
+        if dia and k_inf:
+            vals.append(k_inf * (1 - nu**2) / (2 * 0.5e-3 * float(dia)))
+    return float(np.mean(vals)) if vals else None

@@ -67,17 +67,11 @@ def _friction(ds: Dataset):
 def _relaxation(ds: Dataset):
     def run(ctx: StageContext) -> dict:
         from ..identify import run_relaxation
+        from ..identify.runners import relaxation_long_time_modulus
 
         fits = run_relaxation(ds, ctx.out_dir / "report")
         start = tomllib.loads((ctx.out_dir / "report" / "tissue_start.toml").read_text())
-        nu = float(ds.phantom.get("poisson_ratio") or 0.49)
-        e_inf = []
-        for exp, f in zip(ds.experiments(kind="relaxation"), fits):
-            dia = exp.settings.get("indenter_diameter_mm")
-            k_inf = next((p.value for p in f.sls.parameters if p.name == "k_inf_N_m"), None)
-            if dia and k_inf:
-                e_inf.append(k_inf * (1 - nu**2) / (2 * 0.5e-3 * float(dia)))
-        return dict(start=start, E_long_time_Pa=float(np.mean(e_inf)) if e_inf else None,
+        return dict(start=start, E_long_time_Pa=relaxation_long_time_modulus(ds, fits),
                     kv_rmse_N=[f.rmse for f in fits], sls_rmse_N=[f.sls.rmse for f in fits])
     return run
 
