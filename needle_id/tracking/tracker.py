@@ -216,6 +216,8 @@ class TipTracker:
         Rejects e.g. a bright old track that shifted slightly (it darkens on one side
         and brightens on the other).
         """
+        if c.size == 0:
+            return False
         margin = 2 * self.width_w + 2
         if not margin <= float(np.median(c)) <= self._canon_width - 1 - margin:
             return False  # hugging the image border across the axis: a frame edge, not a needle
