@@ -48,55 +48,51 @@ class ModeSet:
         Number of modes.
     length_m : float
         Beam length l [m].
-    beta, gamma, gamma_m1, kappa : ndarray
-        Mode constants of (16)-(17); ``gamma_m1 = gamma - 1`` computed stably.
+    beta, gamma, kappa : ndarray
+        Mode constants of (16)-(17).
+    gm1_exp_beta : ndarray
+        ``(gamma - 1) exp(beta)``, O(1) for every mode, computed without cancellation.
     """
 
     n: int
     length_m: float
     beta: NDArray[np.float64]
     gamma: NDArray[np.float64]
-    gamma_m1: NDArray[np.float64]
     kappa: NDArray[np.float64]
+    gm1_exp_beta: NDArray[np.float64]
 
     @property
     def wavenumber_1_m(self) -> NDArray[np.float64]:
         """beta_i / l [1/m]."""
         return self.beta / self.length_m
 
-    def _parts(self, x: ArrayLike) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+    def _parts(self, x: ArrayLike) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         x = np.asarray(x, dtype=float)
         z = np.multiply.outer(x, self.wavenumber_1_m)  # (..., n)
         # (gamma - 1) e^z is small for large beta: write it as
         # [(gamma - 1) e^beta] e^(z - beta), the bracket being O(1).
-        gm1_eb = self._gm1_exp_beta
-        ep = gm1_eb * np.exp(z - self.beta)
+        ep = self.gm1_exp_beta * np.exp(z - self.beta)
         em = (self.gamma + 1.0) * np.exp(-z)
-        return z, np.cos(z), np.sin(z), ep, em
-
-    @property
-    def _gm1_exp_beta(self) -> NDArray[np.float64]:
-        b = self.beta
-        return (np.sin(b) - np.cos(b) - np.exp(-b)) / (np.cos(b) * np.exp(-b) + 0.5 * (1.0 + np.exp(-2 * b)))
+        return np.cos(z), np.sin(z), ep, em
 
     def W(self, x: ArrayLike) -> NDArray[np.float64]:
         """Mode shapes W_i(x), shape ``x.shape + (n,)``."""
-        _, c, s, ep, em = self._parts(x)
+        c, s, ep, em = self._parts(x)
         return (-self.gamma * c + s + 0.5 * (ep + em)) / self.kappa
 
     def dW(self, x: ArrayLike) -> NDArray[np.float64]:
         """First derivatives W_i'(x) [1/m]."""
-        _, c, s, ep, em = self._parts(x)
+        c, s, ep, em = self._parts(x)
         return self.wavenumber_1_m * (self.gamma * s + c + 0.5 * (ep - em)) / self.kappa
 
     def d2W(self, x: ArrayLike) -> NDArray[np.float64]:
         """Second derivatives W_i''(x) [1/m^2]."""
-        _, c, s, ep, em = self._parts(x)
+        c, s, ep, em = self._parts(x)
         return self.wavenumber_1_m**2 * (self.gamma * c - s + 0.5 * (ep + em)) / self.kappa
 
     def d3W(self, x: ArrayLike) -> NDArray[np.float64]:
         """Third derivatives W_i'''(x) [1/m^3]."""
-        _, c, s, ep, em = self._parts(x)
+        c, s, ep, em = self._parts(x)
         return self.wavenumber_1_m**3 * (-self.gamma * s - c + 0.5 * (ep - em)) / self.kappa
 
     def tip_kernel_coefficients(self) -> NDArray[np.float64]:
@@ -108,7 +104,7 @@ class ModeSet:
         b, g, k = self.beta, self.gamma, self.kappa
         c1 = (-g * np.cos(b) + np.sin(b)) / k
         c2 = (-g * np.sin(b) - np.cos(b)) / k
-        c3 = 0.5 * self._gm1_exp_beta / k
+        c3 = 0.5 * self.gm1_exp_beta / k
         c4 = 0.5 * (g + 1.0) / k
         return np.stack([c1, c2, c3, c4], axis=1)
 
@@ -118,11 +114,10 @@ def mode_set(n: int, length_m: float) -> ModeSet:
     """Build (and cache) the :class:`ModeSet` for ``n`` modes and length ``length_m``."""
     beta = np.array(beta_roots(n))
     gamma = (np.sin(beta) + np.sinh(beta)) / (np.cos(beta) + np.cosh(beta))
-    gamma_m1 = (np.sin(beta) - np.cos(beta) - np.exp(-beta)) / (np.cos(beta) + np.cosh(beta))
     gm1_eb = (np.sin(beta) - np.cos(beta) - np.exp(-beta)) / (
         np.cos(beta) * np.exp(-beta) + 0.5 * (1.0 + np.exp(-2 * beta)))
     kappa = -gamma * np.cos(beta) + np.sin(beta) + 0.5 * (gm1_eb + (gamma + 1.0) * np.exp(-beta))
-    for arr in (beta, gamma, gamma_m1, kappa):
+    for arr in (beta, gamma, kappa, gm1_eb):
         arr.setflags(write=False)
-    return ModeSet(n=n, length_m=float(length_m), beta=beta, gamma=gamma,
-                   gamma_m1=gamma_m1, kappa=kappa)
+    return ModeSet(n=n, length_m=float(length_m), beta=beta, gamma=gamma, kappa=kappa,
+                   gm1_exp_beta=gm1_eb)

@@ -193,7 +193,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
 
     info = dict(
         label=profile.label,
-        needle=asdict(needle), tissue=_tissue_dict(tissue),
+        needle=asdict(needle), tissue=asdict(tissue),
         template=asdict(template) if template is not None else None,
         carrier=asdict(carrier), settings=asdict(settings),
         rotations=dict(depths_m=list(rotations.depths_m), times_s=list(rotations.times_s),
@@ -211,11 +211,6 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
         cutting_axial_N=Fxi_n, cutting_transverse_N=Feta_n, friction_N=friction,
         Fx_N=Fx, Fy_N=Fy, Mz_Nm=Mz, path_depth_m=pdepth, path_deflection_m=pval,
         modes=modes, info=info)
-
-
-def _tissue_dict(tissue: TissueParams) -> dict:
-    d = asdict(tissue)
-    return d
 
 
 def simulate_constant_velocity(needle: NeedleParams, tissue: TissueParams, velocity_m_s: float,
