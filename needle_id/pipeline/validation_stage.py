@@ -50,7 +50,7 @@ def validation_stage(ds: Dataset, cfg: PipelineConfig, make_model: Callable, mea
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from ..reports import deflection_panels, predict_conditions, table3, table4
+        from ..reports import ConditionPrediction, deflection_panels, table3, table4
         from .stages import condition_of
 
         fit = ctx.upstream["final-fit"]
@@ -60,7 +60,9 @@ def validation_stage(ds: Dataset, cfg: PipelineConfig, make_model: Callable, mea
         meas = measurements(ds, ctx.upstream, cfg)
         roles = {m.condition.name: "calibration" if is_calibration(m.condition, cfg) else "validation"
                  for m in meas}
-        preds = predict_conditions(model, values, meas, roles)
+        sims = {m.condition.name: model.run(values, m.condition) for m in meas}   # one run per condition
+        preds = [ConditionPrediction(m, sims[m.condition.name].tip_deflection_at_depth(m.depth_m),
+                                     roles[m.condition.name]) for m in meas]
         t3, t4 = table3(preds), table4(meas, preds)
         t3.to_csv(ctx.out_dir / "table3.csv", index=False)
         t4.to_csv(ctx.out_dir / "table4.csv", index=False)
@@ -76,7 +78,7 @@ def validation_stage(ds: Dataset, cfg: PipelineConfig, make_model: Callable, mea
             c = m.condition
             grid = np.arange(2e-3, c.depth_m - 1e-3, 1e-3)
             rec = [measured_forces(e, grid) for e in by_cond.get(c.name, [])]
-            sim = model.run(values, c)
+            sim = sims[c.name]
             adv = np.concatenate([[True], np.diff(sim.depth_m) > 0])
             row: dict[str, Any] = {"condition": c.name, "role": roles[c.name], "repeats": len(rec)}
             curves[c.name] = dict(depth_mm=1e3 * grid)
