@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import DatasetError
 from ..io import atomic_output_dir, write_json
 from .calibration import Calibration, scale_from_grid
-from .io import open_frame_source, ImageFolderSource
+from .io import open_frame_source
 from .sync import TrackResult, build_result, estimate_clock_offset
 from .tracker import TipTracker, TrackerSettings, parse_axis
 
@@ -140,7 +140,7 @@ def track(input: Any, out_dir: str | os.PathLike, calibration: Calibration | str
         robot = input.load_robot()
     auto = background == "auto"
     if auto:
-        background = "none" if isinstance(source, ImageFolderSource) else "leading"
+        background = "none" if not getattr(source, "is_video", True) else "leading"
     st = settings or TrackerSettings()
     st = dataclasses.replace(st, axis=parse_axis(axis) if axis else st.axis, background=background)
     cal_path = None
