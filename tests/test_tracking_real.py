@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from needle_id.tracking import TrackerSettings, build_result, open_frame_source, scale_from_grid
-from needle_id.tracking.qa import PHANTOM_GRID_PITCH_MM, run_real, track_frames
+from needle_id.tracking import track_frames
+from needle_id.tracking.qa import PHANTOM_GRID_PITCH_MM, run_real
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
 pytestmark = [
@@ -71,7 +72,7 @@ def test_phantom_curvature_order(phantom):
 
 
 def test_video_no_needle_first_frame(video):
-    assert not video[0].found and video[0].reason == "no needle yet"
+    assert not video[0].found and video[0].state == "no needle yet"
 
 
 def test_video_stays_on_needle(video):

@@ -99,7 +99,7 @@ def _calibration() -> Calibration:
 
 
 def test_no_needle_before_entry(tracked):
-    assert [t.reason for t in tracked[:3]] == ["no needle yet"] * 3
+    assert [t.state for t in tracked[:3]] == ["no needle yet"] * 3 and all(t.reason for t in tracked[:3])
     assert all(t.found for t in tracked[4:])
 
 
@@ -127,7 +127,7 @@ def test_tip_accuracy_mm(rendered, tracked):
     assert res.path_curvature_per_mm() == pytest.approx(CURV, rel=0.1)
     df = res.to_pandas()
     assert list(df.columns) == ["frame", "time_s", "tip_depth_mm", "tip_deflection_mm", "tip_x_px",
-                                "tip_y_px", "quality", "reason"]
+                                "tip_y_px", "quality", "reason", "state", "tip_sigma_px"]
 
 
 def test_clock_offset():

@@ -128,12 +128,13 @@ class TrackResult:
 
     def to_pandas(self) -> pd.DataFrame:
         """One row per frame: ``frame, time_s, tip_depth_mm, tip_deflection_mm, tip_x_px, tip_y_px,
-        quality, reason`` (plus ``robot_time_s`` when synchronised)."""
+        quality, reason, state, tip_sigma_px`` (plus ``robot_time_s`` when synchronised)."""
         df = pd.DataFrame(dict(
             frame=[t.frame for t in self.tips], time_s=self.time_s, tip_depth_mm=self.depth_mm,
             tip_deflection_mm=self.deflection_mm, tip_x_px=[t.x for t in self.tips],
             tip_y_px=[t.y for t in self.tips], quality=[t.quality for t in self.tips],
-            reason=[t.reason for t in self.tips]))
+            reason=[t.reason for t in self.tips], state=[t.state for t in self.tips],
+            tip_sigma_px=[t.sigma_px for t in self.tips]))
         if self.sync is not None and np.isfinite(self.sync.offset_s):
             df["robot_time_s"] = self.time_s + self.sync.offset_s
         return df

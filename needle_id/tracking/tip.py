@@ -27,6 +27,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from .tipmodel import cross_blur, fit_tip_end
+
 __all__ = ["TipEstimate", "refine_tip"]
 
 
@@ -49,6 +51,10 @@ class TipEstimate:
     overrun : bool
         The coarse tip had run on beyond the needle's end (the end was searched within
         the assumed shaft); the refined tip may then lie far behind the coarse one.
+    sd : float
+        Standard error of the tip along the needle [px] (the end model's fit).
+    taper, blur : float
+        Fitted length over which the tip fades and the blur measured across the shaft [px].
     """
 
     s: float
@@ -59,6 +65,9 @@ class TipEstimate:
     shaft_c: np.ndarray
     width: float = float("nan")
     overrun: bool = False
+    sd: float = float("nan")
+    taper: float = 0.0
+    blur: float = float("nan")
 
     @property
     def snr(self) -> float:
@@ -228,8 +237,28 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
             if gap.stop - gap.start >= 2.0 / step and ok[gap].mean() < 0.2 \
                     and (profile[gap] < 0.5 * (lev_e + zero)).mean() > 0.8:
                 t, level, overrun = t_e, lev_e, True
+    # along: fitted blurred, possibly fading end (tipmodel.py), the blur measured across the shaft
+    t_half = t
+    rows = np.nonzero(ok[: max(4, int(t) - int(2 * w_meas / step))])[0]
+    sigma = cross_blur(offs - float(np.median(centre[rows])) if rows.size else offs,
+                       np.median(dark[rows], axis=0) if rows.size >= 4 else np.median(dark[shaft], axis=0),
+                       w_meas) if rows.size >= 4 else 1.0
+    # the final fall of the profile: from the last sample above a quarter of the shaft level
+    # (a tip may fade in steps; the last step is the end), the model fitted locally around it
+    k25 = int(t)
+    above = np.nonzero(profile[int(t):] > zero + 0.25 * (level - zero))[0]
+    if above.size:
+        run = np.nonzero(np.diff(above) > max(2, int(3.0 / step)))[0]
+        k25 = int(t) + int(above[run[0]] if run.size else above[-1])
+    k0 = max(0, k25 - int(15.0 / step))
+    fit = fit_tip_end(idx[k0:] * step, profile[k0:], sigma, min(t, k25) * step - 3.0,
+                      idx[-1] * step - 2.0 * sigma - 1.0, sample_px=step)
+    if np.isfinite(fit.end) and fit.contrast > 0.15 * (level - zero):
+        # a ramp shorter than ~2 blur widths cannot be told from blur: there only its middle (the
+        # half-level point) is determined, so the tip is the end less half the ramp, at most one blur
+        t = float(np.clip((fit.end - 0.5 * min(fit.taper, 2.0 * fit.sigma)) / step, 0.0, idx[-1]))
     # lateral: polynomial of the station centres against arc, extrapolated to the tip
-    st = ok & (idx < t - 1.0 / step) & (idx >= t - (back_px - 2.0) / step)
+    st = ok & (idx < t_half - 1.0 / step) & (idx >= t_half - (back_px - 2.0) / step)
     lat_tip, lat = 0.0, np.zeros(s.size)
     if st.sum() >= 6:
         x_arc = (idx[st] - t) * step
@@ -243,7 +272,8 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     ns_t, nc_t = float(np.interp(t, idx, ns)), float(np.interp(t, idx, nc))
     keep = idx < t
     return TipEstimate(s_t + ns_t * lat_tip, c_t + nc_t * lat_tip, level, noise,
-                       (s + ns * lat)[keep], (c + nc * lat)[keep], w_meas, overrun)
+                       (s + ns * lat)[keep], (c + nc * lat)[keep], w_meas, overrun,
+                       fit.sd, fit.taper, fit.sigma)
 
 
 def _half_crossing(profile: np.ndarray, half_level: float, start: int, step: float,

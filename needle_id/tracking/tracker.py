@@ -22,7 +22,7 @@ from .centerline import Centerline, detect_initial, fit_centerline, tip_from_pro
 from .segmentation import BackgroundModel, darkness, line_filter, noise_level, normalise
 from .tip import refine_tip
 
-__all__ = ["TrackerSettings", "FrameTip", "TipTracker", "AXES", "parse_axis"]
+__all__ = ["STATES", "TrackerSettings", "FrameTip", "TipTracker", "AXES", "parse_axis"]
 
 #: insertion directions in the image: name -> (unit vector x, y)
 AXES: dict[str, tuple[int, int]] = {"+x": (1, 0), "-x": (-1, 0), "+y": (0, 1), "-y": (0, -1)}
@@ -90,11 +90,21 @@ class TrackerSettings:
     n_shape: int = 20
 
 
+#: the states a frame can be in (``FrameTip.state``)
+STATES = ("found", "no needle yet", "occluded", "lost", "implausible")
+
+
 @dataclass(frozen=True)
 class FrameTip:
     """Tracking result of one frame in image pixels.
 
-    ``x``/``y`` are NaN and ``reason`` says why when no tip was found.
+    ``state`` is one of :data:`STATES`: ``found`` (a tip), ``no needle yet`` (before the
+    needle was first seen), ``occluded`` (a track exists but the needle is not seen in its
+    band, for up to ``lost_frames`` frames), ``lost`` (the track was dropped and the
+    needle is not re-found) or ``implausible`` (a candidate was seen but rejected: a jump
+    beyond the gate, a tip at noise level, or a track that does not advance along its
+    axis).  ``reason`` says why for every state but ``found``; ``x``/``y`` are NaN then.
+    ``sigma_px`` is the tip's standard error along the needle (the end model's fit).
     """
 
     frame: int
@@ -103,11 +113,21 @@ class FrameTip:
     quality: float
     reason: str
     shape_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    state: str = ""
+    sigma_px: float = float("nan")
+
+    def __post_init__(self) -> None:
+        if not self.state:
+            st = "found" if np.isfinite(self.x) else (
+                self.reason if self.reason in STATES else "implausible" if self.reason == "ambiguous" else "occluded")
+            object.__setattr__(self, "state", st)
+        if self.state not in STATES:
+            raise ValueError(f"unknown tracking state {self.state!r} (one of {', '.join(STATES)})")
 
     @property
     def found(self) -> bool:
-        """True when the frame has a tip."""
-        return bool(np.isfinite(self.x))
+        """True when the frame has a tip (state ``found``)."""
+        return self.state == "found" and bool(np.isfinite(self.x))
 
 
 @dataclass
@@ -280,7 +300,7 @@ class TipTracker:
         norm, resp, diff = self._response(gray, box)
         if self.mode == "leading" and not self.bg.ready:
             self.bg.update(norm)
-            return FrameTip(index, np.nan, np.nan, 0.0, "no needle yet")
+            return FrameTip(index, np.nan, np.nan, 0.0, "leading frame taken as background", state="no needle yet")
         if tr is None:
             self.noise = noise_level(resp)
         thr = st.k_noise * self.noise
@@ -292,7 +312,11 @@ class TipTracker:
             if best is None:
                 if self.mode == "leading" and not self.ever_found:
                     self.bg.update(norm)
-                return FrameTip(index, np.nan, np.nan, 0.0, "occluded" if self.ever_found else "no needle yet")
+                if self.ever_found:
+                    return FrameTip(index, np.nan, np.nan, 0.0, "track dropped; no needle found from the entry side",
+                                    state="lost")
+                return FrameTip(index, np.nan, np.nan, 0.0, "no needle-like structure from the entry side",
+                                state="no needle yet")
             self.axis, (s, c, w, _), R = best
             line = fit_centerline(s, c, w)
             level = float(np.median(R[s.astype(int), np.clip(np.rint(c).astype(int), 0, R.shape[1] - 1)]))
@@ -323,8 +347,12 @@ class TipTracker:
                 tr.lost += 1
                 if tr.lost > st.lost_frames:
                     self.track = None
-                reason = "ambiguous" if k >= 0 and n_ok >= st.min_length_px / self.f else "occluded"
-                return FrameTip(index, np.nan, np.nan, 0.0, reason)
+                if k >= 0 and n_ok >= st.min_length_px / self.f:
+                    return FrameTip(index, np.nan, np.nan, 0.0, "tip jumped back beyond the gate (ambiguous)",
+                                    state="implausible")
+                return FrameTip(index, np.nan, np.nan, 0.0,
+                                "needle not seen in its band" + ("; track dropped" if self.track is None else ""),
+                                state="lost" if self.track is None else "occluded")
             sel = valid & (s <= s[k])
             line = fit_centerline(s[sel], c[sel], peak[sel])
             valid_frac = float(sel.sum()) / max(1.0, s[k] - s[0] + 1)
@@ -334,7 +362,7 @@ class TipTracker:
         back = max(40.0, 8 * st.needle_width_px)
         est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
                          lambda q: line.slope((q - o) / f), float(self._full(line.s1)), st.needle_width_px,
-                         back_px=back, ahead_px=max(16.0, 3 * st.needle_width_px),
+                         back_px=back, ahead_px=max(36.0, 3 * st.needle_width_px),
                          s_min=float(self._full(line.s0)))
         s_tip, c_tip = est.s, est.c
         overrun = est.overrun
@@ -342,10 +370,10 @@ class TipTracker:
             # the coarse tip ran on over clutter ahead of the needle: refine again around the end
             est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
                              lambda q: line.slope((q - o) / f), s_tip, st.needle_width_px, back_px=back,
-                             ahead_px=max(16.0, 3 * st.needle_width_px), s_min=float(self._full(line.s0)))
+                             ahead_px=max(36.0, 3 * st.needle_width_px), s_min=float(self._full(line.s0)))
             s_tip, c_tip = est.s, est.c
         d_tip = s_tip - float(self._full(line.s1))
-        lim = 3 * f + 2 * st.needle_width_px
+        lim = 3 * f + 2 * st.needle_width_px + 32.0  # a fading tip may end far beyond the coarse one
         if not np.isfinite(s_tip) or d_tip > lim or d_tip < (-back + 2 * st.needle_width_px if overrun else -lim):
             s_tip, c_tip = float(self._full(line.s1)), float(f * line(line.s1) + o)
         self.ever_found = True
@@ -356,4 +384,8 @@ class TipTracker:
         sx, sy = self.to_image(self._full(ss), self._full(line(ss)))
         x, y = self.to_image(np.array(s_tip), np.array(c_tip))
         q = float(np.clip((est.snr - 3.0) / 12.0, 0.0, 1.0) * min(1.0, valid_frac))
-        return FrameTip(index, float(x), float(y), q, "", np.c_[sx, sy])
+        if q <= 0.0:
+            # the track goes on (the needle may reappear), but a tip at noise level is no tip
+            return FrameTip(index, np.nan, np.nan, 0.0, f"tip contrast at noise level (SNR {est.snr:.1f}, quality 0)",
+                            state="implausible")
+        return FrameTip(index, float(x), float(y), q, "", np.c_[sx, sy], "found", float(est.sd))
