@@ -29,7 +29,16 @@ import numpy as np
 
 from .tipmodel import cross_blur, fit_tip_end
 
-__all__ = ["TipEstimate", "refine_tip"]
+__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION"]
+
+#: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
+BRIGHT_LIMIT = 0.15
+#: ... nor darkens again after a dip by more than this fraction (smoothed over 1.5 px)
+RISE_LIMIT = 0.12
+#: the reported tip of a fading end lies this fraction of the fade length before the model's end
+#: ``e`` (where 10 % of the shaft's darkness is left): the visible end.  Chosen on half of the
+#: labelled real frames (DC_0 alvo1/alvo3, DC_25, DC_90; docs/tracking.md); 0 would report ``e``
+FADE_FRACTION = 0.1
 
 
 @dataclass(frozen=True)
@@ -243,20 +252,43 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     sigma = cross_blur(offs - float(np.median(centre[rows])) if rows.size else offs,
                        np.median(dark[rows], axis=0) if rows.size >= 4 else np.median(dark[shaft], axis=0),
                        w_meas) if rows.size >= 4 else 1.0
-    # the final fall of the profile: from the last sample above a quarter of the shaft level
-    # (a tip may fade in steps; the last step is the end), the model fitted locally around it
-    k25 = int(t)
-    above = np.nonzero(profile[int(t):] > zero + 0.25 * (level - zero))[0]
-    if above.size:
-        run = np.nonzero(np.diff(above) > max(2, int(3.0 / step)))[0]
-        k25 = int(t) + int(above[run[0]] if run.size else above[-1])
-    k0 = max(0, k25 - int(15.0 / step))
-    fit = fit_tip_end(idx[k0:] * step, profile[k0:], sigma, min(t, k25) * step - 3.0,
-                      idx[-1] * step - 2.0 * sigma - 1.0, sample_px=step)
-    if np.isfinite(fit.end) and fit.contrast > 0.15 * (level - zero):
-        # a ramp shorter than ~2 blur widths cannot be told from blur: there only its middle (the
-        # half-level point) is determined, so the tip is the end less half the ramp, at most one blur
-        t = float(np.clip((fit.end - 0.5 * min(fit.taper, 2.0 * fit.sigma)) / step, 0.0, idx[-1]))
+    # the model sees the whole fall: from a few px before the last shaft-level sample ahead of
+    # the half-level crossing (a tip may fade over 20 px or more)
+    kt = int(t)
+    hi = np.nonzero(profile[: kt + 1] >= zero + 0.8 * (level - zero))[0]
+    k80 = int(hi[-1]) if hi.size else max(0, kt - int(10.0 / step))
+    k0 = max(0, k80 - int(10.0 / step))
+    # ... up to a little beyond where the darkness has gone (clutter further ahead stays out)
+    low = np.nonzero(profile[kt:] <= zero + 0.1 * (level - zero))[0]
+    kz = kt + int(low[0]) if low.size else idx[-1]
+    k1 = int(min(idx[-1], kz + (4.0 * sigma + 4.0) / step)) + 1
+    fit = fit_tip_end(idx[k0:k1] * step, profile[k0:k1], sigma, t * step - 3.0,
+                      min(kz * step + sigma, idx[-1] * step - 2.0 * sigma - 1.0), sample_px=step)
+    # the model's half-level point (middle of the fall) must agree with the measured one; if not,
+    # the profile is no clean end (clutter such as a bubble ring touching the tip): keep the latter
+    mid = fit.end - 0.5 * fit.taper
+    clean = True
+    if fit.taper > 0:
+        # a fading tip is needle-like: its darkness stays within the needle's width (a bubble ring
+        # or other clutter touching the end spreads beside it)
+        fade = (idx >= (fit.end - fit.taper) / step) & (idx <= fit.end / step)
+        beside = (np.abs(offs[None, :] - np.where(ok, centre, 0.0)[:, None]) > 0.5 * w_meas + 2.0) \
+            & (np.abs(offs[None, :] - np.where(ok, centre, 0.0)[:, None]) <= w_meas + 4.0)
+        side = np.where(beside, np.maximum(dark, 0.0), 0.0).sum(axis=1) * lstep
+        clean = fade.sum() >= 2 and float(np.median(side[fade])) < 0.35 * max(float(np.median(profile[fade]) - zero), 1e-9)
+        if clean:
+            # ... and holds no spot brighter than the background (a bubble inside a dark ring)
+            clean = float(np.min(profile[fade])) > zero - BRIGHT_LIMIT * (level - zero)
+        if clean:
+            # ... and does not darken again after it has faded (the far side of such a ring)
+            pf = np.convolve(profile[fade], np.ones(3) / 3.0, mode="valid") if fade.sum() >= 3 else profile[fade]
+            clean = float(np.max(pf - np.minimum.accumulate(pf))) < RISE_LIMIT * (level - zero)
+    if np.isfinite(fit.end) and fit.contrast > 0.15 * (level - zero) and clean \
+            and abs(mid - t * step) <= 2.0 * fit.sigma + 2.0:
+        t = float(np.clip((fit.end - FADE_FRACTION * fit.taper) / step, 0.0, idx[-1]))
+        sd_tip = fit.sd
+    else:
+        sd_tip = float("nan")
     # lateral: polynomial of the station centres against arc, extrapolated to the tip
     st = ok & (idx < t_half - 1.0 / step) & (idx >= t_half - (back_px - 2.0) / step)
     lat_tip, lat = 0.0, np.zeros(s.size)
@@ -273,7 +305,7 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     keep = idx < t
     return TipEstimate(s_t + ns_t * lat_tip, c_t + nc_t * lat_tip, level, noise,
                        (s + ns * lat)[keep], (c + nc * lat)[keep], w_meas, overrun,
-                       fit.sd, fit.taper, fit.sigma)
+                       sd_tip, fit.taper if np.isfinite(sd_tip) else 0.0, fit.sigma)
 
 
 def _half_crossing(profile: np.ndarray, half_level: float, start: int, step: float,

@@ -25,9 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-__all__ = ["TipEnd", "fit_tip_end", "cross_blur", "ramp_profile"]
+__all__ = ["TAPER_EVIDENCE", "TipEnd", "fit_tip_end", "cross_blur", "ramp_profile"]
 
 _SQ2PI = np.sqrt(2.0 * np.pi)
+#: drop of the residual sum of squares (in noise variances) a fading end must bring over a sharp one
+TAPER_EVIDENCE = 30.0
 _TAPERS = np.array([0.0, 1.0, 2.0, 3.5, 5.0, 7.0, 10.0, 14.0, 19.0, 25.0, 32.0])
 
 
@@ -85,9 +87,50 @@ def _linear_ab(M: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return A, B, sse
 
 
+def _gauss_newton(x: np.ndarray, p: np.ndarray, sigma: float, theta: np.ndarray, free_taper: bool,
+                  e_lo: float, e_hi: float) -> tuple[np.ndarray, float, float]:
+    """Refine ``(e, L, A, B)`` (``L`` held when not free); returns theta, SSE and the variance of ``e``."""
+    cols = [0, 1, 2, 3] if free_taper else [0, 2, 3]
+    J = np.zeros((x.size, 4))
+    theta = theta.astype(float).copy()
+    h = 0.05
+    for _ in range(10):
+        e, L, a, b = theta
+        u = ramp_profile(x, e, L, sigma)
+        r = p - (b + a * u)
+        J[:, 0] = a * (ramp_profile(x, e + h, L, sigma) - ramp_profile(x, e - h, L, sigma)) / (2 * h)
+        if free_taper:
+            lo = max(L - h, 0.0)
+            J[:, 1] = a * (ramp_profile(x, e, L + h, sigma) - ramp_profile(x, e, lo, sigma)) / (L + h - lo)
+        J[:, 2], J[:, 3] = u, 1.0
+        step, *_ = np.linalg.lstsq(J[:, cols], r, rcond=None)
+        full = np.zeros(4)
+        full[cols] = step
+        full[:2] = np.clip(full[:2], -2.0, 2.0)
+        theta = theta + full
+        theta[1] = float(np.clip(theta[1], 0.0, _TAPERS[-1] + 8.0))
+        theta[0] = float(np.clip(theta[0], e_lo - 2.0, e_hi + 2.0))
+        if np.abs(full[:2]).max() < 0.01:
+            break
+    e, L, a, b = theta
+    r = p - (b + a * ramp_profile(x, e, L, sigma))
+    sse = float(r @ r)
+    Jc = J[:, cols]
+    try:
+        var = float(np.linalg.inv(Jc.T @ Jc)[0, 0]) * sse / max(1, x.size - len(cols))
+    except np.linalg.LinAlgError:
+        var = float("inf")
+    return theta, sse, max(var, 0.0)
+
+
 def fit_tip_end(x: np.ndarray, p: np.ndarray, sigma: float, e_lo: float, e_hi: float,
                 sample_px: float = 0.5) -> TipEnd:
-    """Fit the blurred tapering end to the along-needle profile ``p(x)``.
+    """Fit the blurred (possibly fading) end to the along-needle profile ``p(x)``.
+
+    A sharp end (``L = 0``) is kept unless the fading end explains the profile clearly
+    better (a drop of the residual sum of squares of more than :data:`TAPER_EVIDENCE`
+    noise variances, counted per independent sample): a short ramp and a blur look
+    alike, and a spurious ramp would push the end out.
 
     Parameters
     ----------
@@ -101,48 +144,26 @@ def fit_tip_end(x: np.ndarray, p: np.ndarray, sigma: float, e_lo: float, e_hi: f
         Spacing of the samples (their correlation enters the standard error).
     """
     sigma = float(np.clip(sigma, 0.4, 6.0))
-    es = np.arange(e_lo, e_hi + 1e-9, 1.0)
+    es = np.arange(e_lo, e_hi + 1e-9, 0.5)
     if es.size == 0:
         es = np.array([0.5 * (e_lo + e_hi)])
     M = ramp_profile(x[None, None, :], es[:, None, None], _TAPERS[None, :, None], sigma)
     A, B, sse = _linear_ab(M, p)
     sse = np.where(A > 0, sse, np.inf)
+    i0 = int(np.argmin(sse[:, 0]))
+    sharp, sse0, var0 = _gauss_newton(x, p, sigma, np.array([es[i0], 0.0, A[i0, 0], B[i0, 0]]), False, e_lo, e_hi)
     i, j = np.unravel_index(int(np.argmin(sse)), sse.shape)
-    e, L = float(es[i]), float(_TAPERS[j])
-    a, b = float(A[i, j]), float(B[i, j])
-    # Gauss-Newton on (e, L, A, B) with numerical derivatives of the ramp
-    theta = np.array([e, max(L, 0.3), a, b])
-    J = np.zeros((x.size, 4))
-    for _ in range(8):
-        e, L, a, b = theta
-        u = ramp_profile(x, e, L, sigma)
-        r = p - (b + a * u)
-        h = 0.05
-        J[:, 0] = a * (ramp_profile(x, e + h, L, sigma) - ramp_profile(x, e - h, L, sigma)) / (2 * h)
-        J[:, 1] = a * (ramp_profile(x, e, L + h, sigma) - ramp_profile(x, e, max(L - h, 0.0), sigma)) / \
-            (L + h - max(L - h, 0.0))
-        J[:, 2] = u
-        J[:, 3] = 1.0
-        step, *_ = np.linalg.lstsq(J, r, rcond=None)
-        step[:2] = np.clip(step[:2], -2.0, 2.0)
-        new = theta + step
-        new[1] = float(np.clip(new[1], 0.0, _TAPERS[-1] + 8.0))
-        new[0] = float(np.clip(new[0], e_lo - 2.0, e_hi + 2.0))
-        theta = new
-        if np.abs(step[:2]).max() < 0.01:
-            break
-    e, L, a, b = theta
-    r = p - (b + a * ramp_profile(x, e, L, sigma))
-    dof = max(1, x.size - 4)
-    s2 = float(r @ r) / dof
-    try:
-        cov = np.linalg.inv(J.T @ J) * s2
-        sd = float(np.sqrt(max(cov[0, 0], 0.0)))
-    except np.linalg.LinAlgError:
-        sd = float("inf")
-    # samples closer than ~1 px are correlated (bilinear resampling): inflate accordingly
-    sd *= float(np.sqrt(max(1.0, 1.0 / sample_px)))
-    return TipEnd(float(e), sd, float(L), float(a), float(b), sigma, float(np.sqrt(s2)))
+    best, sse1, var1 = sharp, sse0, var0
+    if j > 0:
+        fade, sse_f, var_f = _gauss_newton(x, p, sigma, np.array([es[i], _TAPERS[j], A[i, j], B[i, j]]), True,
+                                           e_lo, e_hi)
+        corr = max(1.0, 1.0 / sample_px)  # samples closer than ~1 px are correlated (bilinear resampling)
+        s2 = sse_f / max(1, x.size - 4)
+        if fade[1] >= sigma and (sse0 - sse_f) / max(s2 * corr, 1e-12) > TAPER_EVIDENCE:
+            best, sse1, var1 = fade, sse_f, var_f
+    e, L, a, b = best
+    sd = float(np.sqrt(var1 * max(1.0, 1.0 / sample_px)))
+    return TipEnd(float(e), sd, float(L), float(a), float(b), sigma, float(np.sqrt(sse1 / max(1, x.size - 4))))
 
 
 def cross_blur(offs: np.ndarray, profile: np.ndarray, width_px: float) -> float:
