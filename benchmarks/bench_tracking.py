@@ -2,18 +2,40 @@
 
 Renders a synthetic insertion (dark curved needle advancing over a textured,
 unevenly lit background with noise), tracks it with ``cv2.setNumThreads(1)`` and
-prints the median frames per second over the sequence; the last line is
-``track_1080p_fps=<number>``.  Run: ``python benchmarks/bench_tracking.py``.
+prints the median frames per second over the sequence and the median per-frame cost
+of each step (segmentation = normalisation + line filter, band tracing + centreline fit,
+sub-pixel tip: stations + along profile, of which the end model fit and the blur
+measurement); the last line is ``track_1080p_fps=<number>``.
+Run: ``python benchmarks/bench_tracking.py``.
 """
 
 from __future__ import annotations
 
 import time
+from collections import defaultdict
 
 import cv2
 import numpy as np
 
+import needle_id.tracking.tip as tip_mod
+import needle_id.tracking.tracker as tracker_mod
 from needle_id.tracking import TipTracker, TrackerSettings
+
+_COST: dict[str, list[float]] = defaultdict(list)
+
+
+def _timed(module: object, name: str, label: str) -> None:
+    """Wrap ``module.name`` so each call adds its wall time to ``_COST[label]``."""
+    fn = getattr(module, name)
+
+    def wrapper(*a, **k):  # type: ignore[no-untyped-def]
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **k)
+        finally:
+            _COST[label].append(time.perf_counter() - t0)
+
+    setattr(module, name, wrapper)
 
 
 def render(n_frames: int = 120, h: int = 1080, w: int = 1920, seed: int = 0) -> list[np.ndarray]:
@@ -36,9 +58,7 @@ def render(n_frames: int = 120, h: int = 1080, w: int = 1920, seed: int = 0) -> 
     return frames
 
 
-def main() -> None:
-    cv2.setNumThreads(1)
-    frames = render()
+def _run(frames: list[np.ndarray]) -> tuple[np.ndarray, int]:
     tr = TipTracker(frames[0].shape, TrackerSettings(axis="+y", needle_width_px=6.0))
     dt = []
     found = 0
@@ -47,9 +67,25 @@ def main() -> None:
         r = tr.process(i, g)
         dt.append(time.perf_counter() - t0)
         found += r.found
-    dt = np.array(dt[5:])
+    return np.array(dt[5:]), found
+
+
+def main() -> None:
+    cv2.setNumThreads(1)
+    frames = render()
+    dt, found = _run(frames)  # untimed steps: the figure that counts
     print(f"frames={len(frames)} found={found} median_ms={1e3 * np.median(dt):.2f} "
           f"p90_ms={1e3 * np.percentile(dt, 90):.2f} max_ms={1e3 * dt.max():.2f}")
+    # per-step cost (a second run with the steps wrapped in timers; medians per frame)
+    _timed(tracker_mod.TipTracker, "_response", "segmentation")
+    _timed(tracker_mod, "trace_band", "band trace")
+    _timed(tracker_mod, "fit_centerline", "centreline fit")
+    _timed(tracker_mod, "refine_tip", "sub-pixel tip (total)")
+    _timed(tip_mod, "fit_tip_end", "  end model fit")
+    _timed(tip_mod, "cross_blur", "  blur across")
+    _run(frames)
+    for label, v in _COST.items():
+        print(f"step {label:24s} median_ms={1e3 * np.median(v[5:]):.2f} calls={len(v)}")
     print(f"track_1080p_fps={1.0 / np.median(dt):.1f}")
 
 

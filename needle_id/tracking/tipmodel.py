@@ -30,7 +30,7 @@ __all__ = ["TAPER_EVIDENCE", "TipEnd", "fit_tip_end", "cross_blur", "ramp_profil
 _SQ2PI = np.sqrt(2.0 * np.pi)
 #: drop of the residual sum of squares (in noise variances) a fading end must bring over a sharp one
 TAPER_EVIDENCE = 30.0
-_TAPERS = np.array([0.0, 1.0, 2.0, 3.5, 5.0, 7.0, 10.0, 14.0, 19.0, 25.0, 32.0])
+_TAPERS = np.array([2.0, 3.5, 5.0, 7.0, 10.0, 14.0, 19.0, 25.0, 32.0])
 
 
 @dataclass(frozen=True)
@@ -87,33 +87,51 @@ def _linear_ab(M: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return A, B, sse
 
 
+def _ramp_and_derivs(x: np.ndarray, e: float, L: float, sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``u``, ``du/de`` and ``du/dL`` of the blurred ramp (analytic)."""
+    z = e - x
+    if L <= 0.05 * sigma:
+        u = ndtr(z / sigma)
+        du_de = np.exp(-0.5 * (z / sigma) ** 2) / (_SQ2PI * sigma)
+        return u, du_de, -0.5 * du_de
+    u = (_psi(z, sigma) - _psi(z - L, sigma)) / L
+    phi_lo = ndtr((z - L) / sigma)
+    du_de = (ndtr(z / sigma) - phi_lo) / L
+    return u, du_de, (phi_lo - u) / L
+
+
 def _gauss_newton(x: np.ndarray, p: np.ndarray, sigma: float, theta: np.ndarray, free_taper: bool,
                   e_lo: float, e_hi: float) -> tuple[np.ndarray, float, float]:
     """Refine ``(e, L, A, B)`` (``L`` held when not free); returns theta, SSE and the variance of ``e``."""
     cols = [0, 1, 2, 3] if free_taper else [0, 2, 3]
-    J = np.zeros((x.size, 4))
+    J = np.empty((x.size, 4))
     theta = theta.astype(float).copy()
-    h = 0.05
-    for _ in range(10):
+    n_iter = 6
+    for it in range(n_iter):
         e, L, a, b = theta
-        u = ramp_profile(x, e, L, sigma)
+        u, du_de, du_dl = _ramp_and_derivs(x, e, L, sigma)
         r = p - (b + a * u)
-        J[:, 0] = a * (ramp_profile(x, e + h, L, sigma) - ramp_profile(x, e - h, L, sigma)) / (2 * h)
-        if free_taper:
-            lo = max(L - h, 0.0)
-            J[:, 1] = a * (ramp_profile(x, e, L + h, sigma) - ramp_profile(x, e, lo, sigma)) / (L + h - lo)
-        J[:, 2], J[:, 3] = u, 1.0
-        step, *_ = np.linalg.lstsq(J[:, cols], r, rcond=None)
+        J[:, 0], J[:, 1], J[:, 2], J[:, 3] = a * du_de, a * du_dl, u, 1.0
+        if it == n_iter - 1:
+            break
+        Jc = J[:, cols]
+        try:
+            step = np.linalg.solve(Jc.T @ Jc, Jc.T @ r)
+        except np.linalg.LinAlgError:
+            break
         full = np.zeros(4)
         full[cols] = step
-        full[:2] = np.clip(full[:2], -2.0, 2.0)
+        full[0] = min(2.0, max(-2.0, full[0]))
+        full[1] = min(2.0, max(-2.0, full[1]))
         theta = theta + full
-        theta[1] = float(np.clip(theta[1], 0.0, _TAPERS[-1] + 8.0))
-        theta[0] = float(np.clip(theta[0], e_lo - 2.0, e_hi + 2.0))
-        if np.abs(full[:2]).max() < 0.01:
+        theta[1] = min(_TAPERS[-1] + 8.0, max(0.0, theta[1]))
+        theta[0] = min(e_hi + 2.0, max(e_lo - 2.0, theta[0]))
+        if abs(full[0]) < 0.01 and abs(full[1]) < 0.01:
+            e, L, a, b = theta
+            u, du_de, du_dl = _ramp_and_derivs(x, e, L, sigma)
+            r = p - (b + a * u)
+            J[:, 0], J[:, 1], J[:, 2], J[:, 3] = a * du_de, a * du_dl, u, 1.0
             break
-    e, L, a, b = theta
-    r = p - (b + a * ramp_profile(x, e, L, sigma))
     sse = float(r @ r)
     Jc = J[:, cols]
     try:
@@ -144,25 +162,34 @@ def fit_tip_end(x: np.ndarray, p: np.ndarray, sigma: float, e_lo: float, e_hi: f
         Spacing of the samples (their correlation enters the standard error).
     """
     sigma = float(np.clip(sigma, 0.4, 6.0))
+    if sample_px < 1.0 and x.size > 40:
+        # 1 px samples carry the information of the 0.5 px ones (bilinear resampling) at half the cost
+        k = int(round(1.0 / sample_px))
+        x, p, sample_px = x[::k], p[::k], sample_px * k
     es = np.arange(e_lo, e_hi + 1e-9, 0.5)
     if es.size == 0:
         es = np.array([0.5 * (e_lo + e_hi)])
-    M = ramp_profile(x[None, None, :], es[:, None, None], _TAPERS[None, :, None], sigma)
+    M0 = ndtr((es[:, None] - x[None, :]) / sigma)
+    A0, B0, sse0_grid = _linear_ab(M0, p)
+    sse0_grid = np.where(A0 > 0, sse0_grid, np.inf)
+    i0 = int(np.argmin(sse0_grid))
+    sharp, sse0, var0 = _gauss_newton(x, p, sigma, np.array([es[i0], 0.0, A0[i0], B0[i0]]), False, e_lo, e_hi)
+    best, sse1, var1 = sharp, sse0, var0
+    ef = es[::2]
+    M = ramp_profile(x[None, None, :], ef[:, None, None], _TAPERS[None, :, None], sigma)
     A, B, sse = _linear_ab(M, p)
     sse = np.where(A > 0, sse, np.inf)
-    i0 = int(np.argmin(sse[:, 0]))
-    sharp, sse0, var0 = _gauss_newton(x, p, sigma, np.array([es[i0], 0.0, A[i0, 0], B[i0, 0]]), False, e_lo, e_hi)
     i, j = np.unravel_index(int(np.argmin(sse)), sse.shape)
-    best, sse1, var1 = sharp, sse0, var0
-    if j > 0:
-        fade, sse_f, var_f = _gauss_newton(x, p, sigma, np.array([es[i], _TAPERS[j], A[i, j], B[i, j]]), True,
+    corr = max(1.0, 1.0 / sample_px)  # samples closer than ~1 px are correlated (bilinear resampling)
+    s2_0 = sse0 / max(1, x.size - 3)
+    if _TAPERS[j] >= sigma and (sse0 - sse[i, j]) / max(s2_0 * corr, 1e-12) > 0.3 * TAPER_EVIDENCE:
+        fade, sse_f, var_f = _gauss_newton(x, p, sigma, np.array([ef[i], _TAPERS[j], A[i, j], B[i, j]]), True,
                                            e_lo, e_hi)
-        corr = max(1.0, 1.0 / sample_px)  # samples closer than ~1 px are correlated (bilinear resampling)
         s2 = sse_f / max(1, x.size - 4)
         if fade[1] >= sigma and (sse0 - sse_f) / max(s2 * corr, 1e-12) > TAPER_EVIDENCE:
             best, sse1, var1 = fade, sse_f, var_f
     e, L, a, b = best
-    sd = float(np.sqrt(var1 * max(1.0, 1.0 / sample_px)))
+    sd = float(np.sqrt(var1 * corr))
     return TipEnd(float(e), sd, float(L), float(a), float(b), sigma, float(np.sqrt(sse1 / max(1, x.size - 4))))
 
 

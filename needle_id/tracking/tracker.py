@@ -374,7 +374,7 @@ class TipTracker:
             s_tip, c_tip = est.s, est.c
         d_tip = s_tip - float(self._full(line.s1))
         lim = 3 * f + 2 * st.needle_width_px + est.taper  # a fading tip ends beyond the coarse one
-        if not np.isfinite(s_tip) or d_tip > lim or d_tip < (-back + 2 * st.needle_width_px if overrun else -lim):
+        if not np.isfinite(s_tip) or d_tip > lim or d_tip < (-back + 2 * st.needle_width_px if overrun or np.isfinite(est.sd) else -lim):
             s_tip, c_tip = float(self._full(line.s1)), float(f * line(line.s1) + o)
         self.ever_found = True
         if self.entry_row is None:
