@@ -26,7 +26,7 @@ from .qa import contact_sheet, deflection_plot
 from .sync import TrackResult, build_result, estimate_clock_offset
 from .tracker import AXES, STATES, FrameTip, TipTracker, TrackerSettings, parse_axis
 
-__all__ = ["track", "track_frames", "decide_axis", "AxisEvidence", "state_counts", "TrackingWarning",
+__all__ = ["track", "track_frames", "decide_axis", "axis_from_direction", "AxisEvidence", "state_counts", "TrackingWarning",
            "AMBIGUOUS_RATIO", "MIN_ADVANCE_WIDTHS"]
 
 #: the runner-up axis is "as likely" when its evidence is at least this fraction of the best
@@ -115,6 +115,26 @@ def decide_axis(open_source: Callable[[], Any], settings: TrackerSettings
     ev = sorted((_evidence(r[0], a, r[2]) for a, r in runs.items()), key=lambda e: -e.score)
     best = ev[0].axis
     return (best, ev, *runs[best])
+
+
+def axis_from_direction(calibration: Calibration, direction: Sequence[float], shape: tuple[int, int]) -> str | None:
+    """Image axis of an insertion direction given in plane mm (the manifest's ``[camera]``).
+
+    The direction is mapped to the image through the calibration's local Jacobian at the
+    image centre; ``None`` when it runs diagonally (neither image axis dominates by 2:1).
+    """
+    h, w = shape
+    c = np.array([[0.5 * w, 0.5 * h], [0.5 * w + 10.0, 0.5 * h], [0.5 * w, 0.5 * h + 10.0]])
+    q = calibration.image_to_plane(c)
+    J = np.c_[q[1] - q[0], q[2] - q[0]] / 10.0  # plane mm per image px (columns: d/dx, d/dy)
+    try:
+        d = np.linalg.solve(J, np.asarray(direction, float))
+    except np.linalg.LinAlgError:
+        return None
+    ax, ay = abs(d[0]), abs(d[1])
+    if max(ax, ay) < 2.0 * min(ax, ay):
+        return None
+    return ("+x" if d[0] > 0 else "-x") if ax > ay else ("+y" if d[1] > 0 else "-y")
 
 
 def state_counts(tips: Sequence[FrameTip]) -> dict[str, int]:
@@ -207,6 +227,13 @@ def track(input: Any, out_dir: str | os.PathLike, calibration: Calibration | str
         a, ev, tips, sheet, shape, tracker = decide_axis(reopen, s)
         return tips, sheet, shape, tracker, ev
 
+    axis_source = "given" if parse_axis(st.axis) != "auto" else "evidence"
+    if parse_axis(st.axis) == "auto" and isinstance(calibration, Calibration) and direction is not None \
+            and getattr(source, "shape", None):
+        # the manifest states the insertion direction: with a calibration that fixes the image axis
+        known = axis_from_direction(calibration, direction, tuple(source.shape))
+        if known is not None:
+            st, axis_source = dataclasses.replace(st, axis=known), "insertion_direction"
     tips, sheet, shape, tracker, evidence = run(st)
     if auto and background == "leading" and sum(t.found for t in tips) < 0.5 * len(tips):
         # the needle is already in view in the leading frames (e.g. a template in front
@@ -246,7 +273,7 @@ def track(input: Any, out_dir: str | os.PathLike, calibration: Calibration | str
         times = np.arange(len(tips)) / fps if fps > 0 else np.full(len(tips), np.nan)
     if times.size != len(tips):
         raise DatasetError(f"frame_times has {times.size} rows for {len(tips)} frames", path=name)
-    info = dict(input=name, axis=tracker.axis, background=tracker.mode, downsample=tracker.f,
+    info = dict(input=name, axis=tracker.axis, axis_source=axis_source, background=tracker.mode, downsample=tracker.f,
                 settings=dataclasses.asdict(st), states=counts, warnings=notes,
                 axis_evidence=None if evidence is None else [dataclasses.asdict(e) for e in evidence])
     res = build_result(tips, times, calibration, tracker.axis or "+y", entry_mm, direction, info=info)
