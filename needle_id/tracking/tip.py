@@ -263,7 +263,8 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     kz = kt + int(low[0]) if low.size else idx[-1]
     k1 = int(min(idx[-1], kz + (4.0 * sigma + 4.0) / step)) + 1
     fit = fit_tip_end(idx[k0:k1] * step, profile[k0:k1], sigma, t * step - 3.0,
-                      min(kz * step + sigma, idx[-1] * step - 2.0 * sigma - 1.0), sample_px=step)
+                      min(kz * step + sigma, idx[-1] * step - 2.0 * sigma - 1.0), sample_px=step,
+                      noise=noise)
     # the model's half-level point (middle of the fall) must agree with the measured one; if not,
     # the profile is no clean end (clutter such as a bubble ring touching the tip): keep the latter
     mid = fit.end - 0.5 * fit.taper

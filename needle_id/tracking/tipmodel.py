@@ -142,7 +142,7 @@ def _gauss_newton(x: np.ndarray, p: np.ndarray, sigma: float, theta: np.ndarray,
 
 
 def fit_tip_end(x: np.ndarray, p: np.ndarray, sigma: float, e_lo: float, e_hi: float,
-                sample_px: float = 0.5) -> TipEnd:
+                sample_px: float = 0.5, noise: float | None = None) -> TipEnd:
     """Fit the blurred (possibly fading) end to the along-needle profile ``p(x)``.
 
     A sharp end (``L = 0``) is kept unless the fading end explains the profile clearly
@@ -160,6 +160,9 @@ def fit_tip_end(x: np.ndarray, p: np.ndarray, sigma: float, e_lo: float, e_hi: f
         Range searched for the end.
     sample_px : float
         Spacing of the samples (their correlation enters the standard error).
+    noise : float, optional
+        Noise of one profile sample; when the sharp end already fits to within twice it
+        (RMS), no fade is tried (the fast path of a clean, sharp end).
     """
     sigma = float(np.clip(sigma, 0.4, 6.0))
     if sample_px < 1.0 and x.size > 40:
@@ -175,6 +178,10 @@ def fit_tip_end(x: np.ndarray, p: np.ndarray, sigma: float, e_lo: float, e_hi: f
     i0 = int(np.argmin(sse0_grid))
     sharp, sse0, var0 = _gauss_newton(x, p, sigma, np.array([es[i0], 0.0, A0[i0], B0[i0]]), False, e_lo, e_hi)
     best, sse1, var1 = sharp, sse0, var0
+    if noise is not None and sse0 / max(1, x.size - 3) < (2.0 * noise) ** 2:
+        e, L, a, b = best
+        sd = float(np.sqrt(var1 * max(1.0, 1.0 / sample_px)))
+        return TipEnd(float(e), sd, 0.0, float(a), float(b), sigma, float(np.sqrt(sse1 / max(1, x.size - 3))))
     ef = es[::2]
     M = ramp_profile(x[None, None, :], ef[:, None, None], _TAPERS[None, :, None], sigma)
     A, B, sse = _linear_ab(M, p)
