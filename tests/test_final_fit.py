@@ -62,8 +62,12 @@ def test_fit_recovers_truth_within_5_percent(needle, truth):
     opt = fit.starts[["opt_K_s", "opt_C_s"]].to_numpy()
     assert np.ptp(opt[:, 0]) / opt[0, 0] < 1e-3
     table = fit.to_pandas()
-    assert list(table["parameter"]) == ["K_s", "C_s"]
+    assert list(table["parameter"]) == ["stiffness_Ks_N_m2", "damping_Cs_Ns_m2"]
+    assert list(table["symbol"]) == ["K_s", "C_s"]
+    assert {"value", "stderr", "ci95_low", "ci95_high", "unit", "identifiable", "method", "note"} <= set(table)
     assert np.all(table["stderr"] > 0)
+    assert fit.uncertainty["df"] == 6 and all(fit.identifiable.values())
+    assert fit.on_bound == ()
 
 
 def test_four_modes_are_biased_against_a_mode_converged_truth(needle, truth):
@@ -88,6 +92,7 @@ def test_profile_intervals_cover_truth(needle, truth):
     for name, true in (("stiffness_Ks_N_m2", truth.stiffness_Ks_N_m2),
                        ("damping_Cs_Ns_m2", truth.damping_Cs_Ns_m2)):
         lo, hi = fit.intervals[name]
+        assert fit.profile_intervals[name] is not None
         assert lo < fit.values[name] < hi
         assert lo <= true * 1.01 and hi >= true * 0.99
 

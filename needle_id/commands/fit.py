@@ -24,6 +24,13 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     val = run.outcomes.get("validation")
     if val is not None and val.result and val.result.get("validation_rmse_mm") is not None:
         print(f"validation RMSE {val.result['validation_rmse_mm']:.3f} mm on held-out insertions")
+    from ..identify.checks import collect_warnings
+
+    def _r(name: str):
+        o = run.outcomes.get(name)
+        return o.result if o is not None and o.result else None
+    for w in collect_warnings(_r("final-fit"), _r("validation"), _r("cutting")):
+        print(f"needle-id: WARNING: {w}", file=sys.stderr)
     print(f"report: {run.out_dir / 'report.md'} ({run.seconds:.1f} s; "
           f"{sum(o.status == 'cached' for o in run.outcomes.values())} stage(s) reused)")
     return 0 if run.ok else 2

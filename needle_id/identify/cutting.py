@@ -18,7 +18,8 @@ as proportional to the inserted length and the cutting force is the intercept at
 ``V_l`` is constrained above the fastest tested velocity by ``V_l = v_max (1 + e^u)``.
 A parameter is reported **not identifiable** (no number) when its 95 % profile-
 likelihood interval (lmfit ``conf_interval``) is open, its relative standard error
-exceeds 100 %, or the data have fewer than four distinct velocities (then only
+exceeds 50 % (the covariance is scaled up to the trial-to-trial scatter of the
+per-velocity means when that exceeds the residual scale), or the data have fewer than four distinct velocities (then only
 the velocity-independent apparent K_I0 is given, and V_l and m are not identifiable).
 """
 
@@ -105,6 +106,9 @@ class CuttingFit(FitResult):
     data: CuttingData = field(repr=False)
     best_fit: dict = field(repr=False)
     geometry: dict
+    #: Covariance of the internal coordinates (K_I0, u, m), V_l = vmax (1 + exp u); None if unknown.
+    covariance_internal: NDArray | None = field(default=None, repr=False)
+    vmax_m_s: float | None = None
 
     def predict_axial_N(self, velocity_m_s: ArrayLike) -> NDArray:
         """Axial cutting force of the best fit (also used where parameters are not identifiable)."""
@@ -316,10 +320,18 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
     rmse = float(np.sqrt(np.mean(r.residual**2)))
     # covariance in physical parameters: J = d(K, V_l, m)/d(K, u, m)
     order = [r.var_names.index(n) for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m")]
-    cov = None
+    cov = cov_int = None
     if r.covar is not None:
+        cov_int = np.asarray(r.covar[np.ix_(order, order)], float)
+        # the residual scale has only n - 3 degrees of freedom: never let it claim less noise
+        # than the trial-to-trial scatter of the per-velocity means shows
+        sd, nt = np.asarray(data.std_N, float), np.asarray(data.n_trials, float)
+        ok_sd = np.isfinite(sd) & (nt > 1)
+        if ok_sd.any() and r.redchi > 0:
+            noise = float(np.mean(sd[ok_sd] ** 2 / nt[ok_sd]))
+            cov_int = cov_int * max(1.0, noise / float(r.redchi))
         J = np.diag([1.0, vmax * math.exp(u), 1.0])
-        cov = J @ r.covar[np.ix_(order, order)] @ J.T
+        cov = J @ cov_int @ J.T
     ci: dict = {}
     ci_msg = ""
     if cov is not None and V.size > 3:
@@ -349,8 +361,8 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
         reasons = []
         if se is None or not math.isfinite(se):
             reasons.append("no standard error")
-        elif se > abs(val):
-            reasons.append(f"relative stderr {100 * se / abs(val):.0f} % > 100 %")
+        elif 2 * se > abs(val):
+            reasons.append(f"relative stderr {100 * se / abs(val):.0f} % > 50 %")
         p_int = r.params[iname]
         if iname in ci and (not math.isfinite(float(ci[iname][0][1])) or
                             not math.isfinite(float(ci[iname][-1][1])) or
@@ -372,4 +384,4 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
                       n_points=int(V.size), success=bool(r.success), message=str(r.message),
                       notes=tuple(notes), data=data,
                       best_fit={"K_I0_Pa_sqrt_m": k0, "limiting_crack_speed_m_s": vl, "crack_exponent_m": m},
-                      geometry=geom)
+                      geometry=geom, covariance_internal=cov_int, vmax_m_s=vmax)

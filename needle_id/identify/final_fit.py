@@ -2,12 +2,19 @@
 
 lmfit (on SciPy's ``least_squares``) fits the logarithms of the free
 parameters, so K_s ~ 1e5 and C_s ~ 1e4 are equally well scaled and stay
-positive; values, standard errors (delta method from the Jacobian covariance),
-correlations and profile-likelihood intervals (lmfit ``conf_interval``, which is
-invariant to the log reparametrisation) are reported in the natural units.
-A multi-start from points inside the bounds reports the spread of the optima,
-and a convergence guard re-simulates the calibration conditions at the fitted
-values with half the step.
+positive. Start values and bounds come from a cheap log-grid scan of the
+calibration residuals (:mod:`needle_id.identify.starts`) unless given. The
+reported 95 % intervals are trial-clustered sandwich intervals with a t
+quantile (:mod:`needle_id.identify.uncertainty`): they respect the strong
+correlation of the residuals along depth caused by repeat-to-repeat scatter,
+and include the propagated uncertainty of the cutting parameters when a
+:class:`~needle_id.identify.chain.Nuisance` is given. A fit that ends on a
+bound, or whose interval spans more than a decade or reaches a bound, is
+flagged (``identifiable = False`` with a note, and a ``RuntimeWarning``).
+Profile-likelihood intervals (independent points, too narrow) can still be
+computed for comparison. A multi-start reports the spread of the optima, and a
+convergence guard re-simulates the calibration conditions at half the step.
+See ``docs/identification.md``.
 """
 
 from __future__ import annotations
@@ -23,9 +30,15 @@ import numpy as np
 import pandas as pd
 
 from ..errors import ParameterError
-from .problem import FITTABLE_PARAMETERS, DeflectionProblem
+from .chain import Nuisance
+from .problem import FITTABLE_PARAMETERS, DeflectionProblem, TissueModel
+from .starts import StartScan, on_bound, scan_start
+from .uncertainty import finite_jacobian, propagate, t_interval, trial_sandwich
 
 __all__ = ["TissueFit", "fit_tissue"]
+
+#: Interval wider than this ratio (upper / lower) counts as "not determined".
+MAX_INTERVAL_RATIO = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,23 +50,33 @@ class TissueFit:
     names : tuple of str
         Free tissue fields.
     values, stderr : dict
-        Best-fit values and standard errors (natural units; stderr None if unavailable).
+        Best-fit values and standard errors (natural units, delta method from the
+        trial-clustered covariance; None if unavailable).
     intervals : dict
-        95 % profile-likelihood intervals ``(lo, hi)``; ``None`` where it failed.
+        95 % intervals ``(lo, hi)`` by :attr:`interval_method`; ``None`` where unavailable.
+    identifiable : dict
+        False where the fit ended on a bound or the interval is open or wider than a decade.
+    notes : dict
+        Per parameter: why it is flagged ("" when fine).
     correlation : ndarray
-        Correlation matrix of the fitted (log) parameters.
+        Correlation matrix of the fitted (log) parameters (trial-clustered covariance).
     start, bounds : dict
         Start values and bounds used.
     rmse_m : float
         RMS of the residuals over all calibration points.
     n_points, n_calls : int
-        Residual count and simulator runs (including multi-start and intervals).
+        Residual count and simulator runs (including scan, multi-start, Jacobians).
     fit_time_s : float
         Wall time of the whole fit.
     starts : pandas.DataFrame
         One row per start: start point, optimum, cost; the spread of the optima.
     guard : dict
         Convergence guard: per-condition change of the final deflection [m] at half step.
+    uncertainty : dict
+        How the intervals were made: degrees of freedom, lack-of-fit factor, the naive
+        (independent-points) and the upstream-propagated standard errors in log space.
+    profile_intervals : dict
+        Profile-likelihood intervals (independent points; for comparison only).
     """
 
     names: tuple[str, ...]
@@ -71,17 +94,32 @@ class TissueFit:
     guard: dict[str, Any]
     message: str = ""
     residuals_m: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    identifiable: dict[str, bool] = field(default_factory=dict)
+    notes: dict[str, str] = field(default_factory=dict)
+    interval_method: str = "trial-clustered sandwich, t quantile"
+    uncertainty: dict[str, Any] = field(default_factory=dict)
+    profile_intervals: dict[str, tuple[float, float] | None] = field(default_factory=dict)
+    start_rule: str = "given"
+
+    @property
+    def on_bound(self) -> tuple[str, ...]:
+        """Parameters whose optimum lies on a bound."""
+        return tuple(n for n in self.names if on_bound(self.values[n], self.bounds[n]))
 
     def to_pandas(self) -> pd.DataFrame:
-        """Parameter table: value, stderr, 95 % interval, unit, bounds."""
+        """Parameter table in the common layout (parameter, value, stderr, ci95_low, ci95_high,
+        unit, identifiable, method, note) plus symbol, start and bounds."""
         rows = []
         for n in self.names:
             short, unit = FITTABLE_PARAMETERS[n]
             ci = self.intervals.get(n)
-            rows.append(dict(parameter=short, field=n, value=self.values[n], stderr=self.stderr[n],
+            rows.append(dict(parameter=n, value=self.values[n], stderr=self.stderr[n],
                              ci95_low=ci[0] if ci else None, ci95_high=ci[1] if ci else None,
-                             unit=unit, start=self.start[n], lower_bound=self.bounds[n][0],
-                             upper_bound=self.bounds[n][1]))
+                             unit=unit, identifiable=bool(self.identifiable.get(n, True)),
+                             method=f"least squares through the simulator; 95 % interval: {self.interval_method}",
+                             note=self.notes.get(n, ""), symbol=short, field=n, start=self.start[n],
+                             lower_bound=self.bounds[n][0], upper_bound=self.bounds[n][1],
+                             on_bound=n in self.on_bound))
         return pd.DataFrame(rows)
 
     def to_dict(self) -> dict[str, Any]:
@@ -90,7 +128,9 @@ class TissueFit:
                     correlation=self.correlation.tolist(), rmse_m=self.rmse_m,
                     n_points=self.n_points, n_calls=self.n_calls, fit_time_s=self.fit_time_s,
                     multistart=self.starts.to_dict(orient="records"), guard=self.guard,
-                    message=self.message)
+                    message=self.message, on_bound=list(self.on_bound), start_rule=self.start_rule,
+                    interval_method=self.interval_method, uncertainty=self.uncertainty,
+                    profile_intervals={k: list(v) if v else None for k, v in self.profile_intervals.items()})
 
     def plot(self, problem: DeflectionProblem, ax: Any = None) -> Any:
         """Measured mean +- std and fitted deflection against depth for each calibration condition."""
@@ -121,31 +161,103 @@ def _log_params(names, start, bounds) -> lmfit.Parameters:
     return p
 
 
-def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float],
-               bounds: Mapping[str, tuple[float, float]], *, n_starts: int = 3, seed: int = 0,
-               profile_intervals: bool = True, guard_tolerance_m: float = 5e-5,
-               max_nfev: int = 200) -> TissueFit:
+def _curves_jacobian(problem: DeflectionProblem, names, log_vals: np.ndarray, h: float) -> list[np.ndarray]:
+    """Per-condition d(simulated curve)/d(log parameter), central differences."""
+    def f(x: np.ndarray) -> np.ndarray:
+        return problem.residuals(np.exp(x))
+    J = finite_jacobian(f, log_vals, h)
+    cuts = np.cumsum([m.depth_m.size for m in problem.measurements])[:-1]
+    return np.split(J, cuts, axis=0)
+
+
+def _nuisance_propagation(problem: DeflectionProblem, Jc: list[np.ndarray], vals: list[float],
+                          nuis: Nuisance) -> np.ndarray:
+    """Covariance added by the upstream parameters (delta method along their covariance's eigen-directions).
+
+    For every eigenvector ``e_k`` (variance ``lambda_k``) of the upstream covariance the
+    calibration curves are re-simulated at ``z -+ h e_k`` with ``h = 0.05 sqrt(lambda_k)``
+    (halved if the simulator refuses a point): a local derivative, consistent with
+    the cutting fit's own linearised covariance. Along the V_l-m ridge F_c(V) over
+    the tested velocities hardly changes, and the directional derivative sees that
+    directly instead of relying on cancelling derivatives along u and m.
+    """
+    m0 = problem.model
+    lam, vec = np.linalg.eigh(np.asarray(nuis.covariance, float))
+    cuts = np.cumsum([m.depth_m.size for m in problem.measurements])[:-1]
+
+    def curves(z: np.ndarray) -> np.ndarray:
+        mod = TissueModel(m0.needle, nuis.tissue(m0.tissue, z), free=m0.free, template=m0.template,
+                          carrier=m0.carrier, settings=m0.settings)
+        r = DeflectionProblem(mod, problem.measurements).residuals(vals)
+        m0.n_calls += mod.n_calls
+        return r
+    cols = []
+    for k in range(lam.size):
+        if not lam[k] > 0:
+            continue
+        h = 0.05 * math.sqrt(lam[k])
+        for _ in range(5):
+            zp, zm = nuis.z + h * vec[:, k], nuis.z - h * vec[:, k]
+            if zp[0] > 0 and zm[0] > 0 and zp[2] > 0 and zm[2] > 0:
+                try:
+                    d = (curves(zp) - curves(zm)) / (2 * h)
+                    break
+                except Exception:  # noqa: BLE001 - e.g. insertion faster than V_l at the perturbed point
+                    pass
+            h /= 2
+        else:
+            raise ParameterError("cutting uncertainty: the simulator refuses every perturbed point")
+        cols.append(d * math.sqrt(lam[k]))        # unit-variance coordinate along e_k
+    if not cols:
+        return np.zeros((len(vals), len(vals)))
+    Jn = np.split(np.column_stack(cols), cuts, axis=0)
+    return propagate(Jc, Jn, np.eye(len(cols)))
+
+
+def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = None,
+               bounds: Mapping[str, tuple[float, float]] | None = None, *, n_starts: int = 3,
+               seed: int = 0, profile_intervals: bool = False, guard_tolerance_m: float = 5e-5,
+               max_nfev: int = 200, nuisance: Nuisance | None = None, jacobian_step: float = 0.02,
+               scan: StartScan | None = None) -> TissueFit:
     """Fit the free tissue parameters of ``problem.model`` to the measurements.
 
     Parameters
     ----------
     problem : DeflectionProblem
         Model plus calibration measurements.
-    start, bounds : mapping
-        Start value and ``(lower, upper)`` bounds for every free parameter (natural units).
+    start, bounds : mapping, optional
+        Start value and ``(lower, upper)`` bounds for every free parameter (natural
+        units); both ``None``: from :func:`~needle_id.identify.starts.scan_start`.
     n_starts : int
         Number of starts: the given start plus ``n_starts - 1`` points drawn
         log-uniformly inside the bounds (seeded).
     seed : int
         Seed of the multi-start draw.
     profile_intervals : bool
-        Compute 95 % profile-likelihood intervals with lmfit ``conf_interval``.
+        Also compute profile-likelihood intervals (lmfit ``conf_interval``), which
+        treat every depth point as independent; stored for comparison only.
     guard_tolerance_m : float
         Largest accepted change of a final deflection when the step is halved.
     max_nfev : int
         Function-evaluation budget per start.
+    nuisance : Nuisance, optional
+        Uncertain upstream (cutting) parameters whose covariance is propagated.
+    jacobian_step : float
+        Central-difference step in log parameters for the sandwich Jacobian.
+    scan : StartScan, optional
+        A scan already made (its start and bounds are used when none are given).
     """
+    t0 = time.perf_counter()
+    calls0 = problem.model.n_calls
     names = problem.model.free
+    rule = "given"
+    if start is None and bounds is None:
+        scan = scan or scan_start(problem)
+        start, bounds = scan.start, scan.bounds
+        rule = scan.rule
+    elif scan is not None:
+        rule = scan.rule
+    start, bounds = dict(start or {}), dict(bounds or {})
     for n in names:
         if n not in start or n not in bounds:
             raise ParameterError(f"fit_tissue: start and bounds must be given for {n!r}")
@@ -153,8 +265,6 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float],
         if not (0 < lo < hi) or not (lo <= start[n] <= hi):
             raise ParameterError(f"fit_tissue: need 0 < lower <= start <= upper for {n!r}, "
                                  f"got start {start[n]!r}, bounds {bounds[n]!r}")
-    t0 = time.perf_counter()
-    calls0 = problem.model.n_calls
 
     def resid(p: lmfit.Parameters) -> np.ndarray:
         vals = [math.exp(p[f"p{i}"].value) for i in range(len(names))]
@@ -180,17 +290,68 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float],
             best = (mini, res, row)
     mini, res, _ = best
     vals = {n: math.exp(res.params[f"p{i}"].value) for i, n in enumerate(names)}
-    stderr: dict[str, float | None] = {}
+    best_vals = [vals[n] for n in names]
+    logv = np.log(best_vals)
+    messages: list[str] = []
+
+    # ---- trial-clustered sandwich (+ propagated upstream uncertainty) --------------------
+    meas = problem.measurements
+    Jc = _curves_jacobian(problem, names, logv, jacobian_step)
+    r_all = problem.residuals(best_vals)
+    cuts = np.cumsum([m.depth_m.size for m in meas])[:-1]
+    sw = trial_sandwich(Jc, [m.repeats_m - m.deflection_m for m in meas], np.split(r_all, cuts))
+    V = sw.covariance.copy()
+    V_nuis = np.zeros_like(V)
+    if nuisance is not None:
+        try:
+            V_nuis = _nuisance_propagation(problem, Jc, best_vals, nuisance)
+        except Exception as exc:  # noqa: BLE001 - the simulator refuses e.g. V >= V_l at a perturbed point
+            messages.append(f"cutting uncertainty not propagated ({type(exc).__name__}: {exc}); "
+                            "the intervals ignore it")
+            V_nuis = np.full_like(V, np.nan)
+        if np.all(np.isfinite(V_nuis)):
+            V = V + V_nuis
+    sd = np.sqrt(np.clip(np.diag(V), 0.0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = V / np.outer(sd, sd)
+    stderr: dict[str, float | None] = {n: float(vals[n] * sd[i]) if np.isfinite(sd[i]) else None
+                                       for i, n in enumerate(names)}
+    intervals: dict[str, tuple[float, float] | None] = {}
+    ident: dict[str, bool] = {}
+    notes: dict[str, str] = {}
     for i, n in enumerate(names):
-        se = res.params[f"p{i}"].stderr
-        stderr[n] = float(vals[n] * se) if se is not None and np.isfinite(se) else None
-    if res.covar is not None:
-        sd = np.sqrt(np.diag(res.covar))
-        corr = res.covar / np.outer(sd, sd)
-    else:
-        corr = np.full((len(names), len(names)), np.nan)
-    intervals: dict[str, tuple[float, float] | None] = {n: None for n in names}
-    message = ""
+        lo, hi = t_interval(float(logv[i]), float(sd[i]), float(sw.df_eff[i]))
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            intervals[n], ident[n] = None, False
+            notes[n] = "no interval (singular Jacobian): not identifiable"
+            continue
+        blo, bhi = bounds[n]
+        why = []
+        if on_bound(vals[n], bounds[n]):
+            why.append(f"FIT ENDED ON A BOUND ({blo:.4g}..{bhi:.4g}); the truth may lie outside")
+        if lo <= math.log(blo) or hi >= math.log(bhi):
+            why.append("the 95 % interval reaches a bound (one-sided)")
+        lo_v, hi_v = math.exp(max(lo, math.log(blo))), math.exp(min(hi, math.log(bhi)))
+        if hi_v / lo_v > MAX_INTERVAL_RATIO:
+            why.append(f"95 % interval spans a factor {hi_v / lo_v:.3g} (> {MAX_INTERVAL_RATIO:g}): "
+                       "weakly determined by these calibration insertions")
+        intervals[n] = (lo_v, hi_v)
+        ident[n] = not why
+        notes[n] = "; ".join(why)
+        if why:
+            warnings.warn(f"final fit: {FITTABLE_PARAMETERS[n][0]} = {vals[n]:.4g}: {notes[n]}",
+                          RuntimeWarning, stacklevel=2)
+    uncert = dict(method="trial-clustered sandwich (repeats as clusters), Welch-Satterthwaite t",
+                  df=int(sw.df), df_eff=[float(x) for x in sw.df_eff], lack_of_fit=float(sw.lack_of_fit),
+                  sd_log=[float(x) for x in sd],
+                  sd_log_naive=[float(x) for x in np.sqrt(np.clip(np.diag(sw.naive_covariance), 0, None))],
+                  sd_log_cutting=[float(x) for x in np.sqrt(np.clip(np.diag(V_nuis), 0, None))]
+                  if nuisance is not None and np.all(np.isfinite(V_nuis)) else None,
+                  cutting_propagated=bool(nuisance is not None and np.all(np.isfinite(V_nuis))))
+    if sw.df == 0:
+        messages.append("single repeats: no repeat scatter, intervals from independent-point residuals "
+                        "(too narrow when residuals are correlated)")
+    prof: dict[str, tuple[float, float] | None] = {n: None for n in names}
     if profile_intervals and res.covar is not None:
         try:
             with warnings.catch_warnings():
@@ -199,16 +360,13 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float],
             for i, n in enumerate(names):
                 lo_hi = [v for p, v in ci[f"p{i}"] if p == 0.95]
                 if len(lo_hi) == 2 and all(np.isfinite(lo_hi)):
-                    intervals[n] = (math.exp(lo_hi[0]), math.exp(lo_hi[1]))
+                    prof[n] = (math.exp(lo_hi[0]), math.exp(lo_hi[1]))
         except Exception as exc:  # lmfit raises several types when a profile leaves the bounds
-            message = f"profile-likelihood intervals failed: {exc}"
-    elif profile_intervals:
-        message = "no covariance at the optimum (singular Jacobian): parameters not identifiable"
+            messages.append(f"profile-likelihood intervals failed: {exc}")
     # convergence guard at the fitted values
-    best_vals = [vals[n] for n in names]
     fine = replace(problem.model.settings, step_m=problem.model.settings.step_m / 2)
     guard_rows = {}
-    for m in problem.measurements:
+    for m in meas:
         a = problem.model.run(best_vals, m.condition).final_tip_deflection_m
         b = problem.model.run(best_vals, m.condition, settings=fine).final_tip_deflection_m
         guard_rows[m.condition.name] = abs(a - b)
@@ -219,9 +377,10 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float],
         warnings.warn(f"simulator not converged at the fitted values: halving the step changes a final "
                       f"deflection by {1e3 * worst:.3f} mm (> {1e3 * guard_tolerance_m:.3f} mm)",
                       RuntimeWarning, stacklevel=2)
-    r = np.asarray(res.residual)
     return TissueFit(names=tuple(names), values=vals, stderr=stderr, intervals=intervals,
                      correlation=corr, start=dict(start), bounds={n: tuple(bounds[n]) for n in names},
-                     rmse_m=float(np.sqrt(np.mean(r**2))), n_points=int(r.size),
-                     n_calls=problem.model.n_calls - calls0, fit_time_s=time.perf_counter() - t0,
-                     starts=pd.DataFrame(rows), guard=guard, message=message, residuals_m=r)
+                     rmse_m=float(np.sqrt(np.mean(r_all**2))), n_points=int(r_all.size),
+                     n_calls=problem.model.n_calls - calls0 + (scan.n_calls if scan is not None else 0),
+                     fit_time_s=time.perf_counter() - t0, starts=pd.DataFrame(rows), guard=guard,
+                     message="; ".join(messages), residuals_m=r_all, identifiable=ident, notes=notes,
+                     uncertainty=uncert, profile_intervals=prof, start_rule=rule)

@@ -86,7 +86,13 @@ def _cutting(ds: Dataset):
         e_used = float(ds.phantom.get("youngs_modulus_Pa") or e_fb)
         est = {p.name: dict(value=p.value, stderr=p.stderr, identifiable=p.identifiable, note=p.note)
                for p in fit.parameters}
+        cov = getattr(fit, "covariance_internal", None)
         return dict(best_fit=dict(fit.best_fit), estimates=est, rmse_N=fit.rmse, E_Pa=e_used,
+                    covariance_internal=None if cov is None else np.asarray(cov).tolist(),
+                    vmax_m_s=getattr(fit, "vmax_m_s", None),
+                    velocities_m_s=fit.data.velocity_m_s.tolist(), mean_N=fit.data.mean_N.tolist(),
+                    std_N=[None if not np.isfinite(x) else float(x) for x in fit.data.std_N],
+                    n_trials=fit.data.n_trials.tolist(),
                     E_source="manifest" if ds.phantom.get("youngs_modulus_Pa") else "relaxation (SLS long-time)")
     return run
 
@@ -183,7 +189,7 @@ def _model(ds: Dataset, tissue: TissueParams, cfg: PipelineConfig):
 
 def _final_fit(ds: Dataset, cfg: PipelineConfig):
     def run(ctx: StageContext) -> dict:
-        from ..identify.final_fit import fit_tissue
+        from ..identify.final_stage import run_final_fit
         from ..identify.problem import DeflectionProblem
 
         tissue, start, bounds = _tissue(ds, ctx.upstream, cfg)
@@ -193,8 +199,9 @@ def _final_fit(ds: Dataset, cfg: PipelineConfig):
             raise StageError(f"final fit: no insertion of '{ds.name}' matches the calibration set of "
                              f"pipeline '{cfg.name}' (velocities {cfg.calibration_velocities_mm_s} mm/s)")
         model = _model(ds, tissue, cfg)
-        fit = fit_tissue(DeflectionProblem(model, cal), start, bounds, n_starts=cfg.n_starts,
-                         seed=cfg.seed, profile_intervals=cfg.profile_intervals)
+        fit, extra = run_final_fit(DeflectionProblem(model, cal), ctx.upstream, start, bounds,
+                                   all_measurements=meas, n_starts=cfg.n_starts, seed=cfg.seed,
+                                   profile_intervals=cfg.profile_intervals)
         rows = [dict(condition=m.condition.name, depth_mm=1e3 * d, mean_mm=1e3 * w, std_mm=1e3 * s,
                      n_repeats=m.n_repeats)
                 for m in meas for d, w, s in zip(m.depth_m, m.deflection_m, m.std_m)]
@@ -203,7 +210,7 @@ def _final_fit(ds: Dataset, cfg: PipelineConfig):
         return dict(fit=fit.to_dict(), values=fit.values, stderr=fit.stderr,
                     intervals={k: list(v) if v else None for k, v in fit.intervals.items()},
                     tissue=dataclasses.asdict(dataclasses.replace(tissue, **fit.values)),
-                    calibration_conditions=[m.condition.name for m in cal],
+                    calibration_conditions=[m.condition.name for m in cal], **extra,
                     conditions=[dataclasses.asdict(m.condition) for m in meas])
     return run
 

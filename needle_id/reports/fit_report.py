@@ -59,11 +59,15 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
             rows = {r["field"]: r for r in ff["fit"]["parameters"]}
             r = rows.get(k, {})
             recs.append(dict(parameter=k, value=v, stderr=ff["stderr"].get(k), ci95=ff["intervals"].get(k),
-                             unit=unit, identifiable=True, start=r.get("start"),
+                             unit=unit, identifiable=(ff.get("identifiable") or {}).get(k, True),
+                             note=(ff.get("notes") or {}).get(k, ""), on_bound=r.get("on_bound", False),
+                             start=r.get("start"),
                              bounds=[r.get("lower_bound"), r.get("upper_bound")],
                              obtained=("nonlinear least squares through the simulator on "
                                        + ", ".join(ff["calibration_conditions"])
-                                       + "; start and bounds from the relaxation (Kelvin-Voigt) fits")))
+                                       + "; start from a log-grid scan of the calibration residuals, bounds the "
+                                       "scanned box; 95 % interval trial-clustered (repeat scatter) with the "
+                                       "cutting-fit covariance propagated")))
     return recs
 
 
@@ -122,13 +126,19 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
     write_json(tmp / "provenance.json", prov)
     ff = _res(outcomes, "final-fit")
     cu = _res(outcomes, "cutting")
-    write_json(tmp / "params.json", dict(dataset=dataset.name, pipeline=cfg.name, parameters=recs,
+    from ..identify.checks import collect_warnings
+
+    loud = collect_warnings(ff, val, cu)
+    write_json(tmp / "params.json", dict(dataset=dataset.name, pipeline=cfg.name, parameters=recs, warnings=loud,
                                          cutting=None if cu is None else dict(rmse_N=cu["rmse_N"],
                                                                               E_source=cu["E_source"]),
                                          final_fit=None if ff is None else dict(
                                              rmse_m=ff["fit"]["rmse_m"], n_calls=ff["fit"]["n_calls"],
                                              fit_time_s=ff["fit"]["fit_time_s"], multistart=ff["fit"]["multistart"],
-                                             correlation=ff["fit"]["correlation"], guard=ff["fit"]["guard"]),
+                                             correlation=ff["fit"]["correlation"], guard=ff["fit"]["guard"],
+                                             on_bound=ff["fit"].get("on_bound", []),
+                                             uncertainty=ff["fit"].get("uncertainty"),
+                                             start_scan=ff.get("start_scan"), design=ff.get("design")),
                                          validation=None if val is None else dict(
                                              validation_rmse_mm=val["validation_rmse_mm"],
                                              calibration_rmse_mm=val["calibration_rmse_mm"]),
@@ -147,6 +157,8 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
           f"Pipeline `{cfg.name}` ({cfg.source}); needle-id {prov['package_version']}, "
           f"git {prov['git_commit'] or 'unknown'}; total run time {run_seconds:.1f} s.", "",
           cfg.description, ""]
+    if loud:
+        md += ["## WARNINGS", ""] + [f"- **{w}**" for w in loud] + [""]
     if ff:
         fit = ff["fit"]
         md += ["## Final fit", "",
@@ -155,8 +167,12 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
                f"convergence guard: max change {1e3 * fit['guard']['max_change_m']:.4f} mm at half step "
                f"({'converged' if fit['guard']['converged'] else 'NOT converged'}).", "",
                to_markdown(pd.DataFrame(fit["parameters"])[["parameter", "value", "stderr", "ci95_low",
-                                                            "ci95_high", "unit", "start", "lower_bound",
-                                                            "upper_bound"]]),
+                                                            "ci95_high", "unit", "identifiable", "start",
+                                                            "lower_bound", "upper_bound", "note"]]),
+               f"95 % intervals: {fit.get('interval_method', '')} (docs/identification.md). "
+               f"Start: {fit.get('start_rule', '')}.", "",
+               *(["Experiment design:", ""] + [f"- {a}" for a in ff.get("design_advice", [])] + [""]
+                 if ff.get("design_advice") else []),
                "Multi-start optima:", "", to_markdown(pd.DataFrame(fit["multistart"])), ""]
     if val:
         md += [f"Validation RMSE (insertions not used for calibration): {val['validation_rmse_mm']:.3f} mm; "
@@ -173,6 +189,9 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
     body = [f"<h1>needle-id report: {html.escape(dataset.name)}</h1>",
             f"<p>Pipeline <code>{html.escape(cfg.name)}</code>; needle-id {prov['package_version']}; "
             f"run time {run_seconds:.1f} s.</p><p>{html.escape(cfg.description)}</p>"]
+    if loud:
+        body += ["<h2 style='color:#b00'>WARNINGS</h2><ul>"] + \
+                [f"<li style='color:#b00'><b>{html.escape(w)}</b></li>" for w in loud] + ["</ul>"]
     if ff:
         body += ["<h2>Final fit</h2>", pd.DataFrame(ff["fit"]["parameters"]).to_html(index=False),
                  "<h3>Multi-start</h3>", pd.DataFrame(ff["fit"]["multistart"]).to_html(index=False)]

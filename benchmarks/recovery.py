@@ -1,0 +1,91 @@
+"""Recovery benchmark over a seeded family of virtual-rig phantoms (issue 9).
+
+    nice -n 10 python benchmarks/recovery.py [--n 12] [--seed 2026] [--json out.json]
+
+Each phantom (``needle_id.data.rig.family``: K_s 0.3-5x, C_s 0.2-10x, E 0.3-4x the
+demo, V_l 0.08-0.5 m/s, m 0.6-1.6, K_I0 and friction over similar spreads) is
+synthesized with the reduced protocol (camera and tracking skipped, see
+``needle_id.identify.recovery``), identified with the paper-protocol fit
+settings, and compared with its truth. Printed: per parameter the error
+distribution over the phantoms where it is reported identifiable, how many
+phantoms report it not identifiable, and how often the 95 % interval covers
+the truth (over every phantom that gives an interval); per phantom the held-out
+RMSE against the repeat spread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from needle_id.data.rig.family import phantom_family  # noqa: E402
+from needle_id.identify.recovery import recover_phantom  # noqa: E402
+
+TARGET_REL = {"K_s": 0.05, "C_s": 0.05}
+
+
+def summarize(results: list[dict]) -> str:
+    """The two tables as Markdown."""
+    names = [p["parameter"] for p in results[0]["parameters"]]
+    lines = ["| parameter | identified in | median abs error | max abs error | not identifiable | "
+             "95 % interval covers truth |", "|---|---|---|---|---|---|"]
+    for n in names:
+        recs = [next(p for p in r["parameters"] if p["parameter"] == n) for r in results]
+        errs = [abs(p["value"] / p["truth"] - 1) for p in recs if p["identifiable"] and p["value"] is not None]
+        cis = [p for p in recs if p["ci95"] is not None and all(math.isfinite(c) or c in (math.inf, -math.inf)
+                                                                 for c in p["ci95"])]
+        cov = sum(1 for p in cis if p["ci95"][0] <= p["truth"] <= p["ci95"][1])
+        lines.append(f"| {n} | {len(errs)}/{len(recs)} | "
+                     + (f"{100 * float(np.median(errs)):.1f} % | {100 * max(errs):.1f} %" if errs else "- | -")
+                     + f" | {sum(not p['identifiable'] for p in recs)} | {cov}/{len(cis)} |")
+    lines += ["", "| phantom | K_s err | C_s err | C_s identifiable | worst held-out RMSE / spread | "
+              "conditions over 1.5x | time [s] |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        p = {q["parameter"]: q for q in r["parameters"]}
+        val = [c for c in r["conditions"] if c["role"] == "validation" and c["spread_mm"] and c["spread_mm"] > 0]
+        ratios = [c["rmse_mm"] / c["spread_mm"] for c in val]
+        over = [c["condition"] for c, q in zip(val, ratios) if q > 1.5]
+        lines.append(f"| {r['name']} | {100 * (p['K_s']['value'] / p['K_s']['truth'] - 1):+.1f} % | "
+                     f"{100 * (p['C_s']['value'] / p['C_s']['truth'] - 1):+.1f} % | "
+                     f"{'yes' if p['C_s']['identifiable'] else 'no (flagged)'} | "
+                     f"{max(ratios):.2f} | {', '.join(over) or '-'} | {r['seconds']:.0f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=12)
+    ap.add_argument("--seed", type=int, default=2026, help="seed of the phantom draw")
+    ap.add_argument("--data-seed", type=int, default=1, help="seed of the synthetic records")
+    ap.add_argument("--json", default=None, help="write every result here")
+    args = ap.parse_args(argv)
+    warnings.simplefilter("ignore")
+    fam = phantom_family(args.n, seed=args.seed)
+    results = []
+    t0 = time.perf_counter()
+    for k, truth in enumerate(fam):
+        r = recover_phantom(truth, seed=args.data_seed)
+        results.append(r)
+        p = {q["parameter"]: q for q in r["parameters"]}
+        print(f"[{k + 1}/{len(fam)}] {r['name']}: K_s {100 * (p['K_s']['value'] / p['K_s']['truth'] - 1):+.1f} %, "
+              f"C_s {100 * (p['C_s']['value'] / p['C_s']['truth'] - 1):+.1f} % ({r['seconds']:.0f} s)", flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=1, default=float))
+    print()
+    print(f"recovery benchmark: {len(fam)} phantoms (family seed {args.seed}, data seed {args.data_seed}), "
+          f"{time.perf_counter() - t0:.0f} s")
+    print(summarize(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

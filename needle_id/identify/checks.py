@@ -1,0 +1,90 @@
+"""Does the fitted model explain the data? Held-out misfit against the repeat spread.
+
+For each condition the RMSE of the simulated against the mean measured
+deflection (over depth) is compared with the repeat spread, the RMS over depth
+of the standard deviation of the repeats. A correct model with well-determined
+parameters stays well inside the spread; a ratio above ``factor`` (1.5) is
+reported loudly, naming the conditions, with a pointer to ``needle-id diagnose``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["repeat_spread_mm", "misfit_flags", "misfit_message", "collect_warnings", "MISFIT_FACTOR"]
+
+#: Held-out RMSE above this multiple of the repeat spread is a misfit.
+MISFIT_FACTOR = 1.5
+
+
+def repeat_spread_mm(std_m: Sequence[float]) -> float:
+    """RMS over depth of the repeat standard deviation [mm] (NaN for a single repeat)."""
+    s = np.asarray(std_m, float)
+    return float(1e3 * np.sqrt(np.mean(s**2))) if s.size and np.any(s > 0) else math.nan
+
+
+def misfit_flags(rows: Sequence[Mapping[str, Any]], spread_mm: Mapping[str, float], *,
+                 factor: float = MISFIT_FACTOR, role: str | None = "validation") -> list[dict[str, Any]]:
+    """Conditions whose RMSE exceeds ``factor`` x their repeat spread.
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+        Table III records (``condition``, ``role``, ``RMSE [mm]``).
+    spread_mm : mapping
+        Repeat spread per condition name (:func:`repeat_spread_mm`).
+    factor : float
+        Threshold ratio.
+    role : str or None
+        Only rows with this role (``None``: all).
+    """
+    out = []
+    for r in rows:
+        if role is not None and r.get("role") != role:
+            continue
+        s = spread_mm.get(r["condition"], math.nan)
+        rmse = float(r["RMSE [mm]"])
+        if math.isfinite(s) and s > 0 and rmse > factor * s:
+            out.append(dict(condition=r["condition"], role=r.get("role"), rmse_mm=rmse, spread_mm=s,
+                            ratio=rmse / s))
+    return out
+
+
+def misfit_message(flags: Sequence[Mapping[str, Any]], factor: float = MISFIT_FACTOR) -> str:
+    """One loud paragraph for the report and the terminal ("" when there is nothing to say)."""
+    if not flags:
+        return ""
+    items = ", ".join(f"{f['condition']} (RMSE {f['rmse_mm']:.3g} mm = {f['ratio']:.2g} x spread "
+                      f"{f['spread_mm']:.3g} mm)" for f in flags)
+    return (f"the fitted model does not explain {len(flags)} held-out condition(s): {items}; "
+            f"threshold {factor:g} x the repeat spread. The parameters may be biased or the model may miss "
+            "physics of this tissue: run `needle-id diagnose` (planned) and inspect "
+            "deflection_conditions.png before using these numbers.")
+
+
+def collect_warnings(final_fit: Mapping[str, Any] | None, validation: Mapping[str, Any] | None,
+                     cutting: Mapping[str, Any] | None = None) -> list[str]:
+    """Every loud message of a ``needle-id fit`` run, from the stage results (report + terminal).
+
+    Fits on a bound, open or wide intervals, parameters the cutting protocol cannot
+    determine (with the design advice), and held-out conditions the model does not explain.
+    """
+    out: list[str] = []
+    if final_fit:
+        out += [f"final fit: {w}" for w in final_fit.get("final_fit_warnings", [])]
+    if cutting:
+        bad = [k for k, e in (cutting.get("estimates") or {}).items() if not e.get("identifiable", True)]
+        if bad:
+            out.append(f"cutting: not identifiable from the tested velocities: {', '.join(bad)} "
+                       "(the final fit uses the best-fit curve; its uncertainty is propagated)")
+    if final_fit and final_fit.get("design") and final_fit["design"].get("weak"):
+        out += [f"experiment design: {a}" for a in final_fit.get("design_advice", [])]
+    if final_fit and validation and validation.get("table3"):
+        flags = misfit_flags(validation["table3"], final_fit.get("repeat_spread_mm") or {})
+        msg = misfit_message(flags)
+        if msg:
+            out.append(msg)
+    return out

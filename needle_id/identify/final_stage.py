@@ -1,0 +1,83 @@
+"""The final fit as the pipeline runs it: data-driven starts, propagated cutting uncertainty,
+experiment-design advice and the repeat spread the validation is judged against.
+
+Called from :mod:`needle_id.pipeline.stages` (``final-fit``); all logic lives here.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any, Mapping, Sequence
+
+from .chain import cutting_nuisance
+from .checks import repeat_spread_mm
+from .design import cutting_design, design_advice_lines
+from .final_fit import TissueFit, fit_tissue
+from .problem import FITTABLE_PARAMETERS, DeflectionMeasurement, DeflectionProblem
+from .starts import scan_start
+
+__all__ = ["run_final_fit"]
+
+
+def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
+                  preset_start: Mapping[str, float], preset_bounds: Mapping[str, tuple[float, float]], *,
+                  all_measurements: Sequence[DeflectionMeasurement] = (), n_starts: int = 1, seed: int = 0,
+                  profile_intervals: bool = False) -> tuple[TissueFit, dict[str, Any]]:
+    """Scan for a start, fit, propagate the cutting covariance; return the fit and report extras.
+
+    Parameters
+    ----------
+    problem : DeflectionProblem
+        Calibration problem (model with the upstream parameters set).
+    upstream : mapping
+        Stage results; ``upstream["cutting"]`` may hold ``covariance_internal``,
+        ``vmax_m_s`` and the per-velocity data for the design advice.
+    preset_start, preset_bounds : mapping
+        The relaxation-rule start and bounds (kept in the report for comparison only).
+    all_measurements : sequence of DeflectionMeasurement
+        Every condition (calibration and held-out): their repeat spread is reported.
+    """
+    scan = scan_start(problem)
+    cut = upstream.get("cutting") or {}
+    nuis = None
+    notes = []
+    if "K_I0_Pa_sqrt_m" in problem.model.free:
+        notes.append("K_I0 is fitted here: the cutting covariance is not propagated")
+    else:
+        nuis = cutting_nuisance(cut)
+        if nuis is None:
+            notes.append("the cutting stage gave no covariance: its uncertainty is not propagated")
+    fit = fit_tissue(problem, scan=scan, n_starts=n_starts, seed=seed, profile_intervals=profile_intervals,
+                     nuisance=nuis)
+    loud = []
+    for n in scan.edge:
+        loud.append(f"the start scan's best {FITTABLE_PARAMETERS[n][0]} lies on the edge of the scanned "
+                    f"range {scan.bounds[n]}: the truth may be outside it")
+    for n in fit.names:
+        if fit.notes.get(n):
+            loud.append(f"{FITTABLE_PARAMETERS[n][0]} = {fit.values[n]:.4g}: {fit.notes[n]}")
+    for msg in loud[: len(scan.edge)]:
+        warnings.warn(f"final fit: {msg}", RuntimeWarning, stacklevel=2)
+    design = None
+    advice: list[str] = []
+    vel = cut.get("velocities_m_s")
+    if vel and cut.get("best_fit"):
+        bf = cut["best_fit"]
+        fastest = max(m.condition.velocity_m_s for m in (all_measurements or problem.measurements))
+        try:
+            design = cutting_design(vel, cut["mean_N"], cut["std_N"], cut["n_trials"],
+                                    bf["limiting_crack_speed_m_s"], bf["crack_exponent_m"], fastest)
+            advice = design_advice_lines(design)
+        except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
+            advice = [f"experiment-design advice unavailable: {exc}"]
+    spread = {m.condition.name: repeat_spread_mm(m.std_m) for m in (all_measurements or problem.measurements)}
+    extra = dict(start_scan=dict(rule=scan.rule, start=scan.start, bounds={k: list(v) for k, v in scan.bounds.items()},
+                                 rmse_m=scan.rmse_m, edge=list(scan.edge), n_calls=scan.n_calls),
+                 relaxation_rule_start=dict(start=dict(preset_start),
+                                            bounds={k: list(v) for k, v in preset_bounds.items()}),
+                 final_fit_warnings=loud, uncertainty_notes=notes + ([fit.message] if fit.message else []),
+                 design=design, design_advice=advice,
+                 repeat_spread_mm={k: (None if not math.isfinite(v) else v) for k, v in spread.items()},
+                 identifiable=dict(fit.identifiable), notes=dict(fit.notes))
+    return fit, extra

@@ -1,0 +1,154 @@
+"""Recovery of one virtual-rig phantom: synthesize, identify, compare with the truth.
+
+Used by ``benchmarks/recovery.py`` and ``tests/test_recovery.py``.
+
+What is in the loop: the rig's friction, cutting and relaxation records (F/T and
+encoder CSVs with noise, bias, drift and per-trial scatter, 8 modes and 0.05 mm
+steps) go through the same runners as ``needle-id fit`` (friction, relaxation,
+cutting), then :func:`~needle_id.identify.final_stage.run_final_fit` with the
+paper-protocol settings (7 modes, 0.2 mm step). What is **skipped**, to keep one
+phantom well under a minute: the camera and tip tracking. The insertion tip
+curves are the rig's simulated tip (per-trial K_s, C_s, K_I0 and friction
+scatter, the rig's trapezoidal motion, 8 modes, 0.05 mm step) sampled every
+0.6 mm of tip travel (the rig's frame rule) with 0.03 mm white tracking noise
+(about 0.2 px, the tracking benchmark's sub-pixel accuracy). Tracking errors
+beyond white noise are therefore not in this benchmark.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..data import open_dataset
+from ..data.rig import synthesize_from_truth
+from ..data.rig.truth import truth_from_dict
+from ..data.rig.protocol import experiment_specs
+from ..data.rig.synth import experiment_rng, simulate_experiment, trial_tissue
+from ..model import SimulationSettings
+from ..params import CarrierParams, TissueParams
+from .checks import repeat_spread_mm
+from .final_stage import run_final_fit
+from .problem import DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel
+from .runners import relaxation_long_time_modulus, run_cutting, run_friction, run_relaxation
+
+__all__ = ["recover_phantom", "TRACKING_NOISE_M"]
+
+#: White noise added to the rig's tip deflection (stands in for tip tracking).
+TRACKING_NOISE_M = 3e-5
+
+
+def _condition(s: dict[str, Any]) -> InsertionCondition:
+    rot = tuple(1e-3 * float(d) for d in s.get("rotations_mm", ()))
+    v = float(s["velocity_mm_s"])
+    name = f"v{v:02g}" + ("-rot" + "-".join(f"{1e3 * d:g}" for d in rot) if rot else "") \
+        + ("-tpl" if s.get("template") else "")
+    return InsertionCondition(name, 1e-3 * v, 1e-3 * float(s["depth_mm"]), rot, bool(s.get("template")))
+
+
+def _insertion_measurements(truth, seed: int, min_depth_m: float = 3e-3) -> list[DeflectionMeasurement]:
+    groups: dict[str, tuple[InsertionCondition, list]] = {}
+    step = truth.camera.min_tip_step_mm * 1e-3
+    for spec in experiment_specs(truth):
+        if spec.kind != "insertion":
+            continue
+        tissue = trial_tissue(truth, seed, spec.id)
+        _, _, res, _ = simulate_experiment(truth, spec, tissue)
+        c = _condition(spec.settings)
+        d = np.arange(0.0, c.depth_m + 1e-12, step)
+        w = res.tip_deflection_at_depth(d)
+        w = w + experiment_rng(seed, "tracking/" + spec.id).normal(0.0, TRACKING_NOISE_M, d.size)
+        groups.setdefault(c.name, (c, []))[1].append((d, w))
+    return [DeflectionMeasurement.from_repeats(c, reps, min_depth_m=min_depth_m) for c, reps in groups.values()]
+
+
+def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str | Path | None = None,
+                    calibration_velocities_mm_s: tuple[float, ...] = (10.0, 20.0, 50.0),
+                    n_modes: int = 7, step_m: float = 2e-4) -> dict[str, Any]:
+    """Synthesize one phantom (no camera), identify it, and compare with its truth.
+
+    Returns
+    -------
+    dict
+        ``truth``, ``estimate``, ``ci95``, ``identifiable`` per parameter (K_s, C_s,
+        K_I0, V_l, m, E, Coulomb, viscous), per-condition ``rmse_mm`` / ``spread_mm``
+        / ``role``, ``seconds`` and the final fit's notes.
+    """
+    t0 = time.perf_counter()
+    d = dict(truth_dict)
+    proto = dict(d["protocol"])
+    ins_proto = dict(proto, calibration=False)
+    truth = truth_from_dict(d)
+    no_ins = truth_from_dict(dict(d, protocol=dict(ins_proto, insertions=[])))
+    tmp = tempfile.TemporaryDirectory(dir=workdir)
+    try:
+        root = Path(tmp.name)
+        ds = open_dataset(synthesize_from_truth(no_ins, root / "data", seed=seed))
+        t_synth = time.perf_counter() - t0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fr = run_friction(ds, root / "friction")
+            rel = run_relaxation(ds, root / "relaxation")
+            e_lt = relaxation_long_time_modulus(ds, rel)
+            cut = run_cutting(ds, root / "cutting", friction=fr.lugre_params(), youngs_modulus_Pa=e_lt)
+        meas = _insertion_measurements(truth, seed)
+        t_data = time.perf_counter() - t0
+        bf = cut.best_fit
+        tp = truth.tissue_params()
+        e_used = float(e_lt) if e_lt else tp.youngs_modulus_Pa
+        base = dataclasses.replace(tp, K_I0_Pa_sqrt_m=float(bf["K_I0_Pa_sqrt_m"]),
+                                   limiting_crack_speed_m_s=float(bf["limiting_crack_speed_m_s"]),
+                                   crack_exponent_m=float(bf["crack_exponent_m"]), youngs_modulus_Pa=e_used,
+                                   friction=fr.lugre_params(), stiffness_Ks_N_m2=1e5, damping_Cs_Ns_m2=1e4)
+        model = TissueModel(truth.needle_params(), base, template=truth.template_params(),
+                            settings=SimulationSettings(n_modes=n_modes, step_m=step_m))
+        cal = tuple(m for m in meas if not m.condition.rotation_depths_m and not m.condition.template
+                    and any(abs(1e3 * m.condition.velocity_m_s - v) < 1e-6 for v in calibration_velocities_mm_s))
+        upstream = {"cutting": dict(best_fit=dict(bf), covariance_internal=cut.covariance_internal,
+                                    vmax_m_s=cut.vmax_m_s, velocities_m_s=cut.data.velocity_m_s.tolist(),
+                                    mean_N=cut.data.mean_N.tolist(), std_N=cut.data.std_N.tolist(),
+                                    n_trials=cut.data.n_trials.tolist())}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            fit, extra = run_final_fit(DeflectionProblem(model, cal), upstream, {}, {}, all_measurements=meas)
+        vals = [fit.values[n] for n in model.free]
+        rows = []
+        for m in meas:
+            sim = model.simulate(vals, m.condition, m.depth_m)
+            rows.append(dict(condition=m.condition.name, role="calibration" if m in cal else "validation",
+                             rmse_mm=float(1e3 * np.sqrt(np.mean((sim - m.deflection_m) ** 2))),
+                             spread_mm=repeat_spread_mm(m.std_m)))
+    finally:
+        tmp.cleanup()
+    est = {p.name: p for p in cut.parameters}
+    fp = {p.name: p for p in fr.parameters}
+
+    def rec(name: str, true: float, value: float | None, ci, ident: bool) -> dict[str, Any]:
+        return dict(parameter=name, truth=float(true), value=None if value is None else float(value),
+                    ci95=None if ci is None or ci[0] is None else (float(ci[0]), float(ci[1])),
+                    identifiable=bool(ident))
+    out = [rec("K_s", tp.stiffness_Ks_N_m2, fit.values["stiffness_Ks_N_m2"], fit.intervals["stiffness_Ks_N_m2"],
+               fit.identifiable["stiffness_Ks_N_m2"]),
+           rec("C_s", tp.damping_Cs_Ns_m2, fit.values["damping_Cs_Ns_m2"], fit.intervals["damping_Cs_Ns_m2"],
+               fit.identifiable["damping_Cs_Ns_m2"])]
+    for key, short in (("K_I0_Pa_sqrt_m", "K_I0"), ("limiting_crack_speed_m_s", "V_l"), ("crack_exponent_m", "m")):
+        p = est[key]
+        out.append(rec(short, getattr(tp, key), p.value, p.ci95 if p.ci95 and None not in p.ci95 else
+                       ((p.value - 2 * p.stderr, p.value + 2 * p.stderr) if p.value is not None and p.stderr else None),
+                       p.identifiable))
+    out.append(rec("E", tp.youngs_modulus_Pa, e_used, None, True))
+    for key, short in (("coulomb_N_m", "Coulomb"), ("viscous_Ns_m2", "viscous")):
+        p = fp[key]
+        ci = (p.value - 1.96 * p.stderr, p.value + 1.96 * p.stderr) if p.stderr else None
+        out.append(rec(short, getattr(tp.friction, key), p.value, ci, p.identifiable))
+    return dict(name=d.get("name", "?"), parameters=out, conditions=rows, notes=dict(fit.notes),
+                warnings=extra["final_fit_warnings"], design_advice=extra["design_advice"],
+                uncertainty=fit.uncertainty, seconds=time.perf_counter() - t0, synth_seconds=t_synth,
+                data_seconds=t_data, fit_seconds=fit.fit_time_s, n_calls=fit.n_calls)
