@@ -45,7 +45,8 @@ def misfit_flags(rows: Sequence[Mapping[str, Any]], spread_mm: Mapping[str, floa
     for r in rows:
         if role is not None and r.get("role") != role:
             continue
-        s = spread_mm.get(r["condition"], math.nan)
+        s = spread_mm.get(r["condition"])
+        s = math.nan if s is None else float(s)
         rmse = float(r["RMSE [mm]"])
         if math.isfinite(s) and s > 0 and rmse > factor * s:
             out.append(dict(condition=r["condition"], role=r.get("role"), rmse_mm=rmse, spread_mm=s,
@@ -80,7 +81,8 @@ def collect_warnings(final_fit: Mapping[str, Any] | None, validation: Mapping[st
         if bad:
             out.append(f"cutting: not identifiable from the tested velocities: {', '.join(bad)} "
                        "(the final fit uses the best-fit curve; its uncertainty is propagated)")
-    if final_fit and final_fit.get("design") and final_fit["design"].get("weak"):
+    des = (final_fit or {}).get("design") or {}
+    if des.get("weak") or des.get("extrapolation"):
         out += [f"experiment design: {a}" for a in final_fit.get("design_advice", [])]
     if final_fit and validation and validation.get("table3"):
         flags = misfit_flags(validation["table3"], final_fit.get("repeat_spread_mm") or {})

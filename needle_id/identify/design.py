@@ -9,7 +9,7 @@ strongly correlated there, and a faster insertion is an extrapolation.
 per-velocity means (trial scatter / sqrt(n)) and the fitted curve, and gives
 
 * the relative standard deviations of ``A``, V_l and m and the correlation of
-  V_l and m from the Fisher information ``J^T W J`` (``W`` = 1/variance of each
+  V_l and m (weak: relative sd > 25 % or |corr| > 0.95) from the Fisher information ``J^T W J`` (``W`` = 1/variance of each
   mean), i.e. what the protocol can determine at best;
 * the relative standard deviation of the predicted ``F_c`` at the fastest
   insertion velocity (the extrapolation the final fit relies on);
@@ -29,6 +29,8 @@ __all__ = ["cutting_design", "design_advice_lines"]
 
 #: A parameter with a relative standard deviation above this is "weakly determined".
 WEAK_REL_SD = 0.25
+#: |corr(V_l, m)| above this: only a combination of the two is determined.
+MAX_CORR = 0.95
 
 
 def _force(V: NDArray, A: float, vl: float, m: float) -> NDArray:
@@ -102,6 +104,8 @@ def cutting_design(velocity_m_s: Sequence[float], mean_N: Sequence[float], std_N
                         **_summary(np.append(V, vnew), np.append(sdm, sd_new), A, vl, m, fastest_insertion_m_s))
     c = out["current"]
     out["weak"] = [k for k, v in (("V_l", c["rel_sd_V_l"]), ("m", c["rel_sd_m"])) if v > WEAK_REL_SD]
+    if abs(c["corr_V_l_m"]) > MAX_CORR:
+        out["weak"] = sorted(set(out["weak"]) | {"V_l", "m"}, key=["V_l", "m"].index)
     return out
 
 
@@ -115,7 +119,9 @@ def design_advice_lines(d: dict[str, Any]) -> list[str]:
              f"({d['fastest_insertion_mm_s']:.3g} mm/s) {100 * c['rel_sd_F_at_fastest']:.2g} %"
              + (" (extrapolated beyond the tested range)" if d["extrapolation"] else "") + "."]
     if d["weak"]:
-        lines.append(f"Weakly determined (relative sd > {100 * WEAK_REL_SD:.0f} %): {', '.join(d['weak'])}.")
+        lines.append(f"Weakly determined (relative sd > {100 * WEAK_REL_SD:.0f} % or |corr(V_l, m)| > "
+                     f"{MAX_CORR:g}): {', '.join(d['weak'])}; the model's F_c(V) is trustworthy only over the "
+                     "tested velocities.")
     for key in ("add_fastest", "add_1p5x"):
         a = d.get(key)
         if a:

@@ -230,7 +230,8 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
         units); both ``None``: from :func:`~needle_id.identify.starts.scan_start`.
     n_starts : int
         Number of starts: the given start plus ``n_starts - 1`` points drawn
-        log-uniformly inside the bounds (seeded).
+        log-uniformly inside the bounds, or within a factor 3 of the start when it
+        comes from a scan (seeded).
     seed : int
         Seed of the multi-start draw.
     profile_intervals : bool
@@ -272,8 +273,11 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
 
     rng = np.random.default_rng(seed)
     starts = [dict(start)]
+    # extra starts: log-uniform inside the bounds, or within a factor 3 of a scanned start
+    box = {n: ((max(bounds[n][0], start[n] / 3), min(bounds[n][1], start[n] * 3)) if scan is not None
+               else bounds[n]) for n in names}
     for _ in range(max(n_starts, 1) - 1):
-        starts.append({n: float(math.exp(rng.uniform(math.log(bounds[n][0]), math.log(bounds[n][1]))))
+        starts.append({n: float(math.exp(rng.uniform(math.log(box[n][0]), math.log(box[n][1]))))
                        for n in names})
     rows, best = [], None
     for k, s in enumerate(starts):

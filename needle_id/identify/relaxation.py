@@ -16,6 +16,12 @@ With a flat cylindrical indenter of radius ``a`` (Sneddon),
 
 Start values for the final needle-steering fit (:func:`start_values_for_tissue`)
 ------------------------------------------------------------------------------
+**No longer used to start or bound the final fit** (issue 9): on a phantom whose
+K_s/E differs from the preset's the truth can lie outside these bounds. The
+final fit starts from a scan of the deflection data
+(:mod:`needle_id.identify.starts`); this rule is kept in ``tissue_start.toml``
+and in the report for comparison.
+
 The paper's Table I relates the tissue's per-length Kelvin-Voigt stiffness K_s
 to its indentation modulus E: K_s/E = 2.643 (gelatin), 2.336 (plastisol),
 13.07 (beef) [N/m^2 per Pa]. The rule is:

@@ -1,0 +1,56 @@
+"""Recovery on phantoms other than the demo (issue 9); see benchmarks/recovery.py for the family."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from needle_id.data.rig.family import RANGES, phantom_family, small_protocol
+from needle_id.data.rig.truth import truth_from_dict
+
+
+def test_family_is_seeded_inside_the_documented_ranges_and_valid():
+    a, b = phantom_family(12, seed=5), phantom_family(12, seed=5)
+    assert a == b and len({f["name"] for f in a}) == 12
+    assert a != phantom_family(12, seed=6)
+    for f in a:
+        t = f["tissue"]
+        for k in ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2", "youngs_modulus_Pa", "limiting_crack_speed_m_s",
+                  "crack_exponent_m", "K_I0_Pa_sqrt_m"):
+            lo, hi, _ = RANGES[k]
+            assert lo <= t[k] <= hi
+        assert t["limiting_crack_speed_m_s"] >= 1.2 * 0.05
+        truth = truth_from_dict(f)                      # the rig accepts every draw
+        assert truth.tissue_params().stiffness_Ks_N_m2 == t["stiffness_Ks_N_m2"]
+    # the family spans most of each range (12 draws)
+    ks = sorted(f["tissue"]["stiffness_Ks_N_m2"] for f in a)
+    assert math.log(ks[-1] / ks[0]) > 0.5 * math.log(RANGES["stiffness_Ks_N_m2"][1] / RANGES["stiffness_Ks_N_m2"][0])
+    p = small_protocol()
+    assert max(p["cutting"]["velocities_mm_s"]) >= max(r["velocity_mm_s"] for r in p["insertions"])
+
+
+def _check(r):
+    p = {q["parameter"]: q for q in r["parameters"]}
+    ks = p["K_s"]
+    assert ks["identifiable"]
+    assert ks["value"] == pytest.approx(ks["truth"], rel=0.05)
+    assert ks["ci95"][0] <= ks["truth"] <= ks["ci95"][1]
+    cs = p["C_s"]
+    assert cs["ci95"][0] <= cs["truth"] <= cs["ci95"][1]
+    if cs["identifiable"]:
+        assert cs["value"] == pytest.approx(cs["truth"], rel=0.10)
+    # a parameter reported identifiable is never far off
+    for q in r["parameters"]:
+        if q["identifiable"] and q["value"] is not None and q["parameter"] not in ("E",):
+            assert abs(q["value"] / q["truth"] - 1) < 0.25, q
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("k", [0, 2])
+def test_recovery_of_family_phantoms(k, tmp_path):
+    """family-01 (soft, damped) and family-03; ~35-50 s each (no camera, see identify/recovery.py)."""
+    from needle_id.identify.recovery import recover_phantom
+
+    r = recover_phantom(phantom_family(12)[k], seed=1, workdir=tmp_path)
+    _check(r)
