@@ -10,7 +10,8 @@ settings, and compared with its truth. Printed: per parameter the error
 distribution over the phantoms where it is reported identifiable, how many
 phantoms report it not identifiable, and how often the 95 % interval covers
 the truth (over every phantom that gives an interval); per phantom the held-out
-RMSE against the repeat spread.
+RMSE against the repeat spread (pooled over conditions, see
+``needle_id.identify.checks.pooled_spread_mm``).
 """
 
 from __future__ import annotations
@@ -65,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=12)
     ap.add_argument("--seed", type=int, default=2026, help="seed of the phantom draw")
-    ap.add_argument("--data-seed", type=int, default=1, help="seed of the synthetic records")
+    ap.add_argument("--data-seed", type=int, default=1,
+                    help="base seed of the synthetic records (phantom k uses 1000 x base + k: independent "
+                         "per-trial scatter in every phantom)")
     ap.add_argument("--json", default=None, help="write every result here")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
@@ -73,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     t0 = time.perf_counter()
     for k, truth in enumerate(fam):
-        r = recover_phantom(truth, seed=args.data_seed)
+        r = recover_phantom(truth, seed=1000 * args.data_seed + k)
         results.append(r)
         p = {q["parameter"]: q for q in r["parameters"]}
         print(f"[{k + 1}/{len(fam)}] {r['name']}: K_s {100 * (p['K_s']['value'] / p['K_s']['truth'] - 1):+.1f} %, "

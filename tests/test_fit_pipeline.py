@@ -148,6 +148,9 @@ def test_demo_dataset_recovers_truth(tmp_path):
     assert params["stiffness_Ks_N_m2"]["value"] == pytest.approx(truth["stiffness_Ks_N_m2"], rel=0.05)
     assert params["damping_Cs_Ns_m2"]["value"] == pytest.approx(truth["damping_Cs_Ns_m2"], rel=0.05)
     assert params["limiting_crack_speed_m_s"]["value"] == pytest.approx(truth["limiting_crack_speed_m_s"], rel=0.1)
+    for k in ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2"):      # honest intervals cover the truth (issue 9)
+        lo, hi = params[k]["ci95"]
+        assert lo <= truth[k] <= hi
     import pandas as pd
 
     t3 = pd.read_csv(out / "table3.csv")

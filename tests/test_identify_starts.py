@@ -102,3 +102,16 @@ def test_misfit_flags_name_the_conditions():
                          dict(table3=rows), dict(estimates={"crack_exponent_m": dict(identifiable=False)}))
     assert any("K_s on a bound" in x for x in w) and any("crack_exponent_m" in x for x in w)
     assert any("does not explain" in x for x in w)
+
+
+def test_pooled_spread_floors_a_pair_that_agrees_by_chance():
+    from needle_id.identify.checks import pooled_spread_mm
+
+    d = np.linspace(0.003, 0.1, 98)
+    a = DeflectionMeasurement.from_repeats(InsertionCondition("a", 0.01, 0.1),
+                                           [(d, 0.1 * d), (d, 0.1 * d * 1.04), (d, 0.1 * d * 0.96)])
+    b = DeflectionMeasurement.from_repeats(InsertionCondition("b", 0.005, 0.1),
+                                           [(d, 0.1 * d), (d, 0.1 * d * 1.001)])
+    s = pooled_spread_mm([a, b])
+    assert s["a"] == pytest.approx(repeat_spread_mm(a.std_m))
+    assert s["b"] > 10 * repeat_spread_mm(b.std_m)          # floored by the pooled relative spread

@@ -20,7 +20,7 @@ def test_family_is_seeded_inside_the_documented_ranges_and_valid():
                   "crack_exponent_m", "K_I0_Pa_sqrt_m"):
             lo, hi, _ = RANGES[k]
             assert lo <= t[k] <= hi
-        assert t["limiting_crack_speed_m_s"] >= 1.2 * 0.05
+        assert t["limiting_crack_speed_m_s"] >= 1.2 * 0.06
         truth = truth_from_dict(f)                      # the rig accepts every draw
         assert truth.tissue_params().stiffness_Ks_N_m2 == t["stiffness_Ks_N_m2"]
     # the family spans most of each range (12 draws)
@@ -52,5 +52,5 @@ def test_recovery_of_family_phantoms(k, tmp_path):
     """family-01 (soft, damped) and family-03; ~35-50 s each (no camera, see identify/recovery.py)."""
     from needle_id.identify.recovery import recover_phantom
 
-    r = recover_phantom(phantom_family(12)[k], seed=1, workdir=tmp_path)
+    r = recover_phantom(phantom_family(12)[k], seed=1000 + k, workdir=tmp_path)  # as the benchmark
     _check(r)

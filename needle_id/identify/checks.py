@@ -2,7 +2,9 @@
 
 For each condition the RMSE of the simulated against the mean measured
 deflection (over depth) is compared with the repeat spread, the RMS over depth
-of the standard deviation of the repeats. A correct model with well-determined
+of the standard deviation of the repeats, floored by the spread pooled over
+all conditions in relative terms (:func:`pooled_spread_mm`: 2-3 repeats alone
+can agree by chance). A correct model with well-determined
 parameters stays well inside the spread; a ratio above ``factor`` (1.5) is
 reported loudly, naming the conditions, with a pointer to ``needle-id diagnose``.
 """
@@ -14,7 +16,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["repeat_spread_mm", "misfit_flags", "misfit_message", "collect_warnings", "MISFIT_FACTOR"]
+__all__ = ["repeat_spread_mm", "pooled_spread_mm", "misfit_flags", "misfit_message", "collect_warnings", "MISFIT_FACTOR"]
 
 #: Held-out RMSE above this multiple of the repeat spread is a misfit.
 MISFIT_FACTOR = 1.5
@@ -24,6 +26,26 @@ def repeat_spread_mm(std_m: Sequence[float]) -> float:
     """RMS over depth of the repeat standard deviation [mm] (NaN for a single repeat)."""
     s = np.asarray(std_m, float)
     return float(1e3 * np.sqrt(np.mean(s**2))) if s.size and np.any(s > 0) else math.nan
+
+
+def pooled_spread_mm(measurements: Sequence[Any]) -> dict[str, float]:
+    """Repeat spread per condition, pooled over conditions in relative terms.
+
+    The standard deviation of 2-3 repeats is a very noisy estimate of the trial
+    scatter (a pair can agree by chance). The relative spread (spread / RMS of the
+    mean curve) is pooled over all conditions with weights ``n_c - 1``, and each
+    condition gets ``max(own spread, pooled relative spread x its RMS deflection)``.
+    """
+    own, scale, dof = {}, {}, {}
+    for m in measurements:
+        name = m.condition.name
+        own[name] = repeat_spread_mm(m.std_m)
+        scale[name] = float(1e3 * np.sqrt(np.mean(np.asarray(m.deflection_m, float) ** 2)))
+        dof[name] = max(int(m.n_repeats) - 1, 0)
+    num = sum(dof[k] * (own[k] / scale[k]) ** 2 for k in own if dof[k] and scale[k] > 0 and math.isfinite(own[k]))
+    den = sum(dof[k] for k in own if dof[k] and scale[k] > 0 and math.isfinite(own[k]))
+    rel = math.sqrt(num / den) if den else math.nan
+    return {k: (max(own[k], rel * scale[k]) if math.isfinite(rel) else own[k]) for k in own}
 
 
 def misfit_flags(rows: Sequence[Mapping[str, Any]], spread_mm: Mapping[str, float], *,

@@ -11,7 +11,7 @@ import warnings
 from typing import Any, Mapping, Sequence
 
 from .chain import cutting_nuisance
-from .checks import repeat_spread_mm
+from .checks import pooled_spread_mm
 from .design import cutting_design, design_advice_lines
 from .final_fit import TissueFit, fit_tissue
 from .problem import FITTABLE_PARAMETERS, DeflectionMeasurement, DeflectionProblem
@@ -71,7 +71,7 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
             advice = design_advice_lines(design)
         except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
             advice = [f"experiment-design advice unavailable: {exc}"]
-    spread = {m.condition.name: repeat_spread_mm(m.std_m) for m in (all_measurements or problem.measurements)}
+    spread = pooled_spread_mm(all_measurements or problem.measurements)
     extra = dict(start_scan=dict(rule=scan.rule, start=scan.start, bounds={k: list(v) for k, v in scan.bounds.items()},
                                  rmse_m=scan.rmse_m, edge=list(scan.edge), n_calls=scan.n_calls),
                  relaxation_rule_start=dict(start=dict(preset_start),

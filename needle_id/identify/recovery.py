@@ -34,7 +34,7 @@ from ..data.rig.protocol import experiment_specs
 from ..data.rig.synth import experiment_rng, simulate_experiment, trial_tissue
 from ..model import SimulationSettings
 from ..params import CarrierParams, TissueParams
-from .checks import repeat_spread_mm
+from .checks import pooled_spread_mm
 from .final_stage import run_final_fit
 from .problem import DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel
 from .runners import relaxation_long_time_modulus, run_cutting, run_friction, run_relaxation
@@ -120,11 +120,12 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
             fit, extra = run_final_fit(DeflectionProblem(model, cal), upstream, {}, {}, all_measurements=meas)
         vals = [fit.values[n] for n in model.free]
         rows = []
+        spread = pooled_spread_mm(meas)
         for m in meas:
             sim = model.simulate(vals, m.condition, m.depth_m)
             rows.append(dict(condition=m.condition.name, role="calibration" if m in cal else "validation",
                              rmse_mm=float(1e3 * np.sqrt(np.mean((sim - m.deflection_m) ** 2))),
-                             spread_mm=repeat_spread_mm(m.std_m)))
+                             spread_mm=spread[m.condition.name]))
     finally:
         tmp.cleanup()
     est = {p.name: p for p in cut.parameters}

@@ -28,8 +28,10 @@ Draws whose cutting force at the slowest insertion falls outside the
 simulator's plausible range are redrawn (seeded), so every phantom is simulable.
 
 :func:`small_protocol` is a reduced paper protocol (one synth + fit well under a
-minute without the camera): friction 60 s, cutting at 4 velocities up to the
-fastest insertion (2 trials), 2 relaxation depths, insertions to 100 mm at
+minute without the camera): friction 60 s, cutting at 7 velocities 5-60 mm/s,
+beyond the fastest insertion as the design advice asks (3 trials; with 4
+velocities to 50 mm/s and 2 trials the cutting uncertainty dominated K_s,
+see docs/identification.md), 2 relaxation depths, insertions to 100 mm at
 10/20/50 mm/s (calibration, 3 repeats) and 30 mm/s and 5 mm/s with a rotation at
 50 mm (held out, 2 repeats).
 """
@@ -62,7 +64,7 @@ RANGES: dict[str, tuple[float, float, str]] = {
 }
 
 
-def small_protocol(cutting_velocities_mm_s: tuple[float, ...] = (5.0, 15.0, 30.0, 50.0), *,
+def small_protocol(cutting_velocities_mm_s: tuple[float, ...] = (5.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0), *,
                    insertions: bool = True, calibration: bool = True) -> dict[str, Any]:
     """The ``[protocol]`` table of the reduced protocol (module docstring)."""
     runs = [dict(velocity_mm_s=10.0, repeats=3), dict(velocity_mm_s=20.0, repeats=3),
@@ -70,7 +72,7 @@ def small_protocol(cutting_velocities_mm_s: tuple[float, ...] = (5.0, 15.0, 30.0
             dict(velocity_mm_s=5.0, rotations_mm=[50.0], repeats=2)]
     return dict(insertion_depth_mm=100.0, pre_s=0.4, post_s=0.3, calibration=calibration,
                 friction=dict(trials=1, duration_s=60.0, amplitude_mm=10.0, mean_depth_mm=50.0),
-                cutting=dict(velocities_mm_s=list(cutting_velocities_mm_s), trials=2, depth_mm=30.0),
+                cutting=dict(velocities_mm_s=list(cutting_velocities_mm_s), trials=3, depth_mm=30.0),
                 relaxation=dict(depths_mm=[5.0, 10.0], hold_s=30.0),
                 insertions=runs if insertions else [])
 
@@ -96,11 +98,11 @@ def phantom_family(n: int = 12, seed: int = 2026, *, protocol: dict[str, Any] | 
     """``n`` truth dictionaries (for :func:`~needle_id.data.rig.truth_from_dict`), seeded.
 
     Every draw is redrawn until the axial cutting force at 5 mm/s lies in
-    ``force_range_N`` and V_l exceeds the fastest insertion by 20 %.
+    ``force_range_N`` and V_l exceeds the fastest insertion or cutting velocity by 20 %.
     """
     rng = np.random.default_rng(seed)
     proto = protocol or small_protocol()
-    vmax = max(r["velocity_mm_s"] for r in proto["insertions"]) * 1e-3 if proto["insertions"] else 0.05
+    vmax = 1e-3 * max([r["velocity_mm_s"] for r in proto["insertions"]] + list(proto["cutting"]["velocities_mm_s"]))
     out = []
     while len(out) < n:
         t = {k: _draw(rng, *r) for k, r in RANGES.items()}
