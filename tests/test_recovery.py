@@ -47,9 +47,9 @@ def _check(r):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("k", [0, 2])
+@pytest.mark.parametrize("k", [0, 1])
 def test_recovery_of_family_phantoms(k, tmp_path):
-    """family-01 (soft, damped) and family-03; ~35-50 s each (no camera, see identify/recovery.py)."""
+    """family-01 (soft, damped) and family-02 (stiff, weakly damped, high E); ~40-50 s each (no camera)."""
     from needle_id.identify.recovery import recover_phantom
 
     r = recover_phantom(phantom_family(12)[k], seed=1000 + k, workdir=tmp_path)  # as the benchmark

@@ -13,8 +13,8 @@ per-velocity means (trial scatter / sqrt(n)) and the fitted curve, and gives
   mean), i.e. what the protocol can determine at best;
 * the relative standard deviation of the predicted ``F_c`` at the fastest
   insertion velocity (the extrapolation the final fit relies on);
-* the same after adding a cutting velocity at the fastest insertion velocity and
-  at 1.5 times it, with the same number of trials, as advice.
+* the same after adding a cutting velocity at the fastest insertion velocity (if
+  not tested yet) and at 1.5 times it, with the same number of trials, as advice.
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ def cutting_design(velocity_m_s: Sequence[float], mean_N: Sequence[float], std_N
     n_typ = float(np.median(n))
     sd_new = float(np.median(sdm))
     for key, vnew in (("add_fastest", fastest_insertion_m_s), ("add_1p5x", 1.5 * fastest_insertion_m_s)):
-        if vnew >= 0.98 * vl:
+        if vnew >= 0.98 * vl or vnew <= 1.001 * float(V.max()):   # beyond V_l, or already tested
             out[key] = None
             continue
         out[key] = dict(velocity_mm_s=1e3 * vnew, trials=int(n_typ),
