@@ -94,22 +94,93 @@ def test_fit_writes_report_and_reuses_stages(tiny, capsys):
     assert set(stages.values()) == {"cached"}
 
 
-def test_failing_stage_is_named_and_the_rest_still_runs(tiny, tmp_path, capsys):
+def test_unreadable_record_stops_before_tracking_and_keeps_the_good_report(tiny, tmp_path, capsys):
+    """Dataset validation runs first: a broken friction record stops the run before any
+    video is tracked, names the file, and the previous good report stays in place."""
     base, ds = tiny
+    out = base / "rep"               # the good report of test_fit_writes_report_and_reuses_stages
+    if not (out / "params.json").exists():
+        assert main(["fit", str(ds), "--pipeline", str(base / "pipe.toml"), "--out", str(out), "--quiet"]) == 0
+    good = (out / "params.json").read_text()
     broken = tmp_path / "broken"
     shutil.copytree(ds, broken)
     f = next((broken / "friction").glob("*_ft.csv.gz"))
     f.write_bytes(b"not a csv")
-    code = main(["fit", str(broken), "--pipeline", str(base / "pipe.toml"), "--out", str(tmp_path / "r"),
-                 "--quiet"])
+    capsys.readouterr()
+    code = main(["fit", str(broken), "--pipeline", str(base / "pipe.toml"), "--out", str(out), "--quiet"])
+    cap = capsys.readouterr()
+    assert code == 2
+    assert "dataset validation" in cap.err and f.name in cap.err
+    assert "previous report" in cap.out and "last-failed" in cap.out
+    assert (out / "params.json").read_text() == good                  # the good report is kept
+    failed = json.loads((out / "last-failed" / "params.json").read_text())
+    assert failed["parameters"] == [] and f.name in " ".join(failed["warnings"])
+    assert set(failed["stages"]) == {"dataset-check"}                # nothing was tracked
+    assert "INVALID" in (out / "last-failed" / "dataset-check.txt").read_text()
+    # the next successful run replaces the report and removes last-failed
+    assert main(["fit", str(ds), "--pipeline", str(base / "pipe.toml"), "--out", str(out), "--quiet"]) == 0
+    assert not (out / "last-failed").exists()
+    assert not list(out.glob(".*tmp*")) and not list((out / "stages").glob(".*tmp*"))
+
+
+def test_failing_stage_is_named_and_dependents_say_which_upstream(tiny, tmp_path, capsys):
+    base, ds = tiny
+    pipe = tmp_path / "pipe.toml"
+    pipe.write_text(PIPE.replace("velocities_mm_s = [10.0, 50.0]", "velocities_mm_s = [33.0]"))
+    code = main(["fit", str(ds), "--pipeline", str(pipe), "--out", str(tmp_path / "r"), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2
-    assert "stage 'friction' failed" in err and f.name in err
-    stages = json.loads((tmp_path / "r" / "params.json").read_text())["stages"]
-    assert stages["friction"] == "failed" and stages["cutting"] == "skipped"
-    assert stages["relaxation"] == "done" and stages["camera"] == "done"
-    assert all(v == "done" for k, v in stages.items() if k.startswith("track-"))
-    assert not list((tmp_path / "r" / "stages").glob(".*tmp*"))    # nothing half-written
+    assert "stage 'final-fit' failed" in err and "33.0" in err
+    assert "stage 'validation' skipped: upstream stage(s) final-fit (failed)" in err
+    stages = json.loads((tmp_path / "r" / "last-failed" / "params.json").read_text())["stages"]
+    assert stages["final-fit"] == "failed" and stages["validation"] == "skipped"
+    assert stages["friction"] == "done" and all(v == "done" for k, v in stages.items() if k.startswith("track-"))
+    assert not (tmp_path / "r" / "params.json").exists()             # no report claims a result
+
+
+def test_unreadable_video_drops_out_of_its_condition(tiny, tmp_path, capsys):
+    """One broken video: its insertion leaves its condition with a warning; a condition
+    left without any repeat stops the fit and names it."""
+    base, ds = tiny
+    m = tomllib.loads((ds / "manifest.toml").read_text())
+    ins = [e for e in m["experiments"] if e.get("kind") == "insertion"] if "experiments" in m else None
+    if not ins:
+        pytest.skip("manifest layout without an experiments array")
+    broken = tmp_path / "b"
+    shutil.copytree(ds, broken)
+    # duplicate the 10 mm/s repeat so its condition has two, then break the copy's video
+    from needle_id.io.toml import format_value
+
+    first = next(e for e in ins if float(e["settings"]["velocity_mm_s"]) == 10.0
+                 and not e["settings"].get("rotations_mm"))
+    folder = Path(first["files"]["frames"]).parent
+    shutil.copytree(broken / folder, broken / f"{folder}-dup")
+    files = {k: v.replace(f"{folder}/", f"{folder}-dup/") for k, v in first["files"].items()}
+    entry = (f'\n[[experiments]]\nid = "{first["id"]}-dup"\nkind = "insertion"\n'
+             f"files = {format_value(files)}\nsettings = {format_value(dict(first['settings'], repeat=9))}\n")
+    (broken / "manifest.toml").write_text((broken / "manifest.toml").read_text() + entry)
+    vid = broken / files["frames"]
+    if vid.is_file():
+        vid.write_bytes(b"\0" * 100)
+    else:
+        shutil.rmtree(vid)
+    code = main(["fit", str(broken), "--pipeline", str(base / "pipe.toml"), "--out", str(tmp_path / "r"), "--quiet"])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    assert f"insertion '{first['id']}-dup' left out of its condition" in cap.err
+    params = json.loads((tmp_path / "r" / "params.json").read_text())
+    assert first["id"] + "-dup" in params["final_fit"]["dropped"]
+    assert "Warnings" in (tmp_path / "r" / "report.md").read_text()
+    # the only repeat of a condition broken: the fit stops and names the condition
+    other = next(e for e in ins if float(e["settings"]["velocity_mm_s"]) == 50.0)
+    v2 = broken / other["files"]["frames"]
+    if v2.is_file():
+        v2.write_bytes(b"\0" * 100)
+    else:
+        shutil.rmtree(v2)
+    code = main(["fit", str(broken), "--pipeline", str(base / "pipe.toml"), "--out", str(tmp_path / "r"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no usable repeat" in err and "v50" in err
 
 
 def test_invalid_pipeline_file_is_a_clear_error(tiny, tmp_path, capsys):

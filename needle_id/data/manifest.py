@@ -17,12 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
-
 from ..errors import DatasetError, NeedleIdError
+from ..io.toml import TOMLDecodeError, read_toml
 from ..params import NeedleParams, TemplateParams, needle_preset, needle_preset_names
 
 __all__ = [
@@ -280,14 +276,15 @@ class _Checker:
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise DatasetError("no such file or folder", path=path)
     if path.is_dir():
         path = path / MANIFEST_NAME
     if not path.is_file():
         raise DatasetError("manifest not found (a dataset folder needs a manifest.toml)", path=path)
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
+        return read_toml(path)
+    except TOMLDecodeError as exc:
         raise DatasetError(f"invalid TOML: {exc}", path=path) from None
     except UnicodeDecodeError as exc:
         raise DatasetError(f"not UTF-8 text: {exc}", path=path) from None

@@ -279,6 +279,53 @@ def _settings_text(settings: Mapping[str, Any]) -> str:
     return ", ".join(f"{k}={fmt(v)}" for k, v in settings.items())
 
 
+#: Records of one experiment must end within this many seconds of the robot log (or 5 % of its span).
+SPAN_TOLERANCE_S = 0.5
+#: The robot log must reach the protocol's depth within this many mm.
+DEPTH_TOLERANCE_MM = 1.0
+
+
+def _truncation(exp: Experiment, spans: Mapping[str, tuple[float, float]],
+                reach: Mapping[str, float]) -> list[DatasetError]:
+    """Records cut short: each record's time span against the robot log's, and the robot
+    log (or the indenter record) against the protocol's depth, velocity and durations."""
+    found: list[DatasetError] = []
+    s = exp.settings
+    if "robot" in spans:
+        r0, r1 = spans["robot"]
+        tol = max(SPAN_TOLERANCE_S, 0.05 * (r1 - r0))
+        for key, (t0, t1) in spans.items():
+            if key == "robot":
+                continue
+            if t1 < r1 - tol or t0 > r0 + tol:
+                found.append(DatasetError(
+                    f"covers {t0:.3f}..{t1:.3f} s but the robot log covers {r0:.3f}..{r1:.3f} s "
+                    "(truncated record?)", path=exp.file(key)))
+            elif key != "frame_times" and t1 > r1 + tol:
+                found.append(DatasetError(
+                    f"the robot log ends at {r1:.3f} s but this record runs to {t1:.3f} s "
+                    "(truncated robot log?)", path=exp.file("robot")))
+    key = "robot" if "robot" in spans else ("force" if "force" in spans else None)
+    if key is None:
+        return found
+    t0, t1 = spans[key]
+    depth = s.get("depth_mm")
+    if exp.kind == "friction" and s.get("mean_depth_mm") is not None and s.get("amplitude_mm") is not None:
+        depth = float(s["mean_depth_mm"]) + float(s["amplitude_mm"])
+    if depth is not None and key in reach and reach[key] < float(depth) - DEPTH_TOLERANCE_MM:
+        found.append(DatasetError(f"reaches {reach[key]:.3f} mm but the protocol's depth is {float(depth):g} mm "
+                                  "(truncated record?)", path=exp.file(key)))
+    need = None
+    if exp.kind == "friction" and s.get("duration_s"):
+        need = float(s["duration_s"])
+    elif s.get("depth_mm") and s.get("velocity_mm_s"):
+        need = float(s["depth_mm"]) / float(s["velocity_mm_s"]) + float(s.get("hold_s") or 0.0)
+    if need is not None and (t1 - t0) < 0.95 * need - SPAN_TOLERANCE_S:
+        found.append(DatasetError(f"covers {t1 - t0:.3f} s but the protocol needs at least {need:.3f} s "
+                                  "(truncated record?)", path=exp.file(key)))
+    return found
+
+
 def _check_experiment(ds: Dataset, exp: Experiment, out: _Collector, edge: int,
                       shapes: dict[str, tuple[tuple[int, int], Path]]) -> ExperimentSummary:
     n_err, n_warn = len(out.errors), len(out.warnings)
@@ -286,12 +333,19 @@ def _check_experiment(ds: Dataset, exp: Experiment, out: _Collector, edge: int,
     duration: float | None = None
     n_frames: int | None = None
     n_times: int | None = None
+    spans: dict[str, tuple[float, float]] = {}
+    reach: dict[str, float] = {}
     with warnings.catch_warnings(record=True) as records:
         warnings.simplefilter("always")
         for key in EXPERIMENT_KINDS[exp.kind].files:
             try:
                 if key in CSV_COLUMNS:
-                    t = read_table(exp.file(key), key)["time_s"].to_numpy()
+                    table = read_table(exp.file(key), key)
+                    t = table["time_s"].to_numpy()
+                    spans[key] = (float(t[0]), float(t[-1]))
+                    for col in ("position_mm", "indenter_position_mm"):
+                        if col in table:
+                            reach[key] = float(np.nanmax(table[col].to_numpy(float)))
                     rates[key] = 1.0 / float(np.median(np.diff(t)))
                     if key == "frame_times":
                         n_times = len(t)
@@ -307,6 +361,8 @@ def _check_experiment(ds: Dataset, exp: Experiment, out: _Collector, edge: int,
                     exp.plane_image()
             except (DatasetError, OSError) as exc:
                 out.error(exc, exp.id)
+        for exc in _truncation(exp, spans, reach):
+            out.error(exc, exp.id)
         if n_frames is not None and n_times is not None and exp.kind == "insertion" and n_frames != n_times:
             out.error(DatasetError(f"{n_frames} frames, but {exp.file('frame_times').name} has {n_times} rows "
                                    "(frame count does not match the frame_times table)",

@@ -31,7 +31,8 @@ from .relaxation import (
 if TYPE_CHECKING:  # pragma: no cover
     from ..data import Dataset, Experiment
 
-__all__ = ["run_cutting", "run_friction", "run_relaxation", "relaxation_long_time_modulus"]
+__all__ = ["run_cutting", "run_friction", "run_relaxation", "relaxation_long_time_modulus",
+           "relaxation_start_values"]
 
 
 def _experiments(dataset: Dataset, kind: str, stage: str) -> list[Experiment]:
@@ -169,11 +170,7 @@ def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike) -> list[Relaxat
         except NeedleIdError as exc:
             raise StageError(f"{stage}: experiment '{e.id}' of '{dataset.name}': {exc}") from exc
     inputs = _inputs(exps, ("force",))
-    try:
-        sv = start_values_for_tissue(list(fits.values()), tissue=dataset.phantom.get("tissue"),
-                                     youngs_modulus_Pa=dataset.phantom.get("youngs_modulus_Pa"))
-    except NeedleIdError as exc:
-        raise StageError(f"{stage}: dataset '{dataset.name}': {exc}") from exc
+    sv = relaxation_start_values(dataset, list(fits.values()))
     with atomic_output_dir(out_dir) as out:
         plots = {f"relaxation_{k}.png": v for k, v in fits.items()}
         sections = {f"{k} Kelvin-Voigt": v for k, v in fits.items()}
@@ -185,6 +182,19 @@ def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike) -> list[Relaxat
                inputs, plots)
         write_tissue_start_file(out / "tissue_start.toml", sv, inputs=inputs)
     return list(fits.values())
+
+
+def relaxation_start_values(dataset: Dataset, fits: list[RelaxationFit]) -> dict[str, Any]:
+    """K_s and C_s start values and bounds for the final fit from the relaxation fits.
+
+    The same dictionary :func:`run_relaxation` writes to ``tissue_start.toml``
+    (see :func:`needle_id.identify.relaxation.start_values_for_tissue`).
+    """
+    try:
+        return start_values_for_tissue(list(fits), tissue=dataset.phantom.get("tissue"),
+                                       youngs_modulus_Pa=dataset.phantom.get("youngs_modulus_Pa"))
+    except NeedleIdError as exc:
+        raise StageError(f"relaxation identification: dataset '{dataset.name}': {exc}") from exc
 
 
 def relaxation_long_time_modulus(dataset: Dataset, fits: list[RelaxationFit]) -> float | None:

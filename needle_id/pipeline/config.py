@@ -1,19 +1,42 @@
-"""Declarative pipeline files (``pipelines/*.toml``): which experiments calibrate, solver settings."""
+"""Declarative pipeline files (``pipelines/*.toml``): which experiments calibrate, solver
+settings and model options.
+
+The default pipeline ships inside the package (``needle_id/pipelines/``), so an
+installed wheel finds it; ``pipelines/`` of the source tree holds the same file
+for users to copy (a test keeps the two identical).
+"""
 
 from __future__ import annotations
 
-import tomllib
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import DatasetError
+from ..errors import DatasetError, NeedleIdError
 from ..identify.problem import FITTABLE_PARAMETERS
+from ..io.toml import TOMLDecodeError, read_toml
 
-__all__ = ["PipelineConfig", "load_pipeline", "DEFAULT_PIPELINE"]
+__all__ = ["PipelineConfig", "load_pipeline", "DEFAULT_PIPELINE", "PACKAGED_PIPELINES", "MODEL_OPTIONS"]
+
+#: Pipeline files shipped with the package.
+PACKAGED_PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 
 #: The pipeline used when none is given.
-DEFAULT_PIPELINE = Path(__file__).resolve().parents[2] / "pipelines" / "paper-protocol.toml"
+DEFAULT_PIPELINE = PACKAGED_PIPELINES / "paper-protocol.toml"
+
+#: SimulationSettings fields a pipeline's ``[fit]`` table sets (numerics), not ``[model]``.
+_NUMERICS_IN_FIT = {"n_modes": "fit.n_modes", "step_m": "fit.step_mm"}
+
+
+def _model_option_names() -> tuple[str, ...]:
+    from ..model import SimulationSettings
+
+    return tuple(f.name for f in dataclasses.fields(SimulationSettings) if f.name not in _NUMERICS_IN_FIT)
+
+
+#: Names a ``[model]`` table may set (every SimulationSettings option except the numerics of ``[fit]``).
+MODEL_OPTIONS = _model_option_names()
 
 _SCHEMA = "needle-id pipeline 1"
 
@@ -37,12 +60,24 @@ class PipelineConfig:
     grid_step_mm: float = 1.0
     min_depth_mm: float = 3.0
     tracking_axis: str = "auto"
+    model: tuple[tuple[str, Any], ...] = ()
     source: str = ""
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def as_settings(self) -> dict[str, Any]:
         """Everything that changes results (part of the stage cache keys)."""
         return {k: v for k, v in self.__dict__.items() if k not in ("raw", "source", "description")}
+
+    @property
+    def model_options(self) -> dict[str, Any]:
+        """Model options passed to :class:`SimulationSettings` (``entry`` and the ``[model]`` table)."""
+        return dict(entry=self.entry, **dict(self.model))
+
+    def simulation_settings(self):
+        """The :class:`SimulationSettings` of the final fit and validation."""
+        from ..model import SimulationSettings
+
+        return SimulationSettings(n_modes=self.n_modes, step_m=1e-3 * self.step_mm, **self.model_options)
 
 
 def _get(table: dict, key: str, kind: type | tuple, path: Path, where: str, default: Any = None,
@@ -64,12 +99,12 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
     """Read and check a pipeline file; an invalid file raises DatasetError naming the key."""
     path = Path(path) if path is not None else DEFAULT_PIPELINE
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = read_toml(path)
     except OSError as exc:
         raise DatasetError(f"cannot read pipeline file: {exc.strerror or exc}", path=path) from None
-    except tomllib.TOMLDecodeError as exc:
+    except TOMLDecodeError as exc:
         raise DatasetError(f"not valid TOML: {exc}", path=path) from None
-    allowed = {"schema", "name", "description", "calibration", "fit", "tracking"}
+    allowed = {"schema", "name", "description", "calibration", "fit", "tracking", "model"}
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise DatasetError(f"unknown top-level key(s) {unknown}; allowed {sorted(allowed)}", path=path)
@@ -104,6 +139,8 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
     n_starts = _get(fit, "n_starts", int, path, "fit.", default=3)
     if n_starts < 1:
         raise DatasetError("fit.n_starts must be >= 1", path=path)
+    model = _model_table(_get(raw, "model", dict, path, "", default={}), entry, "entry" in fit, path)
+    entry = model.pop("entry", entry)
     return PipelineConfig(
         name=_get(raw, "name", str, path, "", default=path.stem),
         description=_get(raw, "description", str, path, "", default=""),
@@ -116,4 +153,23 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
         grid_step_mm=_get(fit, "grid_step_mm", float, path, "fit.", default=1.0),
         min_depth_mm=_get(fit, "min_depth_mm", float, path, "fit.", default=3.0),
         tracking_axis=_get(trk, "axis", str, path, "tracking.", default="auto"),
-        source=str(path), raw=raw)
+        model=tuple(sorted(model.items())), source=str(path), raw=raw)
+
+
+def _model_table(table: dict[str, Any], entry: str, entry_in_fit: bool, path: Path) -> dict[str, Any]:
+    """Check a ``[model]`` table: option names of SimulationSettings, values it accepts."""
+    from ..model import SimulationSettings
+
+    for k in table:
+        if k in _NUMERICS_IN_FIT:
+            raise DatasetError(f"model.{k}: a numerical setting, set {_NUMERICS_IN_FIT[k]} instead", path=path)
+        if k not in MODEL_OPTIONS:
+            raise DatasetError(f"unknown model option model.{k}; known: {', '.join(MODEL_OPTIONS)}", path=path)
+    if "entry" in table and entry_in_fit:
+        raise DatasetError("entry is set both in [fit] and [model]; keep it in [model]", path=path)
+    opts = dict(table)
+    try:
+        SimulationSettings(**dict(dict(entry=entry), **opts))
+    except (NeedleIdError, TypeError, ValueError) as exc:
+        raise DatasetError(f"[model]: {exc}", path=path) from None
+    return opts

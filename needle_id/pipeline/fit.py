@@ -1,23 +1,48 @@
-"""``needle-id fit``: from a raw dataset to identified parameters and a report."""
+"""``needle-id fit``: from a raw dataset to identified parameters and a report.
+
+Order: the whole dataset is validated first (a cached stage, seconds); an error
+in a friction, cutting, relaxation or calibration record, or in the manifest,
+stops the run before anything is tracked.  An insertion with an error drops out
+of its condition (its tracking stage fails with the validation message); the
+final fit runs while every condition keeps at least one usable repeat.
+
+Where the report goes (see ``docs/outputs.md``): a run whose final fit and
+validation finished writes its report into ``out`` (replacing the previous one)
+and removes ``out/last-failed``; any other run leaves the previous report in
+``out`` untouched and writes its own report, naming what failed, into
+``out/last-failed``.
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..data import open_dataset
+from ..data import Dataset, open_dataset
+from ..errors import StageError
+from ..io.atomic import atomic_output_dir
 from .config import PipelineConfig, load_pipeline
-from .runner import StageOutcome, run_stages
+from .runner import Stage, StageContext, StageOutcome, run_stages
 from .stages import build_stages
 
-__all__ = ["FitRun", "run_fit"]
+__all__ = ["FitRun", "run_fit", "check_stage", "FAILED_DIR"]
+
+#: Sub-folder of the output folder that receives the report of a run that failed.
+FAILED_DIR = "last-failed"
 
 
 @dataclass(frozen=True)
 class FitRun:
-    """Outcome of :func:`run_fit`."""
+    """Outcome of :func:`run_fit`.
+
+    ``report_dir`` is where this run's report went: ``out_dir`` when the run
+    succeeded, ``out_dir / "last-failed"`` otherwise (the previous report in
+    ``out_dir`` is then kept).  ``warnings`` name inputs that dropped out.
+    """
 
     dataset: str
     out_dir: Path
@@ -25,15 +50,96 @@ class FitRun:
     outcomes: dict[str, StageOutcome]
     files: dict[str, Path]
     seconds: float
+    report_dir: Path = Path()
+    warnings: tuple[str, ...] = ()
+    check: Any = field(default=None, repr=False)
 
     @property
     def ok(self) -> bool:
-        """True when every stage finished (done or cached)."""
-        return all(o.status in ("done", "cached") for o in self.outcomes.values())
+        """True when every stage finished (done or cached) and the fit ran."""
+        return self.usable and all(o.status in ("done", "cached") for o in self.outcomes.values())
+
+    @property
+    def usable(self) -> bool:
+        """True when the final fit and the validation finished (some insertions may have dropped out)."""
+        return all(n in self.outcomes and self.outcomes[n].status in ("done", "cached")
+                   for n in ("final-fit", "validation"))
+
+    def summary(self) -> str:
+        """A few lines for the terminal: fitted values, RMSEs, where the report is."""
+        lines = []
+        ff, val = self.outcomes.get("final-fit"), self.outcomes.get("validation")
+        if ff is not None and ff.status in ("done", "cached"):
+            txt = ", ".join(f"{k} = {x:.4g}" for k, x in ff.result.values.items())
+            lines.append(f"{self.dataset}: {txt}; RMSE {1e3 * ff.result.fit['rmse_m']:.3f} mm")
+        if val is not None and val.status in ("done", "cached") and val.result.validation_rmse_mm is not None:
+            lines.append(f"validation RMSE {val.result.validation_rmse_mm:.3f} mm on held-out insertions")
+        reused = sum(o.status == "cached" for o in self.outcomes.values())
+        if self.usable:
+            lines.append(f"report: {self.report_dir / 'report.md'} ({self.seconds:.1f} s; {reused} stage(s) reused)")
+        else:
+            kept = (self.out_dir / "report.md").exists()
+            lines.append(f"run FAILED; {'the previous report in ' + str(self.out_dir) + ' is kept; ' if kept else ''}"
+                         f"this run's report: {self.report_dir / 'report.md'} ({self.seconds:.1f} s)")
+        return "\n".join(lines)
 
     def failures(self) -> list[StageOutcome]:
         """Failed and skipped stages."""
         return [o for o in self.outcomes.values() if o.status in ("failed", "skipped")]
+
+
+def _check(ds: Dataset):
+    def run(ctx: StageContext) -> dict:
+        from ..data.validation import validate_dataset
+
+        rep = validate_dataset(ds.root)
+        return dict(errors=[dict(file=i.file, message=i.message, experiment=i.experiment) for i in rep.errors],
+                    warnings=[dict(file=i.file, message=i.message, experiment=i.experiment)
+                              for i in rep.warnings],
+                    text=rep.format())
+    return run
+
+
+def check_stage(ds: Dataset) -> Stage:
+    """The dataset-validation stage (keyed on the bytes of every file of the dataset)."""
+    return Stage("dataset-check", _check(ds), inputs=(ds.root,), describe=f"dataset {ds.root}",
+                 code=("needle_id.data", "needle_id.pipeline.fit"))
+
+
+def _excluded(ds: Dataset, errors: list[dict]) -> tuple[dict[str, str], list[str]]:
+    """Insertions with validation errors (id -> message) and the errors that stop the run."""
+    kinds = {e.id: e.kind for e in ds.experiments()}
+    drop: dict[str, str] = {}
+    fatal: list[str] = []
+    for e in errors:
+        text = f"{e['file']}: {e['message']}"
+        if e["experiment"] is not None and kinds.get(e["experiment"]) == "insertion":
+            drop.setdefault(e["experiment"], text)
+        else:
+            fatal.append(text)
+    return drop, fatal
+
+
+def _failing(reason: str):
+    def run(ctx: StageContext) -> None:
+        raise StageError(f"input failed dataset validation: {reason}")
+    return run
+
+
+def _publish(tmp: Path, out_dir: Path) -> None:
+    """Move the report files of ``tmp`` into ``out_dir`` (each file atomically) and drop last-failed."""
+    for f in sorted(tmp.iterdir()):
+        dst = out_dir / f.name
+        if f.is_dir():
+            old = out_dir / f".{f.name}.old-{os.getpid()}"
+            if dst.exists():
+                os.replace(dst, old)
+            os.replace(f, dst)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(f, dst)
+    tmp.rmdir()
+    shutil.rmtree(out_dir / FAILED_DIR, ignore_errors=True)
 
 
 def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | Path | None = None, *,
@@ -45,10 +151,11 @@ def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | 
     dataset : path
         Raw dataset folder (read-only).
     pipeline : path, optional
-        Pipeline file (default ``pipelines/paper-protocol.toml``).
+        Pipeline file (default: the packaged ``paper-protocol.toml``).
     out : path, optional
         Output folder (default ``reports/<dataset-name>``). Finished stages in
-        ``out/stages`` are reused when their inputs are unchanged.
+        ``out/stages`` are reused when the bytes they read, their settings and
+        their code are unchanged.
     progress : bool
         Show a progress bar (tqdm) on stderr.
     force : bool
@@ -58,9 +165,22 @@ def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | 
     ds = open_dataset(dataset)
     cfg = load_pipeline(pipeline)
     out_dir = Path(out) if out is not None else Path("reports") / ds.name
+    out_dir.mkdir(parents=True, exist_ok=True)
+    chk = run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"]
+    warnings: list[str] = []
+    if chk.status not in ("done", "cached"):
+        raise StageError(chk.message.splitlines()[0])
+    drop, fatal = _excluded(ds, chk.result["errors"])
     stages = build_stages(ds, cfg, out_dir)
+    if fatal:
+        stages = []
+        warnings += [f"dataset validation: {t}" for t in fatal]
+    else:
+        stages = [Stage(s.name, _failing(drop[s.name[6:]]), s.depends_on, s.inputs, s.settings, s.describe,
+                        s.code, s.tolerate) if s.name.startswith("track-") and s.name[6:] in drop else s
+                  for s in stages]
     bar: Any = None
-    if progress:
+    if progress and stages:
         from tqdm import tqdm
 
         bar = tqdm(total=len(stages), desc=f"needle-id fit {ds.name}", unit="stage", leave=True)
@@ -75,8 +195,29 @@ def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | 
     finally:
         if bar is not None:
             bar.close()
+    outcomes = {"dataset-check": chk, **outcomes}
+    ff = outcomes.get("final-fit")
+    if ff is not None and ff.status in ("done", "cached"):
+        warnings += [f"insertion '{k}' left out of its condition: {v}" for k, v in ff.result.dropped.items()]
+    warnings += [o.message.splitlines()[0] for o in outcomes.values() if o.status in ("failed", "skipped")
+                 and not (ff is not None and ff.status in ("done", "cached") and o.name.startswith("track-"))]
     from ..reports.fit_report import write_fit_report
 
+    usable = all(n in outcomes and outcomes[n].status in ("done", "cached") for n in ("final-fit", "validation"))
     secs = time.perf_counter() - t0
-    files = write_fit_report(out_dir, ds, cfg, outcomes, secs)
-    return FitRun(ds.name, out_dir, cfg, outcomes, files, time.perf_counter() - t0)
+    if usable:
+        tmp = out_dir / f".report-tmp-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        write_fit_report(tmp, ds, cfg, outcomes, secs, stages_dir=out_dir / "stages", warnings=tuple(warnings))
+        _publish(tmp, out_dir)
+        report_dir = out_dir
+    else:
+        report_dir = out_dir / FAILED_DIR
+        with atomic_output_dir(report_dir) as tmp:
+            write_fit_report(tmp, ds, cfg, outcomes, secs, stages_dir=out_dir / "stages",
+                             warnings=tuple(warnings))
+            (tmp / "dataset-check.txt").write_text(chk.result["text"] + "\n")
+    files = {p.name: p for p in sorted(report_dir.iterdir()) if not p.name.startswith(".")
+             and p.name not in ("stages", FAILED_DIR)}
+    return FitRun(ds.name, out_dir, cfg, outcomes, files, time.perf_counter() - t0, report_dir,
+                  tuple(warnings), chk.result)

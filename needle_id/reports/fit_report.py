@@ -1,14 +1,18 @@
 """The report of ``needle-id fit``: params.json, Tables I/III/IV (CSV, Markdown, LaTeX),
-report.md and a self-contained report.html, provenance.json.
+report.md and a self-contained report.html, provenance.json, figures/.
 
-A plain function of the stage outcomes; it never recomputes anything.
+A plain function of the stage outcomes (typed results of
+:mod:`needle_id.pipeline.stage_results`); it never recomputes anything.  The
+report is written into a folder given by the caller (see
+:func:`needle_id.pipeline.fit.run_fit` for where a run's report goes).
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import os
+import math
+import shutil
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -16,18 +20,27 @@ import pandas as pd
 
 from ..io.atomic import write_json
 from ..io.provenance import provenance
-from .formats import to_latex, to_markdown
+from .formats import format_value, to_latex, to_markdown
 from .tables import table1
 
-__all__ = ["write_fit_report", "parameter_records", "table1_entry"]
+__all__ = ["write_fit_report", "parameter_records", "table1_entry", "ci95"]
 
 _SHORT = {"stiffness_Ks_N_m2": ("K_s", "N/m^2"), "damping_Cs_Ns_m2": ("C_s", "N s/m^2"),
           "K_I0_Pa_sqrt_m": ("K_I0", "Pa sqrt(m)")}
 
 
-def _res(outcomes: Mapping[str, Any], name: str) -> dict | None:
+def _res(outcomes: Mapping[str, Any], name: str) -> Any:
     o = outcomes.get(name)
     return o.result if o is not None and o.status in ("done", "cached") else None
+
+
+def ci95(interval: Any) -> list[float] | None:
+    """A 95 % interval as ``[lo, hi]``, or ``None`` when either end is missing or not finite."""
+    if interval is None:
+        return None
+    lo, hi = interval
+    ok = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (lo, hi))
+    return [float(lo), float(hi)] if ok else None
 
 
 def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
@@ -35,34 +48,35 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
     recs: list[dict] = []
     fr = _res(outcomes, "friction")
     if fr:
-        tab = fr["table"]["parameters"]
+        tab = fr.table["parameters"]
         units = {"coulomb_N_m": "N/m", "static_N_m": "N/m", "stribeck_velocity_m_s": "m/s",
                  "viscous_Ns_m2": "N s/m^2", "bristle_stiffness_N_m2": "N/m^2", "bristle_damping_Ns_m2": "N s/m^2"}
-        for k, v in fr["lugre"].items():
+        for k, v in vars(fr.lugre).items():
             t = tab.get(k, {})
-            recs.append(dict(parameter=k, value=v, stderr=t.get("stderr"), ci95=t.get("ci95"), unit=units.get(k, ""),
+            recs.append(dict(parameter=k, value=v, stderr=t.get("stderr"), ci95=ci95(t.get("ci95")),
+                             unit=units.get(k, ""),
                              identifiable=t.get("identifiable", True),
                              obtained="LuGre fit of the friction experiment (steady map + pre-sliding)"))
     cu = _res(outcomes, "cutting")
     if cu:
-        for k, e in cu["estimates"].items():
+        for k, e in cu.estimates.items():
             recs.append(dict(parameter=k, value=e["value"], stderr=e["stderr"], ci95=None,
                              unit={"K_I0_Pa_sqrt_m": "Pa sqrt(m)", "limiting_crack_speed_m_s": "m/s"}.get(k, "-"),
                              identifiable=e["identifiable"], note=e.get("note", ""),
                              obtained="fracture model (20)-(22) fitted to the axial cutting force per velocity"))
-        recs.append(dict(parameter="youngs_modulus_Pa", value=cu["E_Pa"], stderr=None, ci95=None, unit="Pa",
-                         identifiable=True, obtained=f"from the {cu['E_source']}"))
+        recs.append(dict(parameter="youngs_modulus_Pa", value=cu.E_Pa, stderr=None, ci95=None, unit="Pa",
+                         identifiable=True, obtained=f"from the {cu.E_source}"))
     ff = _res(outcomes, "final-fit")
     if ff:
-        for k, v in ff["values"].items():
+        for k, v in ff.values.items():
             short, unit = _SHORT[k]
-            rows = {r["field"]: r for r in ff["fit"]["parameters"]}
+            rows = {r["field"]: r for r in ff.fit["parameters"]}
             r = rows.get(k, {})
-            recs.append(dict(parameter=k, value=v, stderr=ff["stderr"].get(k), ci95=ff["intervals"].get(k),
+            recs.append(dict(parameter=k, value=v, stderr=ff.stderr.get(k), ci95=ci95(ff.intervals.get(k)),
                              unit=unit, identifiable=True, start=r.get("start"),
                              bounds=[r.get("lower_bound"), r.get("upper_bound")],
                              obtained=("nonlinear least squares through the simulator on "
-                                       + ", ".join(ff["calibration_conditions"])
+                                       + ", ".join(ff.calibration_conditions)
                                        + "; start and bounds from the relaxation (Kelvin-Voigt) fits")))
     return recs
 
@@ -74,15 +88,15 @@ def table1_entry(name: str, outcomes: Mapping[str, Any]) -> dict:
     if cu:
         for key, out in (("limiting_crack_speed_m_s", "V_l_m_s"), ("K_I0_Pa_sqrt_m", "K_I0_Pa_sqrt_m"),
                          ("crack_exponent_m", "m")):
-            est = cu["estimates"].get(key, {})
+            est = cu.estimates.get(key, {})
             e[out] = est.get("value") if est.get("identifiable") else "not identifiable"
-        e["cutting_rmse_N"], e["E_Pa"] = cu["rmse_N"], cu["E_Pa"]
+        e["cutting_rmse_N"], e["E_Pa"] = cu.rmse_N, cu.E_Pa
     if ff:
-        e["K_s_N_m2"] = ff["values"].get("stiffness_Ks_N_m2")
-        e["C_s_Ns_m2"] = ff["values"].get("damping_Cs_Ns_m2")
-        e["deflection_rmse_m"] = ff["fit"]["rmse_m"]
+        e["K_s_N_m2"] = ff.values.get("stiffness_Ks_N_m2")
+        e["C_s_Ns_m2"] = ff.values.get("damping_Cs_Ns_m2")
+        e["deflection_rmse_m"] = ff.fit["rmse_m"]
     if val:
-        e["validation_rmse_m"] = 1e-3 * val["validation_rmse_mm"] if val["validation_rmse_mm"] else None
+        e["validation_rmse_m"] = 1e-3 * val.validation_rmse_mm if val.validation_rmse_mm is not None else None
     return e
 
 
@@ -96,20 +110,30 @@ def _img(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
 
 
+def _float_html(v: float) -> str:
+    return format_value(float(v))
+
+
 def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[str, Any],
-                     run_seconds: float) -> dict[str, Path]:
-    """Write the report files into ``out_root`` (each file atomically) and return their paths."""
-    out_root = Path(out_root)
-    stages = out_root / "stages"
-    tmp = out_root / f".report-tmp-{os.getpid()}"
+                     run_seconds: float, *, stages_dir: Path | None = None,
+                     warnings: tuple[str, ...] = ()) -> dict[str, Path]:
+    """Write the report files into the folder ``out_root`` and return their paths.
+
+    ``stages_dir`` (default ``out_root/stages``) holds the stage folders the figures
+    are copied from into ``out_root/figures``, so a report stays complete when later
+    runs replace stage folders.  ``warnings`` are listed in the report (inputs that
+    dropped out, failed stages).
+    """
+    tmp = Path(out_root)
+    stages = Path(stages_dir) if stages_dir is not None else tmp / "stages"
     tmp.mkdir(parents=True, exist_ok=True)
     recs = parameter_records(outcomes)
     t1 = table1([table1_entry(dataset.name, outcomes)])
     _write_table(tmp, "table1", t1, f"Identified model parameters of {dataset.name} (cf. paper Table I)")
     val = _res(outcomes, "validation")
-    t3 = pd.DataFrame(val["table3"]) if val else pd.DataFrame()
-    t4 = pd.DataFrame(val["table4"]) if val else pd.DataFrame()
-    bf = pd.DataFrame(val["base_forces"]) if val else pd.DataFrame()
+    t3 = pd.DataFrame(val.table3) if val else pd.DataFrame()
+    t4 = pd.DataFrame(val.table4) if val else pd.DataFrame()
+    bf = pd.DataFrame(val.base_forces) if val else pd.DataFrame()
     _write_table(tmp, "table3", t3, "Measured and simulated tip deflection per condition (cf. Table III)")
     _write_table(tmp, "table4", t4, "Kinematic bicycle model per condition beside the dynamic model (cf. Table IV)")
     status = pd.DataFrame([dict(stage=o.name, status=o.status, seconds=round(o.seconds, 2),
@@ -123,15 +147,17 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
     ff = _res(outcomes, "final-fit")
     cu = _res(outcomes, "cutting")
     write_json(tmp / "params.json", dict(dataset=dataset.name, pipeline=cfg.name, parameters=recs,
-                                         cutting=None if cu is None else dict(rmse_N=cu["rmse_N"],
-                                                                              E_source=cu["E_source"]),
+                                         table1=table1_entry(dataset.name, outcomes),
+                                         cutting=None if cu is None else dict(rmse_N=cu.rmse_N,
+                                                                              E_source=cu.E_source),
                                          final_fit=None if ff is None else dict(
-                                             rmse_m=ff["fit"]["rmse_m"], n_calls=ff["fit"]["n_calls"],
-                                             fit_time_s=ff["fit"]["fit_time_s"], multistart=ff["fit"]["multistart"],
-                                             correlation=ff["fit"]["correlation"], guard=ff["fit"]["guard"]),
+                                             rmse_m=ff.fit["rmse_m"], n_calls=ff.fit["n_calls"],
+                                             fit_time_s=ff.fit["fit_time_s"], multistart=ff.fit["multistart"],
+                                             correlation=ff.fit["correlation"], guard=ff.fit["guard"],
+                                             dropped=ff.dropped),
                                          validation=None if val is None else dict(
-                                             validation_rmse_mm=val["validation_rmse_mm"],
-                                             calibration_rmse_mm=val["calibration_rmse_mm"]),
+                                             validation_rmse_mm=val.validation_rmse_mm),
+                                         warnings=list(warnings),
                                          stages={o.name: o.status for o in outcomes.values()}))
     figs: list[tuple[str, Path]] = []
     for title, rel in (("Deflection per condition (cf. Figs. 5-7)", "validation/deflection_conditions.png"),
@@ -143,14 +169,22 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
             figs.append((title, p))
     for p in sorted((stages / "relaxation" / "report").glob("*.png"))[:3]:
         figs.append((f"Relaxation: {p.stem}", p))
+    (tmp / "figures").mkdir(exist_ok=True)
+    copied: list[tuple[str, Path]] = []
+    for t, p in figs:
+        dst = tmp / "figures" / f"{p.relative_to(stages).parts[0]}-{p.name}"
+        shutil.copyfile(p, dst)
+        copied.append((t, dst))
     md = [f"# needle-id report: {dataset.name}", "",
           f"Pipeline `{cfg.name}` ({cfg.source}); needle-id {prov['package_version']}, "
           f"git {prov['git_commit'] or 'unknown'}; total run time {run_seconds:.1f} s.", "",
           cfg.description, ""]
+    if warnings:
+        md += ["## Warnings", ""] + [f"- {w}" for w in warnings] + [""]
     if ff:
-        fit = ff["fit"]
+        fit = ff.fit
         md += ["## Final fit", "",
-               f"Calibration conditions: {', '.join(ff['calibration_conditions'])}. RMSE {1e3 * fit['rmse_m']:.3f} mm "
+               f"Calibration conditions: {', '.join(ff.calibration_conditions)}. RMSE {1e3 * fit['rmse_m']:.3f} mm "
                f"over {fit['n_points']} points; {fit['n_calls']} simulator calls in {fit['fit_time_s']:.1f} s; "
                f"convergence guard: max change {1e3 * fit['guard']['max_change_m']:.4f} mm at half step "
                f"({'converged' if fit['guard']['converged'] else 'NOT converged'}).", "",
@@ -158,9 +192,9 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
                                                             "ci95_high", "unit", "start", "lower_bound",
                                                             "upper_bound"]]),
                "Multi-start optima:", "", to_markdown(pd.DataFrame(fit["multistart"])), ""]
-    if val:
-        md += [f"Validation RMSE (insertions not used for calibration): {val['validation_rmse_mm']:.3f} mm; "
-               f"calibration RMSE {val['calibration_rmse_mm']:.3f} mm.", ""]
+    if val and val.validation_rmse_mm is not None:
+        md += [f"Validation RMSE (RMS over the insertions not used for calibration of each condition's "
+               f"RMSE): {val.validation_rmse_mm:.3f} mm. Per-condition RMSEs are in Table III.", ""]
     md += ["## Table I (identified parameters)", "", to_markdown(t1),
            "## Table III (tip deflection per condition)", "", to_markdown(t3) if len(t3) else "not available\n",
            "## Table IV (kinematic bicycle model per condition)", "", to_markdown(t4) if len(t4) else "not available\n",
@@ -168,27 +202,27 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
            "## All parameters", "", to_markdown(pd.DataFrame(recs)[["parameter", "value", "stderr", "unit",
                                                                   "identifiable", "obtained"]]) if recs else "",
            "## Stages", "", to_markdown(status), "## Figures", ""]
-    md += [f"### {t}\n\n![{t}](stages/{p.relative_to(stages)})\n" for t, p in figs]
+    md += [f"### {t}\n\n![{t}](figures/{p.name})\n" for t, p in copied]
     (tmp / "report.md").write_text("\n".join(md) + "\n")
     body = [f"<h1>needle-id report: {html.escape(dataset.name)}</h1>",
             f"<p>Pipeline <code>{html.escape(cfg.name)}</code>; needle-id {prov['package_version']}; "
             f"run time {run_seconds:.1f} s.</p><p>{html.escape(cfg.description)}</p>"]
+    if warnings:
+        body += ["<h2>Warnings</h2><ul>"] + [f"<li>{html.escape(w)}</li>" for w in warnings] + ["</ul>"]
     if ff:
-        body += ["<h2>Final fit</h2>", pd.DataFrame(ff["fit"]["parameters"]).to_html(index=False),
-                 "<h3>Multi-start</h3>", pd.DataFrame(ff["fit"]["multistart"]).to_html(index=False)]
+        body += ["<h2>Final fit</h2>",
+                 pd.DataFrame(ff.fit["parameters"]).to_html(index=False, float_format=_float_html, na_rep="–"),
+                 "<h3>Multi-start</h3>",
+                 pd.DataFrame(ff.fit["multistart"]).to_html(index=False, float_format=_float_html, na_rep="–")]
     for title, df in (("Table I", t1), ("Table III", t3), ("Table IV", t4), ("Base forces", bf),
                       ("Stages", status)):
-        body += [f"<h2>{title}</h2>", df.to_html(index=False, na_rep="–") if len(df) else "<p>not available</p>"]
-    for t, p in figs:
+        body += [f"<h2>{title}</h2>", df.to_html(index=False, na_rep="–", float_format=_float_html)
+                 if len(df) else "<p>not available</p>"]
+    for t, p in copied:
         body += [f"<h3>{html.escape(t)}</h3>", f'<img src="{_img(p)}" style="max-width:100%">']
     (tmp / "report.html").write_text(
         "<!DOCTYPE html><html><head><meta charset='utf-8'><title>needle-id report</title>"
         "<style>body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;"
         "font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}</style></head><body>"
         + "\n".join(body) + "</body></html>\n")
-    written = {}
-    for f in sorted(tmp.iterdir()):
-        os.replace(f, out_root / f.name)
-        written[f.name] = out_root / f.name
-    tmp.rmdir()
-    return written
+    return {f.name: f for f in sorted(tmp.iterdir())}

@@ -1,0 +1,112 @@
+"""Insertions of a dataset as the final fit and validation see them: conditions, tracked
+curves, the measurement per condition (with failed repeats dropped) and the model."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from ..data import Dataset, Experiment
+from ..errors import StageError
+from ..params import TissueParams
+from .config import PipelineConfig
+
+__all__ = ["condition_of", "insertion_curve", "Measurements", "measurements", "is_calibration",
+           "build_model"]
+
+
+def condition_of(exp: Experiment):
+    """The :class:`InsertionCondition` of an insertion experiment (repeats share it)."""
+    from ..identify.problem import InsertionCondition
+
+    s = exp.settings
+    rot = tuple(1e-3 * float(d) for d in s.get("rotations_mm", ()))
+    v = float(s["velocity_mm_s"])
+    name = f"v{v:02g}" + ("-rot" + "-".join(f"{1e3 * d:g}" for d in rot) if rot else "") \
+        + ("-tpl" if s.get("template") else "")
+    return InsertionCondition(name, 1e-3 * v, 1e-3 * float(s["depth_mm"]), rot, bool(s.get("template")))
+
+
+def insertion_curve(tip_track_csv: Path, min_depth_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tracked (depth [m], deflection [m]) of the advancing part of one insertion."""
+    df = pd.read_csv(tip_track_csv).dropna(subset=["tip_depth_mm", "tip_deflection_mm"])
+    if df.empty:
+        raise StageError(f"{tip_track_csv}: no frame with a tip")
+    d = df["tip_depth_mm"].to_numpy()
+    w = df["tip_deflection_mm"].to_numpy()
+    end = int(np.argmax(d >= d.max() - 0.2)) + 1          # up to the first arrival at full depth
+    d, w = d[:end], w[:end]
+    keep = (d >= min_depth_mm) & (d >= np.maximum.accumulate(d) - 0.5)
+    return 1e-3 * d[keep], 1e-3 * w[keep]
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """One :class:`DeflectionMeasurement` per condition and the insertions left out (id -> reason)."""
+
+    items: list[Any]
+    dropped: dict[str, str] = field(default_factory=dict)
+    experiments: dict[str, list[Experiment]] = field(default_factory=dict)
+
+
+def measurements(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
+                 file_of: Callable[[str, str], Path]) -> Measurements:
+    """Measured deflection per condition from the tracking stages' results.
+
+    An insertion whose tracking stage failed (absent from ``upstream``) or whose
+    track has no usable curve drops out of its condition with a reason; a
+    condition with no usable repeat left raises :class:`StageError` naming its
+    insertions.  ``file_of(stage, relative)`` resolves a stage's file.
+    """
+    from ..identify.problem import DeflectionMeasurement
+
+    groups: dict[str, tuple[Any, list]] = {}
+    exps: dict[str, list[Experiment]] = {}
+    members: dict[str, list[str]] = {}
+    dropped: dict[str, str] = {}
+    for exp in ds.experiments(kind="insertion"):
+        c = condition_of(exp)
+        members.setdefault(c.name, []).append(exp.id)
+        groups.setdefault(c.name, (c, []))
+        stage = f"track-{exp.id}"
+        tr = upstream.get(stage)
+        if tr is None:
+            dropped[exp.id] = f"stage {stage!r} failed"
+            continue
+        try:
+            curve = insertion_curve(file_of(stage, tr.tip_track), cfg.min_depth_mm)
+        except (StageError, OSError, KeyError, ValueError) as exc:
+            dropped[exp.id] = f"unusable track: {exc}"
+            continue
+        if curve[0].size < 3:
+            dropped[exp.id] = "fewer than 3 tracked points deeper than min_depth_mm"
+            continue
+        groups[c.name][1].append(curve)
+        exps.setdefault(c.name, []).append(exp)
+    empty = [n for n, (_, reps) in groups.items() if not reps]
+    if empty:
+        why = "; ".join(f"{n}: " + ", ".join(f"{e} ({dropped.get(e, '?')})" for e in members[n]) for n in empty)
+        raise StageError(f"condition(s) with no usable repeat: {why}")
+    items = [DeflectionMeasurement.from_repeats(c, reps, grid_step_m=1e-3 * cfg.grid_step_mm,
+                                                min_depth_m=1e-3 * cfg.min_depth_mm)
+             for c, reps in groups.values()]
+    return Measurements(items, dropped, exps)
+
+
+def is_calibration(c, cfg: PipelineConfig) -> bool:
+    """Whether condition ``c`` belongs to the pipeline's calibration set."""
+    v_ok = any(abs(1e3 * c.velocity_m_s - v) < 1e-6 for v in cfg.calibration_velocities_mm_s)
+    return (v_ok and (bool(c.rotation_depths_m) == cfg.calibration_rotations)
+            and (c.template == cfg.calibration_template))
+
+
+def build_model(ds: Dataset, tissue: TissueParams, cfg: PipelineConfig):
+    """The :class:`TissueModel` of the final fit (pipeline's free fields, numerics and model options)."""
+    from ..identify.problem import TissueModel
+
+    return TissueModel(ds.needle(), tissue, free=cfg.free, template=ds.template(),
+                       settings=cfg.simulation_settings())
