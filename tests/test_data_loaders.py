@@ -49,31 +49,31 @@ insertion_direction = [1.0, 0.0]
 id = "friction-1"
 kind = "friction"
 files = { ft = "friction/friction-1_ft.csv", robot = "friction/friction-1_robot.csv" }
-settings = { f_start_Hz = 0.05, f_end_Hz = 0.2, duration_s = 2.0, amplitude_mm = 10.0, mean_depth_mm = 60.0 }
+settings = { f_start_Hz = 0.05, f_end_Hz = 0.2, duration_s = 2.0, amplitude_mm = 4.0, mean_depth_mm = 5.0 }
 
 [[experiments]]
 id = "cut-v05-t1"
 kind = "cutting"
 files = { ft = "cutting/cut_ft.csv", robot = "cutting/cut_robot.csv" }
-settings = { velocity_mm_s = 5.0, depth_mm = 40.0, trial = 1, needle_length_mm = 60.0 }
+settings = { velocity_mm_s = 5.0, depth_mm = 8.0, trial = 1, needle_length_mm = 60.0 }
 
 [[experiments]]
 id = "relax-d05"
 kind = "relaxation"
 files = { force = "relaxation/relax-d05.csv" }
-settings = { depth_mm = 5.0, velocity_mm_s = 10.0, hold_s = 60.0, indenter = "flat" }
+settings = { depth_mm = 5.0, velocity_mm_s = 10.0, hold_s = 1.0, indenter = "flat" }
 
 [[experiments]]
 id = "ins-png"
 kind = "insertion"
 files = { ft = "insertion/ins-png/ft.csv", robot = "insertion/ins-png/robot.csv", frames = "insertion/ins-png/frames", frame_times = "insertion/ins-png/frame_times.csv" }
-settings = { velocity_mm_s = 5.0, depth_mm = 140.0, rotations_mm = [50.0], template = false, repeat = 1 }
+settings = { velocity_mm_s = 5.0, depth_mm = 9.0, rotations_mm = [5.0], template = false, repeat = 1 }
 
 [[experiments]]
 id = "ins-avi"
 kind = "insertion"
 files = { ft = "insertion/ins-avi/ft.csv", robot = "insertion/ins-avi/robot.csv", frames = "insertion/ins-avi/frames.avi", frame_times = "insertion/ins-avi/frame_times.csv" }
-settings = { velocity_mm_s = 5.0, depth_mm = 140.0, rotations_mm = [], template = true, repeat = 2 }
+settings = { velocity_mm_s = 5.0, depth_mm = 9.0, rotations_mm = [], template = true, repeat = 2 }
 
 [[experiments]]
 id = "calib"
@@ -217,7 +217,7 @@ def test_valid_dataset_api(dataset: Path) -> None:
                                   poisson_ratio=None)
         assert [e.id for e in ds.experiments(kind="insertion")] == ["ins-png", "ins-avi"]
         exp = ds.experiment("ins-png")
-        assert exp.settings["rotations_mm"] == (50.0,) and exp.settings["template"] is False
+        assert exp.settings["rotations_mm"] == (5.0,) and exp.settings["template"] is False
         assert exp.files["ft"] == dataset.absolute() / "insertion/ins-png/ft.csv"
         ft = exp.load_ft()
         assert list(ft.columns) == ["time_s", "Fx_N", "Fy_N", "Fz_N", "Mx_Nm", "My_Nm", "Mz_Nm"]
@@ -437,7 +437,7 @@ def _manifest_error(dataset: Path, old: str, new: str) -> str:
 
 
 def test_manifest_wrong_type(dataset: Path) -> None:
-    msg = _manifest_error(dataset, "velocity_mm_s = 5.0, depth_mm = 40.0", 'velocity_mm_s = "fast", depth_mm = 40.0')
+    msg = _manifest_error(dataset, "velocity_mm_s = 5.0, depth_mm = 8.0", 'velocity_mm_s = "fast", depth_mm = 8.0')
     assert "experiments[1].settings.velocity_mm_s: must be a finite number > 0, got 'fast' (str)" in msg
 
 
@@ -449,7 +449,7 @@ def test_manifest_wrong_types_elsewhere(dataset: Path) -> None:
 
 
 def test_missing_required_setting(dataset: Path) -> None:
-    msg = _manifest_error(dataset, "hold_s = 60.0, ", "")
+    msg = _manifest_error(dataset, "hold_s = 1.0, ", "")
     assert "experiments[2].settings: missing required setting 'hold_s'" in msg
 
 

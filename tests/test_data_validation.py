@@ -70,7 +70,7 @@ def test_valid_dataset_report(dataset: Path) -> None:
 def test_collects_all_problems(dataset: Path) -> None:
     edit_csv(dataset / "friction/friction-1_ft.csv", lambda ls: _set(ls, 5, 2, "nan"))
     (dataset / "cutting/cut_robot.csv").unlink()
-    edit_manifest(dataset, "hold_s = 60.0, ", "")
+    edit_manifest(dataset, "hold_s = 1.0, ", "")
     edit_manifest(dataset, 'kind = "calibration"', 'kind = "calibrate"')
     video = dataset / "insertion/ins-avi/frames.avi"
     video.write_bytes(video.read_bytes()[: video.stat().st_size // 2])
@@ -163,3 +163,32 @@ def test_cli_synth_parses(tmp_path: Path) -> None:
     args = parser.parse_args(["dataset", "synth", "--truth", "t.toml", "--out", str(tmp_path / "o"),
                               "--seed", "3"])
     assert args.seed == 3 and args.truth == "t.toml"
+
+
+def test_truncated_records_are_errors(dataset: Path) -> None:
+    """A force CSV cut to half its rows, or a robot log that stops short of the protocol's
+    depth, is reported with the file (issue 10)."""
+    ft = dataset / "insertion/ins-avi/ft.csv"
+    lines = ft.read_text().splitlines()
+    ft.write_text("\n".join(lines[: len(lines) // 2]) + "\n")
+    report = validate_dataset(dataset)
+    assert not report.ok
+    msg = {i.file: i.message for i in report.errors}
+    assert "insertion/ins-avi/ft.csv" in msg and "truncated" in msg["insertion/ins-avi/ft.csv"]
+    assert "robot log covers" in msg["insertion/ins-avi/ft.csv"]
+
+
+def test_truncated_robot_log_against_the_protocol(dataset: Path) -> None:
+    for name in ("cutting/cut_robot.csv", "cutting/cut_ft.csv"):
+        p = dataset / name
+        lines = p.read_text().splitlines()
+        p.write_text("\n".join(lines[: len(lines) // 2]) + "\n")
+    report = validate_dataset(dataset)
+    msgs = [i.message for i in report.errors if i.file == "cutting/cut_robot.csv"]
+    assert any("protocol's depth is 8 mm" in m for m in msgs), msgs
+    assert any("protocol needs at least" in m for m in msgs), msgs
+
+
+def test_missing_folder_is_named_as_such(tmp_path: Path) -> None:
+    report = validate_dataset(tmp_path / "nowhere")
+    assert not report.ok and "no such file or folder" in report.errors[0].message

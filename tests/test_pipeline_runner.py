@@ -72,3 +72,131 @@ def test_missing_input_and_cycles(tmp_path):
     with pytest.raises(StageError, match="cycle"):
         run_stages([Stage("a", lambda c: {}, depends_on=("b",)),
                     Stage("b", lambda c: {}, depends_on=("a",))], tmp_path / "r2")
+
+
+# --- issue 10: paths, content keys, code versions, typed results, tolerated failures ---------
+
+def _file_stages(src):
+    from needle_id.pipeline.stage_results import CameraResult
+
+    def write(ctx):
+        (ctx.out_dir / "sub").mkdir()
+        (ctx.out_dir / "sub" / "data.txt").write_text(src.read_text())
+        return CameraResult("sub/data.txt", 0.1, 0.2)
+
+    def read(ctx):
+        res = ctx.upstream["write"]
+        assert isinstance(res, CameraResult)
+        return {"text": ctx.upstream_file("write", res.file).read_text()}
+
+    return [Stage("write", write, inputs=(src,)), Stage("read", read, depends_on=("write",))]
+
+
+def test_results_name_files_relative_to_their_stage_and_work_from_any_cwd(tmp_path, monkeypatch):
+    src = tmp_path / "in.txt"
+    src.write_text("hello")
+    out = tmp_path / "run"                      # absolute
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path / "a")
+    first = run_stages(_file_stages(src), out)
+    assert first["read"].result == {"text": "hello"}
+    stored = json.loads((out / "stages" / "write" / "stage.json").read_text())["result"]
+    assert stored == {"type": "camera", "schema": 1,
+                      "data": {"file": "sub/data.txt", "mm_per_px": 0.1, "reprojection_error_px": 0.2}}
+    monkeypatch.chdir(tmp_path / "b")
+    second = run_stages(_file_stages(src), out)
+    assert {o.status for o in second.values()} == {"cached"}
+    assert second["write"].result == first["write"].result          # same object in memory and on disk
+    moved = tmp_path / "moved"
+    out.rename(moved)                                                # the output folder can move
+    third = run_stages(_file_stages(src) + [Stage("again", lambda ctx: {"t": ctx.upstream_file(
+        "write", ctx.upstream["write"].file).read_text()}, depends_on=("write",))], moved)
+    assert third["write"].status == "cached" and third["again"].result == {"t": "hello"}
+
+
+def test_cache_keys_on_content_not_path(tmp_path):
+    a, b = tmp_path / "x" / "in.txt", tmp_path / "y" / "other-name.txt"
+    for p in (a, b):
+        p.parent.mkdir()
+        p.write_text("same bytes")
+    calls = []
+
+    def st(src):
+        def f(ctx):
+            calls.append(1)
+            return {"ok": True}
+        return [Stage("s", f, inputs=(src,))]
+
+    run_stages(st(a), tmp_path / "run")
+    assert run_stages(st(b), tmp_path / "run")["s"].status == "cached" and len(calls) == 1
+    b.write_text("other bytes")
+    assert run_stages(st(b), tmp_path / "run")["s"].status == "done" and len(calls) == 2
+
+
+def test_stale_schema_recomputes(tmp_path):
+    src = tmp_path / "in.txt"
+    src.write_text("v")
+    out = tmp_path / "run"
+    run_stages(_file_stages(src), out)
+    meta = out / "stages" / "write" / "stage.json"
+    d = json.loads(meta.read_text())
+    d["result"]["schema"] = 0                          # written by another version of the class
+    meta.write_text(json.dumps(d))
+    again = run_stages(_file_stages(src), out)
+    assert again["write"].status == "done" and again["read"].result == {"text": "v"}
+
+
+def test_tolerated_upstream_failure_runs_the_stage_without_it(tmp_path):
+    def bad(ctx):
+        raise ValueError("broken video")
+
+    seen = {}
+
+    def agg(ctx):
+        seen.update(ctx.upstream)
+        return {"n": len(ctx.upstream)}
+
+    out = run_stages([Stage("a", lambda ctx: {"a": 1}), Stage("b", bad),
+                      Stage("c", agg, depends_on=("a", "b"), tolerate=("b",)),
+                      Stage("d", agg, depends_on=("b",))], tmp_path / "r")
+    assert out["c"].status == "done" and set(seen) == {"a"}
+    assert out["d"].status == "skipped" and "upstream stage(s) b (failed)" in out["d"].message
+
+
+def test_stage_code_version_follows_its_modules(tmp_path, monkeypatch):
+    """The key hashes the declared modules and what they import, not the whole package."""
+    from needle_id.pipeline import cache
+
+    pkg = tmp_path / "needle_id"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "a.py").write_text("from . import b\n\ndef f():\n    from needle_id import c\n")
+    (pkg / "sub" / "b.py").write_text("x = 1\n")
+    (pkg / "c.py").write_text("y = 1\n")
+    (pkg / "report.py").write_text("z = 1\n")
+    monkeypatch.setattr(cache, "_PKG_ROOT", pkg)
+    cache.module_closure.cache_clear()
+    cache.code_fingerprint.cache_clear()
+    assert cache.module_closure(("needle_id.sub.a",)) == (
+        "needle_id", "needle_id.c", "needle_id.sub", "needle_id.sub.a", "needle_id.sub.b")
+    k0 = cache.stage_key("s", "1", {}, [], {}, code=("needle_id.sub.a",))
+    (pkg / "report.py").write_text("z = 2  # a typo fixed in a module the stage does not use\n")
+    cache.code_fingerprint.cache_clear()
+    assert cache.stage_key("s", "1", {}, [], {}, code=("needle_id.sub.a",)) == k0
+    (pkg / "c.py").write_text("y = 2\n")                       # imported inside a function
+    cache.code_fingerprint.cache_clear()
+    assert cache.stage_key("s", "1", {}, [], {}, code=("needle_id.sub.a",)) != k0
+    cache.module_closure.cache_clear()
+    cache.code_fingerprint.cache_clear()
+
+
+def test_fit_stages_declare_code_that_exists():
+    from needle_id.pipeline.cache import module_closure
+    from needle_id.pipeline.stages import STAGE_CODE
+
+    for name, mods in STAGE_CODE.items():
+        closure = module_closure(tuple(mods))
+        assert "needle_id.reports.fit_report" not in closure or name in ("final-fit", "validation"), name
+    assert not any(m.startswith("needle_id.reports") for m in module_closure(STAGE_CODE["track"]))

@@ -295,13 +295,13 @@ def _truncation(exp: Experiment, spans: Mapping[str, tuple[float, float]],
         r0, r1 = spans["robot"]
         tol = max(SPAN_TOLERANCE_S, 0.05 * (r1 - r0))
         for key, (t0, t1) in spans.items():
-            if key == "robot":
+            if key in ("robot", "frame_times"):     # frames: their count is checked against frame_times
                 continue
             if t1 < r1 - tol or t0 > r0 + tol:
                 found.append(DatasetError(
                     f"covers {t0:.3f}..{t1:.3f} s but the robot log covers {r0:.3f}..{r1:.3f} s "
                     "(truncated record?)", path=exp.file(key)))
-            elif key != "frame_times" and t1 > r1 + tol:
+            elif t1 > r1 + tol:
                 found.append(DatasetError(
                     f"the robot log ends at {r1:.3f} s but this record runs to {t1:.3f} s "
                     "(truncated robot log?)", path=exp.file("robot")))
