@@ -30,7 +30,14 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     truth = Path(args.truth)
     if not truth.is_file():
         raise NeedleIdError(f"{truth}: truth file not found")
+    import sys
+    import time
+
+    t0 = time.perf_counter()
+    print(f"synthesizing {args.out} from {truth} (seed {args.seed}); the demo takes about 2 min ...",
+          file=sys.stderr, flush=True)
     synthesize_dataset(truth, Path(args.out), seed=args.seed)
+    print(f"synthesized in {time.perf_counter() - t0:.0f} s; validating ...", file=sys.stderr, flush=True)
     report = validate_dataset(args.out)
     print(f"wrote {args.out}")
     print(report.format())
@@ -54,5 +61,6 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                         description="Synthesize a raw dataset with the virtual rig, then validate it.")
     s.add_argument("--truth", required=True, metavar="TRUTH.toml", help="ground-truth parameters")
     s.add_argument("--out", required=True, metavar="DIR", help="output dataset folder")
-    s.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default: %(default)s)")
+    s.add_argument("--seed", type=int, default=1, metavar="N",
+                   help="random seed (default: %(default)s, the seed of the bundled demo dataset)")
     s.set_defaults(func=_cmd_synth)

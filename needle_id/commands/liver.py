@@ -3,19 +3,41 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
-__all__ = ["DEFAULT_OUT", "DEFAULT_ROOT", "add_parsers"]
+from ..errors import DatasetError
 
+__all__ = ["DEFAULT_OUT", "DEFAULT_ROOT", "ROOT_ENV", "liver_root", "add_parsers"]
+
+#: Environment variable naming the liver-axial-force folder.
+ROOT_ENV = "NEEDLE_ID_LIVER_ROOT"
+#: Tried (relative to the working directory) when neither ROOT nor the variable is given.
 DEFAULT_ROOT = Path("../shared/real/liver-axial-force")
 DEFAULT_OUT = Path("reports/liver-axial-force")
+
+
+def liver_root(root: str | os.PathLike | None = None) -> Path:
+    """The liver data folder: ``root``, else ``$NEEDLE_ID_LIVER_ROOT``, else :data:`DEFAULT_ROOT`.
+
+    Independent of where needle-id is installed; a missing folder is a clear error.
+    """
+    if root is not None:
+        path, how = Path(root), "given"
+    elif os.environ.get(ROOT_ENV):
+        path, how = Path(os.environ[ROOT_ENV]), f"from ${ROOT_ENV}"
+    else:
+        path, how = DEFAULT_ROOT, f"default; pass ROOT or set ${ROOT_ENV}"
+    if not path.is_dir():
+        raise DatasetError(f"no such folder ({how})", path=path)
+    return path
 
 
 def _cmd_liver(args: argparse.Namespace) -> int:
     from ..identify.liver import analyse_liver
 
     out = Path(args.out)
-    res = analyse_liver(args.root, out)
+    res = analyse_liver(liver_root(args.root), out)
     df = res.to_pandas()
     ok = df[df["status"] == "ok"]
     print(f"liver: {len(ok)}/{len(df)} trials analysed in {res.runtime_s:.1f} s; friction "
@@ -34,8 +56,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
             "liver recordings (de Jong & Dankelman 2017)")
     p = sub.add_parser("liver", help=text, description=text + ". Results go to "
                        f"{DEFAULT_OUT}/ unless --out is given; the dataset is only read.")
-    p.add_argument("root", metavar="ROOT", nargs="?", default=str(DEFAULT_ROOT),
-                   help=f"the liver-axial-force folder (default {DEFAULT_ROOT})")
+    p.add_argument("root", metavar="ROOT", nargs="?", default=None,
+                   help=f"the liver-axial-force folder (default: ${ROOT_ENV}, else {DEFAULT_ROOT} "
+                        "relative to the working directory)")
     p.add_argument("--out", metavar="DIR", default=str(DEFAULT_OUT),
                    help=f"result folder, written atomically (default {DEFAULT_OUT})")
     p.set_defaults(func=_cmd_liver)

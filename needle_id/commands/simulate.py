@@ -142,5 +142,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     _add_insertion_args(p)
     p.set_defaults(func=_cmd_convergence)
 
-    p = sub.add_parser("presets", help="list the literature parameter presets")
+    p = sub.add_parser("presets", help="list the literature parameter presets",
+                       description=("List the cited needle and tissue parameter presets (paper Tables I-II "
+                                    "and the literature they cite) with their key values."))
     p.set_defaults(func=_cmd_presets)
