@@ -5,7 +5,7 @@ from .forces import cutting_components_N, cutting_force_N, entry_factor, lugre_r
 from .modes import MAX_MODES, ModeSet, beta_roots, mode_set
 from .profile import InsertionProfile, RotationSchedule
 from .result import SimulationResult
-from .settings import DEFAULT_STEP_M, SimulationSettings
+from .settings import DEFAULT_STEP_M, ModelOptions, SimulationSettings, SolverSettings
 from .simulator import simulate, simulate_constant_velocity
 
 __all__ = [
@@ -17,6 +17,8 @@ __all__ = [
     "RotationSchedule",
     "SimulationResult",
     "SimulationSettings",
+    "ModelOptions",
+    "SolverSettings",
     "DEFAULT_STEP_M",
     "simulate",
     "simulate_constant_velocity",

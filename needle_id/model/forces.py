@@ -30,6 +30,7 @@ __all__ = [
     "check_cutting_force",
     "lugre_steady_N_m",
     "lugre_response",
+    "lugre_segments",
 ]
 
 EntryMode = Literal["ramped", "literal"]
@@ -146,21 +147,35 @@ def lugre_response(times_s: NDArray, knot_times_s: NDArray, knot_velocity_m_s: N
         return np.zeros_like(t)
     kt = np.asarray(knot_times_s, dtype=float)
     kv = np.asarray(knot_velocity_m_s, dtype=float)
+    z_start, zss, rate, g = lugre_segments(kt, kv, p)
     s0 = p.bristle_stiffness_N_m2
-    g = p.coulomb_N_m + (p.static_N_m - p.coulomb_N_m) * np.exp(-(kv / p.stribeck_velocity_m_s) ** 2)
-    g = np.maximum(g, 1e-300)
-    zss = np.sign(kv) * g / s0
-    rate = s0 * np.abs(kv) / g
-    # bristle state at the start of every segment (sequential over knots only)
-    decay = np.exp(-rate * np.diff(kt))
-    z_start = np.empty_like(kv)
-    z = 0.0
-    for j in range(kv.size):
-        z_start[j] = z
-        z = zss[j] + (z - zss[j]) * decay[j]
     seg = np.clip(np.searchsorted(kt, t, side="left") - 1, 0, kv.size - 1)
     dt = t - kt[seg]
     z_t = zss[seg] + (z_start[seg] - zss[seg]) * np.exp(-rate[seg] * dt)
     v = kv[seg]
     zdot = v - s0 * np.abs(v) * z_t / g[seg]
     return s0 * z_t + p.bristle_damping_Ns_m2 * zdot + p.viscous_Ns_m2 * v
+
+
+def lugre_segments(knot_times_s: NDArray, knot_velocity_m_s: NDArray,
+                   p: LuGreParams) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Per-segment constants of the exact LuGre solution for a piecewise-constant velocity.
+
+    Returns ``(z_start, z_ss, rate, g)``: bristle state at each segment start,
+    its steady state, decay rate ``sigma0 |v| / g(v)`` and ``g(v)``; on segment j
+    ``z(t) = z_ss + (z_start - z_ss) exp(-rate (t - t_j))``.
+    """
+    kt = np.asarray(knot_times_s, dtype=float)
+    kv = np.asarray(knot_velocity_m_s, dtype=float)
+    s0 = p.bristle_stiffness_N_m2
+    g = p.coulomb_N_m + (p.static_N_m - p.coulomb_N_m) * np.exp(-(kv / p.stribeck_velocity_m_s) ** 2)
+    g = np.maximum(g, 1e-300)
+    zss = np.sign(kv) * g / s0
+    rate = s0 * np.abs(kv) / g
+    decay = np.exp(-rate * np.diff(kt))
+    z_start = np.empty_like(kv)
+    z = 0.0
+    for j in range(kv.size):
+        z_start[j] = z
+        z = zss[j] + (z - zss[j]) * decay[j]
+    return z_start, zss, rate, g

@@ -1,72 +1,117 @@
-"""Numerical and modelling settings of the simulator."""
+"""Model options (physics) and solver settings (numerics) of the simulator.
+
+As in PyBaMM, *what* is simulated (:class:`ModelOptions`: entry build-up,
+tip-force resolution, damping frame, and every effect added later) is kept
+apart from *how* it is discretised (:class:`SolverSettings`: modes, stepping,
+tolerance, grading, quadrature, tables, iterations).  :func:`simulate` takes
+``options=`` and ``solver=``.  :class:`SimulationSettings` is the older flat
+form holding both; it is kept, converts with :meth:`SimulationSettings.split`,
+and is what ``simulate(..., settings=...)`` still accepts.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Literal
 
 from ..errors import ParameterError
 from .modes import MAX_MODES
 
-__all__ = ["SimulationSettings", "DEFAULT_STEP_M"]
+__all__ = ["ModelOptions", "SolverSettings", "SimulationSettings", "DEFAULT_STEP_M",
+           "DEFAULT_TOLERANCE_M", "DEFAULT_MAX_STEP_M"]
 
-#: Default insertion step [m]; converged to < 0.05 mm for the presets (see docs/convergence.md).
+#: Nominal insertion step [m]: the fixed step, and the accuracy level of the adaptive mode.
 DEFAULT_STEP_M = 2.0e-4
+#: Local error tolerance of the adaptive stepping at the nominal step ``DEFAULT_STEP_M`` [m].
+DEFAULT_TOLERANCE_M = 1.0e-7
+#: Largest insertion step the adaptive stepping takes [m].
+DEFAULT_MAX_STEP_M = 8.0e-3
 
 
 @dataclass(frozen=True)
-class SimulationSettings:
-    """How the model is discretised and which modelling choices are made.
+class ModelOptions:
+    """Physics choices of the model (not numerics).
+
+    Parameters
+    ----------
+    entry : {"ramped", "literal"}
+        How the cutting force builds up as the bevel enters the tissue:
+        ``"ramped"`` (default) scales it by the inserted fraction of the bevel
+        length ``l_b = w_c / tan(alpha)``; ``"literal"`` applies the full force
+        from first contact (MODEL-NOTES, entry transient).  See ``docs/model.md``.
+    tip_force : {"resolved", "follower"}
+        ``"resolved"`` (default): transverse ``F_c_eta - F_c_xi w'(l)`` at the
+        tip, axial ``F_c_xi + F_c_eta w'(l)`` in P (MODEL-NOTES point 3).
+        ``"follower"``: transverse ``F_c_eta`` alone (the variationally
+        consistent form for a load turning with the tip).
+    damping_frame : {"body", "material"}
+        ``"body"``: C_s dw/dt at fixed needle coordinate, as in (23).
+        ``"material"``: C_s (dw/dt - V dw/dx), a model extension.
+    allow_implausible_force : bool
+        Warn instead of raising when the cutting force is outside 1 mN..20 N.
+    """
+
+    entry: Literal["ramped", "literal"] = "ramped"
+    tip_force: Literal["follower", "resolved"] = "resolved"
+    damping_frame: Literal["body", "material"] = "body"
+    allow_implausible_force: bool = False
+
+    def __post_init__(self) -> None:
+        if self.entry not in ("ramped", "literal"):
+            raise ParameterError(f"options.entry = {self.entry!r}: must be 'ramped' or 'literal'")
+        if self.tip_force not in ("follower", "resolved"):
+            raise ParameterError(f"options.tip_force = {self.tip_force!r}: must be 'follower' or 'resolved'")
+        if self.damping_frame not in ("body", "material"):
+            raise ParameterError(
+                f"options.damping_frame = {self.damping_frame!r}: must be 'body' or 'material'")
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """How the model is discretised and integrated.
 
     Parameters
     ----------
     n_modes : int
         Number of Galerkin modes n, 1..8 (paper: 4).
+    stepping : {"adaptive", "fixed"}
+        ``"adaptive"`` (default): step doubling with local error control (see
+        :mod:`needle_id.model.kernel`), steps ending on every event.
+        ``"fixed"``: the graded grid of nominal step ``step_m``.
     step_m : float
-        Nominal insertion step [m]; the time step is ``step_m / max|dX/dt|``.
-    entry : {"ramped", "literal"}
-        How the cutting force builds up as the bevel enters the tissue:
-        ``"ramped"`` (default) scales it by the inserted fraction of the bevel
-        length ``l_b = w_c / tan(alpha)``; ``"literal"`` applies the full force
-        from first contact, which lets the free needle swing out at entry
-        (MODEL-NOTES, entry transient).  See ``docs/model.md``.
-    tip_force : {"resolved", "follower"}
-        ``"resolved"`` (default): the tip force is rotated by the tip slope as in
-        MODEL-NOTES point 3 -- transverse ``F_c_eta - F_c_xi w'(l)`` at the tip,
-        axial compression ``F_c_xi + F_c_eta w'(l)`` in P of (14b) -- with the
-        Galerkin matrices (18)-(19) as printed.  ``"follower"``: the transverse
-        tip load is ``F_c_eta`` alone; this is the variationally consistent
-        Galerkin form for a load that turns with the tip (the ``-F_c_xi w'(l)``
-        term is then already contained in ``int P W_j'' W_i``).  The two differ
-        by 0.4 % (ramped entry) to 1.4 % (literal entry) in the final
-        deflection; see ``docs/model.md``.
-    damping_frame : {"body", "material"}
-        ``"body"``: C_s times dw/dt at fixed needle coordinate, as in (23).
-        ``"material"``: C_s (dw/dt - V dw/dx), the tissue's own frame
-        (MODEL-NOTES point 7) -- a model extension, not the paper's model.
-    grading_first_fraction : float
-        First step after the start and after every rotation or velocity change,
-        as a fraction of the nominal step; steps then grow geometrically.
-    grading_growth : float
-        Growth factor of the graded steps (> 1).
+        Nominal insertion step [m].  Fixed mode: the step (time step
+        ``step_m / max|dX/dt|``).  Adaptive mode without ``tolerance_m``: the
+        accuracy level -- the tolerance is ``DEFAULT_TOLERANCE_M (step_m /
+        DEFAULT_STEP_M)^3``, the ratio by which the fixed-step error of the
+        order-3 scheme changes, so halving ``step_m`` tightens either mode and the
+        step-halving convergence checks keep their meaning.
+    tolerance_m : float, optional
+        Local error tolerance per step on the modal coordinates [m] (adaptive mode).
+    max_step_m : float
+        Largest insertion step of the adaptive mode [m] (output nodes are every
+        half step, so this also bounds the spacing of the output).
+    grading_first_fraction, grading_growth : float
+        Fixed mode: first step after the start and every event as a fraction of
+        the nominal step, and the growth factor of the graded steps.
     quadrature_points : int
         Gauss-Legendre points per stage for the freshly cut path segment.
     table_step_m : float
         Grid spacing of the tabulated depth-dependent Galerkin matrices [m].
-    allow_implausible_force : bool
-        Warn instead of raising when the cutting force is outside 1 mN..20 N.
+    max_slope_iterations : int
+        Fixed-point iterations in the tip slope per step.
+    slope_tolerance : float
+        Convergence tolerance of those iterations [rad].
     """
 
     n_modes: int = 4
+    stepping: Literal["adaptive", "fixed"] = "adaptive"
     step_m: float = DEFAULT_STEP_M
-    entry: Literal["ramped", "literal"] = "ramped"
-    tip_force: Literal["follower", "resolved"] = "resolved"
-    damping_frame: Literal["body", "material"] = "body"
+    tolerance_m: float | None = None
+    max_step_m: float = DEFAULT_MAX_STEP_M
     grading_first_fraction: float = 1.0e-4
     grading_growth: float = 1.2
     quadrature_points: int = 3
     table_step_m: float = 2.5e-4
-    allow_implausible_force: bool = False
     max_slope_iterations: int = 6
     slope_tolerance: float = 1e-12
 
@@ -74,15 +119,14 @@ class SimulationSettings:
         if not (isinstance(self.n_modes, int) and not isinstance(self.n_modes, bool)
                 and 1 <= self.n_modes <= MAX_MODES):
             raise ParameterError(f"settings.n_modes = {self.n_modes!r}: must be an integer in 1..{MAX_MODES}")
+        if self.stepping not in ("adaptive", "fixed"):
+            raise ParameterError(f"settings.stepping = {self.stepping!r}: must be 'adaptive' or 'fixed'")
         if not (self.step_m > 0 and self.step_m <= 0.01):
             raise ParameterError(f"settings.step_m = {self.step_m!r} m: must lie in (0, 0.01] m")
-        if self.entry not in ("ramped", "literal"):
-            raise ParameterError(f"settings.entry = {self.entry!r}: must be 'ramped' or 'literal'")
-        if self.tip_force not in ("follower", "resolved"):
-            raise ParameterError(f"settings.tip_force = {self.tip_force!r}: must be 'follower' or 'resolved'")
-        if self.damping_frame not in ("body", "material"):
-            raise ParameterError(
-                f"settings.damping_frame = {self.damping_frame!r}: must be 'body' or 'material'")
+        if self.tolerance_m is not None and not (self.tolerance_m > 0):
+            raise ParameterError(f"settings.tolerance_m = {self.tolerance_m!r} m: must be > 0")
+        if not (0 < self.max_step_m <= 0.02):
+            raise ParameterError(f"settings.max_step_m = {self.max_step_m!r} m: must lie in (0, 0.02] m")
         if not (0 < self.grading_first_fraction <= 1):
             raise ParameterError("settings.grading_first_fraction must lie in (0, 1]")
         if not self.grading_growth > 1:
@@ -98,8 +142,68 @@ class SimulationSettings:
         if not (0 < self.table_step_m <= 1e-3):
             raise ParameterError("settings.table_step_m must lie in (0, 1e-3] m")
 
-    def refined(self, factor: float) -> "SimulationSettings":
-        """The same settings with the step divided by ``factor``."""
-        from dataclasses import replace
+    @property
+    def effective_tolerance_m(self) -> float:
+        """Local error tolerance the adaptive mode uses [m]."""
+        if self.tolerance_m is not None:
+            return float(self.tolerance_m)
+        return DEFAULT_TOLERANCE_M * (self.step_m / DEFAULT_STEP_M) ** 3
 
-        return replace(self, step_m=self.step_m / factor)
+    def refined(self, factor: float) -> "SolverSettings":
+        """Finer numerics: step divided by ``factor`` (an explicit tolerance by ``factor^3``)."""
+        tol = None if self.tolerance_m is None else self.tolerance_m / factor**3
+        return replace(self, step_m=self.step_m / factor, tolerance_m=tol)
+
+
+_OPTION_FIELDS = tuple(f.name for f in fields(ModelOptions))
+_SOLVER_FIELDS = tuple(f.name for f in fields(SolverSettings))
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """Model options and solver settings in one flat record (compatibility form).
+
+    Every field of :class:`ModelOptions` and :class:`SolverSettings` is a field
+    here with the same default; :meth:`split` returns the two parts.  New code
+    should pass ``options=`` and ``solver=`` to :func:`simulate` instead.
+    ``replace(settings, step_m=...)`` and :meth:`refined` work as before (in the
+    default adaptive mode they tighten the tolerance, see :class:`SolverSettings`).
+    """
+
+    n_modes: int = 4
+    step_m: float = DEFAULT_STEP_M
+    entry: Literal["ramped", "literal"] = "ramped"
+    tip_force: Literal["follower", "resolved"] = "resolved"
+    damping_frame: Literal["body", "material"] = "body"
+    grading_first_fraction: float = 1.0e-4
+    grading_growth: float = 1.2
+    quadrature_points: int = 3
+    table_step_m: float = 2.5e-4
+    allow_implausible_force: bool = False
+    max_slope_iterations: int = 6
+    slope_tolerance: float = 1e-12
+    stepping: Literal["adaptive", "fixed"] = "adaptive"
+    tolerance_m: float | None = None
+    max_step_m: float = DEFAULT_MAX_STEP_M
+
+    def __post_init__(self) -> None:
+        self.split()   # validates both parts
+
+    def split(self) -> tuple[ModelOptions, SolverSettings]:
+        """The :class:`ModelOptions` and :class:`SolverSettings` these settings hold."""
+        return (ModelOptions(**{k: getattr(self, k) for k in _OPTION_FIELDS}),
+                SolverSettings(**{k: getattr(self, k) for k in _SOLVER_FIELDS}))
+
+    @classmethod
+    def combine(cls, options: ModelOptions | None = None,
+                solver: SolverSettings | None = None) -> "SimulationSettings":
+        """The flat record of ``options`` and ``solver`` (defaults where ``None``)."""
+        o, s = options or ModelOptions(), solver or SolverSettings()
+        kw = {k: getattr(o, k) for k in _OPTION_FIELDS}
+        kw.update({k: getattr(s, k) for k in _SOLVER_FIELDS})
+        return cls(**kw)
+
+    def refined(self, factor: float) -> "SimulationSettings":
+        """The same settings with the step divided by ``factor`` (see :meth:`SolverSettings.refined`)."""
+        tol = None if self.tolerance_m is None else self.tolerance_m / factor**3
+        return replace(self, step_m=self.step_m / factor, tolerance_m=tol)

@@ -8,26 +8,34 @@ stepping is in :mod:`needle_id.model.kernel`.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict
+from functools import lru_cache
 
 import numpy as np
 
 from .. import __version__
 from ..errors import ParameterError, ProfileError
 from ..params import CarrierParams, NeedleParams, TemplateParams, TissueParams
-from .forces import check_cutting_force, cutting_components_N, cutting_force_N, entry_factor, lugre_response
+from .forces import check_cutting_force, cutting_force_N, lugre_segments
 from .grid import graded_time_grid
+from .base_forces import base_forces
 from .kernel import run_kernel
 from .modes import mode_set
 from .profile import InsertionProfile, RotationSchedule
 from .result import SimulationResult
-from .settings import SimulationSettings
-from .tables import galerkin_tables, hermite_eval, mass_stiffness
+from .settings import ModelOptions, SimulationSettings, SolverSettings
+from .tables import galerkin_tables, mass_stiffness
 
 __all__ = ["simulate", "simulate_constant_velocity"]
 
-_RADAU_C = np.array([1.0 / 3.0, 1.0])
+
+@lru_cache(maxsize=8)
+def _gauss(points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights on [0, 1]."""
+    xi, wq = np.polynomial.legendre.leggauss(points)
+    return 0.5 * (xi + 1.0), 0.5 * wq
 
 
 def _check_geometry(needle: NeedleParams, profile: InsertionProfile,
@@ -45,18 +53,55 @@ def _check_geometry(needle: NeedleParams, profile: InsertionProfile,
                 f"{1e3 * template.length_m:g} mm long the depth must be <= {1e3 * room:g} mm")
 
 
-def _running_max(profile: InsertionProfile, t: np.ndarray) -> np.ndarray:
-    """max over [0, t] of X for a piecewise-linear profile."""
-    kt, kx = profile.time_s, profile.position_m
-    cm = np.maximum.accumulate(kx)
-    seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, kt.size - 1)
-    return np.maximum(cm[seg], profile.position(t))
+@lru_cache(maxsize=256)
+def _record(obj) -> dict:
+    """``asdict`` of a frozen parameter or settings record, cached (it is a large share of a 1 ms run)."""
+    return asdict(obj)
+
+
+def _info_record(obj) -> dict:
+    try:
+        return dict(_record(obj))
+    except TypeError:          # unhashable field values
+        return asdict(obj)
+
+
+@lru_cache(maxsize=64)
+def _combined(opts: ModelOptions, sol: SolverSettings) -> SimulationSettings:
+    return SimulationSettings.combine(opts, sol)
+
+
+def _resolve(settings: SimulationSettings | None, options: ModelOptions | None,
+             solver: SolverSettings | None) -> tuple[ModelOptions, SolverSettings]:
+    if settings is not None:
+        if options is not None or solver is not None:
+            raise ParameterError("give either settings= or options=/solver=, not both")
+        return settings.split()
+    return options or ModelOptions(), solver or SolverSettings()
+
+
+def _events(profile: InsertionProfile, rot_t: np.ndarray, cmax: np.ndarray, ctol: float,
+            entry_depth_m: float) -> np.ndarray:
+    """Times a step must end on: rotations, velocity changes, entry ramp end, return to uncut tissue."""
+    kt, kx, kv = profile.time_s, profile.position_m, profile.segment_velocity_m_s
+    ev = [rot_t, profile.breakpoints_s()]
+    if 0.0 < entry_depth_m < profile.max_depth_m:
+        ev.append(np.array([profile.time_at_depth(entry_depth_m)]))
+    back = (kv > 0) & (kx[:-1] < cmax - ctol) & (kx[1:] > cmax + ctol)
+    if back.any():
+        ev.append(kt[:-1][back] + (cmax[back] - kx[:-1][back]) / kv[back])
+    T = profile.duration_s
+    e = np.unique(np.concatenate(ev))
+    e = e[(e > 1e-12 * T) & (e < T * (1 - 1e-12))]
+    return np.concatenate([e, [T]])
 
 
 def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfile,
              rotations: RotationSchedule | None = None, template: TemplateParams | None = None,
              carrier: CarrierParams | None = None,
-             settings: SimulationSettings | None = None) -> SimulationResult:
+             settings: SimulationSettings | None = None, *,
+             options: ModelOptions | None = None,
+             solver: SolverSettings | None = None) -> SimulationResult:
     """Simulate one needle insertion.
 
     Parameters
@@ -72,134 +117,117 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     carrier : CarrierParams, optional
         Carrier mass for the base forces (default: Table II, 0.045 kg).
     settings : SimulationSettings, optional
-        Numerical and modelling settings (converged defaults).
+        Options and solver settings in the flat compatibility form; not
+        together with ``options`` / ``solver``.
+    options : ModelOptions, optional
+        Physics choices (entry build-up, tip force, damping frame).
+    solver : SolverSettings, optional
+        Numerics (modes, adaptive or fixed stepping, tolerance, ...); the
+        default is adaptive stepping converged well below 0.01 mm.
 
     Returns
     -------
     SimulationResult
     """
     t_start = time.perf_counter()
-    settings = settings or SimulationSettings()
+    opts, sol = _resolve(settings, options, solver)
     rotations = rotations or RotationSchedule()
     carrier = carrier or CarrierParams()
     _check_geometry(needle, profile, template)
-    n, l = settings.n_modes, needle.length_m
+    n, l = sol.n_modes, needle.length_m
     modes = mode_set(n, l)
-    tabs = galerkin_tables(n, l, settings.table_step_m)
+    tabs = galerkin_tables(n, l, sol.table_step_m)
     rhoA, EI = needle.mass_per_length_kg_m, needle.bending_stiffness_Nm2
 
-    # ---- time grid ----------------------------------------------------------
+    # ---- prescribed motion, per knot interval -----------------------------------
     rot_t = rotations.event_times_s(profile)
     v_ref = profile.max_speed_m_s
     if v_ref <= 0:
         raise ProfileError("the insertion profile never moves")
-    h_nom = settings.step_m / v_ref
-    events = np.concatenate([rot_t, profile.breakpoints_s()])
-    t = graded_time_grid(profile.duration_s, events, h_nom,
-                         settings.grading_first_fraction, settings.grading_growth)
-    h = np.diff(t)
-    xi, wq = np.polynomial.legendre.leggauss(settings.quadrature_points)
-    xi, wq = 0.5 * (xi + 1.0), 0.5 * wq
-    ts = t[:-1, None] + _RADAU_C[None, :] * h[:, None]                          # (N, 2)
-    tq = t[:-1, None, None] + _RADAU_C[None, :, None] * xi[None, None, :] * h[:, None, None]
-    X = profile.position(t)
-    Xs, Vs = profile.position(ts), profile.velocity(ts)
-    Xq, Vq = profile.position(tq), profile.velocity(tq)
-    # cutting happens where the tip advances into uncut tissue
-    tol = 1e-12 + 1e-9 * profile.max_depth_m
-    fresh_q = (Xq >= _running_max(profile, tq) - tol) & (Vq > 0)
-    fresh_s = (Xs >= _running_max(profile, ts) - tol) & (Vs > 0)
-
-    # ---- forces fixed by the motion --------------------------------------------
-    v_cut = Vs[fresh_s]
-    if v_cut.size:
-        mags = cutting_force_N(np.array([v_cut.min(), v_cut.max()]), tissue, needle)
-        check_cutting_force(mags, tissue, allow=settings.allow_implausible_force)
-    Fc = np.where(fresh_s, cutting_force_N(np.where(fresh_s, Vs, 0.0), tissue, needle), 0.0)
-    Fc = Fc * entry_factor(Xs, needle.bevel_length_m, settings.entry)
-    sign = rotations.initial_sign * (-1.0) ** np.searchsorted(rot_t, ts, side="left")
-    Fxi, Feta = cutting_components_N(Fc, needle)
-    Feta = sign * Feta
+    kt, kx = profile.time_s, profile.position_m
+    kv = profile.segment_velocity_m_s
+    cmax = np.maximum.accumulate(kx)[:-1]
+    ctol = 1e-12 + 1e-9 * profile.max_depth_m
+    cuts = (kv > 0) & (kx[1:] > cmax + ctol)
+    fc_seg = np.zeros_like(kv)
+    if cuts.any():
+        fc_seg[cuts] = cutting_force_N(kv[cuts], tissue, needle)
+        check_cutting_force(np.array([fc_seg[cuts].min(), fc_seg[cuts].max()]), tissue,
+                            allow=opts.allow_implausible_force)
     fric = tissue.friction
-    qf = lugre_response(ts.ravel(), profile.time_s, profile.segment_velocity_m_s, fric).reshape(ts.shape)
-
-    # ---- template matrices -----------------------------------------------------
-    if template is not None:
-        kt = template.distributed_stiffness_N_m2
-        lo = np.clip(l - Xs - template.distance_m - template.length_m, 0.0, l)
-        hi = np.clip(l - Xs - template.distance_m, 0.0, l)
-        Tk = kt * (hermite_eval(tabs.A, tabs.dA, tabs.step_m, l - lo)
-                   - hermite_eval(tabs.A, tabs.dA, tabs.step_m, l - hi))
+    if fric.is_zero:
+        lug, lpar = np.ones((4, kv.size)), np.zeros(4)
     else:
-        Tk = np.zeros(Xs.shape + (n, n))
+        lug = np.array(lugre_segments(kt, kv, fric))
+        lpar = np.array([fric.bristle_stiffness_N_m2, fric.bristle_damping_Ns_m2, fric.viscous_Ns_m2, 1.0])
+    a = needle.bevel_angle_rad
+    ramped = opts.entry == "ramped"
+    mot = (kt, kx, kv, cmax, fc_seg, lug, lpar, np.ascontiguousarray(rot_t, dtype=float),
+           float(rotations.initial_sign), math.sin(a), math.cos(a), ramped,
+           float(needle.bevel_length_m), ctol)
 
+    # ---- grid or events --------------------------------------------------------
+    T = profile.duration_s
+    adaptive = sol.stepping == "adaptive"
+    h_nom = sol.step_m / v_ref
+    if adaptive:
+        grid = np.array([0.0, T])
+        events = _events(profile, rot_t, cmax, ctol, needle.bevel_length_m if ramped else 0.0)
+    else:
+        events = np.concatenate([rot_t, profile.breakpoints_s()])
+        grid = graded_time_grid(T, events, h_nom, sol.grading_first_fraction, sol.grading_growth)
+        events = grid[-1:]
+    xi, wq = _gauss(sol.quadrature_points)
     M, K = mass_stiffness(rhoA, EI, modes)
     dWl = modes.dW(l)
-    ccoef = modes.tip_kernel_coefficients()
-    out = run_kernel(M, K, np.ascontiguousarray(tabs.Q0), dWl, ccoef, modes.wavenumber_1_m, l,
-                     tabs.A, tabs.dA, tabs.Q1, tabs.dQ1, tabs.E, tabs.dE, tabs.step_m,
-                     t, X, Xs, Vs, Feta, Fxi, qf, np.ascontiguousarray(Tk),
-                     Xq, Vq, fresh_q, xi, wq,
-                     tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2,
-                     settings.damping_frame == "material",
-                     1.0 if settings.tip_force == "resolved" else 0.0,
-                     settings.max_slope_iterations, settings.slope_tolerance)
-    phi, dphi, ddphi, moments, P0, P1, pdepth, pval, iters = out
-
-    # ---- base forces (12a-c) ----------------------------------------------------
-    # quantities at the grid nodes: stage-2 values of step k are those at t[k+1]
-    def at_nodes(stage_vals: np.ndarray, first: float = 0.0) -> np.ndarray:
-        return np.concatenate([[first], stage_vals[:, 1]])
-
-    Fxi_n, Feta_n, qf_n = at_nodes(Fxi), at_nodes(Feta), at_nodes(qf)
-    V_n = profile.velocity(t)
-    acc_n = profile.acceleration(t)
-    w_tip = phi.sum(axis=1)
-    psi = phi @ dWl
-    Ks, Cs = tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2
-    a0X = hermite_eval(tabs.a0, tabs.da0, tabs.step_m, X)
-    a1X = hermite_eval(tabs.a1, tabs.da1, tabs.step_m, X)
-    a0l, a1l = tabs.a0[-1], tabs.a1[-1]
-    w_entry = np.einsum("ti,ti->t", modes.W(l - X), phi)         # w at the tissue surface
-    tip_y = Feta_n - Fxi_n * psi                                   # transverse tip force
-    tip_x = Fxi_n + Feta_n * psi                                   # axial compression at the tip
-    damp_rate = np.einsum("ti,ti->t", a0X, dphi)
-    damp_mom = np.einsum("ti,ti->t", a1X, dphi)
-    if settings.damping_frame == "material":
-        damp_rate = damp_rate - V_n * (w_tip - w_entry)
-        damp_mom = damp_mom - V_n * (l * w_tip - (l - X) * w_entry - np.einsum("ti,ti->t", a0X, phi))
-    tissue_y = -(Ks * (np.einsum("ti,ti->t", a0X, phi) - P0) + Cs * damp_rate)
-    tissue_m = -(Ks * (np.einsum("ti,ti->t", a1X, phi) - (l * P0 - P1)) + Cs * damp_mom)
+    mats = (M, K, np.ascontiguousarray(tabs.Q0), dWl, modes.tip_kernel_coefficients(), modes.wavenumber_1_m,
+            np.exp(-modes.wavenumber_1_m * l))
+    ktabs = (tabs.A, tabs.dA, tabs.Q1, tabs.dQ1, tabs.E, tabs.dE, tabs.step_m)
     if template is not None:
-        lo_n = np.clip(l - X - template.distance_m - template.length_m, 0.0, l)
-        hi_n = np.clip(l - X - template.distance_m, 0.0, l)
-        span0 = (hermite_eval(tabs.a0, tabs.da0, tabs.step_m, l - lo_n)
-                 - hermite_eval(tabs.a0, tabs.da0, tabs.step_m, l - hi_n))
-        span1 = (hermite_eval(tabs.a1, tabs.da1, tabs.step_m, l - lo_n)
-                 - hermite_eval(tabs.a1, tabs.da1, tabs.step_m, l - hi_n))
-        templ_y = -kt * np.einsum("ti,ti->t", span0, phi)
-        templ_m = -kt * np.einsum("ti,ti->t", span1, phi)
+        tmpl = (True, template.distributed_stiffness_N_m2, template.distance_m, template.length_m)
     else:
-        templ_y = templ_m = np.zeros_like(t)
-    fric_y = -qf_n * (w_tip - w_entry)
-    fric_m = -qf_n * (l * w_tip - (l - X) * w_entry) + qf_n * np.einsum("ti,ti->t", a0X, phi)
-    fy_total = tip_y + tissue_y + templ_y + fric_y
-    friction = qf_n * X
-    Fx = carrier.mass_kg * acc_n + tip_x + friction
-    Fy = carrier.mass_kg * carrier.gravity_m_s2 + rhoA * ddphi @ a0l - fy_total
-    Mz = (-rhoA * (V_n * (dphi @ a0l) + acc_n * (phi @ a0l) + ddphi @ a1l)
-          + w_tip * tip_x + qf_n * np.einsum("ti,ti->t", a0X, phi)
-          + l * tip_y + tissue_m + templ_m + fric_m)
+        tmpl = (False, 0.0, 0.0, 0.0)
+    par = (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
+           1.0 if opts.tip_force == "resolved" else 0.0, sol.max_slope_iterations, sol.slope_tolerance)
+    h_max = sol.max_step_m / v_ref
+    max_steps = int(200 * profile.max_depth_m / sol.step_m + 100 * (events.size + 1)) + 10_000
+    out = run_kernel(mats, ktabs, mot, tmpl, xi, wq, par, grid, events, adaptive,
+                     sol.effective_tolerance_m, h_max, min(h_max, 1e-4 * h_nom), max_steps)
+    t, st, pres, pdepth, pval, iters, itsum, solves, rejected, failed = out
+    if failed:
+        raise ParameterError(f"adaptive stepping did not finish within {max_steps} steps "
+                             f"(tolerance {sol.effective_tolerance_m:g} m); loosen the tolerance")
+    phi, dphi, ddphi = (np.ascontiguousarray(st[:, k * n:(k + 1) * n]) for k in range(3))
+    P0, P1 = st[:, 7 * n].copy(), st[:, 7 * n + 1].copy()
+    X, Fxi_n, Feta_n, qf_n = (pres[:, k].copy() for k in (0, 2, 3, 4))
+    h = np.diff(t)
+
+    # ---- base forces (12a-c) at the nodes -----------------------------------------
+    V_n = pres[:, 1].copy()
+    acc_n = profile.acceleration(t)
+    if template is not None:
+        tmpl_b = (True, template.distributed_stiffness_N_m2, template.distance_m, template.length_m)
+    else:
+        tmpl_b = (False, 0.0, 0.0, 0.0)
+    w_tip, psi, friction, Fx, Fy, Mz = base_forces(
+        X, V_n, acc_n, phi, dphi, ddphi, P0, P1, Fxi_n, Feta_n, qf_n, dWl,
+        (modes.beta, modes.wavenumber_1_m, modes.gamma, modes.kappa, modes.gm1_exp_beta),
+        (tabs.a0, tabs.da0, tabs.a1, tabs.da1, tabs.step_m), tmpl_b,
+        (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
+         rhoA, carrier.mass_kg, carrier.gravity_m_s2))
 
     info = dict(
         label=profile.label,
-        needle=asdict(needle), tissue=asdict(tissue),
-        template=asdict(template) if template is not None else None,
-        carrier=asdict(carrier), settings=asdict(settings),
+        needle=_info_record(needle), tissue=_info_record(tissue),
+        template=_info_record(template) if template is not None else None,
+        carrier=_info_record(carrier), settings=_info_record(_combined(opts, sol)),
+        options=_info_record(opts), solver=_info_record(sol),
         rotations=dict(depths_m=list(rotations.depths_m), times_s=list(rotations.times_s),
                        initial_sign=rotations.initial_sign, event_times_s=rot_t.tolist()),
-        step_mm=1e3 * settings.step_m, n_steps=int(h.size),
-        max_slope_iterations_used=int(iters.max()) if iters.size else 0,
+        step_mm=1e3 * sol.step_m, n_steps=int(h.size), stepping=sol.stepping,
+        tolerance_m=sol.effective_tolerance_m if adaptive else None,
+        step_solves=int(solves), rejected_steps=int(rejected),
+        max_slope_iterations_used=int(iters), slope_iterations=int(itsum),
         package_version=__version__,
         run_time_s=time.perf_counter() - t_start,
     )
