@@ -29,7 +29,8 @@ def test_coarse_steps_are_already_accurate(needle):
     prof = InsertionProfile.constant_velocity(0.005, 0.14)
     rot = RotationSchedule.at_depths_mm(40, 80)
     t = tissue_preset("gelatin")
-    coarse, fine = (simulate(needle, t, prof, rotations=rot, settings=SimulationSettings(step_m=h))
+    coarse, fine = (simulate(needle, t, prof, rotations=rot,
+                                        settings=SimulationSettings(step_m=h, stepping="fixed"))
                     for h in (1.6e-3, 2.5e-5))
     assert abs(fine.final_tip_deflection_m) > 1e-3
     assert abs(coarse.final_tip_deflection_m - fine.final_tip_deflection_m) < 0.01e-3

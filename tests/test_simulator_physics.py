@@ -33,8 +33,9 @@ def test_static_tip_load_matches_cantilever_formula(needle, gelatin):
     nd = _square_bevel(needle)
     tis = _no_tissue(gelatin, 600.0)           # F_c of a few mN: linear regime
     prof = InsertionProfile.constant_velocity(0.001, 0.002)
-    # a coarse step lets the L-stable scheme damp the free vibration to the static state
-    r = simulate(nd, tis, prof, settings=SimulationSettings(entry="literal", step_m=5e-5))
+    # a coarse fixed step lets the L-stable scheme damp the free vibration to the static state
+    # (the adaptive default resolves the undamped vibration instead, as it should)
+    r = simulate(nd, tis, prof, settings=SimulationSettings(entry="literal", step_m=5e-5, stepping="fixed"))
     P = r.cutting_transverse_N[-1]
     static = P * nd.length_m**3 / (3 * nd.bending_stiffness_Nm2)
     assert P > 1e-3
@@ -46,7 +47,8 @@ def test_free_vibration_frequencies_from_time_history(needle, gelatin):
     nd = _square_bevel(needle)
     tis = _no_tissue(gelatin, 600.0)
     prof = InsertionProfile.constant_velocity(0.001, 0.00025)   # 0.25 s, about 7 periods
-    r = simulate(nd, tis, prof, settings=SimulationSettings(entry="literal", step_m=2e-8, n_modes=2))
+    r = simulate(nd, tis, prof, settings=SimulationSettings(entry="literal", step_m=2e-8, n_modes=2,
+                                                                stepping="fixed"))
     t, w = r.time_s, r.tip_deflection_m
     c = np.sqrt(nd.bending_stiffness_Nm2 / nd.mass_per_length_kg_m) / nd.length_m**2
     om = np.array(beta_roots(2)) ** 2 * c
@@ -115,8 +117,7 @@ def _lateral_balance(r, needle, tissue, template):
     l, X, T = needle.length_m, r.depth_m[-1], r.time_s[-1]
     x = np.linspace(l - X, l, 20001)
     w = r.shape(x, T)
-    dt = r.time_s[-1] - r.time_s[-2]
-    wdot = (w - r.shape(x, T - dt)) / dt
+    wdot = r.modes.W(x) @ r.dphi[-1]          # shape velocity (the last step can be long)
     p = np.interp(x - (l - X), r.path_depth_m, r.path_deflection_m, left=0.0)
     tissue_y = -np.trapezoid(tissue.stiffness_Ks_N_m2 * (w - p) + tissue.damping_Cs_Ns_m2 * wdot, x)
     tip_y = r.cutting_transverse_N[-1] - r.cutting_axial_N[-1] * r.tip_slope_rad[-1]
@@ -130,8 +131,14 @@ def _lateral_balance(r, needle, tissue, template):
 def test_template_lowers_deflection_and_loads_the_carrier(needle, gelatin_nf):
     prof = InsertionProfile.constant_velocity(V5, 0.1)
     tpl = template_preset()
-    free = simulate(needle, gelatin_nf, prof)
-    held = simulate(needle, gelatin_nf, prof, template=tpl)
+    # fixed steps: the independent quadrature below interpolates the stored path linearly
+    # between step nodes, which needs the dense nodes of the 0.2 mm grid
+    fixed = SimulationSettings(stepping="fixed")
+    free = simulate(needle, gelatin_nf, prof, settings=fixed)
+    held = simulate(needle, gelatin_nf, prof, template=tpl, settings=fixed)
+    adaptive = simulate(needle, gelatin_nf, prof, template=tpl)
+    assert adaptive.Fy_N[-1] == pytest.approx(held.Fy_N[-1], rel=1e-3)
+    assert adaptive.Mz_Nm[-1] == pytest.approx(held.Mz_Nm[-1], rel=1e-3)
     assert abs(held.final_tip_deflection_m) < 0.9 * abs(free.final_tip_deflection_m)
     # the needle hardly moves inside the template
     xt = needle.length_m - 0.1 - tpl.distance_m - 0.5 * tpl.length_m
