@@ -1,0 +1,340 @@
+"""Which effect: refit every candidate on the calibration insertions, predict the held-out ones.
+
+For each candidate (and the base model, refitted the same way for a fair
+comparison) :func:`~needle_id.diagnose.model_adapter.refit` fits K_s, C_s and
+the candidate's continuous parameters; discrete switches are enumerated.
+Candidates are ranked by the reduction of the held-out RMSE.  AIC, BIC and a
+likelihood-ratio test use a Gaussian likelihood with the *effective* number of
+independent residuals ``n_eff`` (AR(1) of the base calibration residuals):
+residuals along depth are strongly correlated, and counting every grid point
+would make any extra parameter "significant".
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import itertools
+import math
+import time
+import traceback
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+from scipy import stats
+
+from ..identify.problem import DeflectionMeasurement
+from .effects import Effect
+from .localise import rms
+from .model_adapter import ModelSpec, refit
+
+__all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "IDENTIFY_HINTS"]
+
+#: the experiment that would identify an effect the insertions cannot pin down
+IDENTIFY_HINTS = {
+    "camera_scale": "image a ruler or the checkerboard in the needle plane",
+    "camera_rotation": "image a straight rod along the insertion axis",
+    "clock_offset": "record one event seen by camera and robot (LED flash or tap)",
+    "insertion_friction": "fit the insertions' base force Fx (friction is nearly invisible in deflection)",
+    "mode_count": "a convergence run (needle-id simulate with more modes)",
+    "follower_tip_force": "insertions at large deflection, where the two tip-load forms differ most",
+    "material_damping": "insertions over a wide velocity range with rotations",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class CandidateResult:
+    """One fitted candidate (or the base model, ``effects == ()``).
+
+    Attributes
+    ----------
+    name : str
+        ``"base"`` or effect names joined by ``+``.
+    status : {"ok", "failed"}
+    message : str
+    values, stderr : dict
+        Fitted tissue fields and effect parameters (SI).
+    intervals : dict
+        95 % Wald intervals of the effect parameters, inflated by ``sqrt(n / n_eff)``.
+    identifiability : dict
+        parameter -> note, for effect parameters the insertions cannot pin down.
+    at_bounds : tuple of str
+    k : int
+        Number of fitted parameters (switches count 1).
+    rss_m2, rmse_cal_m : float
+        Calibration fit.
+    per_condition : dict
+        condition -> dict(role, rmse_m, final_error_m).
+    heldout_rmse_m, heldout_final_m : float
+        Pooled over held-out points; RMS of the held-out final-tip errors.
+    predictions : dict
+        condition -> predicted deflection [m] on the measurement grid.
+    n_calls : int
+    seconds : float
+    """
+
+    name: str
+    effects: tuple[str, ...]
+    status: str
+    message: str = ""
+    values: dict[str, float] = field(default_factory=dict)
+    stderr: dict[str, float | None] = field(default_factory=dict)
+    intervals: dict[str, tuple[float, float] | None] = field(default_factory=dict)
+    at_bounds: tuple[str, ...] = ()
+    k: int = 0
+    n_points: int = 0
+    rss_m2: float = float("nan")
+    rmse_cal_m: float = float("nan")
+    per_condition: dict[str, dict] = field(default_factory=dict)
+    heldout_rmse_m: float = float("nan")
+    heldout_final_m: float = float("nan")
+    predictions: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    identifiability: dict[str, str] = field(default_factory=dict)
+    n_calls: int = 0
+    seconds: float = 0.0
+
+
+def _choices(effects: Sequence[Effect]) -> list[dict[str, float]]:
+    disc = [p for e in effects for p in e.parameters if p.discrete]
+    if not disc:
+        return [{}]
+    return [dict(zip([p.name for p in disc], combo)) for combo in itertools.product(*[p.choices for p in disc])]
+
+
+def fit_candidate(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence[DeflectionMeasurement],
+                  roles: Mapping[str, str], start: Mapping[str, float],
+                  bounds: Mapping[str, tuple[float, float]], max_nfev: int = 60) -> CandidateResult:
+    """Refit one candidate on the calibration conditions and predict every condition.
+
+    Never raises: a failing fit returns ``status="failed"`` with the reason.
+    """
+    t0 = time.perf_counter()
+    name = "+".join(e.name for e in effects) or "base"
+    names = tuple(e.name for e in effects)
+    try:
+        cal = [m for m in measurements if roles[m.condition.name] == "calibration"]
+        best = None
+        for fixed in _choices(effects):
+            jf, model = refit(spec, effects, cal, start, bounds, fixed=fixed, max_nfev=max_nfev)
+            if best is None or jf.rss_m2 < best[0].rss_m2:
+                best = (jf, model)
+        jf, model = best
+        vals = [jf.values[f] for f in spec.free]
+        per, preds = {}, {}
+        for m in measurements:
+            p = model.predict(vals, jf.values, m.condition, m.depth_m)
+            preds[m.condition.name] = p
+            per[m.condition.name] = dict(role=roles[m.condition.name], rmse_m=rms(m.deflection_m - p),
+                                         final_error_m=float(m.deflection_m[-1] - p[-1]))
+        val = [m for m in measurements if roles[m.condition.name] == "validation"]
+        hr = rms(np.concatenate([m.deflection_m - preds[m.condition.name] for m in val])) if val else float("nan")
+        hf = rms(np.array([per[m.condition.name]["final_error_m"] for m in val])) if val else float("nan")
+        k = len(spec.free) + sum(len(e.parameters) for e in effects)
+        msg = jf.message if not jf.success else ""
+        if jf.at_bounds:
+            msg = (msg + "; " if msg else "") + f"parameter(s) {', '.join(jf.at_bounds)} at a bound"
+        return CandidateResult(name=name, effects=names, status="ok", message=msg, values=jf.values,
+                               stderr=jf.stderr, at_bounds=jf.at_bounds, k=k, n_points=jf.n_points,
+                               rss_m2=jf.rss_m2, rmse_cal_m=math.sqrt(jf.rss_m2 / jf.n_points),
+                               per_condition=per, heldout_rmse_m=hr, heldout_final_m=hf, predictions=preds,
+                               n_calls=model.n_calls, seconds=time.perf_counter() - t0)
+    except Exception as exc:  # a failing candidate must not stop the others
+        return CandidateResult(name=name, effects=names, status="failed",
+                               message=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=2)}",
+                               seconds=time.perf_counter() - t0)
+
+
+@dataclass(frozen=True, eq=False)
+class Attribution:
+    """Ranking of candidates against the base and the forward selection.
+
+    Attributes
+    ----------
+    base : CandidateResult
+    singles : tuple of CandidateResult
+        Ranked by held-out RMSE reduction (failed ones last).
+    pairs : tuple of CandidateResult
+        Second-step candidates (best single + another effect).
+    stats : dict
+        name -> dict(aic, bic, delta_aic, delta_bic, lr_stat, lr_df, lr_p, reference, heldout_reduction_m,
+        gap_closed, significant, reason).
+    best_single, best_pair : str or None
+        Accepted effects (``None``: nothing significant).
+    n_eff : float
+        Effective number of independent calibration residuals.
+    noise_floor_m, heldout_gap_m : float
+        Held-out RMS repeat spread and the base's held-out gap beyond it.
+    messages : list of str
+    """
+
+    base: CandidateResult
+    singles: tuple[CandidateResult, ...]
+    pairs: tuple[CandidateResult, ...]
+    stats: dict[str, dict]
+    best_single: str | None
+    best_pair: str | None
+    n_eff: float
+    noise_floor_m: float
+    heldout_gap_m: float
+    messages: list[str]
+
+    def get(self, name: str | None) -> CandidateResult | None:
+        """The candidate called ``name``."""
+        for c in (self.base, *self.singles, *self.pairs):
+            if c.name == name:
+                return c
+        return None
+
+
+def _loglik(rss: float, n: int, n_eff: float) -> float:
+    return -0.5 * n_eff * (math.log(2 * math.pi * rss / n) + 1.0)
+
+
+def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floor: float,
+             min_gap_fraction: float, alpha: float) -> dict:
+    ll, ll0 = _loglik(c.rss_m2, c.n_points, n_eff), _loglik(ref.rss_m2, ref.n_points, n_eff)
+    aic, bic = 2 * c.k - 2 * ll, c.k * math.log(n_eff) - 2 * ll
+    aic0, bic0 = 2 * ref.k - 2 * ll0, ref.k * math.log(n_eff) - 2 * ll0
+    df = max(c.k - ref.k, 1)
+    lr = max(2 * (ll - ll0), 0.0)
+    p = float(stats.chi2.sf(lr, df))
+    red = ref.heldout_rmse_m - c.heldout_rmse_m
+    gap_ref = math.sqrt(max(ref.heldout_rmse_m**2 - floor**2, 0.0))
+    gap_c = math.sqrt(max(c.heldout_rmse_m**2 - floor**2, 0.0))
+    closed = (gap_ref - gap_c) / gap_ref if gap_ref > 0 else 0.0
+    reasons = []
+    if gap_ref <= 0:
+        reasons.append("no held-out gap beyond the noise floor to explain")
+    if p >= alpha:
+        reasons.append(f"likelihood-ratio p = {p:.2g} >= {alpha}")
+    if bic >= bic0:
+        reasons.append("BIC does not improve")
+    if closed < min_gap_fraction:
+        reasons.append(f"closes {100 * closed:.0f} % of the held-out gap (< {100 * min_gap_fraction:.0f} %)")
+    if c.at_bounds:
+        reasons.append(f"{', '.join(c.at_bounds)} at a bound")
+    return dict(reference=ref.name, aic=aic, bic=bic, delta_aic=aic - aic0, delta_bic=bic - bic0, lr_stat=lr,
+                lr_df=df, lr_p=p, heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
+                reason="; ".join(reasons) if reasons else "significant")
+
+
+def _intervals(c: CandidateResult, effects: Mapping[str, Effect], inflate: float) -> CandidateResult:
+    iv, notes = {}, {}
+    for en in c.effects:
+        for p in effects[en].parameters:
+            se = c.stderr.get(p.name)
+            if p.discrete:
+                iv[p.name] = None
+                continue
+            if se is None or not np.isfinite(se):
+                iv[p.name] = None
+                notes[p.name] = "not identifiable (singular Jacobian)"
+                continue
+            v = c.values[p.name]
+            iv[p.name] = (v - 1.96 * inflate * se, v + 1.96 * inflate * se)
+            if 2 * 1.96 * inflate * se > p.bounds[1] - p.bounds[0]:
+                notes[p.name] = (f"not identifiable from these insertions (95 % interval wider than the search "
+                                 f"range); {IDENTIFY_HINTS.get(en, 'another experiment is needed')}")
+    return replace(c, intervals=iv, identifiability=notes)
+
+
+def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence[DeflectionMeasurement],
+              roles: Mapping[str, str], start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
+              *, workers: int = 2, alpha: float = 0.01, min_gap_fraction: float = 0.2, n_second: int = 3,
+              max_nfev: int = 60, progress: Callable[[str], None] | None = None) -> Attribution:
+    """Refit the base and every candidate, rank them, then forward-select a second effect.
+
+    Parameters
+    ----------
+    spec, measurements, roles, start, bounds
+        Base model, all measured conditions and their roles, start/bounds of the tissue fields.
+    effects : sequence of Effect
+        Implemented candidates.
+    workers : int
+        Worker processes (1: in this process).
+    alpha : float
+        Level of the likelihood-ratio test.
+    min_gap_fraction : float
+        Smallest fraction of the held-out gap (beyond the noise floor) an accepted effect must close.
+    n_second : int
+        How many of the best other singles are tried as the second effect.
+    """
+    msgs: list[str] = []
+    by_name = {e.name: e for e in effects}
+    val = [m for m in measurements if roles[m.condition.name] == "validation"]
+    floor = rms(np.concatenate([m.std_m for m in val])) if val else float("nan")
+
+    def run_all(groups: list[tuple[Effect, ...]]) -> list[CandidateResult]:
+        args = [(spec, g, measurements, roles, start, bounds, max_nfev) for g in groups]
+        if workers <= 1:
+            out = []
+            for a in args:
+                out.append(fit_candidate(*a))
+                if progress:
+                    progress(out[-1].name)
+            return out
+        with cf.ProcessPoolExecutor(max_workers=workers) as ex:
+            futs = {ex.submit(fit_candidate, *a): i for i, a in enumerate(args)}
+            res: list[Any] = [None] * len(args)
+            for f in cf.as_completed(futs):
+                i = futs[f]
+                try:
+                    res[i] = f.result()
+                except Exception as exc:  # worker died
+                    res[i] = CandidateResult("+".join(e.name for e in groups[i]), tuple(e.name for e in groups[i]),
+                                             "failed", f"worker failed: {exc}")
+                if progress:
+                    progress(res[i].name)
+            return res
+
+    first = run_all([()] + [(e,) for e in effects])
+    base, singles = first[0], first[1:]
+    if base.status != "ok":
+        raise RuntimeError(f"the base model refit failed: {base.message}")
+    n_eff = _neff_of(base, measurements, roles)
+    inflate = math.sqrt(base.n_points / n_eff)
+    stats_: dict[str, dict] = {}
+    for c in singles:
+        if c.status != "ok":
+            msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
+            continue
+        stats_[c.name] = _compare(c, base, n_eff, floor, min_gap_fraction, alpha)
+        if c.at_bounds:
+            msgs.append(f"candidate {c.name!r}: {', '.join(c.at_bounds)} hit the bounds "
+                        f"({', '.join(f'{n} = {c.values[n]:.4g}' for n in c.at_bounds)}); it may stand in for "
+                        f"another effect")
+    singles = [_intervals(c, by_name, inflate) if c.status == "ok" else c for c in singles]
+    ranked = sorted(singles, key=lambda c: (c.status != "ok", -(base.heldout_rmse_m - c.heldout_rmse_m)
+                                            if c.status == "ok" else 0))
+    sig = [c for c in ranked if c.status == "ok" and stats_[c.name]["significant"]]
+    best_single = sig[0].name if sig else None
+    pairs: list[CandidateResult] = []
+    best_pair = None
+    if sig:
+        b = sig[0]
+        others = [c for c in ranked if c.status == "ok" and c.name != b.name][:n_second]
+        groups = [(by_name[b.name], by_name[o.name]) for o in others]
+        pairs = [_intervals(c, by_name, inflate) if c.status == "ok" else c for c in run_all(groups)] if groups else []
+        for c in pairs:
+            if c.status != "ok":
+                msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
+                continue
+            stats_[c.name] = _compare(c, b, n_eff, floor, min_gap_fraction, alpha)
+        pairs.sort(key=lambda c: (c.status != "ok", c.heldout_rmse_m if c.status == "ok" else 0))
+        ok = [c for c in pairs if c.status == "ok" and stats_[c.name]["significant"]]
+        best_pair = ok[0].name if ok else None
+    gap = math.sqrt(max(base.heldout_rmse_m**2 - floor**2, 0.0)) if val else float("nan")
+    return Attribution(base=base, singles=tuple(ranked), pairs=tuple(pairs), stats=stats_,
+                       best_single=best_single, best_pair=best_pair, n_eff=n_eff, noise_floor_m=floor,
+                       heldout_gap_m=gap, messages=msgs)
+
+
+def _neff_of(base: CandidateResult, measurements: Sequence[DeflectionMeasurement],
+             roles: Mapping[str, str]) -> float:
+    from .structure import effective_sample_size
+
+    tot = 0.0
+    for m in measurements:
+        if roles[m.condition.name] == "calibration":
+            tot += effective_sample_size(m.deflection_m - base.predictions[m.condition.name])
+    return max(tot, 3.0)

@@ -1,0 +1,148 @@
+"""Read a finished ``needle-id fit`` output folder (no stage is re-run).
+
+From ``<fit>/stages``: the final-fit result (fitted tissue, calibration
+conditions), the tracked tip paths of every insertion (rebuilt into
+:class:`~needle_id.identify.problem.DeflectionMeasurement` exactly as the
+pipeline does, checked against ``final-fit/measured_deflection.csv``), the
+validation result (Tables III/IV, base-force RMSE) and the sub-model stages
+(friction, relaxation, cutting).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..data import Dataset, open_dataset
+from ..errors import DatasetError
+from ..identify.problem import DeflectionMeasurement, InsertionCondition
+from ..model import SimulationSettings
+from ..params import LuGreParams, TissueParams
+from ..pipeline.config import PipelineConfig, load_pipeline
+from ..pipeline.stages import condition_of, insertion_curve
+from .model_adapter import ModelSpec
+
+__all__ = ["FitInputs", "load_fit"]
+
+
+@dataclass(frozen=True, eq=False)
+class FitInputs:
+    """What the diagnosis needs from a finished fit.
+
+    Attributes
+    ----------
+    dataset : Dataset
+    fit_dir : Path
+    config : PipelineConfig
+    spec : ModelSpec
+        Base model at the fitted tissue values.
+    values : dict
+        Fitted free tissue fields.
+    bounds : dict
+        Bounds of the free tissue fields (those of the final fit).
+    measurements : tuple of DeflectionMeasurement
+    roles : dict
+        condition name -> ``"calibration"`` / ``"validation"``.
+    stages : dict
+        Stored results of the friction, relaxation, cutting, final-fit and validation stages.
+    """
+
+    dataset: Dataset
+    fit_dir: Path
+    config: PipelineConfig
+    spec: ModelSpec
+    values: dict[str, float]
+    bounds: dict[str, tuple[float, float]]
+    measurements: tuple[DeflectionMeasurement, ...]
+    roles: dict[str, str]
+    stages: dict[str, Any] = field(repr=False)
+
+    def of_role(self, role: str) -> tuple[DeflectionMeasurement, ...]:
+        """Measurements with the given role."""
+        return tuple(m for m in self.measurements if self.roles[m.condition.name] == role)
+
+
+def _stage(fit_dir: Path, name: str, required: bool = True) -> dict | None:
+    p = fit_dir / "stages" / name / "stage.json"
+    if not p.exists():
+        if required:
+            raise DatasetError(f"no finished '{name}' stage in {fit_dir}: run 'needle-id fit' on the dataset "
+                               f"first (or 'needle-id diagnose --run-fit')", path=p)
+        return None
+    try:
+        return json.loads(p.read_text())["result"]
+    except (OSError, json.JSONDecodeError, KeyError) as exc:
+        raise DatasetError(f"unreadable stage result: {exc}", path=p) from None
+
+
+def _tissue(d: dict) -> TissueParams:
+    d = dict(d)
+    d["friction"] = LuGreParams(**d["friction"])
+    return TissueParams(**d)
+
+
+def _measurements(ds: Dataset, fit_dir: Path, cfg: PipelineConfig) -> list[DeflectionMeasurement]:
+    groups: dict[str, tuple[InsertionCondition, list]] = {}
+    for exp in ds.experiments(kind="insertion"):
+        tr = _stage(fit_dir, f"track-{exp.id}", required=False)
+        if tr is None:
+            continue
+        p = Path(tr["tip_track"])
+        if not p.exists():
+            p = fit_dir / "stages" / f"track-{exp.id}" / "track" / "tip_track.csv"
+        c = condition_of(exp)
+        groups.setdefault(c.name, (c, []))[1].append(insertion_curve(p, cfg.min_depth_mm))
+    return [DeflectionMeasurement.from_repeats(c, reps, grid_step_m=1e-3 * cfg.grid_step_mm,
+                                               min_depth_m=1e-3 * cfg.min_depth_mm)
+            for c, reps in groups.values()]
+
+
+def load_fit(dataset: str | Path, fit_dir: str | Path, pipeline: str | Path | None = None) -> FitInputs:
+    """Collect the diagnosis inputs from ``fit_dir`` (a ``needle-id fit --out`` folder).
+
+    Raises
+    ------
+    DatasetError
+        When the folder has no finished final fit, or its measured curves do not
+        match the dataset and pipeline (the fit was made from other data or settings).
+    """
+    ds = open_dataset(dataset)
+    fit_dir = Path(fit_dir)
+    if not (fit_dir / "stages").is_dir():
+        raise DatasetError(f"no 'needle-id fit' output in {fit_dir}: run 'needle-id fit {dataset} --out "
+                           f"{fit_dir}' first (or 'needle-id diagnose --run-fit')", path=fit_dir)
+    cfg = load_pipeline(pipeline)
+    ff = _stage(fit_dir, "final-fit")
+    stages = {n: _stage(fit_dir, n, required=False) for n in ("friction", "relaxation", "cutting", "validation")}
+    stages["final-fit"] = ff
+    tissue = _tissue(ff["tissue"])
+    free = tuple(ff["values"])
+    spec = ModelSpec(needle=ds.needle(), tissue=tissue, free=free, template=ds.template(),
+                     settings=SimulationSettings(n_modes=cfg.n_modes, step_m=1e-3 * cfg.step_mm, entry=cfg.entry))
+    bounds = {p["field"]: (float(p["lower_bound"]), float(p["upper_bound"])) for p in ff["fit"]["parameters"]}
+    meas = _measurements(ds, fit_dir, cfg)
+    stored = fit_dir / "stages" / "final-fit" / "measured_deflection.csv"
+    if stored.exists():
+        ref = pd.read_csv(stored)
+        for m in meas:
+            r = ref[ref["condition"] == m.condition.name]
+            if len(r) != m.depth_m.size or not np.allclose(r["mean_mm"].to_numpy(), 1e3 * m.deflection_m,
+                                                          atol=1e-4):
+                raise DatasetError(f"the tracked curve of condition {m.condition.name!r} does not match the "
+                                   f"fit's measured_deflection.csv: the fit was made with another pipeline "
+                                   f"(pass --pipeline) or other data", path=stored)
+    cal = set(ff["calibration_conditions"])
+    roles = {m.condition.name: "calibration" if m.condition.name in cal else "validation" for m in meas}
+    return FitInputs(dataset=ds, fit_dir=fit_dir, config=cfg, spec=spec, values=dict(ff["values"]),
+                     bounds=bounds, measurements=tuple(meas), roles=roles, stages=stages)
+
+
+def with_values(spec: ModelSpec, values: dict[str, float]) -> ModelSpec:
+    """``spec`` with its tissue at ``values``."""
+    return dataclasses.replace(spec, tissue=dataclasses.replace(spec.tissue, **values))

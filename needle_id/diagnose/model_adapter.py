@@ -1,0 +1,197 @@
+"""The one place where the diagnosis calls needle-id's identification API.
+
+It builds a :class:`~needle_id.identify.problem.TissueModel` for the base model
+extended by candidate effects, simulates conditions through it, and refits the
+free tissue parameters together with the effects' continuous parameters by
+bounded least squares (log-parameters for the tissue fields, as
+:func:`~needle_id.identify.final_fit.fit_tissue` does).  ``fit_tissue`` itself
+fits tissue fields only, so the joint fit lives here; when the identify API
+grows effect parameters, only this module changes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from ..identify.problem import DeflectionMeasurement, InsertionCondition, TissueModel
+from ..model import SimulationSettings
+from ..params import NeedleParams, TemplateParams, TissueParams
+from .effects import Effect
+
+__all__ = ["ModelSpec", "ExtendedModel", "JointFit", "refit"]
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """Everything that defines the base model of a fit (picklable, sent to workers)."""
+
+    needle: NeedleParams
+    tissue: TissueParams
+    free: tuple[str, ...]
+    settings: SimulationSettings
+    template: TemplateParams | None = None
+
+
+def _key(x: float) -> float:
+    return float(f"{x:.12g}")
+
+
+class ExtendedModel:
+    """Base model plus effects; predicts what the camera reports for a condition.
+
+    Simulations are cached on (tissue values, settings-/tissue-effect values,
+    condition), so measurement-effect parameters cost no simulator call.
+    """
+
+    def __init__(self, spec: ModelSpec, effects: Sequence[Effect] = ()) -> None:
+        self.spec, self.effects = spec, tuple(effects)
+        self._cache: dict = {}
+        self.n_calls = 0
+
+    def _sim_key_values(self, eff_values: Mapping[str, float]) -> tuple:
+        # only parameters of effects acting on settings or tissue change the simulation
+        out = []
+        for e in self.effects:
+            if e.changes_simulation:
+                out.extend(_key(eff_values[p.name]) for p in e.parameters)
+        return tuple(out)
+
+    def simulate(self, values: Sequence[float], eff_values: Mapping[str, float], condition: InsertionCondition):
+        """The :class:`~needle_id.model.SimulationResult` of one condition (cached)."""
+        key = (tuple(_key(v) for v in values), self._sim_key_values(eff_values), condition)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        s, t = self.spec.settings, self.spec.tissue
+        for e in self.effects:
+            s, t = e.settings(eff_values, s), e.tissue(eff_values, t)
+        model = TissueModel(self.spec.needle, t, free=self.spec.free, template=self.spec.template, settings=s)
+        res = model.run(list(values), condition)
+        self.n_calls += 1
+        if len(self._cache) > 256:
+            self._cache.clear()
+        self._cache[key] = res
+        return res
+
+    def predict(self, values: Sequence[float], eff_values: Mapping[str, float], condition: InsertionCondition,
+                depth_m: NDArray) -> NDArray:
+        """Predicted measured tip deflection [m] at ``depth_m`` (the camera's depth)."""
+        res = self.simulate(values, eff_values, condition)
+        x = np.maximum.accumulate(res.depth_m)
+        keep = np.concatenate([[True], np.diff(x) > 0])
+        curve = (x[keep], res.tip_deflection_m[keep])
+        for e in self.effects:
+            curve = e.observe(eff_values, condition.velocity_m_s, curve)
+        d, w = curve
+        d = np.maximum.accumulate(d)
+        ok = np.concatenate([[True], np.diff(d) > 0])
+        return np.interp(np.asarray(depth_m, float), d[ok], w[ok])
+
+
+@dataclass(frozen=True, eq=False)
+class JointFit:
+    """Result of :func:`refit`.
+
+    Attributes
+    ----------
+    values : dict
+        Tissue fields and effect parameters at the optimum (SI).
+    stderr : dict
+        Standard errors from the Jacobian (unscaled; see the caller for the
+        correlation inflation).  ``None`` where singular.
+    rss_m2 : float
+        Residual sum of squares over the calibration points.
+    n_points : int
+    at_bounds : tuple of str
+        Parameters (tissue fields or effect parameters) that ended within 1 % of
+        their search interval from a bound (log scale for tissue fields).
+    n_calls : int
+        Simulator runs.
+    success : bool
+    message : str
+    """
+
+    values: dict[str, float]
+    stderr: dict[str, float | None]
+    rss_m2: float
+    n_points: int
+    at_bounds: tuple[str, ...]
+    n_calls: int
+    success: bool
+    message: str
+    residuals_m: NDArray = field(repr=False, default_factory=lambda: np.empty(0))
+
+
+def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[DeflectionMeasurement],
+          start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
+          fixed: Mapping[str, float] | None = None, max_nfev: int = 60) -> tuple[JointFit, ExtendedModel]:
+    """Fit the free tissue fields and the continuous effect parameters on ``calibration``.
+
+    Parameters
+    ----------
+    spec : ModelSpec
+        Base model.
+    effects : sequence of Effect
+        Candidate effects (all implemented).
+    calibration : sequence of DeflectionMeasurement
+        Calibration insertions.
+    start, bounds : mapping
+        Start and bounds of every free tissue field (natural units).
+    fixed : mapping, optional
+        Values of the discrete effect parameters (switches), held fixed.
+    max_nfev : int
+        Function-evaluation budget.
+    """
+    fixed = dict(fixed or {})
+    model = ExtendedModel(spec, effects)
+    cont = [p for e in effects for p in e.parameters if not p.discrete]
+    for e in effects:
+        for p in e.parameters:
+            if p.discrete:
+                fixed.setdefault(p.name, p.null)
+    nt = len(spec.free)
+    x0 = [math.log(start[f]) for f in spec.free] + [p.null / p.typical for p in cont]
+    lo = [math.log(bounds[f][0]) for f in spec.free] + [p.bounds[0] / p.typical for p in cont]
+    hi = [math.log(bounds[f][1]) for f in spec.free] + [p.bounds[1] / p.typical for p in cont]
+    x0 = np.clip(x0, lo, hi)
+
+    def unpack(x: NDArray) -> tuple[list[float], dict[str, float]]:
+        ev = dict(fixed)
+        ev.update({p.name: float(x[nt + i]) * p.typical for i, p in enumerate(cont)})
+        return [math.exp(v) for v in x[:nt]], ev
+
+    def resid(x: NDArray) -> NDArray:
+        vals, ev = unpack(x)
+        return np.concatenate([model.predict(vals, ev, m.condition, m.depth_m) - m.deflection_m
+                               for m in calibration])
+
+    res = least_squares(resid, x0, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0,
+                        max_nfev=max_nfev, xtol=1e-8, ftol=1e-10)
+    vals, ev = unpack(res.x)
+    values = dict(zip(spec.free, vals))
+    values.update(ev)
+    r = np.asarray(res.fun)
+    n, k = r.size, res.x.size
+    stderr: dict[str, float | None] = {name: None for name in values}
+    try:
+        jtj_inv = np.linalg.inv(res.jac.T @ res.jac)
+        s2 = float(r @ r) / max(n - k, 1)
+        sd = np.sqrt(np.clip(np.diag(jtj_inv) * s2, 0, None))
+        for i, f in enumerate(spec.free):
+            stderr[f] = float(values[f] * sd[i])
+        for i, p in enumerate(cont):
+            stderr[p.name] = float(sd[nt + i] * p.typical)
+    except np.linalg.LinAlgError:
+        pass
+    names = list(spec.free) + [p.name for p in cont]
+    at = tuple(n for i, n in enumerate(names) if min(res.x[i] - lo[i], hi[i] - res.x[i]) < 0.01 * (hi[i] - lo[i]))
+    return JointFit(values=values, stderr=stderr, rss_m2=float(r @ r), n_points=int(n), at_bounds=at,
+                    n_calls=model.n_calls, success=bool(res.success), message=str(res.message),
+                    residuals_m=r), model
+
