@@ -301,8 +301,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         stats_[c.name] = _compare(c, base, n_eff, floor, min_gap_fraction, alpha)
         if c.at_bounds:
             msgs.append(f"candidate {c.name!r}: {', '.join(c.at_bounds)} hit the bounds "
-                        f"({', '.join(f'{n} = {c.values[n]:.4g}' for n in c.at_bounds)}); it may stand in for "
-                        f"another effect")
+                        f"({', '.join(f'{n} = {c.values[n]:.4g}' for n in c.at_bounds)}): the refit is held there, so the "
+                        f"data do not support the effect within its bounds, or it stands in for another effect")
     singles = [_intervals(c, by_name, inflate) if c.status == "ok" else c for c in singles]
     ranked = sorted(singles, key=lambda c: (c.status != "ok", -(base.heldout_rmse_m - c.heldout_rmse_m)
                                             if c.status == "ok" else 0))

@@ -1,0 +1,71 @@
+"""Sub-command ``diagnose``: where the model misses the data, which effect explains it, how far the gap closes."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["add_parsers"]
+
+
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    from ..data import open_dataset
+    from ..diagnose import diagnose
+    from ..diagnose.report import write_diagnosis
+
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="needle-id diagnose: candidates", unit="fit", file=sys.stderr)
+
+    def tick(name: str) -> None:
+        if bar is not None:
+            bar.set_postfix_str(name)
+            bar.update(1)
+
+    try:
+        d = diagnose(args.dataset, args.fit, args.effects, workers=args.workers, pipeline=args.pipeline,
+                     run_fit=args.run_fit, progress=tick)
+    finally:
+        if bar is not None:
+            bar.close()
+    out = Path(args.out) if args.out else (Path(args.fit) if args.fit else Path("reports") /
+                                           open_dataset(args.dataset).name) / "diagnosis"
+    files = write_diagnosis(d, out)
+    for m in d.messages:
+        print(f"needle-id: {m.splitlines()[0]}", file=sys.stderr)
+    print(d.summary)
+    rank = d.to_pandas()
+    if len(rank):
+        print()
+        for _, r in rank.iterrows():
+            print(f"  {r.candidate:<40s} held-out RMSE {r.heldout_rmse_mm:7.3f} mm"
+                  + ("" if r.candidate == "base" else
+                     f"  gap closed {r.gap_closed_pct:5.1f} %  p={r.lr_p:.2g}  dBIC={r.delta_bic:+.1f}"
+                     f"  {'SIGNIFICANT' if r.significant else ''}"))
+    print(f"\ndiagnosis: {files['md']} (+ .html, .json, figures/; {d.n_calls} simulator calls, {d.seconds:.1f} s)")
+    return 0
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Register ``diagnose``."""
+    p = sub.add_parser("diagnose", help="sim-to-real gap diagnosis of a fitted dataset",
+                       description=("Localise the gap between model and measurements (depth, velocity, "
+                                    "rotations, phase, residual structure, every data stream), refit every "
+                                    "candidate effect of the catalogue on the calibration insertions and rank "
+                                    "them on the held-out ones, and report how far the gap closes. Reuses "
+                                    "the finished stages of 'needle-id fit'. See docs/diagnosis.md."))
+    p.add_argument("dataset", metavar="DATASET", help="raw dataset folder (manifest.toml)")
+    p.add_argument("--fit", metavar="DIR", default=None,
+                   help="output folder of 'needle-id fit' (default: reports/<dataset-name>)")
+    p.add_argument("--effects", metavar="NAME,...", default=None,
+                   help="catalogue effects to test (default: every implemented one)")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="worker processes (default 2)")
+    p.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <fit>/diagnosis)")
+    p.add_argument("--pipeline", metavar="FILE", default=None,
+                   help="the pipeline file the fit was made with (default: pipelines/paper-protocol.toml)")
+    p.add_argument("--run-fit", action="store_true", help="run 'needle-id fit' first when there is no fit output")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_diagnose)
