@@ -1,0 +1,116 @@
+"""Attribution ("which") and "how far" on synthetic data whose effect is withheld.
+
+The truth is simulated with a finer step than the fitted model (no inverse
+crime), a different K_s and C_s, three noisy repeats, and -- where a test
+withholds one -- a camera scale error and a clock offset applied to the
+simulated tip path.  The diagnosis is run blind on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from needle_id.diagnose import CATALOGUE, Effect, EffectParameter, run_diagnosis, write_diagnosis
+from needle_id.diagnose.model_adapter import ExtendedModel, ModelSpec
+from needle_id.identify.problem import DeflectionMeasurement, InsertionCondition
+from needle_id.model import SimulationSettings
+from needle_id.params import needle_preset, tissue_preset
+
+FREE = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
+CAL = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06),
+       InsertionCondition("v40", 0.040, 0.06))
+VAL = (InsertionCondition("v05", 0.005, 0.06), InsertionCondition("v30", 0.030, 0.06),
+       InsertionCondition("v05-rot30", 0.005, 0.06, (0.03,)), InsertionCondition("v20-rot25", 0.020, 0.06, (0.025,)))
+
+
+def synth(truth_effects: dict[str, dict[str, float]], seed: int = 0, noise_m: float = 5e-6):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        needle = needle_preset("brachytherapy-18G")
+    tissue = tissue_preset("gelatin")
+    true_tissue = dataclasses.replace(tissue, stiffness_Ks_N_m2=1.15 * tissue.stiffness_Ks_N_m2,
+                                      damping_Cs_Ns_m2=0.9 * tissue.damping_Cs_Ns_m2)
+    truth = ModelSpec(needle, true_tissue, FREE, SimulationSettings(n_modes=4, step_m=2.5e-4))
+    fitted = ModelSpec(needle, tissue, FREE, SimulationSettings(n_modes=4, step_m=5e-4))
+    eff = tuple(CATALOGUE[n] for n in truth_effects)
+    ev = {k: v for d in truth_effects.values() for k, v in d.items()}
+    tm = ExtendedModel(truth, eff)
+    rng = np.random.default_rng(seed)
+    grid = np.arange(3e-3, 0.059, 1e-3)
+    meas = []
+    for c in CAL + VAL:
+        w = tm.predict([getattr(true_tissue, f) for f in FREE], ev, c, grid)
+        meas.append(DeflectionMeasurement.from_repeats(
+            c, [(grid, w + noise_m * rng.standard_normal(grid.size)) for _ in range(3)], 1e-3, 3e-3))
+    roles = {c.name: "calibration" for c in CAL} | {c.name: "validation" for c in VAL}
+    values = {f: getattr(tissue, f) for f in FREE}
+    bounds = {f: (v / 3, v * 3) for f, v in values.items()}
+    return fitted, values, bounds, meas, roles
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scale, tau, seed", [(0.04, 0.01, 0), (-0.03, -0.012, 5)])
+def test_withheld_camera_scale_and_clock_offset_are_attributed(tmp_path, scale, tau, seed):
+    spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": scale},
+                                               "clock_offset": {"clock_offset_s": tau}}, seed=seed)
+    effects = [CATALOGUE[n] for n in ("camera_scale", "camera_rotation", "clock_offset", "insertion_friction",
+                                      "follower_tip_force")]
+    d = run_diagnosis(spec, values, bounds, meas, roles, effects, workers=2, name="withheld")
+    a = d.attribution
+    rank = d.to_pandas()
+    assert a.singles[0].name == "camera_scale", rank
+    assert a.best_single == "camera_scale"
+    c = a.get("camera_scale")
+    lo, hi = c.intervals["camera_scale_error"]
+    assert abs(c.values["camera_scale_error"] - scale) < 0.01
+    if c.heldout_rmse_m > a.noise_floor_m:       # a gap is left: forward selection must find the clock offset
+        assert a.best_pair == "camera_scale+clock_offset", rank
+    else:                                         # inside the noise floor already: no second effect is claimed
+        assert a.best_pair is None
+    p = a.get("camera_scale+clock_offset")
+    assert p is not None and p.status == "ok"
+    assert abs(p.values["clock_offset_s"] - tau) < 0.005 and abs(p.values["camera_scale_error"] - scale) < 0.005
+    lo, hi = p.intervals["camera_scale_error"]
+    assert lo < scale < hi
+    overall = d.howfar.set_index("condition").loc["overall"]
+    best = overall["pair_closed_pct"] if a.best_pair else overall["single_closed_pct"]
+    assert best > 70, d.howfar
+    assert "camera_scale explains the gap best" in d.summary
+    files = write_diagnosis(d, tmp_path / "diag")
+    js = json.loads(files["json"].read_text())
+    assert js["which"]["best_single"] == "camera_scale"
+    htm = files["html"].read_text()
+    assert "data:image/png;base64," in htm and "src='figures/" not in htm
+
+
+def test_no_effect_reports_nothing_significant():
+    spec, values, bounds, meas, roles = synth({}, seed=1)
+    d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], CATALOGUE["clock_offset"]],
+                      workers=1, n_second=1)
+    assert d.attribution.best_single is None, d.to_pandas()
+    assert "Not explained by the catalogue" in d.summary
+
+
+def _boom(values, velocity, curve):
+    raise RuntimeError("synthetic failure")
+
+
+def test_failing_candidate_and_missing_holdout_are_reported_others_still_run():
+    spec, values, bounds, meas, roles = synth({}, seed=2)
+    bad = Effect("broken", "test", "raises", (EffectParameter("x", "1", (-1.0, 1.0), 0.0, "x"),), "docs/diagnosis.md#x",
+                 observe=_boom)
+    d = run_diagnosis(spec, values, bounds, meas[:4], {**{m.condition.name: roles[m.condition.name] for m in meas[:4]}},
+                      [bad, CATALOGUE["camera_scale"]], workers=1, n_second=0)
+    names = {c.name: c.status for c in d.attribution.singles}
+    assert names == {"broken": "failed", "camera_scale": "ok"}
+    assert any("candidate 'broken' failed: RuntimeError: synthetic failure" in m for m in d.messages)
+    # every condition calibrates: attribution is skipped with a clear message, localisation still there
+    d2 = run_diagnosis(spec, values, bounds, meas, {m.condition.name: "calibration" for m in meas},
+                       [CATALOGUE["camera_scale"]], workers=1)
+    assert d2.attribution is None and d2.howfar is None
+    assert "no held-out insertions" in d2.summary and len(d2.gaps) == len(meas)
