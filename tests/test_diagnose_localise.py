@@ -6,7 +6,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from needle_id.diagnose.attribution import Attribution
 from needle_id.diagnose.localise import noise_floor_gap, residual_map, slice_stats
 from needle_id.diagnose.structure import autocorrelation, cross_correlation, effective_sample_size, residual_structure
 from needle_id.diagnose.summary import plain_summary
@@ -29,10 +28,6 @@ def _table(resid_of, sigma=1e-4, seed=0, conds=None):
                                       sigma_m=sigma, velocity_m_s=v, rotation_depths_m=[rot] * DEPTH.size,
                                       template=False)))
     return make_residual_table(pd.concat(rows, ignore_index=True))
-
-
-def _no_att():
-    return None
 
 
 def test_post_rotation_offset_is_located_after_rotations():

@@ -6,6 +6,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+import pandas as pd
+
 from ..errors import DatasetError, ParameterError
 from ..identify.problem import DeflectionMeasurement
 from .attribution import Attribution, attribute
@@ -54,10 +56,9 @@ def run_diagnosis(spec: ModelSpec, values: Mapping[str, float], bounds: Mapping[
     vals = [values[f] for f in spec.free]
     table = deflection_residuals(base, vals, {}, measurements, roles)
     gaps = noise_floor_gap(table)
-    slices = {b: slice_stats(table, b) for b in SLICES}
+    slices = {b: slice_stats(table, b, by_role=True) for b in SLICES}
     struct = residual_structure(table)
-    forces = force_residuals(dataset, base, vals, measurements, roles) if dataset is not None else \
-        slice_stats(table, "role").iloc[0:0]
+    forces = force_residuals(dataset, base, vals, measurements, roles) if dataset is not None else pd.DataFrame()
     subs = submodel_summary(stages or {})
     att: Attribution | None = None
     how = None
@@ -81,12 +82,11 @@ def run_diagnosis(spec: ModelSpec, values: Mapping[str, float], bounds: Mapping[
         except Exception as exc:  # the localisation is still reported
             att_msg = f"Attribution failed: {type(exc).__name__}: {exc}"
             msgs.append(att_msg)
-    summary = plain_summary(table, gaps, struct, forces if dataset is not None else forces.iloc[0:0], subs, att,
-                            att_msg)
+    summary = plain_summary(table, gaps, struct, forces, subs, att, att_msg)
     n_calls = base.n_calls + (sum(c.n_calls for c in (att.base, *att.singles, *att.pairs)) if att else 0)
     return Diagnosis(dataset=name, fit_dir=Path(fit_dir) if fit_dir else Path("."), summary=summary, residuals=table,
                      gaps=gaps, slices=slices, residual_map=residual_map(table), structure=struct,
-                     forces=forces if dataset is not None else forces.iloc[0:0], submodels=subs, attribution=att,
+                     forces=forces, submodels=subs, attribution=att,
                      howfar=how, messages=msgs, measurements=tuple(measurements),
                      seconds=time.perf_counter() - t0, n_calls=n_calls)
 

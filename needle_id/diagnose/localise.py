@@ -59,7 +59,8 @@ def _labels(df: pd.DataFrame, by: str, window_m: float) -> pd.Series:
     raise ValueError(f"slice_stats: unknown slice {by!r}; choose from {SLICES}")
 
 
-def slice_stats(table: pd.DataFrame, by: str, *, window_m: float = 0.02, role: str | None = None) -> pd.DataFrame:
+def slice_stats(table: pd.DataFrame, by: str, *, window_m: float = 0.02, role: str | None = None,
+                by_role: bool = False) -> pd.DataFrame:
     """RMSE, bias (mean residual), noise floor and count per slice.
 
     Parameters
@@ -72,6 +73,8 @@ def slice_stats(table: pd.DataFrame, by: str, *, window_m: float = 0.02, role: s
         Depth window width for ``by="depth_window"``.
     role : str, optional
         Keep only ``"calibration"`` or ``"validation"`` rows.
+    by_role : bool
+        Report calibration and held-out rows apart (adds a ``role`` column).
     """
     df = table[table["repeat"] == -1] if (table["repeat"] == -1).any() else table
     if role is not None:
@@ -79,12 +82,16 @@ def slice_stats(table: pd.DataFrame, by: str, *, window_m: float = 0.02, role: s
     if df.empty:
         return pd.DataFrame(columns=["slice", "n", "rmse_m", "bias_m", "noise_floor_m", "rmse_over_floor"])
     lab = _labels(df, by, window_m)
+    keys = [df["role"], lab] if by_role and by != "role" else [lab]
     rows = []
-    for key, g in df.groupby(lab, sort=True):
+    for key, g in df.groupby(keys, sort=True):
+        key = key if isinstance(key, tuple) else (key,)
         fl = rms(g["sigma_m"])
         r = rms(g["residual_m"])
-        rows.append(dict(slice=str(key), n=int(len(g)), rmse_m=r, bias_m=float(g["residual_m"].mean()),
-                         noise_floor_m=fl, rmse_over_floor=r / fl if fl > 0 else float("inf")))
+        row = dict(role=str(key[0])) if len(key) == 2 else {}
+        row.update(slice=str(key[-1]), n=int(len(g)), rmse_m=r, bias_m=float(g["residual_m"].mean()),
+                   noise_floor_m=fl, rmse_over_floor=r / fl if fl > 0 else float("inf"))
+        rows.append(row)
     return pd.DataFrame(rows)
 
 
