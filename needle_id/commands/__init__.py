@@ -1,8 +1,8 @@
 """The sub-commands of ``needle-id``; each module registers its parsers."""
 
-from . import dataset, fit, identify, liver, simulate, track
+from . import batch, catalogue, dataset, fit, identify, liver, simulate, track
 
 #: modules whose ``add_parsers(subparsers)`` is called, in --help order
-COMMAND_MODULES = (fit, simulate, dataset, identify, liver, track)
+COMMAND_MODULES = (fit, batch, catalogue, simulate, dataset, identify, liver, track)
 
 __all__ = ["COMMAND_MODULES"]

@@ -13,7 +13,8 @@ __all__ = ["add_parsers"]
 def _cmd_fit(args: argparse.Namespace) -> int:
     from ..pipeline.fit import run_fit
 
-    run = run_fit(args.dataset, args.pipeline, args.out, progress=not args.quiet, force=args.force)
+    run = run_fit(args.dataset, args.pipeline, args.out, progress=not args.quiet, force=args.force,
+                  workers=args.workers, scheduler=args.scheduler)
     for o in run.failures():
         print(f"needle-id: {o.message.splitlines()[0]}", file=sys.stderr)
     ff = run.outcomes.get("final-fit")
@@ -37,7 +38,21 @@ def _cmd_table1(args: argparse.Namespace) -> int:
     from ..io import atomic_output_dir
     from ..reports import table1, to_latex, to_markdown
 
-    rows = []
+    if args.catalogue:
+        from ..pipeline.catalogue import parse_where, read_catalogue, table1_entries
+
+        if args.datasets:
+            raise DatasetError("report table1: give DATASET folders or --catalogue FILE, not both")
+        cat = read_catalogue(args.catalogue, parse_where(args.where))
+        if cat.empty:
+            raise DatasetError(f"no catalogue rows match {' '.join(args.where) or '(all)'}", path=args.catalogue)
+        rows = table1_entries(cat)
+    elif args.where:
+        raise DatasetError("report table1: --where needs --catalogue FILE")
+    elif not args.datasets:
+        raise DatasetError("report table1: give DATASET folders or --catalogue FILE")
+    else:
+        rows = []
     for d in args.datasets:
         ds = open_dataset(d)
         params = Path(args.reports) / ds.name / "params.json"
@@ -82,13 +97,24 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="DIR", default=None, help="output folder (default: reports/<dataset-name>)")
     p.add_argument("--force", action="store_true", help="recompute every stage")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from .batch import workers_arg
+
+    p.add_argument("--workers", type=workers_arg, default=None, metavar="N",
+                   help="Dask worker processes for the independent stages (default: one per core; "
+                        "1: in this process)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="use an existing Dask scheduler (tcp://host:port) instead of a local cluster")
     p.set_defaults(func=_cmd_fit)
 
     p = sub.add_parser("report", help="reports across datasets (table1)")
     rs = p.add_subparsers(dest="report_command", metavar="REPORT")
     rs.required = True
     t = rs.add_parser("table1", help="Table I across fitted datasets (CSV, Markdown, LaTeX)")
-    t.add_argument("datasets", nargs="+", metavar="DATASET")
+    t.add_argument("datasets", nargs="*", metavar="DATASET")
+    t.add_argument("--catalogue", default=None, metavar="FILE",
+                   help="build the table from the results catalogue of 'needle-id batch' instead")
+    t.add_argument("--where", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --catalogue: only rows whose column KEY equals VALUE (e.g. tissue=gelatin)")
     t.add_argument("--reports", default="reports", metavar="DIR",
                    help="where 'needle-id fit' wrote the reports (default: reports)")
     t.add_argument("--out", default="reports/table1", metavar="DIR", help="output folder")

@@ -37,7 +37,8 @@ class FitRun:
 
 
 def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | Path | None = None, *,
-            progress: bool = True, force: bool = False) -> FitRun:
+            progress: bool = True, force: bool = False, workers: int | None = 1,
+            scheduler: str | None = None, executor: Any = None) -> FitRun:
     """Run the whole chain on one dataset and write its report.
 
     Parameters
@@ -53,6 +54,14 @@ def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | 
         Show a progress bar (tqdm) on stderr.
     force : bool
         Recompute every stage.
+    workers : int, optional
+        Dask worker processes for the independent stages (tracking of every
+        insertion, the force fits); ``1`` runs them in this process with Dask's
+        synchronous scheduler, ``None`` uses one worker per core.
+    scheduler : str, optional
+        Address of an existing Dask scheduler instead of a local cluster.
+    executor : needle_id.pipeline.executor.Executor, optional
+        An executor to reuse (then ``workers`` and ``scheduler`` are ignored; it is not closed).
     """
     t0 = time.perf_counter()
     ds = open_dataset(dataset)
@@ -70,11 +79,17 @@ def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | 
             bar.set_postfix_str(f"{name}: {status}")
             bar.update(1)
 
+    from .executor import make_executor
+
+    own = executor is None
+    ex = make_executor(workers, scheduler) if own else executor
     try:
-        outcomes = run_stages(stages, out_dir, force=force, progress=tick)
+        outcomes = run_stages(stages, out_dir, force=force, progress=tick, executor=ex)
     finally:
         if bar is not None:
             bar.close()
+        if own:
+            ex.close()
     from ..reports.fit_report import write_fit_report
 
     secs = time.perf_counter() - t0

@@ -6,8 +6,10 @@ private temporary output folder.  Its result (JSON-able) and files are stored
 atomically in ``<out>/stages/<name>/``; a rerun with the same key (inputs'
 hashes, settings, upstream keys, package version) reuses them.  A failing stage
 stops its dependents with a :class:`~needle_id.errors.StageError` naming the
-stage and input; independent stages still run.  Because stages are functions of
-their inputs, a distributed engine (e.g. Dask delayed) can execute the same graph.
+stage and input; independent stages still run.  The graph executes on Dask
+(:mod:`needle_id.pipeline.executor`): Dask's synchronous scheduler in-process by
+default, or a ``dask.distributed`` cluster; the cache check, atomic commit and
+failure isolation below are the same in both.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from ..errors import StageError
 from ..io.atomic import atomic_output_dir, write_json
 from .cache import hash_files, stage_key
 
-__all__ = ["Stage", "StageContext", "StageOutcome", "run_stages"]
+__all__ = ["Stage", "StageContext", "StageOutcome", "run_stages", "execute_stage", "cached_outcome",
+           "skipped_outcome", "stage_key_of"]
 
 
 @dataclass(frozen=True)
@@ -100,66 +103,88 @@ def _order(stages: Sequence[Stage]) -> list[Stage]:
     return out
 
 
+def stage_key_of(st: Stage, keys: Mapping[str, str]) -> tuple[str, dict[str, str]]:
+    """The content key of ``st`` (and the hashes of its input files), given its upstream keys.
+
+    Raises ``OSError`` when an input cannot be read.
+    """
+    hashes = hash_files(st.inputs)
+    return stage_key(st.name, __version__, dict(st.settings), hashes,
+                     {d: keys[d] for d in st.depends_on}), hashes
+
+
+def cached_outcome(st: Stage, key: str, folder: Path, force: bool = False) -> StageOutcome | None:
+    """The stored outcome of ``st`` in ``folder`` when its key matches ``key`` (else ``None``)."""
+    meta = folder / "stage.json"
+    if force or not meta.exists():
+        return None
+    t0 = time.perf_counter()
+    try:
+        stored = json.loads(meta.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if stored.get("key") != key:
+        return None
+    return StageOutcome(st.name, "cached", stored.get("result"), time.perf_counter() - t0, key=key)
+
+
+def skipped_outcome(name: str, failed_up: Sequence[str]) -> StageOutcome:
+    """Outcome of a stage not run because upstream stages failed or were skipped."""
+    return StageOutcome(name, "skipped", None, 0.0,
+                        f"skipped: upstream stage(s) {', '.join(failed_up)} failed")
+
+
+def execute_stage(st: Stage, key: str, folder: Path, upstream: Mapping[str, StageOutcome]) -> StageOutcome:
+    """Run one stage and commit its folder atomically; never raises for a failing stage.
+
+    This is the task every executor runs (in-process or on a Dask worker).  A
+    stage with a failed or skipped upstream stage is skipped; any exception of
+    the stage function becomes a ``"failed"`` outcome naming the stage and its input.
+    """
+    t0 = time.perf_counter()
+    failed_up = [d for d in st.depends_on if upstream[d].status in ("failed", "skipped")]
+    if failed_up:
+        return skipped_outcome(st.name, failed_up)
+    results = {d: upstream[d].result for d in st.depends_on}
+    try:
+        with atomic_output_dir(folder) as tmp:
+            result = st.func(StageContext(st.name, st.settings, results, tmp))
+            secs = time.perf_counter() - t0
+            write_json(tmp / "stage.json", dict(key=key, stage=st.name, result=result,
+                                                seconds=secs, package_version=__version__))
+    except Exception as exc:  # any failure is isolated to this stage
+        what = f" (input: {st.describe})" if st.describe else ""
+        msg = f"stage {st.name!r} failed{what}: {exc}"
+        return StageOutcome(st.name, "failed", None, time.perf_counter() - t0,
+                            msg + "\n" + traceback.format_exc(limit=3))
+    return StageOutcome(st.name, "done", result, secs, key=key)
+
+
 def run_stages(stages: Sequence[Stage], out_dir: str | Path, *, force: bool = False,
-               progress: Callable[[str, str], None] | None = None) -> dict[str, StageOutcome]:
+               progress: Callable[[str, str], None] | None = None,
+               executor: Any = None) -> dict[str, StageOutcome]:
     """Run ``stages`` in dependency order below ``out_dir/stages``.
+
+    Parameters
+    ----------
+    stages : sequence of Stage
+        The stage graph.
+    out_dir : path
+        Output folder; stage folders go to ``out_dir/stages/<name>``.
+    force : bool
+        Recompute every stage.
+    progress : callable, optional
+        ``progress(stage_name, status)`` after each stage.
+    executor : needle_id.pipeline.executor.Executor, optional
+        Where the stages run: a :class:`~needle_id.pipeline.executor.DaskExecutor`
+        (independent stages in parallel on Dask workers) or, by default, Dask's
+        synchronous in-process scheduler.
 
     Returns the outcome of every stage.  Finished stages survive an interrupted
     run (each is committed atomically) and are reused next time.
     """
-    root = Path(out_dir) / "stages"
-    root.mkdir(parents=True, exist_ok=True)
-    outcomes: dict[str, StageOutcome] = {}
-    keys: dict[str, str] = {}
-    for st in _order(stages):
-        t0 = time.perf_counter()
-        failed_up = [d for d in st.depends_on if outcomes[d].status in ("failed", "skipped")]
-        if failed_up:
-            outcomes[st.name] = StageOutcome(st.name, "skipped", None, 0.0,
-                                             f"skipped: upstream stage(s) {', '.join(failed_up)} failed")
-            if progress:
-                progress(st.name, "skipped")
-            continue
-        try:
-            key = stage_key(st.name, __version__, dict(st.settings), hash_files(st.inputs),
-                            {d: keys[d] for d in st.depends_on})
-        except OSError as exc:
-            outcomes[st.name] = StageOutcome(st.name, "failed", None, 0.0,
-                                             f"stage {st.name!r} cannot read its input: {exc}")
-            if progress:
-                progress(st.name, "failed")
-            continue
-        folder = root / st.name
-        meta = folder / "stage.json"
-        if not force and meta.exists():
-            try:
-                stored = json.loads(meta.read_text())
-            except (OSError, json.JSONDecodeError):
-                stored = {}
-            if stored.get("key") == key:
-                keys[st.name] = key
-                outcomes[st.name] = StageOutcome(st.name, "cached", stored.get("result"),
-                                                 time.perf_counter() - t0, key=key)
-                if progress:
-                    progress(st.name, "cached")
-                continue
-        upstream = {d: outcomes[d].result for d in st.depends_on}
-        try:
-            with atomic_output_dir(folder) as tmp:
-                result = st.func(StageContext(st.name, st.settings, upstream, tmp))
-                secs = time.perf_counter() - t0
-                write_json(tmp / "stage.json", dict(key=key, stage=st.name, result=result,
-                                                    seconds=secs, package_version=__version__))
-        except Exception as exc:  # any failure is isolated to this stage
-            what = f" (input: {st.describe})" if st.describe else ""
-            msg = f"stage {st.name!r} failed{what}: {exc}"
-            outcomes[st.name] = StageOutcome(st.name, "failed", None, time.perf_counter() - t0,
-                                             msg + "\n" + traceback.format_exc(limit=3))
-            if progress:
-                progress(st.name, "failed")
-            continue
-        keys[st.name] = key
-        outcomes[st.name] = StageOutcome(st.name, "done", result, secs, key=key)
-        if progress:
-            progress(st.name, "done")
-    return outcomes
+    from .executor import GraphJob, run_jobs
+
+    job = GraphJob("", tuple(stages), Path(out_dir), force=force)
+    tick = None if progress is None else (lambda _label, name, status: progress(name, status))
+    return run_jobs([job], executor, progress=tick)[""].outcomes

@@ -1,0 +1,415 @@
+"""Run stage graphs on Dask: a ``dask.distributed`` cluster, or Dask's synchronous scheduler.
+
+One code path for ``needle-id fit`` and ``needle-id batch``: :func:`run_jobs` turns
+one or more stage graphs (one per dataset) into a single Dask graph, stages as
+tasks whose Dask keys are ``<stage name>-<content key>``, and runs it on an
+:class:`Executor`:
+
+* :class:`DaskExecutor` -- a ``dask.distributed`` ``Client`` on a ``LocalCluster``
+  (one single-threaded worker process per core by default) or on an existing
+  scheduler (``tcp://host:port``).  Workers read datasets and write stage
+  folders on a path they share with the client; nothing is copied.
+* :class:`SyncExecutor` -- Dask's own synchronous scheduler, in-process, one task
+  after the other (``workers=1``, tests, debugging with pdb).
+
+The client computes every stage's content key and looks up the stage cache
+before submitting anything, so a rerun on cached stages starts no cluster.  A
+stage task (:func:`~needle_id.pipeline.runner.execute_stage`) commits its folder
+atomically and never raises: a failing stage becomes a ``"failed"`` outcome and
+its dependents ``"skipped"``, independent stages still run.  A task lost with
+its worker is retried by Dask on another worker; one that keeps killing its
+workers is reported ``"failed"`` with the Dask error.
+"""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from .runner import (Stage, StageOutcome, _order, cached_outcome, execute_stage, skipped_outcome,
+                     stage_key_of)
+
+__all__ = ["Executor", "DaskExecutor", "SyncExecutor", "make_executor", "GraphJob", "JobResult",
+           "run_jobs", "stage_kind"]
+
+Progress = Callable[[str, str, str], None]
+
+
+class Executor(ABC):
+    """Where a Dask graph of stage tasks runs."""
+
+    @abstractmethod
+    def compute(self, tasks: Mapping[str, Any],
+                on_done: Callable[[str, Any], None] | None = None) -> dict[str, Any]:
+        """Compute Dask ``delayed`` objects.
+
+        Parameters
+        ----------
+        tasks : mapping of str to dask.delayed.Delayed
+            Task key to delayed object (they may depend on each other).
+        on_done : callable, optional
+            ``on_done(key, value)`` as each task finishes; ``value`` is the
+            exception for a task that failed inside Dask (e.g. a lost worker).
+
+        Returns
+        -------
+        dict
+            Task key to value (or exception).
+        """
+
+    @property
+    def dashboard_link(self) -> str | None:
+        """Address of the Dask dashboard, when one is running."""
+        return None
+
+    @property
+    def description(self) -> str:
+        """One line saying where tasks run."""
+        return type(self).__name__
+
+    def close(self) -> None:
+        """Release the cluster (if any)."""
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SyncExecutor(Executor):
+    """Dask's synchronous scheduler: every task in this process, one after the other."""
+
+    def compute(self, tasks: Mapping[str, Any],
+                on_done: Callable[[str, Any], None] | None = None) -> dict[str, Any]:
+        import dask
+        from dask.callbacks import Callback
+
+        wanted = set(tasks)
+
+        class _Tick(Callback):
+            def _posttask(self, key: Any, result: Any, dsk: Any, state: Any, worker_id: Any) -> None:
+                if on_done is not None and key in wanted:
+                    on_done(key, result)
+
+        keys = list(tasks)
+        with _Tick():
+            values = dask.compute(*[tasks[k] for k in keys], scheduler="synchronous", optimize_graph=False)
+        return dict(zip(keys, values))
+
+    @property
+    def description(self) -> str:
+        return "Dask synchronous scheduler (in-process)"
+
+
+class DaskExecutor(Executor):
+    """A ``dask.distributed`` client on a local cluster or an existing scheduler.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Worker processes of the local cluster (default: one per core).
+    scheduler : str, optional
+        Address of an existing Dask scheduler (``tcp://host:port``); then no local cluster.
+    processes : bool
+        Local workers as processes (default) or threads of this process.
+    dashboard : bool
+        Serve the Dask dashboard of the local cluster.
+    host : str
+        Interface of the local cluster (loopback by default).
+
+    The cluster starts at the first :meth:`compute`, so a run that finds every
+    stage cached starts none.
+    """
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None, *,
+                 processes: bool = True, dashboard: bool = True, host: str = "127.0.0.1") -> None:
+        if workers is not None and workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = workers or os.cpu_count() or 1
+        self.scheduler = scheduler
+        self.processes = processes
+        self.dashboard = dashboard
+        self.host = host
+        self._cluster: Any = None
+        self._client: Any = None
+
+    @property
+    def client(self) -> Any:
+        """The ``distributed.Client`` (started on first use)."""
+        if self._client is None:
+            from distributed import Client, LocalCluster
+
+            if self.scheduler is not None:
+                self._client = Client(self.scheduler, timeout="30s")
+            else:
+                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
+                                             processes=self.processes, host=self.host,
+                                             dashboard_address=":8787" if self.dashboard else None)
+                self._client = Client(self._cluster)
+                # all workers up before the first tasks, or they queue on the first one
+                self._client.wait_for_workers(self.workers, timeout=120)
+        return self._client
+
+    @property
+    def started(self) -> bool:
+        """True once the client is connected."""
+        return self._client is not None
+
+    def compute(self, tasks: Mapping[str, Any],
+                on_done: Callable[[str, Any], None] | None = None) -> dict[str, Any]:
+        from distributed import as_completed
+
+        keys = list(tasks)
+        futures = self.client.compute([tasks[k] for k in keys], optimize_graph=False)
+        by_future = {f.key: k for f, k in zip(futures, keys)}
+        out: dict[str, Any] = {}
+        for fut in as_completed(futures):
+            k = by_future[fut.key]
+            value = fut.result() if fut.status == "finished" else fut.exception()
+            out[k] = value
+            if on_done is not None:
+                on_done(k, value)
+        return out
+
+    @property
+    def dashboard_link(self) -> str | None:
+        if self._client is None:
+            return None
+        try:
+            import bokeh  # noqa: F401  (the dashboard needs it)
+        except ImportError:
+            return None
+        return self._client.dashboard_link
+
+    @property
+    def description(self) -> str:
+        if self.scheduler is not None:
+            return f"Dask scheduler {self.scheduler}"
+        return f"Dask LocalCluster, {self.workers} worker process(es)" if self.processes else \
+            f"Dask LocalCluster, {self.workers} worker thread(s)"
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close(timeout=20)
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close(timeout=20)
+            self._cluster = None
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None, *,
+                  dashboard: bool = True) -> Executor:
+    """The executor for ``--workers N`` / ``--scheduler ADDRESS``.
+
+    ``workers=1`` (and no scheduler) gives Dask's synchronous scheduler in this
+    process; otherwise a :class:`DaskExecutor` (``workers=None``: one per core).
+    """
+    if scheduler is not None:
+        return DaskExecutor(scheduler=scheduler, dashboard=dashboard)
+    if workers == 1:
+        return SyncExecutor()
+    return DaskExecutor(workers, dashboard=dashboard)
+
+
+def stage_kind(name: str) -> str:
+    """The kind of a stage for progress bars: ``track-A01`` -> ``track``."""
+    return "track" if name.startswith("track-") else name
+
+
+@dataclass(frozen=True)
+class GraphJob:
+    """One stage graph (one dataset) of a Dask run.
+
+    Parameters
+    ----------
+    label : str
+        Unique name of the job (the dataset name in a batch).
+    stages : sequence of Stage
+        Its stages.
+    out_dir : path
+        Its output folder (stages go to ``out_dir/stages``).
+    force : bool
+        Recompute every stage.
+    finish : callable, optional
+        ``finish(outcomes) -> Any`` run as one more task after all stages (e.g.
+        the report and the catalogue rows); it should not raise.
+    """
+
+    label: str
+    stages: Sequence[Stage]
+    out_dir: Path
+    force: bool = False
+    finish: Callable[[dict[str, StageOutcome]], Any] | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class JobResult:
+    """Outcome of one :class:`GraphJob`: every stage, the input hashes and the finish task's value."""
+
+    label: str
+    outcomes: dict[str, StageOutcome]
+    input_hashes: dict[str, str]
+    finished: Any = None
+
+
+class _StageTask:
+    """What one stage task carries to its worker (a plain object, opaque to Dask)."""
+
+    __slots__ = ("stage", "key", "folder", "known", "deps")
+
+    def __init__(self, stage: Stage, key: str, folder: Path, known: dict[str, StageOutcome],
+                 deps: tuple[str, ...]) -> None:
+        self.stage, self.key, self.folder, self.known, self.deps = stage, key, folder, known, deps
+
+
+def _run_stage_task(task: _StageTask, *pending: StageOutcome) -> StageOutcome:
+    upstream = dict(task.known)
+    upstream.update(zip(task.deps, pending))
+    return execute_stage(task.stage, task.key, task.folder, upstream)
+
+
+class _FinishTask:
+    __slots__ = ("finish", "known", "names")
+
+    def __init__(self, finish: Callable[[dict[str, StageOutcome]], Any],
+                 known: dict[str, StageOutcome], names: tuple[str, ...]) -> None:
+        self.finish, self.known, self.names = finish, known, names
+
+
+def _run_finish_task(task: _FinishTask, *pending: Any) -> Any:
+    outcomes = dict(task.known)
+    for name, value in zip(task.names, pending):
+        outcomes[name] = value
+    try:
+        return task.finish(outcomes)
+    except Exception as exc:  # reported by the caller; never stops the other jobs
+        return exc
+
+
+def _lost(name: str, exc: BaseException) -> StageOutcome:
+    return StageOutcome(name, "failed", None, 0.0,
+                        f"stage {name!r} failed in Dask ({type(exc).__name__}: {exc}); its worker may have died")
+
+
+def run_jobs(jobs: Sequence[GraphJob], executor: Executor | None = None, *,
+             progress: Progress | None = None,
+             on_finish: Callable[[str, Any], None] | None = None) -> dict[str, JobResult]:
+    """Run several stage graphs as one Dask graph.
+
+    Parameters
+    ----------
+    jobs : sequence of GraphJob
+        The graphs (labels must be unique).
+    executor : Executor, optional
+        Default: :class:`SyncExecutor`.
+    progress : callable, optional
+        ``progress(label, stage_name, status)`` for every stage (cached ones first).
+    on_finish : callable, optional
+        ``on_finish(label, value)`` in this process as soon as a job's finish task
+        is done (``value`` is what ``finish`` returned, or the exception).
+
+    Returns
+    -------
+    dict
+        Label to :class:`JobResult`.
+    """
+    import dask
+
+    executor = executor or SyncExecutor()
+    if len({j.label for j in jobs}) != len(jobs):
+        raise ValueError("job labels must be unique")
+    tasks: dict[str, Any] = {}
+    owner: dict[str, tuple[str, str]] = {}        # task key -> (label, stage name or "")
+    known: dict[str, dict[str, StageOutcome]] = {}
+    pending_keys: dict[str, dict[str, str]] = {}
+    hashes: dict[str, dict[str, str]] = {}
+    finish_keys: dict[str, str] = {}
+
+    def tell(label: str, name: str, status: str) -> None:
+        if progress is not None:
+            progress(label, name, status)
+
+    for job in jobs:
+        root = Path(job.out_dir).resolve() / "stages"
+        root.mkdir(parents=True, exist_ok=True)
+        kn: dict[str, StageOutcome] = {}
+        pend: dict[str, str] = {}
+        delayed_of: dict[str, Any] = {}
+        keys: dict[str, str] = {}
+        hs: dict[str, str] = {}
+        for st in _order(job.stages):
+            bad_up = [d for d in st.depends_on if d in kn and kn[d].status in ("failed", "skipped")]
+            if bad_up:
+                kn[st.name] = skipped_outcome(st.name, bad_up)
+                tell(job.label, st.name, "skipped")
+                continue
+            try:
+                key, h = stage_key_of(st, keys)
+            except OSError as exc:
+                kn[st.name] = StageOutcome(st.name, "failed", None, 0.0,
+                                           f"stage {st.name!r} cannot read its input: {exc}")
+                tell(job.label, st.name, "failed")
+                continue
+            keys[st.name] = key
+            hs.update(h)
+            folder = root / st.name
+            hit = cached_outcome(st, key, folder, job.force)
+            if hit is not None:
+                kn[st.name] = hit
+                tell(job.label, st.name, "cached")
+                continue
+            deps = tuple(d for d in st.depends_on if d in pend)
+            task_key = f"{st.name}-{key}"
+            n = 2
+            while task_key in tasks:                  # the same content in two output folders
+                task_key, n = f"{st.name}-{key}-{n}", n + 1
+            spec = _StageTask(st, key, folder, {d: kn[d] for d in st.depends_on if d in kn}, deps)
+            d = dask.delayed(_run_stage_task, pure=False)(spec, *[delayed_of[x] for x in deps],
+                                                          dask_key_name=task_key)
+            delayed_of[st.name] = d
+            tasks[task_key] = d
+            owner[task_key] = (job.label, st.name)
+            pend[st.name] = task_key
+        known[job.label], pending_keys[job.label], hashes[job.label] = kn, pend, hs
+        if job.finish is not None:
+            names = tuple(pend)
+            fkey = f"finish-{job.label}-{dask.base.tokenize(tuple(pend.values()), str(job.out_dir))}"
+            tasks[fkey] = dask.delayed(_run_finish_task, pure=False)(
+                _FinishTask(job.finish, dict(kn), names), *[delayed_of[x] for x in names],
+                dask_key_name=fkey)
+            owner[fkey] = (job.label, "")
+            finish_keys[job.label] = fkey
+
+    def on_done(task_key: str, value: Any) -> None:
+        label, name = owner[task_key]
+        if name:
+            tell(label, name, value.status if isinstance(value, StageOutcome) else "failed")
+        elif on_finish is not None:
+            on_finish(label, value)
+
+    values = executor.compute(tasks, on_done) if tasks else {}
+
+    results: dict[str, JobResult] = {}
+    for job in jobs:
+        outcomes = dict(known[job.label])
+        for st in _order(job.stages):
+            tk = pending_keys[job.label].get(st.name)
+            if tk is None:
+                continue
+            v = values.get(tk)
+            if isinstance(v, StageOutcome):
+                outcomes[st.name] = v
+                continue
+            bad_up = [d for d in st.depends_on if outcomes[d].status in ("failed", "skipped")]
+            outcomes[st.name] = skipped_outcome(st.name, bad_up) if bad_up else \
+                _lost(st.name, v if isinstance(v, BaseException) else RuntimeError(repr(v)))
+        fk = finish_keys.get(job.label)
+        fin = values.get(fk) if fk else None
+        results[job.label] = JobResult(job.label, {s.name: outcomes[s.name] for s in job.stages},
+                                       hashes[job.label], fin)
+    return results

@@ -1,0 +1,181 @@
+"""Stage graphs on Dask: a LocalCluster on loopback with 2 worker processes, and the synchronous scheduler.
+
+The stage functions here are tiny; what is tested is the execution: parallelism,
+failure isolation, a worker killed mid-run, and resuming from the stage cache.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from needle_id.pipeline import Stage, run_stages
+from needle_id.pipeline.executor import DaskExecutor, GraphJob, SyncExecutor, make_executor, run_jobs
+
+pytestmark = pytest.mark.timeout(240)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    ex = DaskExecutor(workers=2, dashboard=False)
+    try:
+        ex.client.wait_for_workers(2, timeout=60)
+        yield ex
+    finally:
+        ex.close()
+
+
+def _wait_for(path: Path, timeout: float = 30.0) -> bool:
+    t = time.monotonic()
+    while not path.exists():
+        if time.monotonic() - t > timeout:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def _rendezvous(me: str, other: str, folder: str):
+    def run(ctx):
+        Path(folder, me).write_text(str(os.getpid()))
+        return {"pid": os.getpid(), "met": _wait_for(Path(folder, other), 30.0)}
+    return run
+
+
+def _value(v):
+    def run(ctx):
+        return {"v": v}
+    return run
+
+
+def _add(ctx):
+    return {"v": sum(r["v"] for r in ctx.upstream.values())}
+
+
+def _broken(ctx):
+    raise ValueError("bad value in the input")
+
+
+def _kill_once(marker: str, wait_for: str):
+    def run(ctx):
+        if not Path(marker).exists():
+            Path(marker).write_text("x")
+            _wait_for(Path(wait_for), 30.0)      # die mid-run: after another stage has finished
+            os.kill(os.getpid(), signal.SIGKILL)
+        return {"v": 100}
+    return run
+
+
+def _slow_value(v, seconds, done_flag=None):
+    def run(ctx):
+        time.sleep(seconds)
+        return {"v": v}
+    return run
+
+
+def test_independent_stages_run_at_the_same_time_on_two_workers(cluster, tmp_path):
+    stages = [Stage("left", _rendezvous("left", "right", str(tmp_path))),
+              Stage("right", _rendezvous("right", "left", str(tmp_path)))]
+    out = run_stages(stages, tmp_path / "run", executor=cluster)
+    assert out["left"].status == out["right"].status == "done"
+    assert out["left"].result["met"] and out["right"].result["met"]   # both were running together
+    assert out["left"].result["pid"] != out["right"].result["pid"] != os.getpid()
+
+
+def test_same_outcomes_and_cache_in_both_executors(cluster, tmp_path):
+    def graph():
+        return [Stage("a", _value(2)), Stage("b", _value(3)), Stage("sum", _add, depends_on=("a", "b")),
+                Stage("bad", _broken, describe="file bad.csv"),
+                Stage("after-bad", _add, depends_on=("bad", "a")),
+                Stage("after-after", _add, depends_on=("after-bad",))]
+    sync = run_stages(graph(), tmp_path / "sync")
+    dask = run_stages(graph(), tmp_path / "dask", executor=cluster)
+    for out in (sync, dask):
+        assert out["sum"].result == {"v": 5} and out["sum"].status == "done"
+        assert out["bad"].status == "failed"
+        assert "stage 'bad' failed (input: file bad.csv): bad value in the input" in out["bad"].message
+        assert out["after-bad"].status == "skipped" and "bad" in out["after-bad"].message
+        assert out["after-after"].status == "skipped"
+        assert (tmp_path / ("sync" if out is sync else "dask") / "stages/sum/stage.json").exists()
+        assert not (tmp_path / ("sync" if out is sync else "dask") / "stages/bad").exists()
+    again = run_stages(graph(), tmp_path / "dask", executor=cluster)
+    assert {n: o.status for n, o in again.items() if n in ("a", "b", "sum")} == dict.fromkeys("a b sum".split(),
+                                                                                           "cached")
+    assert again["bad"].status == "failed"          # a failed stage is retried, not cached
+
+
+def test_many_jobs_one_graph_with_a_broken_one(cluster, tmp_path):
+    jobs = []
+    for name in ("d1", "d2", "d3"):
+        stages = [Stage("x", _value(1)), Stage("y", _value(2)),
+                  Stage("fit", _broken if name == "d2" else _add, depends_on=("x", "y"), describe=f"{name} data")]
+        jobs.append(GraphJob(name, stages, tmp_path / name))
+    seen = []
+    res = run_jobs(jobs, cluster, progress=lambda label, st, status: seen.append((label, st, status)))
+    assert res["d1"].outcomes["fit"].result == {"v": 3} and res["d3"].outcomes["fit"].status == "done"
+    assert res["d2"].outcomes["fit"].status == "failed" and "d2 data" in res["d2"].outcomes["fit"].message
+    assert sorted(seen) == sorted((j, s, "failed" if (j, s) == ("d2", "fit") else "done")
+                                  for j in ("d1", "d2", "d3") for s in ("x", "y", "fit"))
+
+
+def test_a_killed_worker_loses_nothing_and_its_task_is_retried(cluster, tmp_path):
+    marker = tmp_path / "killed-once"
+    stages = [Stage("quick", _value(1)),
+              Stage("victim", _kill_once(str(marker), str(tmp_path / "run/stages/quick/stage.json"))),
+              Stage("total", _add, depends_on=("quick", "victim"))]
+    out = run_stages(stages, tmp_path / "run", executor=cluster)
+    assert marker.exists()                                  # the worker really died once
+    assert {o.status for o in out.values()} == {"done"} and out["total"].result == {"v": 101}
+    cluster.client.wait_for_workers(2, timeout=60)          # the nanny restarted it
+
+
+def test_a_task_that_keeps_killing_workers_fails_alone_and_the_rerun_completes_only_it(tmp_path):
+    import dask
+
+    marker = tmp_path / "killed-once"
+    first_done = tmp_path / "run/stages/s0/stage.json"
+
+    def graph():
+        return [*(Stage(f"s{i}", _slow_value(i, 0.2)) for i in range(4)),
+                Stage("victim", _kill_once(str(marker), str(first_done))),
+                Stage("after-victim", _add, depends_on=("victim", "s1")),
+                Stage("after-s", _add, depends_on=("s2", "s3"))]
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        ex = DaskExecutor(workers=2, dashboard=False)
+        try:
+            first = run_stages(graph(), tmp_path / "run", executor=ex)
+        finally:
+            ex.close()
+    assert marker.exists()
+    assert first["victim"].status == "failed" and "KilledWorker" in first["victim"].message
+    assert first["after-victim"].status == "skipped"
+    finished = {n for n, o in first.items() if o.status == "done"}
+    assert finished >= {"s0", "s1", "s2", "s3", "after-s"}
+    for n in finished:                                      # committed, not lost with the worker
+        assert (tmp_path / "run/stages" / n / "stage.json").exists()
+    with make_executor(workers=2, dashboard=False) as ex2:
+        second = run_stages(graph(), tmp_path / "run", executor=ex2)
+    assert {n for n, o in second.items() if o.status == "cached"} == finished
+    assert {n for n, o in second.items() if o.status == "done"} == {"victim", "after-victim"}
+    assert second["after-victim"].result == {"v": 101}
+
+
+def test_make_executor_choices():
+    assert isinstance(make_executor(workers=1), SyncExecutor)
+    ex = make_executor(workers=2, dashboard=False)
+    assert isinstance(ex, DaskExecutor) and not ex.started and ex.workers == 2
+    assert isinstance(make_executor(scheduler="tcp://127.0.0.1:1"), DaskExecutor)
+    with pytest.raises(ValueError):
+        DaskExecutor(workers=0)
+
+
+def test_all_cached_starts_no_cluster(tmp_path):
+    stages = [Stage("a", _value(1)), Stage("b", _add, depends_on=("a",))]
+    run_stages(stages, tmp_path / "run")
+    ex = DaskExecutor(workers=2, dashboard=False)
+    out = run_stages(stages, tmp_path / "run", executor=ex)
+    assert {o.status for o in out.values()} == {"cached"} and not ex.started
+    ex.close()
