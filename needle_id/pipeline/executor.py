@@ -268,6 +268,10 @@ class _StageTask:
 
 
 def _run_stage_task(task: _StageTask, *pending: StageOutcome) -> StageOutcome:
+    # Dask recomputes a task whose result was lost with its worker: the stage cache makes that free.
+    hit = cached_outcome(task.stage, task.key, task.folder)
+    if hit is not None:
+        return hit
     upstream = dict(task.known)
     upstream.update(zip(task.deps, pending))
     return execute_stage(task.stage, task.key, task.folder, upstream)
