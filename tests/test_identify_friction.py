@@ -45,7 +45,7 @@ def test_recovers_coulomb_viscous_and_bristle_stiffness():
     assert fit.n_reversal_windows > 40
     assert not fit["bristle_damping_Ns_m2"].identifiable   # 50 N s/m^2 is below the noise
     json.dumps(fit.to_dict())
-    assert set(fit.to_pandas().index) >= {"coulomb_N_m", "viscous_Ns_m2", "bristle_stiffness_N_m2"}
+    assert set(fit.to_pandas()["parameter"]) >= {"coulomb_N_m", "viscous_Ns_m2", "bristle_stiffness_N_m2"}
     assert fit.plot() is not None
 
 

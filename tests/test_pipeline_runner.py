@@ -193,10 +193,15 @@ def test_stage_code_version_follows_its_modules(tmp_path, monkeypatch):
 
 
 def test_fit_stages_declare_code_that_exists():
-    from needle_id.pipeline.cache import module_closure
+    """Each stage's code version covers what it runs and leaves out reports and the runner."""
+    from needle_id.pipeline.cache import code_fingerprint, module_closure
     from needle_id.pipeline.stages import STAGE_CODE
 
-    for name, mods in STAGE_CODE.items():
-        closure = module_closure(tuple(mods))
-        assert "needle_id.reports.fit_report" not in closure or name in ("final-fit", "validation"), name
+    for name, entries in STAGE_CODE.items():
+        assert code_fingerprint(tuple(entries))                      # every entry resolves
+        closure = module_closure(tuple(m for m in entries if ":" not in m))
+        assert "needle_id.reports.fit_report" not in closure, name
+        assert "needle_id.pipeline.runner" not in closure and "needle_id.api" not in closure, name
     assert not any(m.startswith("needle_id.reports") for m in module_closure(STAGE_CODE["track"]))
+    assert "needle_id.tracking.tip" in module_closure(STAGE_CODE["track"])
+    assert "needle_id.data.loaders" in module_closure(STAGE_CODE["track"])

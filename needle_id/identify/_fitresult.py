@@ -28,6 +28,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
 
 __all__ = [
+    "PARAMETER_COLUMNS",
+    "parameter_table",
     "FitResult",
     "ParameterEstimate",
     "correlation_from_covariance",
@@ -156,13 +158,15 @@ class FitResult:
         return {p.name: p.identifiable for p in self.parameters}
 
     def to_pandas(self) -> pd.DataFrame:
-        """Parameter table as a DataFrame indexed by name."""
-        import pandas as pd
+        """Parameter table in the common layout :data:`PARAMETER_COLUMNS` (one row per parameter).
 
-        rows = [{"name": p.name, "value": p.value, "stderr": p.stderr, "unit": p.unit,
-                     "ci95_low": p.ci95[0], "ci95_high": p.ci95[1], "identifiable": p.identifiable,
-                     "vary": p.vary, "note": p.note} for p in self.parameters]
-        return pd.DataFrame(rows).set_index("name")
+        ``method`` is the fitted model; a parameter held fixed says so in ``note``.
+        """
+        rows = [dict(parameter=p.name, value=p.value, stderr=p.stderr, ci95_low=p.ci95[0], ci95_high=p.ci95[1],
+                     unit=p.unit, identifiable=p.identifiable, method=self.model,
+                     note=p.note if p.vary else ("held fixed" + (f"; {p.note}" if p.note else "")))
+                for p in self.parameters]
+        return parameter_table(rows)
 
     def correlation_frame(self) -> pd.DataFrame:
         """Correlation matrix as a labelled DataFrame."""
@@ -183,6 +187,18 @@ class FitResult:
     def plot(self, ax: Axes | None = None) -> Axes:
         """Plot data and model (implemented by the subclasses)."""
         raise NotImplementedError(f"{type(self).__name__} has no plot")
+
+
+#: Columns of every parameter table (force fits, final fit, ``needle_id.fit``).
+PARAMETER_COLUMNS = ("parameter", "value", "stderr", "ci95_low", "ci95_high", "unit", "identifiable",
+                     "method", "note")
+
+
+def parameter_table(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """A DataFrame with exactly :data:`PARAMETER_COLUMNS` (missing entries become None)."""
+    import pandas as pd
+
+    return pd.DataFrame([{c: r.get(c) for c in PARAMETER_COLUMNS} for r in rows], columns=list(PARAMETER_COLUMNS))
 
 
 def correlation_from_covariance(cov: NDArray | None, n: int) -> NDArray:

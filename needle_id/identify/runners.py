@@ -1,7 +1,7 @@
 """Dataset-level runners: friction, cutting and relaxation identification of a dataset.
 
-Each runner reads a :class:`needle_id.data.Dataset` (read-only), fits, and writes
-atomically into its own output folder: ``parameters.json`` (values,
+Each runner reads a :class:`needle_id.data.Dataset` (read-only), fits, returns the
+fit in memory and, when given an output folder, writes atomically into it: ``parameters.json`` (values,
 uncertainties, units, provenance with input file hashes), ``report.md`` and
 the plots (PNG). Missing experiments, too short trials or a single velocity give
 a :class:`~needle_id.errors.StageError` naming the stage and the input.
@@ -9,6 +9,7 @@ a :class:`~needle_id.errors.StageError` naming the stage and the input.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -70,8 +71,20 @@ def _save(fig_owner: Any, path: Path) -> str:
     return path.name
 
 
-def _write(out: Path, title: str, fits: dict, payload: dict, inputs: list[Path],
+@contextlib.contextmanager
+def _maybe_output(out_dir: str | os.PathLike | None):
+    """``atomic_output_dir(out_dir)``, or ``None`` (write nothing) when no folder is given."""
+    if out_dir is None:
+        yield None
+        return
+    with atomic_output_dir(out_dir) as out:
+        yield out
+
+
+def _write(out: Path | None, title: str, fits: dict, payload: dict, inputs: list[Path],
            plots: dict[str, Any]) -> None:
+    if out is None:
+        return
     for name, owner in plots.items():
         _save(owner, out / name)
     write_json(out / "parameters.json", dict(payload, provenance=provenance(inputs)))
@@ -80,7 +93,7 @@ def _write(out: Path, title: str, fits: dict, payload: dict, inputs: list[Path],
     (out / "report.md").write_text(markdown_report(title, fits, extra=extra))
 
 
-def run_friction(dataset: Dataset, out_dir: str | os.PathLike) -> FrictionFit:
+def run_friction(dataset: Dataset, out_dir: str | os.PathLike | None = None) -> FrictionFit:
     """Fit LuGre friction to every ``friction`` experiment; report the first one's plot.
 
     Inserted length is the carrier position (tip depth below the surface).
@@ -98,7 +111,7 @@ def run_friction(dataset: Dataset, out_dir: str | os.PathLike) -> FrictionFit:
             fits[e.id] = fit_lugre(t, x, f, np.clip(x, 0.0, None))
         except NeedleIdError as exc:
             raise StageError(f"{stage}: experiment '{e.id}' of '{dataset.name}': {exc}") from exc
-    with atomic_output_dir(out_dir) as out:
+    with _maybe_output(out_dir) as out:
         first = next(iter(fits.values()))
         _write(out, f"Friction identification: {dataset.name}", fits,
                {"stage": "friction", "dataset": dataset.name,
@@ -108,7 +121,7 @@ def run_friction(dataset: Dataset, out_dir: str | os.PathLike) -> FrictionFit:
     return first
 
 
-def run_cutting(dataset: Dataset, out_dir: str | os.PathLike, *,
+def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,
                 friction: LuGreParams | FrictionFit | None = None,
                 youngs_modulus_Pa: float | None = None) -> CuttingFit:
     """Cutting force per velocity and the fracture-model fit of the ``cutting`` experiments.
@@ -142,8 +155,9 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike, *,
     if data.velocity_m_s.size < 2:
         raise StageError(f"{stage}: dataset '{dataset.name}' tests a single velocity "
                          f"({1e3 * data.velocity_m_s[0]:.3g} mm/s): V_l and m are not identifiable")
-    with atomic_output_dir(out_dir) as out:
-        data.to_pandas().to_csv(out / "cutting_force_per_velocity.csv", index=False)
+    with _maybe_output(out_dir) as out:
+        if out is not None:
+            data.to_pandas().to_csv(out / "cutting_force_per_velocity.csv", index=False)
         _write(out, f"Cutting identification: {dataset.name}", {"cutting": fit},
                {"stage": "cutting", "dataset": dataset.name, "fit": fit.to_dict(),
                 "youngs_modulus_Pa": float(ph["youngs_modulus_Pa"]), "youngs_modulus_source": e_source,
@@ -152,7 +166,7 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike, *,
     return fit
 
 
-def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike) -> list[RelaxationFit]:
+def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike | None = None) -> list[RelaxationFit]:
     """Kelvin-Voigt and SLS fits of the ``relaxation`` experiments, and the K_s/C_s start file."""
     stage = "relaxation identification"
     exps = _experiments(dataset, "relaxation", stage)
@@ -171,7 +185,7 @@ def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike) -> list[Relaxat
             raise StageError(f"{stage}: experiment '{e.id}' of '{dataset.name}': {exc}") from exc
     inputs = _inputs(exps, ("force",))
     sv = relaxation_start_values(dataset, list(fits.values()))
-    with atomic_output_dir(out_dir) as out:
+    with _maybe_output(out_dir) as out:
         plots = {f"relaxation_{k}.png": v for k, v in fits.items()}
         sections = {f"{k} Kelvin-Voigt": v for k, v in fits.items()}
         sections.update({f"{k} {v.sls.model}": v.sls for k, v in fits.items()})
@@ -180,7 +194,8 @@ def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike) -> list[Relaxat
                     "fits": {k: {"kelvin_voigt": v.to_dict(), "sls": v.sls.to_dict(), "rmse_ratio": v.rmse_ratio}
                           for k, v in fits.items()}, "tissue_start_values": sv},
                inputs, plots)
-        write_tissue_start_file(out / "tissue_start.toml", sv, inputs=inputs)
+        if out is not None:
+            write_tissue_start_file(out / "tissue_start.toml", sv, inputs=inputs)
     return list(fits.values())
 
 

@@ -25,6 +25,13 @@ __all__ = ["stage_key", "hash_files", "code_fingerprint", "module_closure"]
 _PKG_ROOT = Path(__file__).resolve().parents[1]
 _PKG = "needle_id"
 
+#: How stages are executed and cached is not part of any stage's code: editing the
+#: runner or the cache does not change a stage's result, so it re-runs nothing.
+#: (Result classes carry their own schema version, see :mod:`needle_id.pipeline.results`.)
+EXECUTION_MODULES = frozenset({"needle_id.pipeline", "needle_id.pipeline.runner", "needle_id.pipeline.cache",
+                               "needle_id.pipeline.results", "needle_id.pipeline.batch",
+                               "needle_id.pipeline.executor", "needle_id.pipeline.fit"})
+
 
 def _module_file(name: str) -> Path | None:
     """Source file of module ``name`` of this package (``None`` when not found)."""
@@ -38,13 +45,25 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
-def _imports(path: Path, module: str) -> set[str]:
-    """Every ``needle_id`` module imported anywhere in ``path`` (also inside functions)."""
+def _module_level(tree: ast.AST):
+    """Nodes outside function bodies (what runs when the module is imported)."""
+    todo = list(ast.iter_child_nodes(tree))
+    while todo:
+        node = todo.pop()
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            continue
+        yield node
+        todo.extend(ast.iter_child_nodes(node))
+
+
+def _imports(path: Path, module: str, module_level_only: bool = False) -> set[str]:
+    """Every ``needle_id`` module imported in ``path``: anywhere (also inside functions),
+    or only what runs at import time (``module_level_only``)."""
     tree = ast.parse(path.read_bytes(), filename=str(path))
     is_pkg = path.name == "__init__.py"
     here = module.split(".") if is_pkg else module.split(".")[:-1]
     found: set[str] = set()
-    for node in ast.walk(tree):
+    for node in (_module_level(tree) if module_level_only else ast.walk(tree)):
         if isinstance(node, ast.Import):
             found.update(a.name for a in node.names if a.name.split(".")[0] == _PKG)
         elif isinstance(node, ast.ImportFrom):
@@ -66,32 +85,59 @@ def _imports(path: Path, module: str) -> set[str]:
 def module_closure(modules: tuple[str, ...]) -> tuple[str, ...]:
     """``modules`` and every ``needle_id`` module they import, transitively (sorted).
 
-    Parent packages (their ``__init__``) are included since importing a
-    submodule runs them.
+    A module's imports count wherever they are (also inside functions, which the
+    stage may call).  Packages (``__init__.py``) are included since importing a
+    submodule runs them, but only what they import at import time is followed: a
+    lazy import inside a package's function (``needle_id.fit``) is not code the
+    stage runs.
     """
-    todo, seen = list(modules), set()
+    todo: list[tuple[str, bool]] = [(m, False) for m in modules]
+    full: set[str] = set()
+    seen: set[str] = set()
     while todo:
-        m = todo.pop()
-        if m in seen:
+        m, parent_only = todo.pop()
+        if m in full or (parent_only and m in seen) or (m in EXECUTION_MODULES and m not in modules):
             continue
         f = _module_file(m)
         if f is None:
             raise ValueError(f"stage code module {m!r} is not a needle_id module")
+        parent_only = parent_only or f.name == "__init__.py"
         seen.add(m)
+        if not parent_only:
+            full.add(m)
         parts = m.split(".")
-        todo.extend(".".join(parts[:i]) for i in range(1, len(parts)))
-        todo.extend(_imports(f, m))
+        todo.extend((".".join(parts[:i]), True) for i in range(1, len(parts)))
+        todo.extend((x, False) for x in _imports(f, m, module_level_only=parent_only))
     return tuple(sorted(seen))
+
+
+def _function_source(entry: str) -> bytes:
+    """Source of ``module:function`` (read from the file; the module is not imported)."""
+    module, func = entry.split(":", 1)
+    f = _module_file(module)
+    if f is None:
+        raise ValueError(f"stage code {entry!r}: {module!r} is not a needle_id module")
+    text = f.read_text()
+    for node in ast.parse(text).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and node.name == func:
+            return (ast.get_source_segment(text, node) or "").encode()
+    raise ValueError(f"stage code {entry!r}: no function {func!r} in {f}")
 
 
 @lru_cache(maxsize=None)
 def code_fingerprint(modules: tuple[str, ...] | None = None) -> str:
-    """Hash of the source of ``modules`` and their imports; ``None``: every module of the package."""
+    """Hash of the source of ``modules`` and their imports; ``None``: every module of the package.
+
+    An entry ``"module:function"`` adds the source of that one function only.
+    """
     h = hashlib.sha256()
     if modules is None:
         files = sorted(_PKG_ROOT.rglob("*.py"))
     else:
-        files = [_module_file(m) for m in module_closure(tuple(sorted(modules)))]  # type: ignore[misc]
+        mods = tuple(sorted(m for m in modules if ":" not in m))
+        files = [_module_file(m) for m in module_closure(mods)]  # type: ignore[misc]
+        for entry in sorted(m for m in modules if ":" in m):
+            h.update(entry.encode() + b"\0" + _function_source(entry))
     for p in files:
         h.update(str(p.relative_to(_PKG_ROOT)).encode())
         h.update(p.read_bytes())

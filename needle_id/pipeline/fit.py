@@ -29,7 +29,7 @@ from .config import PipelineConfig, load_pipeline
 from .runner import Stage, StageContext, StageOutcome, run_stages
 from .stages import build_stages
 
-__all__ = ["FitRun", "run_fit", "check_stage", "FAILED_DIR"]
+__all__ = ["FitRun", "Execution", "execute", "run_fit", "check_stage", "FAILED_DIR"]
 
 #: Sub-folder of the output folder that receives the report of a run that failed.
 FAILED_DIR = "last-failed"
@@ -103,7 +103,7 @@ def _check(ds: Dataset):
 def check_stage(ds: Dataset) -> Stage:
     """The dataset-validation stage (keyed on the bytes of every file of the dataset)."""
     return Stage("dataset-check", _check(ds), inputs=(ds.root,), describe=f"dataset {ds.root}",
-                 code=("needle_id.data", "needle_id.pipeline.fit"))
+                 code=("needle_id.data", "needle_id.pipeline.fit:_check"))
 
 
 def _excluded(ds: Dataset, errors: list[dict]) -> tuple[dict[str, str], list[str]]:
@@ -142,29 +142,32 @@ def _publish(tmp: Path, out_dir: Path) -> None:
     shutil.rmtree(out_dir / FAILED_DIR, ignore_errors=True)
 
 
-def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | Path | None = None, *,
-            progress: bool = True, force: bool = False) -> FitRun:
-    """Run the whole chain on one dataset and write its report.
+@dataclass(frozen=True)
+class Execution:
+    """What :func:`execute` ran: the dataset, pipeline, output folder, stage outcomes, warnings."""
 
-    Parameters
-    ----------
-    dataset : path
-        Raw dataset folder (read-only).
-    pipeline : path, optional
-        Pipeline file (default: the packaged ``paper-protocol.toml``).
-    out : path, optional
-        Output folder (default ``reports/<dataset-name>``). Finished stages in
-        ``out/stages`` are reused when the bytes they read, their settings and
-        their code are unchanged.
-    progress : bool
-        Show a progress bar (tqdm) on stderr.
-    force : bool
-        Recompute every stage.
-    """
+    dataset: Dataset
+    pipeline: PipelineConfig
+    out_dir: Path
+    outcomes: dict[str, StageOutcome]
+    warnings: tuple[str, ...]
+    check: dict
+    seconds: float
+
+    @property
+    def usable(self) -> bool:
+        """The final fit and validation finished."""
+        return all(n in self.outcomes and self.outcomes[n].status in ("done", "cached")
+                   for n in ("final-fit", "validation"))
+
+
+def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, progress: bool = False,
+            force: bool = False) -> Execution:
+    """Validate the dataset, then run (or reuse) every stage below ``out_dir/stages``; writes no report."""
     t0 = time.perf_counter()
     ds = open_dataset(dataset)
     cfg = load_pipeline(pipeline)
-    out_dir = Path(out) if out is not None else Path("reports") / ds.name
+    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     chk = run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"]
     warnings: list[str] = []
@@ -197,15 +200,43 @@ def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | 
             bar.close()
     outcomes = {"dataset-check": chk, **outcomes}
     ff = outcomes.get("final-fit")
-    if ff is not None and ff.status in ("done", "cached"):
+    ff_ok = ff is not None and ff.status in ("done", "cached")
+    if ff_ok:
         warnings += [f"insertion '{k}' left out of its condition: {v}" for k, v in ff.result.dropped.items()]
     warnings += [o.message.splitlines()[0] for o in outcomes.values() if o.status in ("failed", "skipped")
-                 and not (ff is not None and ff.status in ("done", "cached") and o.name.startswith("track-"))]
+                 and not (ff_ok and o.name.startswith("track-"))]
+    return Execution(ds, cfg, out_dir, outcomes, tuple(warnings), chk.result, time.perf_counter() - t0)
+
+
+def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | Path | None = None, *,
+            progress: bool = True, force: bool = False) -> FitRun:
+    """Run the whole chain on one dataset and write its report.
+
+    Parameters
+    ----------
+    dataset : path
+        Raw dataset folder (read-only).
+    pipeline : path, optional
+        Pipeline file (default: the packaged ``paper-protocol.toml``).
+    out : path, optional
+        Output folder (default ``reports/<dataset-name>``). Finished stages in
+        ``out/stages`` are reused when the bytes they read, their settings and
+        their code are unchanged.
+    progress : bool
+        Show a progress bar (tqdm) on stderr.
+    force : bool
+        Recompute every stage.
+    """
+    t0 = time.perf_counter()
+    if out is None:
+        out = Path("reports") / open_dataset(dataset).name
+    ex = execute(dataset, pipeline, Path(out), progress=progress, force=force)
+    ds, cfg, out_dir, outcomes, warnings, chk = ex.dataset, ex.pipeline, ex.out_dir, ex.outcomes, \
+        list(ex.warnings), ex.outcomes["dataset-check"]
     from ..reports.fit_report import write_fit_report
 
-    usable = all(n in outcomes and outcomes[n].status in ("done", "cached") for n in ("final-fit", "validation"))
     secs = time.perf_counter() - t0
-    if usable:
+    if ex.usable:
         tmp = out_dir / f".report-tmp-{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
         write_fit_report(tmp, ds, cfg, outcomes, secs, stages_dir=out_dir / "stages", warnings=tuple(warnings))

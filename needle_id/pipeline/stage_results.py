@@ -132,7 +132,8 @@ class FinalFitResult(_Plain):
 @register_result("validation", 1)
 @dataclass(frozen=True)
 class ValidationResult(_Plain):
-    """Tables III and IV, base-force RMSEs (as records) and the summary RMSEs [mm]."""
+    """Tables III and IV, base-force RMSEs (as records), the summary RMSE [mm] and, per
+    condition, the measured (mean, std) and simulated deflection curves [mm] against depth [mm]."""
 
     table3: list[dict[str, Any]]
     table4: list[dict[str, Any]]
@@ -141,3 +142,4 @@ class ValidationResult(_Plain):
     calibration_rmse_mm: float | None
     figures: list[str]
     values: dict[str, float]
+    curves: list[dict[str, Any]] = field(default_factory=list)

@@ -38,15 +38,21 @@ from .stage_results import (
 
 __all__ = ["build_stages", "condition_of", "insertion_curve", "STAGE_CODE"]
 
-#: The needle_id modules each kind of stage runs (their source versions its cache key).
+#: The needle_id code each kind of stage runs: modules (with everything they import) and
+#: ``module:function`` entries (that function's source).  Together with the source of the
+#: stage function itself they version the stage's cache key (see pipeline/cache.py).
+_HERE = "needle_id.pipeline.stages"
 STAGE_CODE: dict[str, tuple[str, ...]] = {
-    "friction": ("needle_id.identify.runners", "needle_id.data", "needle_id.pipeline.stage_results"),
-    "relaxation": ("needle_id.identify.runners", "needle_id.data", "needle_id.pipeline.stage_results"),
-    "cutting": ("needle_id.identify.runners", "needle_id.data", "needle_id.pipeline.stage_results"),
-    "camera": ("needle_id.tracking.calibration", "needle_id.data", "needle_id.pipeline.stage_results"),
-    "track": ("needle_id.tracking", "needle_id.data", "needle_id.pipeline.stage_results"),
-    "final-fit": ("needle_id.pipeline.stages",),
-    "validation": ("needle_id.pipeline.stages", "needle_id.pipeline.validation_stage"),
+    "friction": ("needle_id.identify.runners", "needle_id.data"),
+    "relaxation": ("needle_id.identify.runners", "needle_id.data"),
+    "cutting": ("needle_id.identify.runners", "needle_id.data"),
+    "camera": ("needle_id.tracking.calibration", "needle_id.data"),
+    "track": ("needle_id.tracking", "needle_id.data"),
+    "final-fit": ("needle_id.identify.final_fit", "needle_id.identify.problem", "needle_id.pipeline.insertions",
+                  "needle_id.pipeline.config", f"{_HERE}:_tissue", f"{_HERE}:_measurements",
+                  f"{_HERE}:_final_fit"),
+    "validation": ("needle_id.pipeline.validation_stage", "needle_id.pipeline.insertions",
+                   "needle_id.pipeline.config"),
 }
 
 

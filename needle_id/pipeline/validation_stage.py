@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import numpy as np
+
 from ..data import Dataset
 from .config import PipelineConfig
 from .insertions import build_model, is_calibration, measurements
@@ -47,5 +49,11 @@ def validation_stage(ds: Dataset, cfg: PipelineConfig) -> Callable[[StageContext
         return ValidationResult(v.table3.to_dict(orient="records"), v.table4.to_dict(orient="records"),
                                 v.base_forces.to_dict(orient="records"), v.validation_rmse_mm,
                                 v.calibration_rmse_mm, ["deflection_conditions.png", "base_forces.png"],
-                                dict(fit.values))
+                                dict(fit.values), curves=[
+                                    dict(condition=p.measurement.condition.name, role=p.role,
+                                         depth_mm=(1e3 * p.measurement.depth_m).tolist(),
+                                         measured_mm=(1e3 * p.measurement.deflection_m).tolist(),
+                                         std_mm=(1e3 * p.measurement.std_m).tolist(),
+                                         simulated_mm=(1e3 * np.asarray(p.simulated_m)).tolist())
+                                    for p in v.predictions])
     return run
