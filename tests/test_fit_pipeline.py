@@ -226,3 +226,50 @@ def test_demo_dataset_recovers_truth(tmp_path):
     assert len(val) >= 7
     rmse = float((val["RMSE [mm]"] ** 2).mean() ** 0.5)
     assert rmse < float(t3["sigma(l) [mm]"].mean())
+
+
+def test_pipeline_model_table_sets_model_options(tmp_path):
+    from needle_id.errors import DatasetError
+    from needle_id.pipeline.config import MODEL_OPTIONS, load_pipeline
+
+    p = tmp_path / "p.toml"
+    p.write_text(PIPE + '\n[model]\ntip_force = "follower"\ndamping_frame = "material"\nentry = "literal"\n')
+    cfg = load_pipeline(p)
+    s = cfg.simulation_settings()
+    assert (s.tip_force, s.damping_frame, s.entry, s.n_modes) == ("follower", "material", "literal", 4)
+    assert cfg.as_settings()["model"]                       # part of the cache key
+    for bad, msg in (("tip_forse = \"follower\"", "unknown model option model.tip_forse"),
+                     ("n_modes = 5", "set fit.n_modes"), ("damping_frame = \"lab\"", "damping_frame")):
+        p.write_text(PIPE + f"\n[model]\n{bad}\n")
+        with pytest.raises(DatasetError, match=msg):
+            load_pipeline(p)
+    assert "entry" in MODEL_OPTIONS and "tip_force" in MODEL_OPTIONS
+    p.write_text(PIPE.replace("[fit]", '[fit]\nentry = "ramped"') + '\n[model]\nentry = "literal"\n')
+    with pytest.raises(DatasetError, match="both"):
+        load_pipeline(p)
+
+
+def test_python_api_fit_in_memory(tiny, tmp_path):
+    """needle_id.fit: parameters with intervals in one table layout, tables, plot, report."""
+    import needle_id
+    from needle_id.identify._fitresult import PARAMETER_COLUMNS
+
+    base, ds = tiny
+    res = needle_id.fit(ds, pipeline=base / "pipe.toml", out=base / "rep")      # reuses the CLI's cache
+    assert res.ok and res.stages_dir == base / "rep" / "stages"
+    df = res.parameters
+    assert list(df.columns) == list(PARAMETER_COLUMNS)
+    assert {"stiffness_Ks_N_m2", "damping_Cs_Ns_m2", "coulomb_N_m"} <= set(df["parameter"])
+    assert res.values["stiffness_Ks_N_m2"] == pytest.approx(
+        float(df.loc[df.parameter == "stiffness_Ks_N_m2", "value"].iloc[0]))
+    assert set(res.tables) == {"table1", "table3", "table4", "base_forces"} and len(res.tables["table3"]) == 3
+    fig = res.plot()
+    assert len([a for a in fig.axes if a.get_visible()]) == 3
+    out = res.report(tmp_path / "report")
+    assert (out / "report.md").exists() and (out / "figures").is_dir()
+    assert res.final_fit.tissue.stiffness_Ks_N_m2 == res.values["stiffness_Ks_N_m2"]
+    from needle_id.identify import run_friction
+    from needle_id.data import open_dataset
+
+    fr = run_friction(open_dataset(ds))                                   # in memory, no folder
+    assert list(fr.to_pandas().columns) == list(PARAMETER_COLUMNS)

@@ -30,12 +30,16 @@ _NUMERICS_IN_FIT = {"n_modes": "fit.n_modes", "step_m": "fit.step_mm"}
 
 
 def _model_option_names() -> tuple[str, ...]:
-    from ..model import SimulationSettings
+    try:
+        from ..model.settings import ModelOptions
+    except ImportError:          # older model package: every flat setting but the numerics of [fit]
+        from ..model import SimulationSettings
 
-    return tuple(f.name for f in dataclasses.fields(SimulationSettings) if f.name not in _NUMERICS_IN_FIT)
+        return tuple(f.name for f in dataclasses.fields(SimulationSettings) if f.name not in _NUMERICS_IN_FIT)
+    return tuple(f.name for f in dataclasses.fields(ModelOptions))
 
 
-#: Names a ``[model]`` table may set (every SimulationSettings option except the numerics of ``[fit]``).
+#: Names a ``[model]`` table may set: the fields of :class:`needle_id.model.ModelOptions` (physics).
 MODEL_OPTIONS = _model_option_names()
 
 _SCHEMA = "needle-id pipeline 1"
@@ -163,6 +167,9 @@ def _model_table(table: dict[str, Any], entry: str, entry_in_fit: bool, path: Pa
     for k in table:
         if k in _NUMERICS_IN_FIT:
             raise DatasetError(f"model.{k}: a numerical setting, set {_NUMERICS_IN_FIT[k]} instead", path=path)
+        if k not in MODEL_OPTIONS and k in {f.name for f in dataclasses.fields(SimulationSettings)}:
+            raise DatasetError(f"model.{k}: a solver setting, not a model option; [model] takes "
+                               f"{', '.join(MODEL_OPTIONS)}", path=path)
         if k not in MODEL_OPTIONS:
             raise DatasetError(f"unknown model option model.{k}; known: {', '.join(MODEL_OPTIONS)}", path=path)
     if "entry" in table and entry_in_fit:
