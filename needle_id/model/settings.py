@@ -18,14 +18,14 @@ from ..errors import ParameterError
 from .modes import MAX_MODES
 
 __all__ = ["ModelOptions", "SolverSettings", "SimulationSettings", "DEFAULT_STEP_M",
-           "DEFAULT_TOLERANCE_M", "DEFAULT_MAX_STEP_M"]
+           "DEFAULT_TOLERANCE_M", "MAX_STEP_FACTOR"]
 
 #: Nominal insertion step [m]: the fixed step, and the accuracy level of the adaptive mode.
 DEFAULT_STEP_M = 2.0e-4
 #: Local error tolerance of the adaptive stepping at the nominal step ``DEFAULT_STEP_M`` [m].
 DEFAULT_TOLERANCE_M = 1.0e-7
-#: Largest insertion step the adaptive stepping takes [m].
-DEFAULT_MAX_STEP_M = 8.0e-3
+#: Largest adaptive insertion step, as a multiple of the nominal step ``step_m``.
+MAX_STEP_FACTOR = 40.0
 
 
 @dataclass(frozen=True)
@@ -87,9 +87,11 @@ class SolverSettings:
         step-halving convergence checks keep their meaning.
     tolerance_m : float, optional
         Local error tolerance per step on the modal coordinates [m] (adaptive mode).
-    max_step_m : float
-        Largest insertion step of the adaptive mode [m] (output nodes are every
-        half step, so this also bounds the spacing of the output).
+    max_step_m : float, optional
+        Largest insertion step of the adaptive mode [m]; default
+        ``MAX_STEP_FACTOR * step_m`` (8 mm at the default step).  Output nodes
+        are every half step, so this also bounds the spacing of the output
+        (what linear interpolation in depth sees).
     grading_first_fraction, grading_growth : float
         Fixed mode: first step after the start and every event as a fraction of
         the nominal step, and the growth factor of the graded steps.
@@ -107,7 +109,7 @@ class SolverSettings:
     stepping: Literal["adaptive", "fixed"] = "adaptive"
     step_m: float = DEFAULT_STEP_M
     tolerance_m: float | None = None
-    max_step_m: float = DEFAULT_MAX_STEP_M
+    max_step_m: float | None = None
     grading_first_fraction: float = 1.0e-4
     grading_growth: float = 1.2
     quadrature_points: int = 3
@@ -125,8 +127,8 @@ class SolverSettings:
             raise ParameterError(f"settings.step_m = {self.step_m!r} m: must lie in (0, 0.01] m")
         if self.tolerance_m is not None and not (self.tolerance_m > 0):
             raise ParameterError(f"settings.tolerance_m = {self.tolerance_m!r} m: must be > 0")
-        if not (0 < self.max_step_m <= 0.02):
-            raise ParameterError(f"settings.max_step_m = {self.max_step_m!r} m: must lie in (0, 0.02] m")
+        if self.max_step_m is not None and not (0 < self.max_step_m <= 0.05):
+            raise ParameterError(f"settings.max_step_m = {self.max_step_m!r} m: must lie in (0, 0.05] m")
         if not (0 < self.grading_first_fraction <= 1):
             raise ParameterError("settings.grading_first_fraction must lie in (0, 1]")
         if not self.grading_growth > 1:
@@ -148,6 +150,11 @@ class SolverSettings:
         if self.tolerance_m is not None:
             return float(self.tolerance_m)
         return DEFAULT_TOLERANCE_M * (self.step_m / DEFAULT_STEP_M) ** 3
+
+    @property
+    def effective_max_step_m(self) -> float:
+        """Largest adaptive step [m]."""
+        return float(self.max_step_m) if self.max_step_m is not None else MAX_STEP_FACTOR * self.step_m
 
     def refined(self, factor: float) -> "SolverSettings":
         """Finer numerics: step divided by ``factor`` (an explicit tolerance by ``factor^3``)."""
@@ -184,7 +191,7 @@ class SimulationSettings:
     slope_tolerance: float = 1e-12
     stepping: Literal["adaptive", "fixed"] = "adaptive"
     tolerance_m: float | None = None
-    max_step_m: float = DEFAULT_MAX_STEP_M
+    max_step_m: float | None = None
 
     def __post_init__(self) -> None:
         self.split()   # validates both parts

@@ -189,7 +189,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
         tmpl = (False, 0.0, 0.0, 0.0)
     par = (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
            1.0 if opts.tip_force == "resolved" else 0.0, sol.max_slope_iterations, sol.slope_tolerance)
-    h_max = sol.max_step_m / v_ref
+    h_max = sol.effective_max_step_m / v_ref
     max_steps = int(200 * profile.max_depth_m / sol.step_m + 100 * (events.size + 1)) + 10_000
     out = run_kernel(mats, ktabs, mot, tmpl, xi, wq, par, grid, events, adaptive,
                      sol.effective_tolerance_m, h_max, min(h_max, 1e-4 * h_nom), max_steps)
