@@ -89,7 +89,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
           np.zeros((2, n)), np.zeros((2, 2, n)), np.zeros((2, n, 4)), np.zeros((2, 2, n, 4)),
           np.zeros(3), np.zeros(3), np.zeros((2 * n, 2 * n)), np.zeros(2 * n), np.zeros(2),
           np.zeros((2, n)), np.zeros((2, n)), np.zeros((n, n)), np.zeros((n, n)), np.zeros(6),
-          np.zeros((2, 6)), np.zeros(n))
+          np.zeros((2, 6)), np.zeros(n), np.zeros((2 * n, 2 * n)), np.zeros(2 * n), np.zeros(n))
     motion(mot, 0.0, mq)
     P_out[0, 0] = mq[0]
     P_out[0, 1] = mq[1]

@@ -174,7 +174,7 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     p1 = S[7 * n + 1]
     psi0 = S[7 * n + 2]
     (Amat, Q1m, Em, Tk, Keff, Lm, gk, G, segK, seg, segP, segP1, big, rhs, psi, Phi, Vst,
-     tmpm, tmp2, mq, ms, fst) = ws
+     tmpm, tmp2, mq, ms, fst, big0, rhs0, q0ph) = ws
     seg[:] = 0.0
     segP[:] = 0.0
     segP1[:] = 0.0
@@ -280,51 +280,73 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     # ---- implicit stage equations, fixed-point in the tip slope --------------
     psi[0] = psi0 + C[0] * h * dpsi
     psi[1] = psi0 + C[1] * h * dpsi
+    # slope-independent part of the stage system, assembled once per step
+    for s in range(2):
+        for i in range(n):
+            for j in range(n):
+                val = K[i, j] + ms[s, 2] * Q0[i, j] + ms[s, 4] * Q1m[s, i, j] \
+                    + Tk[s, i, j] + Ks * Amat[s, i, j]
+                if material:
+                    val -= Cs * ms[s, 1] * Em[s, i, j]
+                Keff[s, i, j] = val
+    for jj in range(2):
+        for mm in range(2):
+            for i in range(n):
+                for j in range(n):
+                    v = -Ks * G[jj, mm, i]
+                    if jj == mm:
+                        v += Keff[jj, i, j]
+                    Lm[jj, mm, i, j] = v
+    for i in range(n):
+        r = 0.0
+        for j in range(n):
+            r += Q0[i, j] * ph[j]
+        q0ph[i] = r
+    for ss in range(2):
+        for qq in range(2):
+            for i in range(n):
+                for j in range(n):
+                    v = 0.0
+                    if ss == qq:
+                        v += M[i, j]
+                    v += h * A[ss, qq] * Cs * Amat[qq, i, j]
+                    acc = 0.0
+                    for jj in range(2):
+                        for mm in range(2):
+                            acc += A[ss, jj] * Lm[jj, mm, i, j] * A[mm, qq]
+                    v += h * h * acc
+                    big0[ss * n + i, qq * n + j] = v
+        for i in range(n):
+            r = 0.0
+            for j in range(n):
+                r += M[i, j] * vel[j]
+            acc = 0.0
+            for jj in range(2):
+                f = ms[jj, 3] + Ks * gk[jj, i]
+                for mm in range(2):
+                    for j in range(n):
+                        f -= Lm[jj, mm, i, j] * ph[j]
+                acc += A[ss, jj] * f
+            rhs0[ss * n + i] = r + h * acc
+    psi_used = psi[1]
     it = 0
     for it in range(max_iter):
-        for s in range(2):
-            ntip = ms[s, 2] + ms[s, 3] * psi[s]
-            for i in range(n):
-                for j in range(n):
-                    val = K[i, j] + ntip * Q0[i, j] + ms[s, 4] * Q1m[s, i, j] \
-                        + Tk[s, i, j] + Ks * Amat[s, i, j]
-                    if material:
-                        val -= Cs * ms[s, 1] * Em[s, i, j]
-                    Keff[s, i, j] = val
-        for jj in range(2):
-            for mm in range(2):
-                for i in range(n):
-                    for j in range(n):
-                        v = -Ks * G[jj, mm, i]
-                        if jj == mm:
-                            v += Keff[jj, i, j]
-                        Lm[jj, mm, i, j] = v
+        # slope-dependent part: (F_xi + F_eta psi) Q0 in K_eff and the resolved tip force
         for ss in range(2):
             for qq in range(2):
+                cq = 0.0
+                for jj in range(2):
+                    cq += A[ss, jj] * A[jj, qq] * ms[jj, 3] * psi[jj]
+                cq *= h * h
                 for i in range(n):
                     for j in range(n):
-                        v = 0.0
-                        if ss == qq:
-                            v += M[i, j]
-                        v += h * A[ss, qq] * Cs * Amat[qq, i, j]
-                        acc = 0.0
-                        for jj in range(2):
-                            for mm in range(2):
-                                acc += A[ss, jj] * Lm[jj, mm, i, j] * A[mm, qq]
-                        v += h * h * acc
-                        big[ss * n + i, qq * n + j] = v
+                        big[ss * n + i, qq * n + j] = big0[ss * n + i, qq * n + j] + cq * Q0[i, j]
             for i in range(n):
-                r = 0.0
-                for j in range(n):
-                    r += M[i, j] * vel[j]
                 acc = 0.0
                 for jj in range(2):
-                    f = ms[jj, 3] - tipcorr * ms[jj, 2] * psi[jj] + Ks * gk[jj, i]
-                    for mm in range(2):
-                        for j in range(n):
-                            f -= Lm[jj, mm, i, j] * ph[j]
-                    acc += A[ss, jj] * f
-                rhs[ss * n + i] = r + h * acc
+                    acc += A[ss, jj] * psi[jj] * (tipcorr * ms[jj, 2] + ms[jj, 3] * q0ph[i])
+                rhs[ss * n + i] = rhs0[ss * n + i] - h * acc
+        psi_used = psi[1]
         _solve(big, rhs, 2 * n)
         for s in range(2):
             for i in range(n):
@@ -358,7 +380,8 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     for i in range(n):
         f = ms[1, 3] - tipcorr * ms[1, 2] * psi[1] + Ks * (gk[1, i] + G[1, 0, i] * W1 + G[1, 1, i] * W2)
         for j in range(n):
-            f -= Keff[1, i, j] * Phi[1, j] + Cs * Amat[1, i, j] * Vst[1, j]
+            f -= ((Keff[1, i, j] + ms[1, 3] * psi_used * Q0[i, j]) * Phi[1, j]
+                  + Cs * Amat[1, i, j] * Vst[1, j])
         fst[i] = f
     for i in range(n):
         tmpm[i, :] = M[i, :]

@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ParameterError, ProfileError
-from ..params import CarrierParams, NeedleParams, TemplateParams, TissueParams
+from ..params import CarrierParams, LuGreParams, NeedleParams, TemplateParams, TissueParams
 from .forces import check_cutting_force, cutting_force_N, lugre_segments
 from .grid import graded_time_grid
 from .base_forces import base_forces
@@ -80,11 +80,54 @@ def _resolve(settings: SimulationSettings | None, options: ModelOptions | None,
     return options or ModelOptions(), solver or SolverSettings()
 
 
-def _events(profile: InsertionProfile, rot_t: np.ndarray, cmax: np.ndarray, ctol: float,
-            entry_depth_m: float) -> np.ndarray:
+@lru_cache(maxsize=64)
+def _profile_data(profile: InsertionProfile) -> tuple:
+    """Knots, segment velocities, running maximum, cut segments of a profile (cached by identity)."""
+    v_ref = profile.max_speed_m_s
+    if v_ref <= 0:
+        raise ProfileError("the insertion profile never moves")
+    kt, kx = profile.time_s, profile.position_m
+    kv = profile.segment_velocity_m_s
+    cmax = np.maximum.accumulate(kx)[:-1]
+    ctol = 1e-12 + 1e-9 * profile.max_depth_m
+    cuts = (kv > 0) & (kx[1:] > cmax + ctol)
+    return kt, kx, kv, cmax, ctol, v_ref, cuts
+
+
+@lru_cache(maxsize=256)
+def _rotation_times(rotations: RotationSchedule, profile: InsertionProfile) -> np.ndarray:
+    return np.ascontiguousarray(rotations.event_times_s(profile), dtype=float)
+
+
+@lru_cache(maxsize=256)
+def _friction_data(profile: InsertionProfile, fric: LuGreParams) -> tuple[np.ndarray, np.ndarray]:
+    kt, kv = profile.time_s, _profile_data(profile)[2]
+    if fric.is_zero:
+        return np.ones((4, kv.size)), np.zeros(4)
+    lpar = np.array([fric.bristle_stiffness_N_m2, fric.bristle_damping_Ns_m2, fric.viscous_Ns_m2, 1.0])
+    return np.array(lugre_segments(kt, kv, fric)), lpar
+
+
+@lru_cache(maxsize=32)
+def _needle_data(n: int, l: float, rhoA: float, EI: float, table_step_m: float) -> tuple:
+    """Kernel matrices, tables and mode constants of one needle discretisation (cached)."""
+    modes = mode_set(n, l)
+    tabs = galerkin_tables(n, l, table_step_m)
+    M, K = mass_stiffness(rhoA, EI, modes)
+    b = modes.wavenumber_1_m
+    mats = (M, K, np.ascontiguousarray(tabs.Q0), modes.dW(l), modes.tip_kernel_coefficients(), b,
+            np.exp(-b * l))
+    ktabs = (tabs.A, tabs.dA, tabs.Q1, tabs.dQ1, tabs.E, tabs.dE, tabs.step_m)
+    btabs = (tabs.a0, tabs.da0, tabs.a1, tabs.da1, tabs.step_m)
+    shape = (modes.beta, b, modes.gamma, modes.kappa, modes.gm1_exp_beta)
+    return mats, ktabs, btabs, shape
+
+
+@lru_cache(maxsize=256)
+def _events(profile: InsertionProfile, rotations: RotationSchedule, entry_depth_m: float) -> np.ndarray:
     """Times a step must end on: rotations, velocity changes, entry ramp end, return to uncut tissue."""
-    kt, kx, kv = profile.time_s, profile.position_m, profile.segment_velocity_m_s
-    ev = [rot_t, profile.breakpoints_s()]
+    kt, kx, kv, cmax, ctol, _, _ = _profile_data(profile)
+    ev = [_rotation_times(rotations, profile), profile.breakpoints_s()]
     if 0.0 < entry_depth_m < profile.max_depth_m:
         ev.append(np.array([profile.time_at_depth(entry_depth_m)]))
     back = (kv > 0) & (kx[:-1] < cmax - ctol) & (kx[1:] > cmax + ctol)
@@ -136,33 +179,21 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     _check_geometry(needle, profile, template)
     n, l = sol.n_modes, needle.length_m
     modes = mode_set(n, l)
-    tabs = galerkin_tables(n, l, sol.table_step_m)
     rhoA, EI = needle.mass_per_length_kg_m, needle.bending_stiffness_Nm2
 
-    # ---- prescribed motion, per knot interval -----------------------------------
-    rot_t = rotations.event_times_s(profile)
-    v_ref = profile.max_speed_m_s
-    if v_ref <= 0:
-        raise ProfileError("the insertion profile never moves")
-    kt, kx = profile.time_s, profile.position_m
-    kv = profile.segment_velocity_m_s
-    cmax = np.maximum.accumulate(kx)[:-1]
-    ctol = 1e-12 + 1e-9 * profile.max_depth_m
-    cuts = (kv > 0) & (kx[1:] > cmax + ctol)
+    # ---- prescribed motion, per knot interval (cached per profile object) -------
+    pdat = _profile_data(profile)
+    kt, kx, kv, cmax, ctol, v_ref, cuts = pdat
+    rot_t = _rotation_times(rotations, profile)
     fc_seg = np.zeros_like(kv)
     if cuts.any():
         fc_seg[cuts] = cutting_force_N(kv[cuts], tissue, needle)
         check_cutting_force(np.array([fc_seg[cuts].min(), fc_seg[cuts].max()]), tissue,
                             allow=opts.allow_implausible_force)
-    fric = tissue.friction
-    if fric.is_zero:
-        lug, lpar = np.ones((4, kv.size)), np.zeros(4)
-    else:
-        lug = np.array(lugre_segments(kt, kv, fric))
-        lpar = np.array([fric.bristle_stiffness_N_m2, fric.bristle_damping_Ns_m2, fric.viscous_Ns_m2, 1.0])
+    lug, lpar = _friction_data(profile, tissue.friction)
     a = needle.bevel_angle_rad
     ramped = opts.entry == "ramped"
-    mot = (kt, kx, kv, cmax, fc_seg, lug, lpar, np.ascontiguousarray(rot_t, dtype=float),
+    mot = (kt, kx, kv, cmax, fc_seg, lug, lpar, rot_t,
            float(rotations.initial_sign), math.sin(a), math.cos(a), ramped,
            float(needle.bevel_length_m), ctol)
 
@@ -172,17 +203,14 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     h_nom = sol.step_m / v_ref
     if adaptive:
         grid = np.array([0.0, T])
-        events = _events(profile, rot_t, cmax, ctol, needle.bevel_length_m if ramped else 0.0)
+        events = _events(profile, rotations, needle.bevel_length_m if ramped else 0.0)
     else:
         events = np.concatenate([rot_t, profile.breakpoints_s()])
         grid = graded_time_grid(T, events, h_nom, sol.grading_first_fraction, sol.grading_growth)
         events = grid[-1:]
     xi, wq = _gauss(sol.quadrature_points)
-    M, K = mass_stiffness(rhoA, EI, modes)
-    dWl = modes.dW(l)
-    mats = (M, K, np.ascontiguousarray(tabs.Q0), dWl, modes.tip_kernel_coefficients(), modes.wavenumber_1_m,
-            np.exp(-modes.wavenumber_1_m * l))
-    ktabs = (tabs.A, tabs.dA, tabs.Q1, tabs.dQ1, tabs.E, tabs.dE, tabs.step_m)
+    mats, ktabs, btabs, shape = _needle_data(n, l, rhoA, EI, sol.table_step_m)
+    dWl = mats[3]
     if template is not None:
         tmpl = (True, template.distributed_stiffness_N_m2, template.distance_m, template.length_m)
     else:
@@ -210,9 +238,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     else:
         tmpl_b = (False, 0.0, 0.0, 0.0)
     w_tip, psi, friction, Fx, Fy, Mz = base_forces(
-        X, V_n, acc_n, phi, dphi, ddphi, P0, P1, Fxi_n, Feta_n, qf_n, dWl,
-        (modes.beta, modes.wavenumber_1_m, modes.gamma, modes.kappa, modes.gm1_exp_beta),
-        (tabs.a0, tabs.da0, tabs.a1, tabs.da1, tabs.step_m), tmpl_b,
+        X, V_n, acc_n, phi, dphi, ddphi, P0, P1, Fxi_n, Feta_n, qf_n, dWl, shape, btabs, tmpl_b,
         (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
          rhoA, carrier.mass_kg, carrier.gravity_m_s2))
 
