@@ -39,7 +39,8 @@ def _cases():
     }
 
 
-def _median_time(fn, repeats: int) -> float:
+def _times(fn, repeats: int) -> tuple[float, float]:
+    """Median and minimum wall time after warm-up [s]."""
     for _ in range(2):
         fn()
     ts = []
@@ -47,7 +48,7 @@ def _median_time(fn, repeats: int) -> float:
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return statistics.median(ts), min(ts)
 
 
 def _errors(r, ref) -> tuple[float, float]:
@@ -66,17 +67,17 @@ def main(repeats: int = 21, fit_runs: int = 100) -> None:
                "fixed 0.2 mm (old default)": SolverSettings(stepping="fixed")}
     fine = SolverSettings(stepping="fixed", step_m=0.2e-3 / 16)
     print(f"{'case':10s} {'solver':27s} {'nodes':>6s} {'solves':>6s} {'final err':>10s} "
-          f"{'max err':>9s} {'median':>9s}")
+          f"{'max err':>9s} {'median':>9s} {'min':>8s}")
     medians = {}
     for name, kw in _cases().items():
         ref = simulate(needle, tissue, solver=fine, **kw)
         for sname, sol in solvers.items():
             r = simulate(needle, tissue, solver=sol, **kw)
             e_end, e_any = _errors(r, ref)
-            med = _median_time(lambda: simulate(needle, tissue, solver=sol, **kw), repeats)
+            med, low = _times(lambda: simulate(needle, tissue, solver=sol, **kw), repeats)
             medians[(name, sname)] = med
             print(f"{name:10s} {sname:27s} {r.info['n_steps']:6d} {r.info['step_solves']:6d} "
-                  f"{e_end:8.5f}mm {e_any:7.5f}mm {1e3 * med:7.3f}ms")
+                  f"{e_end:8.5f}mm {e_any:7.5f}mm {1e3 * med:7.3f}ms {1e3 * low:6.3f}ms")
         print(f"{'':10s} 16x finer reference: final tip {1e3 * ref.final_tip_deflection_m:.5f} mm, "
               f"{ref.info['n_steps']} steps")
     a = medians[("reference", "adaptive (default)")]

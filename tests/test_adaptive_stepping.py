@@ -78,7 +78,7 @@ def test_tolerance_is_followed_and_step_halving_tightens_it(needle, gelatin):
         steps.append(r.info["n_steps"])
     assert steps[0] < steps[1] < steps[2]
     assert errs[2] < errs[0]
-    base = SimulationSettings()
+    base = SimulationSettings(stepping="adaptive")
     assert base.refined(2.0).split()[1].effective_tolerance_m == pytest.approx(
         base.split()[1].effective_tolerance_m / 8)
     a = simulate(needle, gelatin, prof, settings=base)
@@ -92,7 +92,8 @@ def test_options_and_solver_split(needle, gelatin):
     flat = SimulationSettings(n_modes=3, entry="literal", damping_frame="material", step_m=3e-4)
     opts, sol = flat.split()
     assert opts == ModelOptions(entry="literal", damping_frame="material")
-    assert sol == SolverSettings(n_modes=3, step_m=3e-4)
+    assert sol == SolverSettings(n_modes=3, step_m=3e-4, stepping="fixed")   # the compat default
+    assert SimulationSettings().split()[1].stepping == "fixed"
     assert SimulationSettings.combine(opts, sol) == flat
     a = simulate(needle, gelatin, prof, settings=flat)
     b = simulate(needle, gelatin, prof, options=opts, solver=sol)

@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from needle_id.model import InsertionProfile, RotationSchedule, SimulationSettings, simulate
+from needle_id.model import InsertionProfile, ModelOptions, RotationSchedule, SimulationSettings, simulate
 
 from conftest import frictionless
 
@@ -34,9 +34,14 @@ CASES = [
 @pytest.mark.parametrize("tissue,v,rot,entry,at70,final", CASES)
 def test_reference_case(needle, tissue, v, rot, entry, at70, final):
     r = simulate(needle, frictionless(tissue), InsertionProfile.constant_velocity(1e-3 * v, 0.14),
-                 rotations=RotationSchedule.at_depths_mm(*rot), settings=SimulationSettings(entry=entry))
+                 rotations=RotationSchedule.at_depths_mm(*rot), options=ModelOptions(entry=entry))
     assert 1e3 * r.tip_deflection_at_depth(0.07) == pytest.approx(at70, abs=0.05)
     assert 1e3 * r.final_tip_deflection_m == pytest.approx(final, abs=0.05)
+    # the fixed 0.2 mm grid (the compatibility default) agrees with the adaptive default
+    f = simulate(needle, frictionless(tissue), InsertionProfile.constant_velocity(1e-3 * v, 0.14),
+                 rotations=RotationSchedule.at_depths_mm(*rot), settings=SimulationSettings(entry=entry))
+    assert f.info["stepping"] == "fixed" and r.info["stepping"] == "adaptive"
+    assert abs(f.final_tip_deflection_m - r.final_tip_deflection_m) < 0.01e-3
 
 
 @pytest.mark.parametrize("v,rot,final", [(5, (), 17.05), (5, (40,), 5.72), (5, (40, 80), 10.59),

@@ -6,7 +6,8 @@ apart from *how* it is discretised (:class:`SolverSettings`: modes, stepping,
 tolerance, grading, quadrature, tables, iterations).  :func:`simulate` takes
 ``options=`` and ``solver=``.  :class:`SimulationSettings` is the older flat
 form holding both; it is kept, converts with :meth:`SimulationSettings.split`,
-and is what ``simulate(..., settings=...)`` still accepts.
+and is what ``simulate(..., settings=...)`` still accepts (with fixed
+stepping unless it says otherwise, so older callers get unchanged numbers).
 """
 
 from __future__ import annotations
@@ -171,10 +172,14 @@ class SimulationSettings:
     """Model options and solver settings in one flat record (compatibility form).
 
     Every field of :class:`ModelOptions` and :class:`SolverSettings` is a field
-    here with the same default; :meth:`split` returns the two parts.  New code
-    should pass ``options=`` and ``solver=`` to :func:`simulate` instead.
-    ``replace(settings, step_m=...)`` and :meth:`refined` work as before (in the
-    default adaptive mode they tighten the tolerance, see :class:`SolverSettings`).
+    here with the same default, except ``stepping``: it defaults to ``"fixed"``
+    so that code written before the adaptive mode (which builds
+    ``SimulationSettings(n_modes=..., step_m=...)``) gets exactly the numbers it
+    got before (the virtual rig's datasets regenerate byte-identically).  Pass
+    ``stepping="adaptive"``, or ``options=`` / ``solver=`` to :func:`simulate`
+    (whose default is adaptive), for the fast default.  :meth:`split` returns
+    the two parts; ``replace(settings, step_m=...)`` and :meth:`refined` work as
+    before (in adaptive mode they tighten the tolerance, see :class:`SolverSettings`).
     """
 
     n_modes: int = 4
@@ -189,7 +194,7 @@ class SimulationSettings:
     allow_implausible_force: bool = False
     max_slope_iterations: int = 6
     slope_tolerance: float = 1e-12
-    stepping: Literal["adaptive", "fixed"] = "adaptive"
+    stepping: Literal["adaptive", "fixed"] = "fixed"
     tolerance_m: float | None = None
     max_step_m: float | None = None
 

@@ -160,8 +160,9 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     carrier : CarrierParams, optional
         Carrier mass for the base forces (default: Table II, 0.045 kg).
     settings : SimulationSettings, optional
-        Options and solver settings in the flat compatibility form; not
-        together with ``options`` / ``solver``.
+        Options and solver settings in the flat compatibility form (fixed
+        stepping unless ``stepping="adaptive"``); not together with
+        ``options`` / ``solver``.
     options : ModelOptions, optional
         Physics choices (entry build-up, tip force, damping frame).
     solver : SolverSettings, optional
