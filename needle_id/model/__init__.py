@@ -6,6 +6,7 @@ from .modes import MAX_MODES, ModeSet, beta_roots, mode_set
 from .profile import InsertionProfile, RotationSchedule
 from .result import SimulationResult
 from .settings import DEFAULT_STEP_M, ModelOptions, SimulationSettings, SolverSettings
+from .sensitivity import Sensitivities, simulate_sensitivities
 from .simulator import simulate, simulate_constant_velocity
 
 __all__ = [
@@ -22,6 +23,8 @@ __all__ = [
     "DEFAULT_STEP_M",
     "simulate",
     "simulate_constant_velocity",
+    "Sensitivities",
+    "simulate_sensitivities",
     "cutting_force_N",
     "cutting_components_N",
     "entry_factor",

@@ -71,6 +71,17 @@ def _combined(opts: ModelOptions, sol: SolverSettings) -> SimulationSettings:
     return SimulationSettings.combine(opts, sol)
 
 
+def _check_grid(time_grid: np.ndarray, T: float) -> np.ndarray:
+    g = np.array(time_grid, dtype=float)
+    if g.ndim != 1 or g.size < 2 or not np.all(np.isfinite(g)):
+        raise ParameterError("time_grid must be a 1-D array of at least two finite times")
+    if abs(g[0]) > 1e-12 * T or abs(g[-1] - T) > 1e-9 * T or np.any(np.diff(g) <= 0):
+        raise ParameterError(f"time_grid must increase strictly from 0 to the profile duration {T:g} s "
+                             f"(got {g[0]:g} .. {g[-1]:g} s)")
+    g[0], g[-1] = 0.0, T
+    return g
+
+
 def _resolve(settings: SimulationSettings | None, options: ModelOptions | None,
              solver: SolverSettings | None) -> tuple[ModelOptions, SolverSettings]:
     if settings is not None:
@@ -144,7 +155,8 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
              carrier: CarrierParams | None = None,
              settings: SimulationSettings | None = None, *,
              options: ModelOptions | None = None,
-             solver: SolverSettings | None = None) -> SimulationResult:
+             solver: SolverSettings | None = None,
+             time_grid: np.ndarray | None = None) -> SimulationResult:
     """Simulate one needle insertion.
 
     Parameters
@@ -168,6 +180,11 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     solver : SolverSettings, optional
         Numerics (modes, adaptive or fixed stepping, tolerance, ...); the
         default is adaptive stepping converged well below 0.01 mm.
+    time_grid : ndarray, optional
+        Step exactly through these times (from 0 to the profile's duration),
+        e.g. ``result.time_s`` of an adaptive run: replays that run's steps, so
+        results for nearby parameters are smooth functions of the parameters
+        (what finite-difference Jacobians need).  Overrides the stepping mode.
 
     Returns
     -------
@@ -202,7 +219,11 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     T = profile.duration_s
     adaptive = sol.stepping == "adaptive"
     h_nom = sol.step_m / v_ref
-    if adaptive:
+    if time_grid is not None:
+        grid = _check_grid(time_grid, T)
+        adaptive = False
+        events = grid[-1:]
+    elif adaptive:
         grid = np.array([0.0, T])
         events = _events(profile, rotations, needle.bevel_length_m if ramped else 0.0)
     else:
@@ -251,7 +272,8 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
         options=_info_record(opts), solver=_info_record(sol),
         rotations=dict(depths_m=list(rotations.depths_m), times_s=list(rotations.times_s),
                        initial_sign=rotations.initial_sign, event_times_s=rot_t.tolist()),
-        step_mm=1e3 * sol.step_m, n_steps=int(h.size), stepping=sol.stepping,
+        step_mm=1e3 * sol.step_m, n_steps=int(h.size),
+        stepping="grid" if time_grid is not None else sol.stepping,
         tolerance_m=sol.effective_tolerance_m if adaptive else None,
         step_solves=int(solves), rejected_steps=int(rejected),
         max_slope_iterations_used=int(iters), slope_iterations=int(itsum),
