@@ -106,6 +106,12 @@ def _sections(d: Diagnosis) -> list[tuple[str, str, pd.DataFrame | None]]:
                     f"{1e3 * a.noise_floor_m:.3f} mm; held-out gap beyond it {1e3 * a.heldout_gap_m:.3f} mm; "
                     f"best single: {a.best_single or 'none significant'}; best pair: {a.best_pair or 'none'}",
                     d.to_pandas()))
+        ok = [c for c in (a.base, *a.singles, *a.pairs) if c.status == "ok"]
+        per = pd.DataFrame({c.name: {n: 1e3 * v["rmse_m"] for n, v in c.per_condition.items()} for c in ok})
+        per.insert(0, "role", [a.base.per_condition[n]["role"] for n in per.index])
+        out.append(("Per condition: RMSE of every candidate (mm)",
+                    "what improved where; calibration conditions were fitted, validation ones predicted",
+                    per.reset_index(names="condition")))
         notes = [f"{c.name}: {k}: {v}" for c in (*a.singles, *a.pairs) for k, v in c.identifiability.items()]
         if notes:
             out.append(("Identifiability", "\n".join(f"- {n}" for n in notes), None))
