@@ -101,3 +101,13 @@ def test_fit_made_from_other_data_is_detected(tmp_path, capsys):
     rc = main(["diagnose", str(DEMO), "--fit", str(fit), "--effects", "camera_scale", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "does not match the fit's measured_deflection.csv" in err
+
+
+def test_package_is_callable_as_diagnose(tmp_path):
+    import needle_id
+    import needle_id.diagnose as nd
+    from needle_id.errors import DatasetError
+
+    assert callable(needle_id.diagnose) and hasattr(nd, "effects")
+    with pytest.raises(DatasetError, match="no finished 'needle-id fit' output"):
+        needle_id.diagnose(DEMO, tmp_path / "none")

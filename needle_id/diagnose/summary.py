@@ -84,7 +84,9 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
     if len(forces):
         f = forces.groupby("stream").agg(rmse=("rmse", lambda x: rms(np.asarray(x))),
                                          floor=("noise_floor", lambda x: rms(np.asarray(x))))
-        parts = [f"{k} {v.rmse:.3g} ({v.rmse / v.floor:.1f}x spread)" for k, v in f.iterrows() if v.floor > 0]
+        unit = {"Fx_N": "N", "Fy_N": "N", "Mz_Nm": "N m"}
+        parts = [f"{k.split('_')[0]} {v.rmse:.3g} {unit.get(k, '')} ({v.rmse / v.floor:.1f}x its repeat spread)"
+                 for k, v in f.iterrows() if v.floor > 0]
         s.append("Base forces: RMSE " + ", ".join(parts) + ".")
     for _, row in submodels.iterrows():
         if "SLS fits better" in str(row["note"]) and "beyond KV" in str(row["note"]):
