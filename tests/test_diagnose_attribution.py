@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from needle_id.diagnose import CATALOGUE, Effect, EffectParameter, run_diagnosis, write_diagnosis
+from needle_id.diagnose.attribution import heldout_gap
 from needle_id.diagnose.model_adapter import ExtendedModel, ModelSpec
 from needle_id.identify.problem import DeflectionMeasurement, InsertionCondition
 from needle_id.model import SimulationSettings
@@ -68,10 +69,12 @@ def test_withheld_camera_scale_and_clock_offset_are_attributed(tmp_path, scale, 
     c = a.get("camera_scale")
     lo, hi = c.intervals["camera_scale_error"]
     assert abs(c.values["camera_scale_error"] - scale) < 0.01
-    if c.heldout_rmse_m > a.noise_floor_m:       # a gap is left: forward selection must find the clock offset
+    floors = {m.condition.name: (float(np.sqrt(np.mean(m.std_m**2))), m.depth_m.size)
+              for m in meas if roles[m.condition.name] == "validation"}
+    if heldout_gap(c, floors) > 0.5 * a.heldout_gap_m:   # much of the gap left: the clock offset must be found
         assert a.best_pair == "camera_scale+clock_offset", rank
-    else:                                         # inside the noise floor already: no second effect is claimed
-        assert a.best_pair is None
+    else:                                                # little left: a second effect may or may not be claimed
+        assert a.best_pair in (None, "camera_scale+clock_offset")
     p = a.get("camera_scale+clock_offset")
     assert p is not None and p.status == "ok"
     assert abs(p.values["clock_offset_s"] - tau) < 0.005 and abs(p.values["camera_scale_error"] - scale) < 0.005

@@ -81,7 +81,7 @@ def test_white_noise_passes_whiteness_and_is_no_gap():
     g = noise_floor_gap(t)
     assert not g["is_gap"].any()
     txt = plain_summary(t, g, st, pd.DataFrame(), pd.DataFrame(), None)
-    assert "inside the noise floor, so there is no gap to explain" in txt
+    assert "inside the noise floor in every condition, so there is no gap to explain" in txt
     assert "Residuals are white" in txt
 
 

@@ -28,7 +28,7 @@ from .effects import Effect
 from .localise import rms
 from .model_adapter import ModelSpec, refit
 
-__all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "IDENTIFY_HINTS"]
+__all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "IDENTIFY_HINTS"]
 
 #: the experiment that would identify an effect the insertions cannot pin down
 IDENTIFY_HINTS = {
@@ -163,7 +163,8 @@ class Attribution:
     n_eff : float
         Effective number of independent calibration residuals.
     noise_floor_m, heldout_gap_m : float
-        Held-out RMS repeat spread and the base's held-out gap beyond it.
+        Held-out RMS repeat spread (pooled) and the base's held-out gap beyond the
+        noise, condition by condition (:func:`heldout_gap`).
     messages : list of str
     """
 
@@ -190,7 +191,19 @@ def _loglik(rss: float, n: int, n_eff: float) -> float:
     return -0.5 * n_eff * (math.log(2 * math.pi * rss / n) + 1.0)
 
 
-def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floor: float,
+def heldout_gap(c: CandidateResult, floors: Mapping[str, tuple[float, int]]) -> float:
+    """Held-out gap beyond the noise, condition by condition [m].
+
+    ``sqrt(sum_c n_c max(RMSE_c^2 - floor_c^2, 0) / sum_c n_c)`` over the held-out
+    conditions ``floors`` (name -> (noise floor, points)): a condition inside its own
+    repeat spread contributes nothing, however large the spread elsewhere.
+    """
+    num = sum(n * max(c.per_condition[k]["rmse_m"] ** 2 - f * f, 0.0) for k, (f, n) in floors.items())
+    den = sum(n for _, n in floors.values())
+    return math.sqrt(num / den) if den else float("nan")
+
+
+def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapping[str, tuple[float, int]],
              min_gap_fraction: float, alpha: float) -> dict:
     ll, ll0 = _loglik(c.rss_m2, c.n_points, n_eff), _loglik(ref.rss_m2, ref.n_points, n_eff)
     aic, bic = 2 * c.k - 2 * ll, c.k * math.log(n_eff) - 2 * ll
@@ -199,8 +212,7 @@ def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floor: floa
     lr = max(2 * (ll - ll0), 0.0)
     p = float(stats.chi2.sf(lr, df))
     red = ref.heldout_rmse_m - c.heldout_rmse_m
-    gap_ref = math.sqrt(max(ref.heldout_rmse_m**2 - floor**2, 0.0))
-    gap_c = math.sqrt(max(c.heldout_rmse_m**2 - floor**2, 0.0))
+    gap_ref, gap_c = heldout_gap(ref, floors), heldout_gap(c, floors)
     closed = (gap_ref - gap_c) / gap_ref if gap_ref > 0 else 0.0
     reasons = []
     if gap_ref <= 0:
@@ -263,6 +275,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     by_name = {e.name: e for e in effects}
     val = [m for m in measurements if roles[m.condition.name] == "validation"]
     floor = rms(np.concatenate([m.std_m for m in val])) if val else float("nan")
+    floors = {m.condition.name: (rms(m.std_m), int(m.depth_m.size)) for m in val}
 
     def run_all(groups: list[tuple[Effect, ...]]) -> list[CandidateResult]:
         args = [(spec, g, measurements, roles, start, bounds, max_nfev) for g in groups]
@@ -298,7 +311,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         if c.status != "ok":
             msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
             continue
-        stats_[c.name] = _compare(c, base, n_eff, floor, min_gap_fraction, alpha)
+        stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha)
         if c.at_bounds:
             msgs.append(f"candidate {c.name!r}: {', '.join(c.at_bounds)} hit the bounds "
                         f"({', '.join(f'{n} = {c.values[n]:.4g}' for n in c.at_bounds)}): the refit is held there, so the "
@@ -319,11 +332,11 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             if c.status != "ok":
                 msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
                 continue
-            stats_[c.name] = _compare(c, b, n_eff, floor, min_gap_fraction, alpha)
+            stats_[c.name] = _compare(c, b, n_eff, floors, min_gap_fraction, alpha)
         pairs.sort(key=lambda c: (c.status != "ok", c.heldout_rmse_m if c.status == "ok" else 0))
         ok = [c for c in pairs if c.status == "ok" and stats_[c.name]["significant"]]
         best_pair = ok[0].name if ok else None
-    gap = math.sqrt(max(base.heldout_rmse_m**2 - floor**2, 0.0)) if val else float("nan")
+    gap = heldout_gap(base, floors) if val else float("nan")
     return Attribution(base=base, singles=tuple(ranked), pairs=tuple(pairs), stats=stats_,
                        best_single=best_single, best_pair=best_pair, n_eff=n_eff, noise_floor_m=floor,
                        heldout_gap_m=gap, messages=msgs)

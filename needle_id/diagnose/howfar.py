@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from ..identify.problem import DeflectionMeasurement
-from .attribution import Attribution
+from .attribution import Attribution, heldout_gap
 from .localise import rms
 
 __all__ = ["gap_table", "overlay_figure"]
@@ -23,6 +23,8 @@ def _closed(base: float, ext: float, floor: float) -> float:
 
 def gap_table(att: Attribution, measurements: Sequence[DeflectionMeasurement]) -> pd.DataFrame:
     """One row per held-out condition and one ``overall`` row (SI, % of the gap beyond the noise closed).
+
+    The overall % uses the condition-by-condition gap (:func:`~needle_id.diagnose.attribution.heldout_gap`).
 
     Columns: ``condition, noise_floor_m, base_rmse_m, base_final_m, single_rmse_m, single_final_m,
     single_closed_pct, pair_rmse_m, pair_final_m, pair_closed_pct`` (NaN where there is no accepted
@@ -47,13 +49,14 @@ def gap_table(att: Attribution, measurements: Sequence[DeflectionMeasurement]) -
                             f"{tag}_closed_pct": _closed(row["base_rmse_m"], pc["rmse_m"], fl)})
         rows.append(row)
     if val:
-        fl = att.noise_floor_m
-        row = dict(condition="overall", noise_floor_m=fl, base_rmse_m=att.base.heldout_rmse_m,
+        floors = {m.condition.name: (rms(m.std_m), int(m.depth_m.size)) for m in val}
+        g0 = heldout_gap(att.base, floors)
+        row = dict(condition="overall", noise_floor_m=att.noise_floor_m, base_rmse_m=att.base.heldout_rmse_m,
                    base_final_m=att.base.heldout_final_m)
         for tag, c in (("single", single), ("pair", pair)):
+            closed = 100.0 * (g0 - heldout_gap(c, floors)) / g0 if c and g0 > 0 else np.nan
             row.update({f"{tag}_rmse_m": c.heldout_rmse_m if c else np.nan,
-                        f"{tag}_final_m": c.heldout_final_m if c else np.nan,
-                        f"{tag}_closed_pct": _closed(att.base.heldout_rmse_m, c.heldout_rmse_m, fl) if c else np.nan})
+                        f"{tag}_final_m": c.heldout_final_m if c else np.nan, f"{tag}_closed_pct": closed})
         rows.append(row)
     df = pd.DataFrame(rows)
     df.attrs["single"] = single.name if single else None

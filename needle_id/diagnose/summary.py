@@ -62,9 +62,16 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
     sub = table[(table["repeat"] == -1) & table["condition"].isin(use["condition"])]
     r, fl = rms(sub["residual_m"]), rms(sub["sigma_m"])
     ratio = r / fl if fl > 0 else float("inf")
+    n_bad = int(use["is_gap"].sum())
+    if ratio > 1:
+        tail = "."
+    elif n_bad:
+        tail = (f": inside the noise floor pooled over conditions, but {n_bad} of {len(use)} exceed their own "
+                "repeat spread.")
+    else:
+        tail = ": inside the noise floor in every condition, so there is no gap to explain."
     s.append(f"On the {which} insertions the model misses the measured tip deflection by {_mm(r)} RMS against a "
-             f"repeat spread of {_mm(fl)} ({ratio:.1f}x the noise floor)"
-             + (": inside the noise floor, so there is no gap to explain." if ratio <= 1 else "."))
+             f"repeat spread of {_mm(fl)} ({ratio:.1f}x the noise floor){tail}")
     bad = gaps[gaps["is_gap"]].sort_values("ratio", ascending=False)
     if len(bad):
         s.append("Conditions beyond their repeat spread: " + ", ".join(
