@@ -1,6 +1,6 @@
 """Attribution ("which") and "how far" on synthetic data whose effect is withheld.
 
-The truth is simulated with a finer step than the fitted model (no inverse
+The truth is simulated with half the step of the fitted model (no inverse
 crime), a different K_s and C_s, three noisy repeats, and -- where a test
 withholds one -- a camera scale error and a clock offset applied to the
 simulated tip path.  The diagnosis is run blind on it.
@@ -36,8 +36,10 @@ def synth(truth_effects: dict[str, dict[str, float]], seed: int = 0, noise_m: fl
     tissue = tissue_preset("gelatin")
     true_tissue = dataclasses.replace(tissue, stiffness_Ks_N_m2=1.15 * tissue.stiffness_Ks_N_m2,
                                       damping_Cs_Ns_m2=0.9 * tissue.damping_Cs_Ns_m2)
-    truth = ModelSpec(needle, true_tissue, FREE, SimulationSettings(n_modes=4, step_m=2.5e-4))
-    fitted = ModelSpec(needle, tissue, FREE, SimulationSettings(n_modes=4, step_m=5e-4))
+    # fixed stepping: the 0.5 mm model is then within ~1 um of the finer truth numerics, well below the 5 um noise,
+    # so the test isolates the withheld effects (adaptive stepping at step_m = 0.5 mm has a 15x looser tolerance)
+    truth = ModelSpec(needle, true_tissue, FREE, SimulationSettings(n_modes=4, step_m=2.5e-4, stepping="fixed"))
+    fitted = ModelSpec(needle, tissue, FREE, SimulationSettings(n_modes=4, step_m=5e-4, stepping="fixed"))
     eff = tuple(CATALOGUE[n] for n in truth_effects)
     ev = {k: v for d in truth_effects.values() for k, v in d.items()}
     tm = ExtendedModel(truth, eff)

@@ -35,7 +35,6 @@ def _fake_fit(root: Path, mismatch: bool = False) -> Path:
 
     The tip paths are a synthetic curve (not the demo's tracking), enough to exercise the adapter end to end.
     """
-    import dataclasses
     import json
 
     import numpy as np
@@ -43,7 +42,9 @@ def _fake_fit(root: Path, mismatch: bool = False) -> Path:
 
     from needle_id.data import open_dataset
     from needle_id.params import tissue_preset
-    from needle_id.pipeline.stages import condition_of
+    from needle_id.pipeline.insertions import condition_of
+    from needle_id.pipeline.results import encode_result
+    from needle_id.pipeline.stage_results import FinalFitResult, TrackResult
 
     ds = open_dataset(DEMO)
     st = root / "stages"
@@ -56,7 +57,8 @@ def _fake_fit(root: Path, mismatch: bool = False) -> Path:
         f = st / f"track-{exp.id}"
         (f / "track").mkdir(parents=True)
         pd.DataFrame(dict(tip_depth_mm=d, tip_deflection_mm=w)).to_csv(f / "track" / "tip_track.csv", index=False)
-        (f / "stage.json").write_text(json.dumps(dict(result=dict(tip_track=str(f / "track" / "tip_track.csv")))))
+        tr = TrackResult(exp.id, 300, 300, "track/tip_track.csv")
+        (f / "stage.json").write_text(json.dumps(dict(result=encode_result(tr))))
     t = tissue_preset("gelatin")
     free = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
     params = [dict(field=n, lower_bound=getattr(t, n) / 3, upper_bound=getattr(t, n) * 3) for n in free]
@@ -64,9 +66,10 @@ def _fake_fit(root: Path, mismatch: bool = False) -> Path:
            and round(1e3 * c.velocity_m_s) in (10, 20, 50)]
     ff = st / "final-fit"
     ff.mkdir()
-    (ff / "stage.json").write_text(json.dumps(dict(result=dict(
-        tissue=dataclasses.asdict(t), values={n: getattr(t, n) for n in free}, fit=dict(parameters=params),
-        calibration_conditions=cal))))
+    res = FinalFitResult(fit=dict(parameters=params), values={n: getattr(t, n) for n in free},
+                         stderr={n: None for n in free}, intervals={n: None for n in free}, tissue=t,
+                         calibration_conditions=cal, conditions=[])
+    (ff / "stage.json").write_text(json.dumps(dict(result=encode_result(res))))
     if mismatch:
         pd.DataFrame(dict(condition=[cal[0]], depth_mm=[3.0], mean_mm=[0.0], std_mm=[0.0], n_repeats=[3])).to_csv(
             ff / "measured_deflection.csv", index=False)

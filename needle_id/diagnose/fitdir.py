@@ -20,12 +20,13 @@ import numpy as np
 import pandas as pd
 
 from ..data import Dataset, open_dataset
-from ..errors import DatasetError
-from ..identify.problem import DeflectionMeasurement, InsertionCondition
-from ..model import SimulationSettings
-from ..params import LuGreParams, TissueParams
+from ..errors import DatasetError, StageError
+from ..identify.problem import DeflectionMeasurement
+from ..params import TissueParams
 from ..pipeline.config import PipelineConfig, load_pipeline
-from ..pipeline.stages import condition_of, insertion_curve
+from ..pipeline.insertions import measurements as insertion_measurements
+from ..pipeline.results import decode_result
+from ..pipeline.stage_results import tissue_from_dict
 from .model_adapter import ModelSpec
 
 __all__ = ["FitInputs", "load_fit"]
@@ -68,7 +69,8 @@ class FitInputs:
         return tuple(m for m in self.measurements if self.roles[m.condition.name] == role)
 
 
-def _stage(fit_dir: Path, name: str, required: bool = True) -> dict | None:
+def _stage(fit_dir: Path, name: str, required: bool = True) -> Any:
+    """The stored (decoded, typed) result of stage ``name``; ``None`` when absent and not required."""
     p = fit_dir / "stages" / name / "stage.json"
     if not p.exists():
         if required:
@@ -76,31 +78,14 @@ def _stage(fit_dir: Path, name: str, required: bool = True) -> dict | None:
                                f"first (or 'needle-id diagnose --run-fit')", path=p)
         return None
     try:
-        return json.loads(p.read_text())["result"]
-    except (OSError, json.JSONDecodeError, KeyError) as exc:
-        raise DatasetError(f"unreadable stage result: {exc}", path=p) from None
+        return decode_result(json.loads(p.read_text())["result"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(f"unreadable stage result (made by another needle-id version? rerun 'needle-id "
+                           f"fit'): {exc}", path=p) from None
 
 
-def _tissue(d: dict) -> TissueParams:
-    d = dict(d)
-    d["friction"] = LuGreParams(**d["friction"])
-    return TissueParams(**d)
-
-
-def _measurements(ds: Dataset, fit_dir: Path, cfg: PipelineConfig) -> list[DeflectionMeasurement]:
-    groups: dict[str, tuple[InsertionCondition, list]] = {}
-    for exp in ds.experiments(kind="insertion"):
-        tr = _stage(fit_dir, f"track-{exp.id}", required=False)
-        if tr is None:
-            continue
-        p = Path(tr["tip_track"])
-        if not p.exists():
-            p = fit_dir / "stages" / f"track-{exp.id}" / "track" / "tip_track.csv"
-        c = condition_of(exp)
-        groups.setdefault(c.name, (c, []))[1].append(insertion_curve(p, cfg.min_depth_mm))
-    return [DeflectionMeasurement.from_repeats(c, reps, grid_step_m=1e-3 * cfg.grid_step_mm,
-                                               min_depth_m=1e-3 * cfg.min_depth_mm)
-            for c, reps in groups.values()]
+def _plain(result: Any) -> Any:
+    return result.to_dict() if hasattr(result, "to_dict") else result
 
 
 def load_fit(dataset: str | Path, fit_dir: str | Path, pipeline: str | Path | None = None) -> FitInputs:
@@ -119,14 +104,22 @@ def load_fit(dataset: str | Path, fit_dir: str | Path, pipeline: str | Path | No
                            f"{fit_dir}' first (or 'needle-id diagnose --run-fit')", path=fit_dir)
     cfg = load_pipeline(pipeline)
     ff = _stage(fit_dir, "final-fit")
-    stages = {n: _stage(fit_dir, n, required=False) for n in ("friction", "relaxation", "cutting", "validation")}
-    stages["final-fit"] = ff
-    tissue = _tissue(ff["tissue"])
-    free = tuple(ff["values"])
+    stages = {n: _plain(_stage(fit_dir, n, required=False))
+              for n in ("friction", "relaxation", "cutting", "validation")}
+    stages["final-fit"] = _plain(ff)
+    tissue = ff.tissue if isinstance(ff.tissue, TissueParams) else tissue_from_dict(ff.tissue)
+    free = tuple(ff.values)
     spec = ModelSpec(needle=ds.needle(), tissue=tissue, free=free, template=ds.template(),
-                     settings=SimulationSettings(n_modes=cfg.n_modes, step_m=1e-3 * cfg.step_mm, entry=cfg.entry))
-    bounds = {p["field"]: (float(p["lower_bound"]), float(p["upper_bound"])) for p in ff["fit"]["parameters"]}
-    meas = _measurements(ds, fit_dir, cfg)
+                     settings=cfg.simulation_settings())
+    bounds = {p["field"]: (float(p["lower_bound"]), float(p["upper_bound"])) for p in ff.fit["parameters"]}
+    tracks = {f"track-{e.id}": _stage(fit_dir, f"track-{e.id}", required=False)
+              for e in ds.experiments(kind="insertion")}
+    tracks = {k: v for k, v in tracks.items() if v is not None}
+    try:
+        got = insertion_measurements(ds, tracks, cfg, lambda stage, rel: fit_dir / "stages" / stage / rel)
+    except StageError as exc:
+        raise DatasetError(f"cannot rebuild the measured curves from the fit's tracks: {exc}", path=fit_dir) from None
+    meas = list(got.items)
     stored = fit_dir / "stages" / "final-fit" / "measured_deflection.csv"
     if stored.exists():
         ref = pd.read_csv(stored)
@@ -137,9 +130,9 @@ def load_fit(dataset: str | Path, fit_dir: str | Path, pipeline: str | Path | No
                 raise DatasetError(f"the tracked curve of condition {m.condition.name!r} does not match the "
                                    f"fit's measured_deflection.csv: the fit was made with another pipeline "
                                    f"(pass --pipeline) or other data", path=stored)
-    cal = set(ff["calibration_conditions"])
+    cal = set(ff.calibration_conditions)
     roles = {m.condition.name: "calibration" if m.condition.name in cal else "validation" for m in meas}
-    return FitInputs(dataset=ds, fit_dir=fit_dir, config=cfg, spec=spec, values=dict(ff["values"]),
+    return FitInputs(dataset=ds, fit_dir=fit_dir, config=cfg, spec=spec, values=dict(ff.values),
                      bounds=bounds, measurements=tuple(meas), roles=roles, stages=stages)
 
 

@@ -51,8 +51,8 @@ def force_residuals(dataset: Any, model: ExtendedModel, values: Sequence[float],
     Uses the simulations cached in ``model`` (no extra simulator call for the
     conditions already predicted) and the raw robot/force files of ``dataset``.
     """
-    from ..pipeline.stages import condition_of
-    from ..pipeline.validation_stage import measured_forces
+    from ..pipeline.insertions import condition_of
+    from ..reports.validation import measured_forces
 
     by_cond: dict[str, list] = {}
     for exp in dataset.experiments(kind="insertion"):
