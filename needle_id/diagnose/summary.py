@@ -62,9 +62,16 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
     sub = table[(table["repeat"] == -1) & table["condition"].isin(use["condition"])]
     r, fl = rms(sub["residual_m"]), rms(sub["sigma_m"])
     ratio = r / fl if fl > 0 else float("inf")
+    n_bad = int(use["is_gap"].sum())
+    if ratio > 1:
+        tail = "."
+    elif n_bad:
+        tail = (f": inside the noise floor pooled over conditions, but {n_bad} of {len(use)} exceed their own "
+                "repeat spread.")
+    else:
+        tail = ": inside the noise floor in every condition, so there is no gap to explain."
     s.append(f"On the {which} insertions the model misses the measured tip deflection by {_mm(r)} RMS against a "
-             f"repeat spread of {_mm(fl)} ({ratio:.1f}x the noise floor)"
-             + (": inside the noise floor, so there is no gap to explain." if ratio <= 1 else "."))
+             f"repeat spread of {_mm(fl)} ({ratio:.1f}x the noise floor){tail}")
     bad = gaps[gaps["is_gap"]].sort_values("ratio", ascending=False)
     if len(bad):
         s.append("Conditions beyond their repeat spread: " + ", ".join(
@@ -84,7 +91,9 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
     if len(forces):
         f = forces.groupby("stream").agg(rmse=("rmse", lambda x: rms(np.asarray(x))),
                                          floor=("noise_floor", lambda x: rms(np.asarray(x))))
-        parts = [f"{k} {v.rmse:.3g} ({v.rmse / v.floor:.1f}x spread)" for k, v in f.iterrows() if v.floor > 0]
+        unit = {"Fx_N": "N", "Fy_N": "N", "Mz_Nm": "N m"}
+        parts = [f"{k.split('_')[0]} {v.rmse:.3g} {unit.get(k, '')} ({v.rmse / v.floor:.1f}x its repeat spread)"
+                 for k, v in f.iterrows() if v.floor > 0]
         s.append("Base forces: RMSE " + ", ".join(parts) + ".")
     for _, row in submodels.iterrows():
         if "SLS fits better" in str(row["note"]) and "beyond KV" in str(row["note"]):
