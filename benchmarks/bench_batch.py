@@ -8,9 +8,11 @@ Usage (from the repository root; takes ~10-15 min on a 2-core machine)::
    ``needle-id dataset synth`` from ``datasets/truth/demo-gelatin.toml`` with a
    reduced protocol (4 insertions of 60 mm, 4 cutting runs, 2 relaxations, a 60 s
    friction sweep) and seeds 1..n, and a light pipeline (1 start, no profile intervals).
-2. Fits them all, cold, three ways: a plain sequential loop over the stages in
-   this process (no Dask: the runner's own stage functions called one after the
-   other), ``needle-id batch`` on a 1-worker LocalCluster, and on a 2-worker one.
+2. Fits them all, cold, three ways: a plain sequential loop over the stages (no
+   Dask: the runner's own stage functions called one after the other, in a fresh
+   process with a Dask worker's thread limits), ``needle-id batch`` on a 1-worker
+   LocalCluster, and on a 2-worker one.  The sum of the stage functions' own
+   times is printed beside each wall time (wall minus it = scheduling overhead).
    Prints wall times, the speed-up 1 -> 2 workers (target >= 1.7x) and the Dask
    overhead on 1 worker against the plain loop (target <= 10 %).
 3. In a fresh process: ``needle-id fit datasets/demo-gelatin`` cold and cached on
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import resource
 import shutil
@@ -181,31 +184,55 @@ def demo_part(work: Path) -> dict:
                 stage_s=stage_s)
 
 
+def stage_sum(out: Path) -> float:
+    """Sum of the stage functions' own times in an output root (compute, without scheduling)."""
+    return sum(json.loads(f.read_text())["seconds"] for f in out.glob("*/stages/*/stage.json"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "needle-id-bench-batch")
     ap.add_argument("--n", type=int, default=4, help="number of datasets (>= 4)")
     ap.add_argument("--skip-demo", action="store_true")
     ap.add_argument("--demo-part", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--plain-part", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     if args.demo_part:
         print(json.dumps(demo_part(args.work)))
         return
-    print(f"needle-id batch benchmark in {args.work}")
+    if args.plain_part is not None:
+        import cv2
+
+        cv2.setNumThreads(1)                     # as in a Dask worker (needle_id.pipeline.executor)
+        datasets = make_datasets(args.work, args.n)
+        print(json.dumps(dict(seconds=plain_loop(datasets, args.work / "bench-pipeline.toml", args.plain_part))))
+        return
+    print(f"needle-id batch benchmark in {args.work}; load average {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores")
     datasets = make_datasets(args.work, args.n)
     pipe = args.work / "bench-pipeline.toml"
     pipe.write_text(PIPELINE)
-    for sub in ("plain", "w1", "w2"):
+    for sub in ("w1", "w2"):
         shutil.rmtree(args.work / sub, ignore_errors=True)
-    t_plain = plain_loop(datasets, pipe, args.work / "plain")
-    print(f"plain sequential loop (no Dask), {args.n} datasets: {t_plain:7.1f} s", flush=True)
+    # The plain loop runs in a fresh process with the thread limits a Dask worker has
+    # (OMP/MKL/OpenBLAS 1 thread, set by distributed's nanny), so the comparison is of
+    # the scheduling, not of BLAS threads competing for the two cores.
+    shutil.rmtree(args.work / "plain1", ignore_errors=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, __file__, "--plain-part", str(args.work / "plain1"), "--work",
+                          str(args.work), "--n", str(args.n)], cwd=ROOT, env=env, capture_output=True,
+                         text=True, check=True)
+    t_plain = json.loads(res.stdout.strip().splitlines()[-1])["seconds"]
+    print(f"plain sequential loop (no Dask), {args.n} datasets: {t_plain:7.1f} s  "
+          f"(stages {stage_sum(args.work / 'plain1'):.1f} s)", flush=True)
     t1 = batch(datasets, pipe, args.work / "w1", 1)
-    print(f"needle-id batch, LocalCluster 1 worker:     {t1:7.1f} s  "
-          f"(Dask overhead {100 * (t1 / t_plain - 1):+.1f} %, target <= 10 %)", flush=True)
+    print(f"needle-id batch, LocalCluster 1 worker:     {t1:7.1f} s  (stages {stage_sum(args.work / 'w1'):.1f} s; "
+          f"Dask overhead {100 * (t1 / t_plain - 1):+.1f} %, target <= 10 %)", flush=True)
     t2 = batch(datasets, pipe, args.work / "w2", 2)
-    print(f"needle-id batch, LocalCluster 2 workers:    {t2:7.1f} s  "
-          f"(speed-up {t1 / t2:.2f}x over 1 worker, target >= 1.7x)", flush=True)
+    print(f"needle-id batch, LocalCluster 2 workers:    {t2:7.1f} s  (stages {stage_sum(args.work / 'w2'):.1f} s; "
+          f"speed-up {t1 / t2:.2f}x over 1 worker, target >= 1.7x)", flush=True)
+    print(f"load average now {os.getloadavg()[0]:.1f}")
     stages = {}
     for f in (args.work / "w2").glob("*/stages/*/stage.json"):
         name = f.parent.name

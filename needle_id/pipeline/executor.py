@@ -267,7 +267,36 @@ class _StageTask:
         self.stage, self.key, self.folder, self.known, self.deps = stage, key, folder, known, deps
 
 
+_ON_WORKER_LIMITED = False
+
+
+def _one_thread_per_worker() -> None:
+    """On a Dask worker (one task at a time per core), OpenCV gets one thread too.
+
+    distributed already sets OMP/MKL/OpenBLAS to one thread in its workers;
+    OpenCV's own pool would otherwise start a thread per core in every worker
+    and oversubscribe the cores.
+    """
+    global _ON_WORKER_LIMITED
+    if _ON_WORKER_LIMITED:
+        return
+    _ON_WORKER_LIMITED = True
+    try:
+        from distributed import get_worker
+
+        get_worker()
+    except (ImportError, ValueError):
+        return                                   # not on a worker: leave this process alone
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover - cv2 is a dependency
+        pass
+
+
 def _run_stage_task(task: _StageTask, *pending: StageOutcome) -> StageOutcome:
+    _one_thread_per_worker()
     # Dask recomputes a task whose result was lost with its worker: the stage cache makes that free.
     hit = cached_outcome(task.stage, task.key, task.folder)
     if hit is not None:
