@@ -182,3 +182,13 @@ def test_all_cached_starts_no_cluster(tmp_path):
     out = run_stages(stages, tmp_path / "run", executor=ex)
     assert {o.status for o in out.values()} == {"cached"} and not ex.started
     ex.close()
+
+
+def test_an_existing_scheduler_is_the_same_code_path(cluster, tmp_path):
+    address = cluster.client.scheduler.address
+    with make_executor(scheduler=address) as ex:
+        out = run_stages([Stage("a", _value(2)), Stage("b", _add, depends_on=("a",))], tmp_path / "run",
+                         executor=ex)
+        assert ex.description == f"Dask scheduler {address}"
+    assert out["b"].result == {"v": 2} and out["b"].status == "done"
+    assert cluster.client.status == "running"           # closing our client left the cluster alone
