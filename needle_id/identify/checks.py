@@ -88,13 +88,18 @@ def misfit_message(flags: Sequence[Mapping[str, Any]], factor: float = MISFIT_FA
             "deflection_conditions.png before using these numbers.")
 
 
-def collect_warnings(final_fit: Mapping[str, Any] | None, validation: Mapping[str, Any] | None,
-                     cutting: Mapping[str, Any] | None = None) -> list[str]:
+def collect_warnings(final_fit: Any, validation: Any, cutting: Any = None) -> list[str]:
     """Every loud message of a ``needle-id fit`` run, from the stage results (report + terminal).
 
-    Fits on a bound, open or wide intervals, parameters the cutting protocol cannot
+    Stage results may be mappings or typed results with ``to_dict``. Fits on a bound, open or wide intervals, parameters the cutting protocol cannot
     determine (with the design advice), and held-out conditions the model does not explain.
     """
+    def plain(x: Any) -> dict[str, Any] | None:
+        if x is None:
+            return None
+        d = x.to_dict() if hasattr(x, "to_dict") else dict(x)
+        return {**d, **(d.get("extra") or {})}       # FinalFitResult keeps issue-9 keys in ``extra``
+    final_fit, validation, cutting = plain(final_fit), plain(validation), plain(cutting)
     out: list[str] = []
     if final_fit:
         out += [f"final fit: {w}" for w in final_fit.get("final_fit_warnings", [])]
