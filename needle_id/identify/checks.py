@@ -84,7 +84,7 @@ def misfit_message(flags: Sequence[Mapping[str, Any]], factor: float = MISFIT_FA
                       f"{f['spread_mm']:.3g} mm)" for f in flags)
     return (f"the fitted model does not explain {len(flags)} held-out condition(s): {items}; "
             f"threshold {factor:g} x the repeat spread. The parameters may be biased or the model may miss "
-            "physics of this tissue: run `needle-id diagnose` (planned) and inspect "
+            "physics of this tissue: run `needle-id diagnose DATASET` and inspect "
             "deflection_conditions.png before using these numbers.")
 
 
