@@ -111,3 +111,21 @@ def test_adaptive_rejects_an_unreachable_tolerance(needle):
     with pytest.raises(ParameterError, match="did not finish"):
         simulate(needle, tissue_preset("gelatin"), InsertionProfile.constant_velocity(V5, 0.02),
                  solver=SolverSettings(tolerance_m=1e-30, step_m=1e-2))
+
+
+@pytest.mark.slow
+def test_adaptive_at_rig_settings_is_as_accurate_as_the_rigs_fixed_step(needle, gelatin):
+    """8 modes, step_m = 0.05 mm (the virtual rig's truth settings), rotations at 40 and 80 mm."""
+    prof = InsertionProfile.constant_velocity(V5, 0.14)
+    rot = RotationSchedule.at_depths_mm(40, 80)
+    ref = simulate(needle, gelatin, prof, rotations=rot,
+                   solver=SolverSettings(n_modes=8, stepping="fixed", step_m=1.25e-5))
+    d = ref.depth_m[1:]
+    errs = {}
+    for stepping in ("fixed", "adaptive"):
+        r = simulate(needle, gelatin, prof, rotations=rot,
+                     settings=SimulationSettings(n_modes=8, step_m=5e-5, stepping=stepping))
+        errs[stepping] = (abs(r.final_tip_deflection_m - ref.final_tip_deflection_m),
+                          np.abs(r.tip_deflection_at_depth(d) - ref.tip_deflection_m[1:]).max())
+    assert errs["adaptive"][0] <= errs["fixed"][0] + 1e-9
+    assert errs["adaptive"][1] <= errs["fixed"][1] + 1e-9
