@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ParameterError, ProfileError
-from ..params import CarrierParams, NeedleParams, TemplateParams, TissueParams
+from ..params import CarrierParams, LuGreParams, NeedleParams, TemplateParams, TissueParams
 from .forces import check_cutting_force, cutting_force_N, lugre_segments
 from .grid import graded_time_grid
 from .base_forces import base_forces
@@ -71,6 +71,17 @@ def _combined(opts: ModelOptions, sol: SolverSettings) -> SimulationSettings:
     return SimulationSettings.combine(opts, sol)
 
 
+def _check_grid(time_grid: np.ndarray, T: float) -> np.ndarray:
+    g = np.array(time_grid, dtype=float)
+    if g.ndim != 1 or g.size < 2 or not np.all(np.isfinite(g)):
+        raise ParameterError("time_grid must be a 1-D array of at least two finite times")
+    if abs(g[0]) > 1e-12 * T or abs(g[-1] - T) > 1e-9 * T or np.any(np.diff(g) <= 0):
+        raise ParameterError(f"time_grid must increase strictly from 0 to the profile duration {T:g} s "
+                             f"(got {g[0]:g} .. {g[-1]:g} s)")
+    g[0], g[-1] = 0.0, T
+    return g
+
+
 def _resolve(settings: SimulationSettings | None, options: ModelOptions | None,
              solver: SolverSettings | None) -> tuple[ModelOptions, SolverSettings]:
     if settings is not None:
@@ -80,11 +91,54 @@ def _resolve(settings: SimulationSettings | None, options: ModelOptions | None,
     return options or ModelOptions(), solver or SolverSettings()
 
 
-def _events(profile: InsertionProfile, rot_t: np.ndarray, cmax: np.ndarray, ctol: float,
-            entry_depth_m: float) -> np.ndarray:
+@lru_cache(maxsize=64)
+def _profile_data(profile: InsertionProfile) -> tuple:
+    """Knots, segment velocities, running maximum, cut segments of a profile (cached by identity)."""
+    v_ref = profile.max_speed_m_s
+    if v_ref <= 0:
+        raise ProfileError("the insertion profile never moves")
+    kt, kx = profile.time_s, profile.position_m
+    kv = profile.segment_velocity_m_s
+    cmax = np.maximum.accumulate(kx)[:-1]
+    ctol = 1e-12 + 1e-9 * profile.max_depth_m
+    cuts = (kv > 0) & (kx[1:] > cmax + ctol)
+    return kt, kx, kv, cmax, ctol, v_ref, cuts
+
+
+@lru_cache(maxsize=256)
+def _rotation_times(rotations: RotationSchedule, profile: InsertionProfile) -> np.ndarray:
+    return np.ascontiguousarray(rotations.event_times_s(profile), dtype=float)
+
+
+@lru_cache(maxsize=256)
+def _friction_data(profile: InsertionProfile, fric: LuGreParams) -> tuple[np.ndarray, np.ndarray]:
+    kt, kv = profile.time_s, _profile_data(profile)[2]
+    if fric.is_zero:
+        return np.ones((4, kv.size)), np.zeros(4)
+    lpar = np.array([fric.bristle_stiffness_N_m2, fric.bristle_damping_Ns_m2, fric.viscous_Ns_m2, 1.0])
+    return np.array(lugre_segments(kt, kv, fric)), lpar
+
+
+@lru_cache(maxsize=32)
+def _needle_data(n: int, l: float, rhoA: float, EI: float, table_step_m: float) -> tuple:
+    """Kernel matrices, tables and mode constants of one needle discretisation (cached)."""
+    modes = mode_set(n, l)
+    tabs = galerkin_tables(n, l, table_step_m)
+    M, K = mass_stiffness(rhoA, EI, modes)
+    b = modes.wavenumber_1_m
+    mats = (M, K, np.ascontiguousarray(tabs.Q0), modes.dW(l), modes.tip_kernel_coefficients(), b,
+            np.exp(-b * l))
+    ktabs = (tabs.A, tabs.dA, tabs.Q1, tabs.dQ1, tabs.E, tabs.dE, tabs.step_m)
+    btabs = (tabs.a0, tabs.da0, tabs.a1, tabs.da1, tabs.step_m)
+    shape = (modes.beta, b, modes.gamma, modes.kappa, modes.gm1_exp_beta)
+    return mats, ktabs, btabs, shape
+
+
+@lru_cache(maxsize=256)
+def _events(profile: InsertionProfile, rotations: RotationSchedule, entry_depth_m: float) -> np.ndarray:
     """Times a step must end on: rotations, velocity changes, entry ramp end, return to uncut tissue."""
-    kt, kx, kv = profile.time_s, profile.position_m, profile.segment_velocity_m_s
-    ev = [rot_t, profile.breakpoints_s()]
+    kt, kx, kv, cmax, ctol, _, _ = _profile_data(profile)
+    ev = [_rotation_times(rotations, profile), profile.breakpoints_s()]
     if 0.0 < entry_depth_m < profile.max_depth_m:
         ev.append(np.array([profile.time_at_depth(entry_depth_m)]))
     back = (kv > 0) & (kx[:-1] < cmax - ctol) & (kx[1:] > cmax + ctol)
@@ -101,7 +155,8 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
              carrier: CarrierParams | None = None,
              settings: SimulationSettings | None = None, *,
              options: ModelOptions | None = None,
-             solver: SolverSettings | None = None) -> SimulationResult:
+             solver: SolverSettings | None = None,
+             time_grid: np.ndarray | None = None) -> SimulationResult:
     """Simulate one needle insertion.
 
     Parameters
@@ -117,13 +172,19 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     carrier : CarrierParams, optional
         Carrier mass for the base forces (default: Table II, 0.045 kg).
     settings : SimulationSettings, optional
-        Options and solver settings in the flat compatibility form; not
-        together with ``options`` / ``solver``.
+        Options and solver settings in the flat compatibility form (fixed
+        stepping unless ``stepping="adaptive"``); not together with
+        ``options`` / ``solver``.
     options : ModelOptions, optional
         Physics choices (entry build-up, tip force, damping frame).
     solver : SolverSettings, optional
         Numerics (modes, adaptive or fixed stepping, tolerance, ...); the
         default is adaptive stepping converged well below 0.01 mm.
+    time_grid : ndarray, optional
+        Step exactly through these times (from 0 to the profile's duration),
+        e.g. ``result.time_s`` of an adaptive run: replays that run's steps, so
+        results for nearby parameters are smooth functions of the parameters
+        (what finite-difference Jacobians need).  Overrides the stepping mode.
 
     Returns
     -------
@@ -136,33 +197,21 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     _check_geometry(needle, profile, template)
     n, l = sol.n_modes, needle.length_m
     modes = mode_set(n, l)
-    tabs = galerkin_tables(n, l, sol.table_step_m)
     rhoA, EI = needle.mass_per_length_kg_m, needle.bending_stiffness_Nm2
 
-    # ---- prescribed motion, per knot interval -----------------------------------
-    rot_t = rotations.event_times_s(profile)
-    v_ref = profile.max_speed_m_s
-    if v_ref <= 0:
-        raise ProfileError("the insertion profile never moves")
-    kt, kx = profile.time_s, profile.position_m
-    kv = profile.segment_velocity_m_s
-    cmax = np.maximum.accumulate(kx)[:-1]
-    ctol = 1e-12 + 1e-9 * profile.max_depth_m
-    cuts = (kv > 0) & (kx[1:] > cmax + ctol)
+    # ---- prescribed motion, per knot interval (cached per profile object) -------
+    pdat = _profile_data(profile)
+    kt, kx, kv, cmax, ctol, v_ref, cuts = pdat
+    rot_t = _rotation_times(rotations, profile)
     fc_seg = np.zeros_like(kv)
     if cuts.any():
         fc_seg[cuts] = cutting_force_N(kv[cuts], tissue, needle)
         check_cutting_force(np.array([fc_seg[cuts].min(), fc_seg[cuts].max()]), tissue,
                             allow=opts.allow_implausible_force)
-    fric = tissue.friction
-    if fric.is_zero:
-        lug, lpar = np.ones((4, kv.size)), np.zeros(4)
-    else:
-        lug = np.array(lugre_segments(kt, kv, fric))
-        lpar = np.array([fric.bristle_stiffness_N_m2, fric.bristle_damping_Ns_m2, fric.viscous_Ns_m2, 1.0])
+    lug, lpar = _friction_data(profile, tissue.friction)
     a = needle.bevel_angle_rad
     ramped = opts.entry == "ramped"
-    mot = (kt, kx, kv, cmax, fc_seg, lug, lpar, np.ascontiguousarray(rot_t, dtype=float),
+    mot = (kt, kx, kv, cmax, fc_seg, lug, lpar, rot_t,
            float(rotations.initial_sign), math.sin(a), math.cos(a), ramped,
            float(needle.bevel_length_m), ctol)
 
@@ -170,26 +219,27 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     T = profile.duration_s
     adaptive = sol.stepping == "adaptive"
     h_nom = sol.step_m / v_ref
-    if adaptive:
+    if time_grid is not None:
+        grid = _check_grid(time_grid, T)
+        adaptive = False
+        events = grid[-1:]
+    elif adaptive:
         grid = np.array([0.0, T])
-        events = _events(profile, rot_t, cmax, ctol, needle.bevel_length_m if ramped else 0.0)
+        events = _events(profile, rotations, needle.bevel_length_m if ramped else 0.0)
     else:
         events = np.concatenate([rot_t, profile.breakpoints_s()])
         grid = graded_time_grid(T, events, h_nom, sol.grading_first_fraction, sol.grading_growth)
         events = grid[-1:]
     xi, wq = _gauss(sol.quadrature_points)
-    M, K = mass_stiffness(rhoA, EI, modes)
-    dWl = modes.dW(l)
-    mats = (M, K, np.ascontiguousarray(tabs.Q0), dWl, modes.tip_kernel_coefficients(), modes.wavenumber_1_m,
-            np.exp(-modes.wavenumber_1_m * l))
-    ktabs = (tabs.A, tabs.dA, tabs.Q1, tabs.dQ1, tabs.E, tabs.dE, tabs.step_m)
+    mats, ktabs, btabs, shape = _needle_data(n, l, rhoA, EI, sol.table_step_m)
+    dWl = mats[3]
     if template is not None:
         tmpl = (True, template.distributed_stiffness_N_m2, template.distance_m, template.length_m)
     else:
         tmpl = (False, 0.0, 0.0, 0.0)
     par = (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
            1.0 if opts.tip_force == "resolved" else 0.0, sol.max_slope_iterations, sol.slope_tolerance)
-    h_max = sol.max_step_m / v_ref
+    h_max = sol.effective_max_step_m / v_ref
     max_steps = int(200 * profile.max_depth_m / sol.step_m + 100 * (events.size + 1)) + 10_000
     out = run_kernel(mats, ktabs, mot, tmpl, xi, wq, par, grid, events, adaptive,
                      sol.effective_tolerance_m, h_max, min(h_max, 1e-4 * h_nom), max_steps)
@@ -210,9 +260,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     else:
         tmpl_b = (False, 0.0, 0.0, 0.0)
     w_tip, psi, friction, Fx, Fy, Mz = base_forces(
-        X, V_n, acc_n, phi, dphi, ddphi, P0, P1, Fxi_n, Feta_n, qf_n, dWl,
-        (modes.beta, modes.wavenumber_1_m, modes.gamma, modes.kappa, modes.gm1_exp_beta),
-        (tabs.a0, tabs.da0, tabs.a1, tabs.da1, tabs.step_m), tmpl_b,
+        X, V_n, acc_n, phi, dphi, ddphi, P0, P1, Fxi_n, Feta_n, qf_n, dWl, shape, btabs, tmpl_b,
         (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
          rhoA, carrier.mass_kg, carrier.gravity_m_s2))
 
@@ -224,7 +272,8 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
         options=_info_record(opts), solver=_info_record(sol),
         rotations=dict(depths_m=list(rotations.depths_m), times_s=list(rotations.times_s),
                        initial_sign=rotations.initial_sign, event_times_s=rot_t.tolist()),
-        step_mm=1e3 * sol.step_m, n_steps=int(h.size), stepping=sol.stepping,
+        step_mm=1e3 * sol.step_m, n_steps=int(h.size),
+        stepping="grid" if time_grid is not None else sol.stepping,
         tolerance_m=sol.effective_tolerance_m if adaptive else None,
         step_solves=int(solves), rejected_steps=int(rejected),
         max_slope_iterations_used=int(iters), slope_iterations=int(itsum),
