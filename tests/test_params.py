@@ -466,7 +466,8 @@ def test_settings_reject_bad_strings(field_name, bad):
     with pytest.raises(ParameterError) as exc:
         SimulationSettings(**{field_name: bad})
     msg = str(exc.value)
-    assert f"settings.{field_name}" in msg and repr(bad) in msg
+    # the message names the physics option (ModelOptions) and the rejected value
+    assert f"options.{field_name}" in msg and repr(bad) in msg
 
 
 @pytest.mark.parametrize("field_name,value", [
