@@ -30,7 +30,7 @@ def _list_trials(root: Path) -> tuple[list[Any], list[dict[str, Any]]]:
         if not Path(root).is_dir():
             raise
     # a sampled trial's JSON is unreadable: list the folders one by one
-    from ...data.adapters import liver as adapter
+    from ...data.adapters.liver import read_metadata
 
     trials, failed = [], []
     for idx in range(N_SAMPLED):
@@ -39,7 +39,7 @@ def _list_trials(root: Path) -> tuple[list[Any], list[dict[str, Any]]]:
             continue
         liver = 1 if idx <= 19 else 2
         try:
-            meta = adapter._read_metadata(folder)
+            meta = read_metadata(folder)
         except DatasetError as exc:
             failed.append({"trial": folder.name, "index": idx, "liver": liver,
                            "status": "failed", "reason": f"DatasetError: {exc}"})
