@@ -14,7 +14,9 @@ import numpy as np
 import pandas as pd
 
 from ..errors import DatasetError, DataWarning
-from .loaders import CSV_COLUMNS, Dataset, Experiment, FrameSource, _decode_image, _gray, clipped_fraction, read_table
+from .frames import FrameSource, decode_image, to_gray
+from .loaders import Dataset, Experiment, clipped_fraction
+from .records import CSV_COLUMNS, read_table, truncation_issues
 from .manifest import EXPERIMENT_KINDS, read_manifest
 
 __all__ = ["Issue", "ExperimentSummary", "ValidationReport", "validate_dataset"]
@@ -218,10 +220,10 @@ def scan_images(paths: list[Path], shape_of: Path, edge: int | None) -> tuple[tu
     checked = 0
     for i, path in enumerate(paths):
         decode = edge is None or i < edge or i >= len(paths) - edge
-        image = _decode_image(path) if decode else None
+        image = decode_image(path) if decode else None
         size = image.shape[:2] if image is not None else _header_size(path)
         if size is None:
-            image = _decode_image(path)
+            image = decode_image(path)
             size = image.shape[:2]
         if shape is None:
             shape = size
@@ -253,7 +255,7 @@ def scan_frames(source: FrameSource, edge: int = 3) -> tuple[tuple[int, int], in
                 ok, frame = cap.retrieve()
                 if not ok or frame is None:
                     raise DatasetError(f"cannot decode frame {n} (corrupt video?)", path=source.path)
-                image = _gray(frame)
+                image = to_gray(frame)
                 if image.shape[:2] != source.shape:
                     raise DatasetError(f"frame {n} is {image.shape[1]}x{image.shape[0]} pixels, the first "
                                        f"{source.shape[1]}x{source.shape[0]} (frames of different sizes)",
@@ -277,53 +279,6 @@ def _settings_text(settings: Mapping[str, Any]) -> str:
             return "[" + ",".join(fmt(x) for x in v) + "]"
         return str(v)
     return ", ".join(f"{k}={fmt(v)}" for k, v in settings.items())
-
-
-#: Records of one experiment must end within this many seconds of the robot log (or 5 % of its span).
-SPAN_TOLERANCE_S = 0.5
-#: The robot log must reach the protocol's depth within this many mm.
-DEPTH_TOLERANCE_MM = 1.0
-
-
-def _truncation(exp: Experiment, spans: Mapping[str, tuple[float, float]],
-                reach: Mapping[str, float]) -> list[DatasetError]:
-    """Records cut short: each record's time span against the robot log's, and the robot
-    log (or the indenter record) against the protocol's depth, velocity and durations."""
-    found: list[DatasetError] = []
-    s = exp.settings
-    if "robot" in spans:
-        r0, r1 = spans["robot"]
-        tol = max(SPAN_TOLERANCE_S, 0.05 * (r1 - r0))
-        for key, (t0, t1) in spans.items():
-            if key in ("robot", "frame_times"):     # frames: their count is checked against frame_times
-                continue
-            if t1 < r1 - tol or t0 > r0 + tol:
-                found.append(DatasetError(
-                    f"covers {t0:.3f}..{t1:.3f} s but the robot log covers {r0:.3f}..{r1:.3f} s "
-                    "(truncated record?)", path=exp.file(key)))
-            elif t1 > r1 + tol:
-                found.append(DatasetError(
-                    f"the robot log ends at {r1:.3f} s but this record runs to {t1:.3f} s "
-                    "(truncated robot log?)", path=exp.file("robot")))
-    key = "robot" if "robot" in spans else ("force" if "force" in spans else None)
-    if key is None:
-        return found
-    t0, t1 = spans[key]
-    depth = s.get("depth_mm")
-    if exp.kind == "friction" and s.get("mean_depth_mm") is not None and s.get("amplitude_mm") is not None:
-        depth = float(s["mean_depth_mm"]) + float(s["amplitude_mm"])
-    if depth is not None and key in reach and reach[key] < float(depth) - DEPTH_TOLERANCE_MM:
-        found.append(DatasetError(f"reaches {reach[key]:.3f} mm but the protocol's depth is {float(depth):g} mm "
-                                  "(truncated record?)", path=exp.file(key)))
-    need = None
-    if exp.kind == "friction" and s.get("duration_s"):
-        need = float(s["duration_s"])
-    elif s.get("depth_mm") and s.get("velocity_mm_s"):
-        need = float(s["depth_mm"]) / float(s["velocity_mm_s"]) + float(s.get("hold_s") or 0.0)
-    if need is not None and (t1 - t0) < 0.95 * need - SPAN_TOLERANCE_S:
-        found.append(DatasetError(f"covers {t1 - t0:.3f} s but the protocol needs at least {need:.3f} s "
-                                  "(truncated record?)", path=exp.file(key)))
-    return found
 
 
 def _check_experiment(ds: Dataset, exp: Experiment, out: _Collector, edge: int,
@@ -361,7 +316,7 @@ def _check_experiment(ds: Dataset, exp: Experiment, out: _Collector, edge: int,
                     exp.plane_image()
             except (DatasetError, OSError) as exc:
                 out.error(exc, exp.id)
-        for exc in _truncation(exp, spans, reach):
+        for exc in truncation_issues(exp, spans, reach):
             out.error(exc, exp.id)
         if n_frames is not None and n_times is not None and exp.kind == "insertion" and n_frames != n_times:
             out.error(DatasetError(f"{n_frames} frames, but {exp.file('frame_times').name} has {n_times} rows "
