@@ -273,3 +273,9 @@ def test_python_api_fit_in_memory(tiny, tmp_path):
 
     fr = run_friction(open_dataset(ds))                                   # in memory, no folder
     assert list(fr.to_pandas().columns) == list(PARAMETER_COLUMNS)
+
+
+def test_missing_dataset_folder_is_named_as_such(tmp_path, capsys):
+    assert main(["fit", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "nowhere: no such file or folder" in err and "manifest" not in err
