@@ -162,8 +162,12 @@ class Execution:
 
 
 def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, progress: bool = False,
-            force: bool = False) -> Execution:
-    """Validate the dataset, then run (or reuse) every stage below ``out_dir/stages``; writes no report."""
+            force: bool = False, workers: int | None = 1, scheduler: str | None = None,
+            executor: Any = None) -> Execution:
+    """Validate the dataset, then run (or reuse) every stage below ``out_dir/stages``; writes no report.
+
+    ``workers``, ``scheduler`` and ``executor`` choose where the stages run (see :func:`run_fit`).
+    """
     t0 = time.perf_counter()
     ds = open_dataset(dataset)
     cfg = load_pipeline(pipeline)
@@ -193,11 +197,17 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
             bar.set_postfix_str(f"{name}: {status}")
             bar.update(1)
 
+    from .executor import make_executor
+
+    own = executor is None
+    ex = make_executor(workers, scheduler) if own else executor
     try:
-        outcomes = run_stages(stages, out_dir, force=force, progress=tick)
+        outcomes = run_stages(stages, out_dir, force=force, progress=tick, executor=ex)
     finally:
         if bar is not None:
             bar.close()
+        if own:
+            ex.close()
     outcomes = {"dataset-check": chk, **outcomes}
     ff = outcomes.get("final-fit")
     ff_ok = ff is not None and ff.status in ("done", "cached")
@@ -209,7 +219,8 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
 
 
 def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | Path | None = None, *,
-            progress: bool = True, force: bool = False) -> FitRun:
+            progress: bool = True, force: bool = False, workers: int | None = 1,
+            scheduler: str | None = None, executor: Any = None) -> FitRun:
     """Run the whole chain on one dataset and write its report.
 
     Parameters
@@ -226,11 +237,20 @@ def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | 
         Show a progress bar (tqdm) on stderr.
     force : bool
         Recompute every stage.
+    workers : int, optional
+        Dask worker processes for the independent stages (tracking of every
+        insertion, the force fits); ``1`` runs them in this process with Dask's
+        synchronous scheduler, ``None`` uses one worker per core.
+    scheduler : str, optional
+        Address of an existing Dask scheduler instead of a local cluster.
+    executor : needle_id.pipeline.executor.Executor, optional
+        An executor to reuse (then ``workers`` and ``scheduler`` are ignored; it is not closed).
     """
     t0 = time.perf_counter()
     if out is None:
         out = Path("reports") / open_dataset(dataset).name
-    ex = execute(dataset, pipeline, Path(out), progress=progress, force=force)
+    ex = execute(dataset, pipeline, Path(out), progress=progress, force=force, workers=workers,
+                 scheduler=scheduler, executor=executor)
     ds, cfg, out_dir, outcomes, warnings, chk = ex.dataset, ex.pipeline, ex.out_dir, ex.outcomes, \
         list(ex.warnings), ex.outcomes["dataset-check"]
     from ..reports.fit_report import write_fit_report
