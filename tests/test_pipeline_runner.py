@@ -205,3 +205,33 @@ def test_fit_stages_declare_code_that_exists():
     assert not any(m.startswith("needle_id.reports") for m in module_closure(STAGE_CODE["track"]))
     assert "needle_id.tracking.tip" in module_closure(STAGE_CODE["track"])
     assert "needle_id.data.loaders" in module_closure(STAGE_CODE["track"])
+
+
+def test_every_stage_result_round_trips_through_json():
+    import dataclasses
+
+    from needle_id.io.atomic import to_jsonable
+    from needle_id.params import tissue_preset
+    from needle_id.pipeline.results import RESULT_TYPES, decode_result, encode_result
+    from needle_id.pipeline.stage_results import (CameraResult, CuttingResult, FinalFitResult, FrictionResult,
+                                                  RelaxationResult, TrackResult, ValidationResult)
+
+    t = tissue_preset("gelatin")
+    samples = [FrictionResult(t.friction, 0.01, {"parameters": {}}),
+               RelaxationResult({"K_s_N_m2": {"value": 1.0, "min": 0.5, "max": 2.0}}, None, [0.1], [0.05]),
+               CuttingResult({"K_I0_Pa_sqrt_m": 6e3}, {}, 0.02, 6e4, "manifest"),
+               CameraResult("calibration.json", 0.1, 0.3),
+               TrackResult("ins-1", 10, 9, "track/tip_track.csv", 0.01, None),
+               FinalFitResult({"rmse_m": 2e-4}, {"stiffness_Ks_N_m2": 1.5e5}, {"stiffness_Ks_N_m2": None},
+                              {"stiffness_Ks_N_m2": [1.4e5, 1.6e5]}, t, ["v10"], [], {"ins-2": "stage failed"}),
+               ValidationResult([], [], [], 0.1, 0.2, [], {}, curves=[{"condition": "v10"}])]
+    names = {type(s).RESULT_NAME for s in samples}
+    assert names == {"friction", "relaxation", "cutting", "camera", "track", "final-fit", "validation"}
+    assert names <= set(RESULT_TYPES)
+    for s in samples:
+        back = decode_result(json.loads(json.dumps(to_jsonable(encode_result(s)))))
+        assert type(back) is type(s)
+        assert dataclasses.asdict(back) == dataclasses.asdict(s)
+    assert decode_result({"plain": 1}) == {"plain": 1}                # untyped results pass through
+    with pytest.raises(ValueError, match="unknown stage result type"):
+        decode_result({"type": "nope", "schema": 1, "data": {}})
