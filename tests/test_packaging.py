@@ -59,7 +59,7 @@ def test_installed_versions_meet_the_floors():
 
     assert sys.version_info[:2] >= _floor(_project()["requires-python"])[:2]
     for dep in _project()["dependencies"]:
-        name = re.split(r"[<>=;\s]", dep, maxsplit=1)[0]
+        name = re.split(r"[\[<>=;\s]", dep, maxsplit=1)[0]
         have = tuple(int(x) for x in re.findall(r"\d+", version(name))[:2])
         assert have >= _floor(dep)[:2], (dep, have)
 
