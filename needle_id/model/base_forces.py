@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .kernel_step import herm2, mode_values
+
 __all__ = ["base_forces"]
 
 
@@ -32,13 +34,21 @@ def _herm_vec(vals, ders, step, x, out):
 
 
 @njit(cache=True)
-def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, tabs, tmpl, par):
+def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, tabs, tmpl, par, bext):
     """Tip deflection, slope, friction force and carrier Fx, Fy, Mz per node.
 
     ``shape`` = (beta, b, gamma, kappa, (gamma-1) e^beta) of the modes,
     ``tabs`` = (a0, da0, a1, da1, step), ``tmpl`` = (on, K_t / l_t, d_t, l_t),
-    ``par`` = (l, K_s, C_s, material, rho A, carrier mass, gravity).
+    ``par`` = (l, K_s, C_s, material, rho A, carrier mass, gravity),
+    ``bext`` = (clearance on, clearance, dead-band nodes, weights, tissue variation on,
+    g, d_l, r, weighted tables) of the model extensions (P0, P1 then hold the
+    stiffness-weighted path moments).
     """
+    clear_on, clr, tqx, tqw, tis_on, grad, dlay, rlay, wtabs = bext
+    tB, tdB, tb0, tdb0, tb1, tdb1, wstep = wtabs
+    wv = np.zeros(phi.shape[1])
+    k0 = np.zeros(phi.shape[1])
+    k1 = np.zeros(phi.shape[1])
     beta, b, gam, kap, gm1 = shape
     a0, da0, a1, da1, tstep = tabs
     has_t, kdist, dist_t, len_t = tmpl
@@ -95,11 +105,40 @@ def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, 
         if material:
             damp_rate -= v * (wt - we)
             damp_mom -= v * (l * wt - (l - x) * we - a0p)
-        tissue_y = -(Ks * (a0p - P0[k]) + Cs * damp_rate)
-        tissue_m = -(Ks * (a1p - (l * P0[k] - P1[k])) + Cs * damp_mom)
+        a0k = a0p
+        a1k = a1p
+        if tis_on:
+            eg = np.exp(grad * x)
+            herm2(tb0, tdb0, wstep, x, k0)
+            herm2(tb1, tdb1, wstep, x, k1)
+            a0k = 0.0
+            a1k = 0.0
+            for i in range(n):
+                a0k += eg * k0[i] * phi[k, i]
+                a1k += eg * k1[i] * phi[k, i]
+            if rlay != 1.0 and x > dlay:
+                herm2(tb0, tdb0, wstep, x - dlay, k0)
+                herm2(tb1, tdb1, wstep, x - dlay, k1)
+                for i in range(n):
+                    a0k += eg * (rlay - 1.0) * k0[i] * phi[k, i]
+                    a1k += eg * (rlay - 1.0) * k1[i] * phi[k, i]
+        tissue_y = -(Ks * (a0k - P0[k]) + Cs * damp_rate)
+        tissue_m = -(Ks * (a1k - (l * P0[k] - P1[k])) + Cs * damp_mom)
         templ_y = 0.0
         templ_m = 0.0
-        if has_t:
+        if has_t and clear_on:
+            lo = min(max(l - x - dist_t - len_t, 0.0), l)
+            hi = min(max(l - x - dist_t, 0.0), l)
+            for q in range(tqx.shape[0]):
+                xq = lo + (hi - lo) * tqx[q]
+                mode_values(shape, xq, wv)
+                wq = 0.0
+                for i in range(n):
+                    wq += wv[i] * phi[k, i]
+                dev = wq - clr if wq > clr else (wq + clr if wq < -clr else 0.0)
+                templ_y -= kdist * (hi - lo) * tqw[q] * dev
+                templ_m -= kdist * (hi - lo) * tqw[q] * xq * dev
+        elif has_t:
             lo = min(max(l - x - dist_t - len_t, 0.0), l)
             hi = min(max(l - x - dist_t, 0.0), l)
             _herm_vec(a0, da0, tstep, l - lo, s0)

@@ -56,7 +56,7 @@ def _grow1(a, m):
 
 @njit(cache=True)
 def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_err,
-               h_max, h_first, max_steps):
+               h_max, h_first, max_steps, ext, phi0):
     """Integrate the needle model.
 
     Parameters are packed tuples (see :mod:`needle_id.model.simulator`).  With
@@ -90,6 +90,15 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
           np.zeros(3), np.zeros(3), np.zeros((2 * n, 2 * n)), np.zeros(2 * n), np.zeros(2),
           np.zeros((2, n)), np.zeros((2, n)), np.zeros((n, n)), np.zeros((n, n)), np.zeros(6),
           np.zeros((2, 6)), np.zeros(n), np.zeros((2 * n, 2 * n)), np.zeros(2 * n), np.zeros(n))
+    NQ = ext[10].shape[0]
+    wsx = (np.zeros((2, n, n)), np.zeros((2, NQ, n)), np.zeros((2, n, n)), np.zeros((2, n)),
+           np.zeros((2, NQ)), np.zeros((2, NQ)), np.zeros(n), np.zeros(n))
+    # initial state: at rest (in the rest shape of a pre-curved needle; phi0 = 0 otherwise)
+    dWl = mats[3]
+    for i in range(n):
+        S[i] = phi0[i]
+        S[7 * n + 2] += dWl[i] * phi0[i]
+    S_out[0] = S
     motion(mot, 0.0, mq)
     P_out[0, 0] = mq[0]
     P_out[0, 1] = mq[1]
@@ -103,7 +112,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
         Snew = np.zeros(ns)
         for k in range(grid.shape[0] - 1):
             it = step(S, grid[k], grid[k + 1] - grid[k], Snew, mats, tabs, mot, tmpl, xi, wq,
-                       pd, pv, npath, par, node, ws)
+                       pd, pv, npath, par, node, ws, ext, wsx)
             solves += 1
             itsum += it
             if it > itmax:
@@ -138,11 +147,11 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
         elif 2.0 * hh > rem:
             hh = 0.5 * rem
         # whole interval
-        it = step(S, t, hh, Sb, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws)
+        it = step(S, t, hh, Sb, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx)
         itmax = max(itmax, it)
         itsum += it
         # two halves; the first half's path node is provisional
-        it = step(S, t, 0.5 * hh, S1, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws)
+        it = step(S, t, 0.5 * hh, S1, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx)
         itmax = max(itmax, it)
         itsum += it
         if npath + 2 >= pcap:
@@ -155,7 +164,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
             pv[npath] = node[2]
             npath += 1
         t_mid = t + 0.5 * hh
-        it = step(S1, t_mid, 0.5 * hh, S2, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node2, ws)
+        it = step(S1, t_mid, 0.5 * hh, S2, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node2, ws, ext, wsx)
         itmax = max(itmax, it)
         itsum += it
         solves += 3

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["step", "motion", "herm", "state_size"]
+__all__ = ["step", "motion", "herm", "herm2", "mode_values", "state_size"]
 
 # Radau IIA, 2 stages
 _C = np.array([1.0 / 3.0, 1.0])
@@ -38,6 +38,34 @@ def herm(vals, ders, step, x, out):
         for j in range(n):
             out[i, j] = (h00 * vals[k, i, j] + h10 * ders[k, i, j]
                          + h01 * vals[k + 1, i, j] + h11 * ders[k + 1, i, j])
+
+
+@njit(cache=True, inline="always")
+def herm2(vals, ders, step, x, out):
+    """Cubic Hermite interpolation of a table of vectors (first axis = grid)."""
+    nmax = vals.shape[0] - 1
+    k = int(x / step)
+    if k < 0:
+        k = 0
+    if k > nmax - 1:
+        k = nmax - 1
+    t = (x - k * step) / step
+    h00 = (1 + 2 * t) * (1 - t) ** 2
+    h10 = t * (1 - t) ** 2 * step
+    h01 = t * t * (3 - 2 * t)
+    h11 = t * t * (t - 1) * step
+    for i in range(vals.shape[1]):
+        out[i] = h00 * vals[k, i] + h10 * ders[k, i] + h01 * vals[k + 1, i] + h11 * ders[k + 1, i]
+
+
+@njit(cache=True)
+def mode_values(shape, x, out):
+    """Mode shapes W_i(x) into ``out``; ``shape`` = (beta, b, gamma, kappa, (gamma-1) e^beta)."""
+    beta, b, gam, kap, gm1 = shape
+    for i in range(out.shape[0]):
+        z = b[i] * x
+        out[i] = (-gam[i] * np.cos(z) + np.sin(z)
+                  + 0.5 * (gm1[i] * np.exp(z - beta[i]) + (gam[i] + 1.0) * np.exp(-z))) / kap[i]
 
 
 @njit(cache=True)
@@ -114,9 +142,14 @@ def motion(mot, tau, out):
     """Prescribed quantities at time tau: X, V, F_c_xi, F_c_eta, q_f, fresh (0/1).
 
     ``mot`` = (kt, kx, kv, cmax, fc_seg, lug (4, nseg): z0, zss, rate, g,
-    lug_par (s0, s1, s2, on), rot_t, sign0, sin_a, cos_a, ramped, l_b, cut_tol).
+    lug_par (s0, s1, s2, on), rot_t, sign0, sin_a, cos_a, ramped, l_b, cut_tol,
+    lag_on, rot_depth, lag_delay, lag_span).  With the torsion lag on, the bevel
+    angle of each rotation ramps from 0 to pi over the tip depths
+    ``[d_r + delay, d_r + delay + span]`` and the transverse force is scaled by
+    ``cos(angle)``.
     """
-    kt, kx, kv, cmax, fcs, lug, lpar, rot_t, sign0, sa, ca, ramped, lb, ctol = mot
+    (kt, kx, kv, cmax, fcs, lug, lpar, rot_t, sign0, sa, ca, ramped, lb, ctol,
+     lag_on, rot_d, lag_delay, lag_span) = mot
     j = _segment(kt, tau)
     v = kv[j]
     x = kx[j] + v * (tau - kt[j])
@@ -137,6 +170,21 @@ def motion(mot, tau, out):
         if rot_t[r] < tau:
             nrot += 1
     sg = sign0 if nrot % 2 == 0 else -sign0
+    if lag_on:
+        ang = 0.0
+        for r in range(rot_t.shape[0]):
+            if rot_t[r] < tau:
+                u = x - rot_d[r] - lag_delay
+                if lag_span > 0.0:
+                    f = u / lag_span
+                    if f > 1.0:
+                        f = 1.0
+                    if f < 0.0:
+                        f = 0.0
+                else:
+                    f = 1.0 if u >= 0.0 else 0.0
+                ang += f
+        sg = sign0 * np.cos(np.pi * ang)
     q = 0.0
     if lpar[3] != 0.0:
         s0, s1, s2 = lpar[0], lpar[1], lpar[2]
@@ -153,8 +201,13 @@ def motion(mot, tau, out):
 
 
 @njit(cache=True)
-def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws):
+def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx):
     """One Radau IIA step from state ``S`` at ``t0`` over ``h`` into ``out``.
+
+    ``ext`` = (clearance on, clearance, mode shape constants, tissue variation on,
+    g, d_l, r, weighted tables (B, dB, b0, db0, b1, db1, step), base angle,
+    pre-curvature force, dead-band nodes, weights) of the model extensions
+    (:mod:`needle_id.model.extensions`), ``wsx`` their workspace.
 
     ``node`` receives (append flag, depth, value) of the new path node and the
     stage-2 prescribed quantities (X, V, F_xi, F_eta, q_f).  Returns the slope
@@ -175,6 +228,11 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     psi0 = S[7 * n + 2]
     (Amat, Q1m, Em, Tk, Keff, Lm, gk, G, segK, seg, segP, segP1, big, rhs, psi, Phi, Vst,
      tmpm, tmp2, mq, ms, fst, big0, rhs0, q0ph) = ws
+    (clear_on, clr, mshape, tis_on, grad, dlay, rlay, wtabs, theta, fpre, tqx, tqw) = ext
+    tB, tdB, tb0, tdb0, tb1, tdb1, wstep = wtabs
+    AK, Wt, dK, dF, chi, wtq, va, vb = wsx
+    NQ = tqx.shape[0]
+    dead = clear_on and has_t
     seg[:] = 0.0
     segP[:] = 0.0
     segP1[:] = 0.0
@@ -207,6 +265,8 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             tau = C[s] * xi[q]
             motion(mot, t0 + tau * h, mq)
             om = C[s] * wq[q] * h * mq[1]
+            if tis_on:
+                om *= np.exp(grad * mq[0]) * (rlay if mq[0] >= dlay else 1.0)
             isfresh = mq[5] != 0.0
             if s == 1 and q == Q - 1:
                 fresh_last = isfresh
@@ -269,7 +329,14 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
         if material:
             herm(tE, tdE, tstep, Xst, tmpm)
             Em[s] = tmpm
-        if has_t:
+        if dead:
+            lo = min(max(length - Xst - dist_t - len_t, 0.0), length)
+            hi = min(max(length - Xst - dist_t, 0.0), length)
+            for q in range(NQ):
+                mode_values(mshape, lo + (hi - lo) * tqx[q], va)
+                Wt[s, q, :] = va
+                wtq[s, q] = kdist * (hi - lo) * tqw[q]
+        elif has_t:
             lo = min(max(length - Xst - dist_t - len_t, 0.0), length)
             hi = min(max(length - Xst - dist_t, 0.0), length)
             herm(tA, tdA, tstep, length - lo, tmpm)
@@ -277,15 +344,39 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             for i in range(n):
                 for j in range(n):
                     Tk[s, i, j] = kdist * (tmpm[i, j] - tmp2[i, j])
+        if tis_on:
+            eg = np.exp(grad * Xst)
+            herm(tB, tdB, wstep, Xst, tmpm)
+            for i in range(n):
+                for j in range(n):
+                    AK[s, i, j] = eg * tmpm[i, j]
+            if rlay != 1.0 and Xst > dlay:
+                herm(tB, tdB, wstep, Xst - dlay, tmpm)
+                for i in range(n):
+                    for j in range(n):
+                        AK[s, i, j] += eg * (rlay - 1.0) * tmpm[i, j]
+        if theta != 0.0:
+            # cut path carried sideways by theta (l - x): reference moment theta int f (l - x) W_i
+            eg = np.exp(grad * Xst)
+            herm2(tb0, tdb0, wstep, Xst, va)
+            herm2(tb1, tdb1, wstep, Xst, vb)
+            for i in range(n):
+                gk[s, i] += theta * eg * (length * va[i] - vb[i])
+            if rlay != 1.0 and Xst > dlay:
+                herm2(tb0, tdb0, wstep, Xst - dlay, va)
+                herm2(tb1, tdb1, wstep, Xst - dlay, vb)
+                for i in range(n):
+                    gk[s, i] += theta * eg * (rlay - 1.0) * (length * va[i] - vb[i])
     # ---- implicit stage equations, fixed-point in the tip slope --------------
     psi[0] = psi0 + C[0] * h * dpsi
     psi[1] = psi0 + C[1] * h * dpsi
     # slope-independent part of the stage system, assembled once per step
+    AKm = AK if tis_on else Amat
     for s in range(2):
         for i in range(n):
             for j in range(n):
                 val = K[i, j] + ms[s, 2] * Q0[i, j] + ms[s, 4] * Q1m[s, i, j] \
-                    + Tk[s, i, j] + Ks * Amat[s, i, j]
+                    + Tk[s, i, j] + Ks * AKm[s, i, j]
                 if material:
                     val -= Cs * ms[s, 1] * Em[s, i, j]
                 Keff[s, i, j] = val
@@ -322,13 +413,19 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
                 r += M[i, j] * vel[j]
             acc = 0.0
             for jj in range(2):
-                f = ms[jj, 3] + Ks * gk[jj, i]
+                f = ms[jj, 3] + Ks * gk[jj, i] + fpre[i]
                 for mm in range(2):
                     for j in range(n):
                         f -= Lm[jj, mm, i, j] * ph[j]
                 acc += A[ss, jj] * f
             rhs0[ss * n + i] = r + h * acc
     psi_used = psi[1]
+    if dead:
+        for s in range(2):
+            for i in range(n):
+                Phi[s, i] = ph[i] + C[s] * h * vel[i]
+            for q in range(NQ):
+                chi[s, q] = 2.0
     it = 0
     for it in range(max_iter):
         # slope-dependent part: (F_xi + F_eta psi) Q0 in K_eff and the resolved tip force
@@ -346,6 +443,41 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
                 for jj in range(2):
                     acc += A[ss, jj] * psi[jj] * (tipcorr * ms[jj, 2] + ms[jj, 3] * q0ph[i])
                 rhs[ss * n + i] = rhs0[ss * n + i] - h * acc
+        set_changed = False
+        if dead:
+            # dead-band template: active set and linear law from the latest stage estimate
+            for s in range(2):
+                dK[s] = 0.0
+                dF[s] = 0.0
+                for q in range(NQ):
+                    wv = 0.0
+                    for i in range(n):
+                        wv += Wt[s, q, i] * Phi[s, i]
+                    sgn = 1.0 if wv > clr else (-1.0 if wv < -clr else 0.0)
+                    if sgn != chi[s, q]:
+                        set_changed = True
+                        chi[s, q] = sgn
+                    if sgn != 0.0:
+                        for i in range(n):
+                            wi = wtq[s, q] * Wt[s, q, i]
+                            dF[s, i] += wi * clr * sgn
+                            for j in range(n):
+                                dK[s, i, j] += wi * Wt[s, q, j]
+            for ss in range(2):
+                for qq in range(2):
+                    for jj in range(2):
+                        cf = h * h * A[ss, jj] * A[jj, qq]
+                        for i in range(n):
+                            for j in range(n):
+                                big[ss * n + i, qq * n + j] += cf * dK[jj, i, j]
+                for i in range(n):
+                    acc = 0.0
+                    for jj in range(2):
+                        f = dF[jj, i]
+                        for j in range(n):
+                            f -= dK[jj, i, j] * ph[j]
+                        acc += A[ss, jj] * f
+                    rhs[ss * n + i] += h * acc
         psi_used = psi[1]
         _solve(big, rhs, 2 * n)
         for s in range(2):
@@ -361,7 +493,7 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             if d > change:
                 change = d
             psi[s] = ps
-        if change <= tol:
+        if change <= tol and not set_changed:
             break
     # ---- new state: modal coordinates, moments, path integrals ---------------
     W1 = 0.0
@@ -378,7 +510,12 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     out[7 * n + 2] = psi[1]
     # stage-2 acceleration (stiffly accurate: stage 2 is the step end)
     for i in range(n):
-        f = ms[1, 3] - tipcorr * ms[1, 2] * psi[1] + Ks * (gk[1, i] + G[1, 0, i] * W1 + G[1, 1, i] * W2)
+        f = ms[1, 3] - tipcorr * ms[1, 2] * psi[1] + Ks * (gk[1, i] + G[1, 0, i] * W1 + G[1, 1, i] * W2) \
+            + fpre[i]
+        if dead:
+            f += dF[1, i]
+            for j in range(n):
+                f -= dK[1, i, j] * Phi[1, j]
         for j in range(n):
             f -= ((Keff[1, i, j] + ms[1, 3] * psi_used * Q0[i, j]) * Phi[1, j]
                   + Cs * Amat[1, i, j] * Vst[1, j])

@@ -50,14 +50,46 @@ class ModelOptions:
         ``"material"``: C_s (dw/dt - V dw/dx), a model extension.
     allow_implausible_force : bool
         Warn instead of raising when the cutting force is outside 1 mN..20 N.
+    template_clearance_m : float
+        Model extension: radial free play c of the needle in the template hole
+        [m].  The template force per length is ``-K_t/l_t (w - c sign w)`` for
+        ``|w| > c`` and zero inside (dead band).  Null: 0.
+    rotation_delay_m, rotation_span_m : float
+        Model extension (torsion lag): after each rotation command at tip depth
+        ``d_r`` the bevel angle ramps from 0 to pi over the tip depths
+        ``[d_r + delay, d_r + delay + span]``; the transverse cutting force
+        follows ``cos(angle)``.  Null: both 0 (instant flip).
+    stiffness_gradient_1_m : float
+        Model extension: path-spring stiffness ``K_s exp(g d)``, d the depth
+        below the surface [1/m].  Null: 0.
+    layer_depth_m, layer_ratio : float
+        Model extension: path-spring stiffness times ``layer_ratio`` below
+        ``layer_depth_m`` (a stiffer or softer layer).  Null: ratio 1.
+    pre_curvature_1_m : float
+        Model extension: rest curvature kappa of the needle (rest shape
+        ``kappa x^2 / 2`` in the bending energy); the needle starts at rest in
+        its Galerkin rest shape.  Null: 0.
+    base_angle_rad : float
+        Model extension: angle of the needle axis at the clamp against the
+        insertion axis (positive toward +w); the cut path is carried sideways
+        by ``angle (l - x)`` relative to the needle.  Null: 0.
     """
 
     entry: Literal["ramped", "literal"] = "ramped"
     tip_force: Literal["follower", "resolved"] = "resolved"
     damping_frame: Literal["body", "material"] = "body"
     allow_implausible_force: bool = False
+    template_clearance_m: float = 0.0
+    rotation_delay_m: float = 0.0
+    rotation_span_m: float = 0.0
+    stiffness_gradient_1_m: float = 0.0
+    layer_depth_m: float = 0.0
+    layer_ratio: float = 1.0
+    pre_curvature_1_m: float = 0.0
+    base_angle_rad: float = 0.0
 
     def __post_init__(self) -> None:
+        _check_extensions(self)
         if self.entry not in ("ramped", "literal"):
             raise ParameterError(f"options.entry = {self.entry!r}: must be 'ramped' or 'literal'")
         if self.tip_force not in ("follower", "resolved"):
@@ -65,6 +97,21 @@ class ModelOptions:
         if self.damping_frame not in ("body", "material"):
             raise ParameterError(
                 f"options.damping_frame = {self.damping_frame!r}: must be 'body' or 'material'")
+
+
+def _check_extensions(o: "ModelOptions") -> None:
+    """Validate the model-extension options (finite, within physical ranges)."""
+    import math
+    checks = (
+        ("template_clearance_m", 0.0, 0.01), ("rotation_delay_m", 0.0, 0.2),
+        ("rotation_span_m", 0.0, 0.2), ("stiffness_gradient_1_m", -100.0, 100.0),
+        ("layer_depth_m", 0.0, 1.0), ("layer_ratio", 1e-3, 1e3),
+        ("pre_curvature_1_m", -20.0, 20.0), ("base_angle_rad", -0.3, 0.3),
+    )
+    for name, lo, hi in checks:
+        v = getattr(o, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+            raise ParameterError(f"options.{name} = {v!r}: must be a number in [{lo:g}, {hi:g}]")
 
 
 @dataclass(frozen=True)
@@ -192,6 +239,14 @@ class SimulationSettings:
     quadrature_points: int = 3
     table_step_m: float = 2.5e-4
     allow_implausible_force: bool = False
+    template_clearance_m: float = 0.0
+    rotation_delay_m: float = 0.0
+    rotation_span_m: float = 0.0
+    stiffness_gradient_1_m: float = 0.0
+    layer_depth_m: float = 0.0
+    layer_ratio: float = 1.0
+    pre_curvature_1_m: float = 0.0
+    base_angle_rad: float = 0.0
     max_slope_iterations: int = 6
     slope_tolerance: float = 1e-12
     stepping: Literal["adaptive", "fixed"] = "fixed"

@@ -21,6 +21,8 @@ from ..params import CarrierParams, LuGreParams, NeedleParams, TemplateParams, T
 from .forces import check_cutting_force, cutting_force_N, lugre_segments
 from .grid import graded_time_grid
 from .base_forces import base_forces
+from .extensions import (base_angle_integrals, deadband_nodes, lag_event_times, pre_curvature_force,
+                         weighted_tables)
 from .kernel import run_kernel
 from .modes import mode_set
 from .profile import InsertionProfile, RotationSchedule
@@ -150,6 +152,42 @@ def _events(profile: InsertionProfile, rotations: RotationSchedule, entry_depth_
     return np.concatenate([e, [T]])
 
 
+_DUMMY_TABS: dict[int, tuple] = {}
+
+
+def _dummy_tables(n: int) -> tuple:
+    """Placeholder weighted tables (never read) with the kernel's array ranks."""
+    if n not in _DUMMY_TABS:
+        z3, z2 = np.zeros((3, n, n)), np.zeros((3, n))
+        _DUMMY_TABS[n] = (z3, z3, z2, z2, z2, z2, 1.0)
+    return _DUMMY_TABS[n]
+
+
+_NO_NODES = (np.zeros(1), np.zeros(1))
+
+
+def _extension_data(opts: ModelOptions, n: int, l: float, EI: float, table_step_m: float,
+                    shape: tuple, has_template: bool) -> tuple[tuple, np.ndarray, tuple]:
+    """Kernel data of the model extensions: ``ext`` for the step, rest state, ``bext`` for base forces."""
+    clear_on = has_template and opts.template_clearance_m > 0.0
+    tis_on = opts.stiffness_gradient_1_m != 0.0 or opts.layer_ratio != 1.0
+    theta = float(opts.base_angle_rad)
+    if tis_on or theta != 0.0:
+        wt = weighted_tables(n, l, table_step_m, float(opts.stiffness_gradient_1_m))
+    else:
+        wt = _dummy_tables(n)
+    tq = deadband_nodes() if clear_on else _NO_NODES
+    if opts.pre_curvature_1_m != 0.0:
+        fpre, phi0 = pre_curvature_force(n, l, EI, float(opts.pre_curvature_1_m))
+    else:
+        fpre, phi0 = np.zeros(n), np.zeros(n)
+    g, dl, r = float(opts.stiffness_gradient_1_m), float(opts.layer_depth_m), float(opts.layer_ratio)
+    ext = (clear_on, float(opts.template_clearance_m), shape, tis_on, g, dl, r, wt, theta, fpre,
+           tq[0], tq[1])
+    bext = (clear_on, float(opts.template_clearance_m), tq[0], tq[1], tis_on, g, dl, r, wt)
+    return ext, phi0, bext
+
+
 def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfile,
              rotations: RotationSchedule | None = None, template: TemplateParams | None = None,
              carrier: CarrierParams | None = None,
@@ -211,9 +249,15 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     lug, lpar = _friction_data(profile, tissue.friction)
     a = needle.bevel_angle_rad
     ramped = opts.entry == "ramped"
+    lag_on = rot_t.size > 0 and (opts.rotation_delay_m > 0.0 or opts.rotation_span_m > 0.0)
+    if lag_on:
+        rot_d, lag_ev = lag_event_times(kt, kx, rot_t, opts.rotation_delay_m, opts.rotation_span_m)
+    else:
+        rot_d, lag_ev = rot_t, rot_t[:0]
     mot = (kt, kx, kv, cmax, fc_seg, lug, lpar, rot_t,
            float(rotations.initial_sign), math.sin(a), math.cos(a), ramped,
-           float(needle.bevel_length_m), ctol)
+           float(needle.bevel_length_m), ctol, lag_on, rot_d, float(opts.rotation_delay_m),
+           float(opts.rotation_span_m))
 
     # ---- grid or events --------------------------------------------------------
     T = profile.duration_s
@@ -226,8 +270,10 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     elif adaptive:
         grid = np.array([0.0, T])
         events = _events(profile, rotations, needle.bevel_length_m if ramped else 0.0)
+        if lag_ev.size:
+            events = np.unique(np.concatenate([events, lag_ev[lag_ev < T * (1 - 1e-12)]]))
     else:
-        events = np.concatenate([rot_t, profile.breakpoints_s()])
+        events = np.concatenate([rot_t, profile.breakpoints_s(), lag_ev])
         grid = graded_time_grid(T, events, h_nom, sol.grading_first_fraction, sol.grading_growth)
         events = grid[-1:]
     xi, wq = _gauss(sol.quadrature_points)
@@ -241,8 +287,9 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
            1.0 if opts.tip_force == "resolved" else 0.0, sol.max_slope_iterations, sol.slope_tolerance)
     h_max = sol.effective_max_step_m / v_ref
     max_steps = int(200 * profile.max_depth_m / sol.step_m + 100 * (events.size + 1)) + 10_000
+    ext, phi0, bext = _extension_data(opts, n, l, EI, sol.table_step_m, shape, template is not None)
     out = run_kernel(mats, ktabs, mot, tmpl, xi, wq, par, grid, events, adaptive,
-                     sol.effective_tolerance_m, h_max, min(h_max, 1e-4 * h_nom), max_steps)
+                     sol.effective_tolerance_m, h_max, min(h_max, 1e-4 * h_nom), max_steps, ext, phi0)
     t, st, pres, pdepth, pval, iters, itsum, solves, rejected, failed = out
     if failed:
         raise ParameterError(f"adaptive stepping did not finish within {max_steps} steps "
@@ -253,6 +300,12 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     h = np.diff(t)
 
     # ---- base forces (12a-c) at the nodes -----------------------------------------
+    if opts.base_angle_rad != 0.0:
+        # the reference of the path springs is p(d) + theta (l - x): add its moments
+        i0, i1 = base_angle_integrals(X, l, ext[4], ext[5], ext[6])
+        th = float(opts.base_angle_rad)
+        P1 = P1 + th * (l * i0 - i1)
+        P0 = P0 + th * i0
     V_n = pres[:, 1].copy()
     acc_n = profile.acceleration(t)
     if template is not None:
@@ -262,7 +315,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     w_tip, psi, friction, Fx, Fy, Mz = base_forces(
         X, V_n, acc_n, phi, dphi, ddphi, P0, P1, Fxi_n, Feta_n, qf_n, dWl, shape, btabs, tmpl_b,
         (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
-         rhoA, carrier.mass_kg, carrier.gravity_m_s2))
+         rhoA, carrier.mass_kg, carrier.gravity_m_s2), bext)
 
     info = dict(
         label=profile.label,
