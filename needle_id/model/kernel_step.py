@@ -427,7 +427,9 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             for q in range(NQ):
                 chi[s, q] = 2.0
     it = 0
-    for it in range(max_iter):
+    # the dead-band active set may need a few more passes than the slope alone
+    n_iter = 3 * max_iter if dead else max_iter
+    for it in range(n_iter):
         # slope-dependent part: (F_xi + F_eta psi) Q0 in K_eff and the resolved tip force
         for ss in range(2):
             for qq in range(2):

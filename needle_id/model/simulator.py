@@ -270,8 +270,12 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     elif adaptive:
         grid = np.array([0.0, T])
         events = _events(profile, rotations, needle.bevel_length_m if ramped else 0.0)
-        if lag_ev.size:
-            events = np.unique(np.concatenate([events, lag_ev[lag_ev < T * (1 - 1e-12)]]))
+        extra = [lag_ev]
+        if opts.layer_ratio != 1.0 and 0.0 < opts.layer_depth_m < profile.max_depth_m:
+            extra.append(np.array([profile.time_at_depth(opts.layer_depth_m)]))   # kink of the springs
+        extra = np.concatenate(extra)
+        if extra.size:
+            events = np.unique(np.concatenate([events, extra[extra < T * (1 - 1e-12)]]))
     else:
         events = np.concatenate([rot_t, profile.breakpoints_s(), lag_ev])
         grid = graded_time_grid(T, events, h_nom, sol.grading_first_fraction, sol.grading_growth)

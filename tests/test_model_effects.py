@@ -1,0 +1,209 @@
+"""Model extensions (``ModelOptions`` effect fields): null values, limits, physics.
+
+Each extension must be the base model at its null value (its code path is
+then not taken at all) and, where the code path *is* taken at parameter values
+that cannot matter, agree with the base model to round-off.  Beyond that each
+has a physics check: an exact equivalence, a limit, a sign/monotonicity or a
+linearity expectation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from needle_id.errors import ParameterError
+from needle_id.model import (InsertionProfile, ModelOptions, RotationSchedule, SimulationSettings,
+                             SolverSettings, simulate)
+from needle_id.params import needle_preset, template_preset, tissue_preset
+
+STEPPINGS = ("adaptive", "fixed")
+
+
+@pytest.fixture(scope="module")
+def setup():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        needle = needle_preset("brachytherapy-18G")
+    return needle, tissue_preset("gelatin"), InsertionProfile.constant_velocity(0.005, 0.10)
+
+
+def _run(setup, stepping="adaptive", step_m=2e-4, tissue=None, **kw):
+    needle, tis, prof = setup
+    extra = {k: kw.pop(k) for k in ("rotations", "template") if k in kw}
+    return simulate(needle, tissue or tis, prof, options=ModelOptions(**kw),
+                    solver=SolverSettings(stepping=stepping, step_m=step_m), **extra)
+
+
+def _tip(r) -> float:
+    return 1e3 * r.final_tip_deflection_m
+
+
+# ---- null values ------------------------------------------------------------------------------
+
+NULLS = dict(template_clearance_m=0.0, rotation_delay_m=0.0, rotation_span_m=0.0,
+             stiffness_gradient_1_m=0.0, layer_depth_m=0.07, layer_ratio=1.0,
+             pre_curvature_1_m=0.0, base_angle_rad=0.0)
+
+
+@pytest.mark.parametrize("stepping", STEPPINGS)
+def test_null_values_give_the_base_model_exactly(setup, stepping):
+    extra = dict(rotations=RotationSchedule.at_depths_mm(40), template=template_preset())
+    base = _run(setup, stepping, **extra)
+    ext = _run(setup, stepping, **extra, **NULLS)
+    np.testing.assert_array_equal(ext.time_s, base.time_s)
+    np.testing.assert_array_equal(ext.tip_deflection_m, base.tip_deflection_m)
+    np.testing.assert_array_equal(ext.Fy_N, base.Fy_N)
+    np.testing.assert_array_equal(ext.Mz_Nm, base.Mz_Nm)
+
+
+def test_flat_settings_carry_the_options():
+    s = SimulationSettings(template_clearance_m=1e-4, layer_ratio=2.0, rotation_span_m=0.005)
+    o, _ = s.split()
+    assert (o.template_clearance_m, o.layer_ratio, o.rotation_span_m) == (1e-4, 2.0, 0.005)
+    assert SimulationSettings.combine(o, SolverSettings()).layer_ratio == 2.0
+    with pytest.raises(ParameterError, match="layer_ratio"):
+        ModelOptions(layer_ratio=0.0)
+    with pytest.raises(ParameterError, match="template_clearance_m"):
+        ModelOptions(template_clearance_m=-1e-4)
+
+
+# ---- template clearance -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("stepping", STEPPINGS)
+def test_clearance_larger_than_any_deflection_is_no_template(setup, stepping):
+    free = _run(setup, stepping)
+    loose = _run(setup, stepping, template=template_preset(), template_clearance_m=1e-3)
+    assert abs(_tip(loose) - _tip(free)) < 1e-9
+    assert np.max(np.abs(loose.Fy_N - free.Fy_N)) < 1e-12
+
+
+def test_clearance_interpolates_between_template_and_free_needle(setup):
+    tpl = _run(setup, template=template_preset())
+    free = _run(setup)
+    # c -> 0 recovers the linear template (the dead-band integral is a quadrature, hence ~1e-6 mm)
+    assert abs(_tip(_run(setup, template=template_preset(), template_clearance_m=1e-12)) - _tip(tpl)) < 1e-5
+    tips = [_tip(_run(setup, template=template_preset(), template_clearance_m=c)) for c in (1e-8, 1e-6, 1e-4)]
+    assert _tip(tpl) < tips[0] < tips[1] < tips[2] < _tip(free)
+
+
+def test_clearance_step_convergence(setup):
+    kw = dict(template=template_preset(), template_clearance_m=1e-6)
+    coarse = _tip(_run(setup, "fixed", 2e-4, **kw))
+    fine = _tip(_run(setup, "fixed", 5e-5, **kw))
+    adaptive = _tip(_run(setup, **kw))
+    assert abs(coarse - fine) < 1e-4
+    assert abs(adaptive - fine) < 1e-3
+
+
+# ---- torsion lag ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("stepping", STEPPINGS)
+def test_rotation_delay_equals_a_later_instant_rotation(setup, stepping):
+    late = _run(setup, stepping, rotations=RotationSchedule.at_depths_mm(45))
+    lag = _run(setup, stepping, rotations=RotationSchedule.at_depths_mm(40), rotation_delay_m=0.005)
+    assert abs(_tip(lag) - _tip(late)) < 2e-3
+    d = np.linspace(0.0, 0.1, 41)
+    assert np.max(np.abs(lag.tip_deflection_at_depth(d) - late.tip_deflection_at_depth(d))) < 5e-6
+
+
+def test_rotation_span_ramps_the_transverse_force(setup):
+    rot = RotationSchedule.at_depths_mm(40)
+    instant = _run(setup, rotations=rot)
+    tiny = _run(setup, rotations=rot, rotation_span_m=1e-6)
+    assert abs(_tip(tiny) - _tip(instant)) < 1e-3
+    r = _run(setup, rotations=rot, rotation_span_m=0.01)
+    f = r.cutting_transverse_N
+    fc = f[r.depth_m < 0.039].max()
+    mid = np.interp(0.045, r.depth_m, f)
+    assert abs(mid) < 0.05 * fc                      # cos(pi/2) = 0 at the middle of the turn
+    assert np.interp(0.0425, r.depth_m, f) == pytest.approx(fc * np.cos(np.pi / 4), rel=2e-2)
+    assert np.interp(0.06, r.depth_m, f) == pytest.approx(-fc, rel=1e-6)
+    # the span ends are step ends of the adaptive stepper
+    for d in (0.04, 0.05):
+        assert np.min(np.abs(r.depth_m - d)) < 1e-9
+    tips = [_tip(_run(setup, rotations=rot, rotation_span_m=s)) for s in (0.002, 0.005, 0.01)]
+    assert _tip(instant) < tips[0] < tips[1] < tips[2]
+
+
+# ---- depth-varying tissue ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("stepping", STEPPINGS)
+def test_layer_at_the_surface_scales_Ks_and_deep_layer_is_base(setup, stepping):
+    _, tis, _ = setup
+    stiff = _run(setup, stepping, tissue=dataclasses.replace(tis, stiffness_Ks_N_m2=2 * tis.stiffness_Ks_N_m2))
+    layer = _run(setup, stepping, layer_depth_m=0.0, layer_ratio=2.0)
+    assert abs(_tip(layer) - _tip(stiff)) < 1e-9
+    assert np.max(np.abs(layer.Fy_N - stiff.Fy_N)) < 1e-9
+    assert np.max(np.abs(layer.Mz_Nm - stiff.Mz_Nm)) < 1e-10
+    base = _run(setup, stepping)
+    deep = _run(setup, stepping, layer_depth_m=0.2, layer_ratio=3.0)
+    assert abs(_tip(deep) - _tip(base)) < 1e-9
+    assert np.max(np.abs(deep.Fy_N - base.Fy_N)) < 1e-9
+
+
+def test_gradient_and_layer_directions(setup):
+    base = _tip(_run(setup))
+    assert _tip(_run(setup, stiffness_gradient_1_m=5.0)) < base < _tip(_run(setup, stiffness_gradient_1_m=-5.0))
+    assert _tip(_run(setup, layer_depth_m=0.05, layer_ratio=3.0)) < base
+    assert _tip(_run(setup, layer_depth_m=0.05, layer_ratio=0.5)) > base
+    # a layer acts only once the tip is below it (same fixed grid: identical to round-off before it)
+    r = _run(setup, "fixed", layer_depth_m=0.05, layer_ratio=3.0)
+    b = _run(setup, "fixed")
+    before = r.depth_m <= 0.05
+    assert np.max(np.abs(r.tip_deflection_m[before] - b.tip_deflection_m[before])) < 1e-12
+    assert abs(r.final_tip_deflection_m - b.final_tip_deflection_m) > 1e-5
+    # the layer depth is a step end of the adaptive stepper
+    assert np.min(np.abs(_run(setup, layer_depth_m=0.05, layer_ratio=3.0).depth_m - 0.05)) < 1e-9
+
+
+def test_gradient_lies_between_its_bounding_uniform_tissues(setup):
+    # on [0, 0.1 m] 1 <= exp(g d) <= exp(0.1 g): the gradient run lies between K_s and K_s exp(0.1 g)
+    g = 4.0
+    r = _tip(_run(setup, stiffness_gradient_1_m=g))
+    base = _tip(_run(setup))
+    upper = _tip(_run(setup, layer_depth_m=0.0, layer_ratio=float(np.exp(g * 0.1))))
+    assert upper < r < base
+
+
+# ---- pre-curvature and base angle -------------------------------------------------------------
+
+def test_pre_curvature_rest_state_and_linearity(setup):
+    needle, _, _ = setup
+    k = 0.05
+    r0, rp, rm, r2 = (_run(setup, pre_curvature_1_m=v) for v in (0.0, k, -k, 2 * k))
+    # at rest in the rest shape: tip at kappa l^2 / 2 (Galerkin, 4 modes), no base load
+    assert rp.tip_deflection_m[0] == pytest.approx(k * needle.length_m**2 / 2, rel=1e-2)
+    assert abs(rp.Fy_N[0]) < 1e-9 and abs(rp.Mz_Nm[0]) < 1e-10
+    # the deflection change is linear in kappa (up to the slope terms of the tip load)
+    dp, dm, d2 = (_tip(r) - _tip(r0) for r in (rp, rm, r2))
+    assert dp > 0 > dm
+    assert dp == pytest.approx(-dm, rel=1e-2)
+    assert d2 == pytest.approx(2 * dp, rel=1e-2)
+
+
+def test_base_angle_sign_and_linearity(setup):
+    t = 0.005
+    r0, rp, rm = (_tip(_run(setup, base_angle_rad=v)) for v in (0.0, t, -t))
+    assert rp - r0 > 0 > rm - r0
+    assert rp - r0 == pytest.approx(r0 - rm, rel=1e-2)
+
+
+def test_base_angle_straight_needle_analytic(setup):
+    """A stiff needle with no cutting load: the shaft is pushed by K_s theta (l - x) from the side."""
+    needle, tis, _ = setup
+    prof = InsertionProfile.constant_velocity(0.005, 0.05)
+    soft = dataclasses.replace(tis, K_I0_Pa_sqrt_m=1e-3, damping_Cs_Ns_m2=1.0)
+    theta = 0.01
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = simulate(needle, soft, prof, options=ModelOptions(base_angle_rad=theta, allow_implausible_force=True),
+                     solver=SolverSettings(stepping="fixed"))
+    # the lateral tissue load on the needle is K_s theta X^2 / 2 minus the spring reaction; the
+    # carrier must balance it: |Fy| <= K_s theta X^2 / 2 and of the opposite sign
+    X = r.depth_m[-1]
+    bound = tis.stiffness_Ks_N_m2 * theta * X**2 / 2
+    assert 0 < -r.Fy_N[-1] < bound
