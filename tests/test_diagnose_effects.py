@@ -48,10 +48,12 @@ def test_null_value_reproduces_the_base_model_exactly(spec, name):
 def test_away_from_null_the_effect_changes_the_prediction(spec, name):
     e = CATALOGUE[name]
     vals = {p.name: (p.choices[0] if p.discrete else p.null + 0.5 * (p.bounds[1] - p.null)) for p in e.parameters}
-    c = CONDS[0]
-    a = ExtendedModel(spec).predict(_vals(spec), {}, c, GRID)
-    b = ExtendedModel(spec, (e,)).predict(_vals(spec), vals, c, GRID)
-    assert np.max(np.abs(a - b)) > 1e-7, name
+    change = 0.0
+    for c in CONDS:        # template_clearance acts only with the template
+        a = ExtendedModel(spec).predict(_vals(spec), {}, c, GRID)
+        b = ExtendedModel(spec, (e,)).predict(_vals(spec), vals, c, GRID)
+        change = max(change, np.max(np.abs(a - b)))
+    assert change > 1e-7, name
 
 
 def test_measurement_transforms_have_their_analytic_form(spec):
@@ -72,9 +74,9 @@ def test_measurement_transforms_have_their_analytic_form(spec):
 
 def test_catalogue_covers_the_classes_and_every_effect_is_well_formed():
     assert {"camera_scale", "camera_rotation", "clock_offset", "mode_count", "follower_tip_force",
-            "material_damping", "insertion_friction"} == {e.name for e in implemented_effects()}
-    assert {"torsion_lag", "tissue_gradient", "strain_stiffening", "sls_springs", "pre_curvature",
-            "template_clearance"} == {e.name for e in pending_effects()}
+            "material_damping", "insertion_friction", "torsion_lag", "tissue_gradient", "tissue_layer",
+            "pre_curvature", "template_clearance"} == {e.name for e in implemented_effects()}
+    assert {"strain_stiffening", "sls_springs"} == {e.name for e in pending_effects()}
     for e in CATALOGUE.values():
         assert 1 <= len(e.parameters) <= 3
         assert e.reference.startswith("docs/diagnosis.md#")
@@ -87,7 +89,7 @@ def test_catalogue_covers_the_classes_and_every_effect_is_well_formed():
 def test_effect_names_unknown_and_pending():
     with pytest.raises(ParameterError, match="unknown effect.*'bogus'.*camera_scale"):
         get_effects("camera_scale,bogus")
-    eff, msgs = get_effects("camera_scale,torsion_lag")
+    eff, msgs = get_effects("camera_scale,sls_springs")
     assert [e.name for e in eff] == ["camera_scale"]
-    assert len(msgs) == 1 and "pending: needs kernel support" in msgs[0] and "torsion_lag" in msgs[0]
+    assert len(msgs) == 1 and "pending: needs kernel support" in msgs[0] and "sls_springs" in msgs[0]
     assert len(get_effects(None)[0]) == len(implemented_effects())

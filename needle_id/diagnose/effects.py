@@ -180,6 +180,40 @@ def _material_settings(values: Mapping[str, float], s: SimulationSettings) -> Si
     return dataclasses.replace(s, damping_frame="material") if values["material_frame"] >= 0.5 else s
 
 
+def _option_settings(names: tuple[str, ...], values: Mapping[str, float],
+                     s: SimulationSettings) -> SimulationSettings:
+    """``s`` with the model-extension options ``names`` set from ``values`` (``s`` itself when unchanged)."""
+    kw = {k: float(values[k]) for k in names if float(values[k]) != getattr(s, k)}
+    return dataclasses.replace(s, **kw) if kw else s
+
+
+def _clearance_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
+    return _option_settings(("template_clearance_m",), values, s)
+
+
+def _torsion_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
+    return _option_settings(("rotation_span_m", "rotation_delay_m"), values, s)
+
+
+def _gradient_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
+    return _option_settings(("stiffness_gradient_1_m",), values, s)
+
+
+def _layer_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
+    return _option_settings(("layer_depth_m", "layer_ratio"), values, s)
+
+
+def _curvature_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
+    return _option_settings(("pre_curvature_1_m", "base_angle_rad"), values, s)
+
+
+def _curvature_observe(values: Mapping[str, float], velocity_m_s: float, curve: Curve) -> Curve:
+    # a pre-curved needle starts with its tip off the clamp axis; the camera measures from the entry point
+    if float(values["pre_curvature_1_m"]) == 0.0:
+        return curve
+    return curve[0], curve[1] - curve[1][0]
+
+
 def _friction_tissue(values: Mapping[str, float], t: TissueParams) -> TissueParams:
     k = float(values["friction_scale"])
     if k == 1.0:
@@ -230,20 +264,22 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
            "friction test; bristle dynamics unchanged",
            (EffectParameter("friction_scale", "1", (0.2, 5.0), 1.0, "friction scale k", 0.5),),
            f"{_DOC}#insertion_friction", tissue=_friction_tissue),
-    # pending: need kernel support
-    Effect("torsion_lag", "torsion of axial rotation", "the bevel turns late / over a finite depth span",
+    # kernel extensions (ModelOptions fields, docs/model.md "Model extensions")
+    Effect("torsion_lag", "torsion of axial rotation",
+           "the bevel turns late / over a finite depth span: its angle ramps from 0 to pi over the tip depths "
+           "[d_r + delay, d_r + delay + span] and the transverse cutting force follows cos(angle)",
            (EffectParameter("rotation_span_m", "m", (0.0, 0.02), 0.0, "depth span of the turn", 0.005),
             EffectParameter("rotation_delay_m", "m", (0.0, 0.02), 0.0, "depth delay of the turn", 0.005)),
-           f"{_DOC}#pending", status="pending",
-           planned_form="bevel angle ramps from 0 to pi over [d_r + delay, d_r + delay + span]; the tip "
-                        "force direction follows cos(angle) (kernel: continuous bevel orientation)"),
-    Effect("tissue_gradient", "depth-varying tissue", "a layer or a stiffness gradient",
-           (EffectParameter("stiffness_gradient_1_m", "1/m", (-20.0, 20.0), 0.0, "dlnK_s/dx", 5.0),
-            EffectParameter("layer_depth_m", "m", (0.0, 0.15), 0.15, "depth of a stiffer layer", 0.02),
+           f"{_DOC}#pending", settings=_torsion_settings),
+    Effect("tissue_gradient", "depth-varying tissue (gradient)",
+           "path-spring stiffness K_s exp(g d), d the depth below the surface",
+           (EffectParameter("stiffness_gradient_1_m", "1/m", (-20.0, 20.0), 0.0, "dlnK_s/dd", 5.0),),
+           f"{_DOC}#pending", settings=_gradient_settings),
+    Effect("tissue_layer", "depth-varying tissue (layer)",
+           "path-spring stiffness K_s (1 + (r - 1) H(d - d_l)): a stiffer or softer layer below depth d_l",
+           (EffectParameter("layer_depth_m", "m", (0.0, 0.1), 0.0, "depth of the layer", 0.02),
             EffectParameter("layer_ratio", "1", (0.2, 5.0), 1.0, "stiffness ratio below the layer", 0.5)),
-           f"{_DOC}#pending", status="pending",
-           planned_form="K_s(x) = K_s exp(g x) * (1 + (r - 1) H(x - x_l)) in the path springs "
-                        "(kernel: depth-dependent spring tables)"),
+           f"{_DOC}#pending", settings=_layer_settings),
     Effect("strain_stiffening", "nonlinear tissue springs", "strain-stiffening springs",
            (EffectParameter("stiffening_1_m2", "1/m^2", (0.0, 1e6), 0.0, "cubic coefficient", 1e4),),
            f"{_DOC}#pending", status="pending",
@@ -255,17 +291,17 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
            planned_form="each path spring is a SLS: K_s (1 - r) + a Maxwell arm r K_s with time constant "
                         "tau (kernel: one internal state per path point)"),
     Effect("pre_curvature", "needle pre-curvature / base misalignment",
-           "a needle bent at rest, or the robot axis not along the needle axis",
+           "a needle bent at rest (rest shape kappa x^2/2 in the bending energy; the tip path is measured from "
+           "the entry point), or the needle axis at an angle to the robot axis at the clamp (the cut path is "
+           "carried sideways by angle (l - x)). The rigid part of a misalignment is camera_rotation.",
            (EffectParameter("pre_curvature_1_m", "1/m", (-1.0, 1.0), 0.0, "rest curvature", 0.1),
             EffectParameter("base_angle_rad", "rad", (-0.05, 0.05), 0.0, "base slope vs insertion axis", 0.01)),
-           f"{_DOC}#pending", status="pending",
-           planned_form="rest shape w0(x) = kappa x^2 / 2 in the bending energy and a base slope boundary "
-                        "condition w'(0) = phi (kernel: modified modes/boundary). The rigid part of a "
-                        "misalignment is covered by camera_rotation."),
-    Effect("template_clearance", "template clearance (free play)", "free play of the needle in the template hole",
-           (EffectParameter("clearance_m", "m", (0.0, 5e-4), 0.0, "radial free play", 1e-4),),
-           f"{_DOC}#pending", status="pending",
-           planned_form="template spring force zero within |w| < c, linear beyond (kernel: dead-band template)"),
+           f"{_DOC}#pending", settings=_curvature_settings, observe=_curvature_observe),
+    Effect("template_clearance", "template clearance (free play)",
+           "free play of the needle in the template hole: template spring force zero within |w| < c, "
+           "-K_t/l_t (w - c sign w) beyond (dead band)",
+           (EffectParameter("template_clearance_m", "m", (0.0, 5e-4), 0.0, "radial free play", 1e-4),),
+           f"{_DOC}#pending", settings=_clearance_settings),
 )}
 
 
