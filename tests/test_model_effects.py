@@ -207,3 +207,32 @@ def test_base_angle_straight_needle_analytic(setup):
     X = r.depth_m[-1]
     bound = tis.stiffness_Ks_N_m2 * theta * X**2 / 2
     assert 0 < -r.Fy_N[-1] < bound
+
+
+# ---- the virtual rig's [effects] table ------------------------------------------------------
+
+def test_rig_effects_table_parses_validates_and_reaches_the_simulator():
+    from needle_id.data.rig.protocol import experiment_specs
+    from needle_id.data.rig.synth import simulate_experiment, trial_tissue
+    from needle_id.data.rig.truth import truth_from_dict, truth_to_dict
+    from needle_id.diagnose.effects import CATALOGUE
+
+    plain = truth_from_dict({"simulation": {"n_modes": 4, "step_m": 2e-4}})
+    assert plain.effects.options() == {} and "effects" not in truth_to_dict(plain)
+    layered = truth_from_dict({"simulation": {"n_modes": 4, "step_m": 2e-4},
+                               "effects": {"layer_depth_m": 0.03, "layer_ratio": 2.5}})
+    assert layered.effects.options() == {"layer_depth_m": 0.03, "layer_ratio": 2.5}
+    assert truth_to_dict(layered)["effects"]["layer_ratio"] == 2.5
+    # the table's names are the catalogue's parameter names
+    names = {p.name for e in CATALOGUE.values() if e.implemented for p in e.parameters}
+    assert set(truth_to_dict(layered)["effects"]) <= names
+    with pytest.raises(ParameterError, match=r"\[effects\].*layer_ratio"):
+        truth_from_dict({"effects": {"layer_ratio": -1.0}})
+    with pytest.raises(ParameterError):
+        truth_from_dict({"effects": {"bogus": 1.0}})
+    spec = next(s for s in experiment_specs(plain) if s.kind == "insertion" and not s.settings.get("rotations_mm"))
+    tis = trial_tissue(plain, 1, spec.id)
+    res0 = simulate_experiment(plain, spec, tis)[2]
+    res1 = simulate_experiment(layered, spec, tis)[2]
+    assert res1.info["options"]["layer_ratio"] == 2.5
+    assert abs(res1.final_tip_deflection_m) < abs(res0.final_tip_deflection_m)   # stiffer below 30 mm

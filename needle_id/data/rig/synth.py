@@ -137,7 +137,8 @@ def simulate_experiment(truth: Truth, spec: ExperimentSpec, tissue: TissueParams
     needle = truth.needle_params(s.get("needle_length_mm") if spec.kind == "cutting" else None)
     rot = RotationSchedule.at_depths_mm(*s.get("rotations_mm", []))
     templ = truth.template_params() if s.get("template") else None
-    settings = SimulationSettings(n_modes=truth.simulation.n_modes, step_m=truth.simulation.step_m)
+    settings = SimulationSettings(n_modes=truth.simulation.n_modes, step_m=truth.simulation.step_m,
+                                  **truth.effects.options())
     carrier = CarrierParams(mass_kg=truth.phantom.carrier_mass_kg)
     res = simulate(needle, tissue, prof, rotations=rot, template=templ, carrier=carrier, settings=settings)
     return plan, prof, res, rot.event_times_s(prof)
@@ -174,7 +175,8 @@ def _write_ft_robot(root: Path, truth: Truth, spec: ExperimentSpec, plan: Motion
 def _tip_plane_mm(truth: Truth, res: SimulationResult, t: NDArray) -> NDArray:
     cam = truth.camera
     X = np.interp(t, res.time_s, res.depth_m)
-    w = np.interp(t, res.time_s, res.tip_deflection_m)
+    # from the entry point: a pre-curved needle's tip touches the surface off the clamp axis
+    w = np.interp(t, res.time_s, res.tip_deflection_m) - res.tip_deflection_m[0]
     d = np.asarray(cam.insertion_direction, float)
     d = d / np.linalg.norm(d)
     return np.asarray(cam.entry_point_mm) + 1e3 * X[:, None] * d + 1e3 * w[:, None] * np.array([-d[1], d[0]])

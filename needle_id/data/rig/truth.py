@@ -25,12 +25,14 @@ from ...params import (
     needle_preset,
     tissue_preset,
 )
+from ...model.settings import ModelOptions
 from ._schema import build_dataclass as _build
 
 __all__ = [
     "BoardTruth",
     "CameraTruth",
     "CuttingProtocol",
+    "EffectsTruth",
     "EncoderTruth",
     "FTSensorTruth",
     "FrictionProtocol",
@@ -210,6 +212,32 @@ class SimulationTruth:
 
 
 @dataclass(frozen=True)
+class EffectsTruth:
+    """Model extensions the rig simulates with (``[effects]``; ``ModelOptions`` fields).
+
+    The names are those of the diagnosis catalogue's parameters
+    (``needle_id.diagnose.effects``); every default is the null value (base model).
+    Written into the dataset's ``truth.toml`` only when one is not null; no
+    pipeline reads it (it is the answer a diagnosis should find).
+    """
+
+    template_clearance_m: float = 0.0
+    rotation_delay_m: float = 0.0
+    rotation_span_m: float = 0.0
+    stiffness_gradient_1_m: float = 0.0
+    layer_depth_m: float = 0.0
+    layer_ratio: float = 1.0
+    pre_curvature_1_m: float = 0.0
+    base_angle_rad: float = 0.0
+
+    def options(self) -> dict[str, float]:
+        """The non-null values, as ``ModelOptions`` / ``SimulationSettings`` keywords."""
+        null = EffectsTruth()
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if getattr(self, f.name) != getattr(null, f.name)}
+
+
+@dataclass(frozen=True)
 class FrictionProtocol:
     """Sinusoidal friction test inside the already-cut path."""
 
@@ -290,6 +318,7 @@ class Truth:
     board: BoardTruth = field(default_factory=BoardTruth)
     scatter: ScatterTruth = field(default_factory=ScatterTruth)
     simulation: SimulationTruth = field(default_factory=SimulationTruth)
+    effects: EffectsTruth = field(default_factory=EffectsTruth)
     protocol: ProtocolTruth = field(default_factory=ProtocolTruth)
 
     # ---- resolved model parameter sets ---------------------------------------
@@ -392,6 +421,10 @@ def _check(t: Truth) -> None:
         if v <= 0:
             raise ParameterError("truth: sample rates and fps must be > 0")
     t.tissue_params()
+    try:
+        ModelOptions(**t.effects.options())
+    except ParameterError as exc:
+        raise ParameterError(f"truth: [effects] {exc}") from None
     LuGreParams(**{k: v for k, v in dataclasses.asdict(t.tissue_params().friction).items()})
 
 
@@ -403,4 +436,7 @@ def truth_to_dict(truth: Truth) -> dict[str, Any]:
         if isinstance(v, (list, tuple)):
             return [clean(x) for x in v]
         return v
-    return clean(dataclasses.asdict(truth))
+    out = clean(dataclasses.asdict(truth))
+    if not truth.effects.options():
+        del out["effects"]          # base-model datasets keep their truth.toml unchanged
+    return out
