@@ -75,8 +75,8 @@ def test_measurement_transforms_have_their_analytic_form(spec):
 def test_catalogue_covers_the_classes_and_every_effect_is_well_formed():
     assert {"camera_scale", "camera_rotation", "clock_offset", "mode_count", "follower_tip_force",
             "material_damping", "insertion_friction", "torsion_lag", "tissue_gradient", "tissue_layer",
-            "pre_curvature", "template_clearance"} == {e.name for e in implemented_effects()}
-    assert {"strain_stiffening", "sls_springs"} == {e.name for e in pending_effects()}
+            "pre_curvature", "template_clearance", "strain_stiffening"} == {e.name for e in implemented_effects()}
+    assert {"sls_springs"} == {e.name for e in pending_effects()}
     for e in CATALOGUE.values():
         assert 1 <= len(e.parameters) <= 3
         assert e.reference.startswith("docs/diagnosis.md#")

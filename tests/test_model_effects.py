@@ -46,7 +46,7 @@ def _tip(r) -> float:
 
 NULLS = dict(template_clearance_m=0.0, rotation_delay_m=0.0, rotation_span_m=0.0,
              stiffness_gradient_1_m=0.0, layer_depth_m=0.07, layer_ratio=1.0,
-             pre_curvature_1_m=0.0, base_angle_rad=0.0)
+             pre_curvature_1_m=0.0, base_angle_rad=0.0, stiffening_1_m2=0.0)
 
 
 @pytest.mark.parametrize("stepping", STEPPINGS)
@@ -167,6 +167,43 @@ def test_gradient_lies_between_its_bounding_uniform_tissues(setup):
     base = _tip(_run(setup))
     upper = _tip(_run(setup, layer_depth_m=0.0, layer_ratio=float(np.exp(g * 0.1))))
     assert upper < r < base
+
+
+# ---- strain-stiffening springs ----------------------------------------------------------------
+
+def test_stiffening_is_linear_for_small_b_and_monotone(setup):
+    base = _tip(_run(setup))
+    d1, d2 = (_tip(_run(setup, stiffening_1_m2=b)) - base for b in (1e2, 1e3))
+    assert d1 < 0 and d2 == pytest.approx(10 * d1, rel=2e-2)
+    tips = [_tip(_run(setup, stiffening_1_m2=b)) for b in (1e4, 1e5, 1e6)]
+    assert base > tips[0] > tips[1] > tips[2]
+
+
+def test_stiffening_lies_between_bounding_linear_springs(setup):
+    """K_s <= K_s (1 + b u^2) <= K_s (1 + b u_max^2): the run lies between the two linear tissues."""
+    needle, _, _ = setup
+    b = 1e6
+    base = _run(setup)
+    from needle_id.model.modes import mode_set
+    m = mode_set(4, needle.length_m)
+    umax = 0.0
+    for k in range(1, base.depth_m.size, 4):
+        X = base.depth_m[k]
+        d = np.linspace(0.0, X, 200)
+        w = m.W(needle.length_m - X + d) @ base.phi[k]
+        ref = np.interp(d, np.concatenate([[0.0], base.path_depth_m]), np.concatenate([[0.0], base.path_deflection_m]))
+        umax = max(umax, np.abs(w - ref).max())
+    r = _tip(_run(setup, stiffening_1_m2=b))
+    upper = _tip(_run(setup, layer_depth_m=0.0, layer_ratio=1.0 + b * umax**2))
+    assert upper < r < _tip(base)
+
+
+def test_stiffening_step_convergence(setup):
+    kw = dict(stiffening_1_m2=1e6)
+    coarse = _tip(_run(setup, "fixed", 2e-4, **kw))
+    fine = _tip(_run(setup, "fixed", 5e-5, **kw))
+    assert abs(coarse - fine) < 2e-4
+    assert abs(_tip(_run(setup, **kw)) - fine) < 5e-4
 
 
 # ---- pre-curvature and base angle -------------------------------------------------------------

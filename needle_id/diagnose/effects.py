@@ -203,6 +203,10 @@ def _layer_settings(values: Mapping[str, float], s: SimulationSettings) -> Simul
     return _option_settings(("layer_depth_m", "layer_ratio"), values, s)
 
 
+def _stiffening_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
+    return _option_settings(("stiffening_1_m2",), values, s)
+
+
 def _curvature_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
     return _option_settings(("pre_curvature_1_m", "base_angle_rad"), values, s)
 
@@ -280,10 +284,10 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
            (EffectParameter("layer_depth_m", "m", (0.0, 0.1), 0.0, "depth of the layer", 0.02),
             EffectParameter("layer_ratio", "1", (0.2, 5.0), 1.0, "stiffness ratio below the layer", 0.5)),
            f"{_DOC}#pending", settings=_layer_settings),
-    Effect("strain_stiffening", "nonlinear tissue springs", "strain-stiffening springs",
+    Effect("strain_stiffening", "nonlinear tissue springs",
+           "strain-stiffening path springs: force per length K_s u (1 + b u^2), u the tissue deformation",
            (EffectParameter("stiffening_1_m2", "1/m^2", (0.0, 1e6), 0.0, "cubic coefficient", 1e4),),
-           f"{_DOC}#pending", status="pending",
-           planned_form="spring force K_s u (1 + b u^2) per unit length (kernel: nonlinear path term)"),
+           f"{_DOC}#pending", settings=_stiffening_settings),
     Effect("sls_springs", "viscoelasticity beyond Kelvin-Voigt", "standard linear solid springs along the path",
            (EffectParameter("sls_tau_s", "s", (0.0, 100.0), 0.0, "relaxation time", 5.0),
             EffectParameter("sls_ratio", "1", (0.0, 0.9), 0.0, "relaxing fraction of K_s", 0.3)),

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from .modes import mode_set
 
 __all__ = ["tissue_factor", "weighted_tables", "deadband_nodes", "pre_curvature_force",
-           "lag_event_times", "base_angle_integrals"]
+           "lag_event_times", "base_angle_integrals", "stiffening_base_loads"]
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(10)
 
@@ -124,3 +124,32 @@ def base_angle_integrals(X: NDArray, length_m: float, gradient_1_m: float, layer
             out0[k] += np.sum(w * (l - x))
             out1[k] += np.sum(w * x * (l - x))
     return out0, out1
+
+
+def stiffening_base_loads(X: NDArray, phi: NDArray, modes, path_depth: NDArray, path_value: NDArray,
+                          Ks: float, b: float, theta: float, gradient_1_m: float, layer_depth_m: float,
+                          layer_ratio: float, nodes: tuple[NDArray, NDArray]) -> tuple[NDArray, NDArray]:
+    """Lateral force and moment about the clamp of the cubic spring term ``K_s b f(d) u^3`` per node.
+
+    Returns ``(int K_s b f u^3 dx, int K_s b f x u^3 dx)`` over the inserted part (the load on the
+    needle is minus these), with the kernel's nodes and the stored path (linear interpolation).
+    """
+    xq, wq = nodes
+    l = modes.length_m
+    F = np.zeros(X.size)
+    M = np.zeros(X.size)
+    pd, pv = path_depth, path_value
+    if pd.size == 0 or pd[0] > 0:          # the kernel's path starts from 0 at the surface
+        pd, pv = np.concatenate([[0.0], pd]), np.concatenate([[0.0], pv])
+    for k, Xk in enumerate(X):
+        if Xk <= 0:
+            continue
+        d = Xk * xq
+        x = l - Xk + d
+        w = modes.W(x) @ phi[k]
+        ref = np.interp(d, pd, pv) + theta * (Xk - d)
+        u = w - ref
+        g = Ks * b * Xk * wq * tissue_factor(d, gradient_1_m, layer_depth_m, layer_ratio) * u**3
+        F[k] = g.sum()
+        M[k] = (g * x).sum()
+    return F, M

@@ -91,8 +91,10 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
           np.zeros((2, n)), np.zeros((2, n)), np.zeros((n, n)), np.zeros((n, n)), np.zeros(6),
           np.zeros((2, 6)), np.zeros(n), np.zeros((2 * n, 2 * n)), np.zeros(2 * n), np.zeros(n))
     NQ = ext[10].shape[0]
+    NS = ext[13].shape[0]
     wsx = (np.zeros((2, n, n)), np.zeros((2, NQ, n)), np.zeros((2, n, n)), np.zeros((2, n)),
-           np.zeros((2, NQ)), np.zeros((2, NQ)), np.zeros(n), np.zeros(n))
+           np.zeros((2, NQ)), np.zeros((2, NQ)), np.zeros(n), np.zeros(n), np.zeros((2, NS, n)),
+           np.zeros((2, NS)), np.zeros((2, NS)), np.zeros((2, NS)))
     # initial state: at rest (in the rest shape of a pre-curved needle; phi0 = 0 otherwise)
     dWl = mats[3]
     for i in range(n):

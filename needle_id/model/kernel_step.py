@@ -228,11 +228,15 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     psi0 = S[7 * n + 2]
     (Amat, Q1m, Em, Tk, Keff, Lm, gk, G, segK, seg, segP, segP1, big, rhs, psi, Phi, Vst,
      tmpm, tmp2, mq, ms, fst, big0, rhs0, q0ph) = ws
-    (clear_on, clr, mshape, tis_on, grad, dlay, rlay, wtabs, theta, fpre, tqx, tqw) = ext
+    (clear_on, clr, mshape, tis_on, grad, dlay, rlay, wtabs, theta, fpre, tqx, tqw,
+     bst, sqx, sqw) = ext
     tB, tdB, tb0, tdb0, tb1, tdb1, wstep = wtabs
-    AK, Wt, dK, dF, chi, wtq, va, vb = wsx
+    AK, Wt, dK, dF, chi, wtq, va, vb, Ws, wsw, rref, ffr = wsx
     NQ = tqx.shape[0]
+    NS = sqx.shape[0]
     dead = clear_on and has_t
+    stiff = bst != 0.0
+    nonlin = dead or stiff
     seg[:] = 0.0
     segP[:] = 0.0
     segP1[:] = 0.0
@@ -344,6 +348,27 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             for i in range(n):
                 for j in range(n):
                     Tk[s, i, j] = kdist * (tmpm[i, j] - tmp2[i, j])
+        if stiff:
+            # strain-stiffening springs: nodes over the inserted part, spring reference there
+            dlast = pd[npath - 1] if npath > 0 else 0.0
+            vlast = pv[npath - 1] if npath > 0 else 0.0
+            x0 = length - Xst
+            for q in range(NS):
+                dq = Xst * sqx[q]
+                mode_values(mshape, x0 + dq, va)
+                Ws[s, q, :] = va
+                fw = Ks * bst * Xst * sqw[q]
+                if tis_on:
+                    fw *= np.exp(grad * dq) * (rlay if dq >= dlay else 1.0)
+                wsw[s, q] = fw
+                rb = theta * (Xst - dq)
+                if npath > 0 and dq <= dlast:
+                    rref[s, q] = _interp_path(pd, pv, npath, dq) + rb
+                    ffr[s, q] = -1.0
+                else:
+                    fr = (dq - dlast) / (Xst - dlast) if Xst > dlast else 1.0
+                    rref[s, q] = vlast * (1.0 - fr) + rb
+                    ffr[s, q] = fr
         if tis_on:
             eg = np.exp(grad * Xst)
             herm(tB, tdB, wstep, Xst, tmpm)
@@ -420,15 +445,17 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
                 acc += A[ss, jj] * f
             rhs0[ss * n + i] = r + h * acc
     psi_used = psi[1]
-    if dead:
+    if nonlin:
         for s in range(2):
             for i in range(n):
                 Phi[s, i] = ph[i] + C[s] * h * vel[i]
             for q in range(NQ):
                 chi[s, q] = 2.0
     it = 0
-    # the dead-band active set may need a few more passes than the slope alone
-    n_iter = 3 * max_iter if dead else max_iter
+    # the dead-band active set and the Newton iteration of the stiffening springs
+    # may need a few more passes than the slope alone
+    n_iter = 3 * max_iter if nonlin else max_iter
+    phi_change = 0.0
     for it in range(n_iter):
         # slope-dependent part: (F_xi + F_eta psi) Q0 in K_eff and the resolved tip force
         for ss in range(2):
@@ -465,6 +492,31 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
                             dF[s, i] += wi * clr * sgn
                             for j in range(n):
                                 dK[s, i, j] += wi * Wt[s, q, j]
+        if stiff:
+            # K_s b u^3 per length, linearised at the latest stage estimate (Newton)
+            for s in range(2):
+                if not dead:
+                    dK[s] = 0.0
+                    dF[s] = 0.0
+                wtip = 0.0
+                for i in range(n):
+                    wtip += Phi[s, i]
+                for q in range(NS):
+                    w0 = 0.0
+                    for i in range(n):
+                        w0 += Ws[s, q, i] * Phi[s, i]
+                    ref = rref[s, q]
+                    if ffr[s, q] >= 0.0:
+                        ref += ffr[s, q] * wtip
+                    u = w0 - ref
+                    k3 = wsw[s, q] * 3.0 * u * u
+                    fq = -wsw[s, q] * (u * u * u - 3.0 * u * u * w0)
+                    for i in range(n):
+                        wi = Ws[s, q, i]
+                        dF[s, i] += fq * wi
+                        for j in range(n):
+                            dK[s, i, j] += k3 * wi * Ws[s, q, j]
+        if nonlin:
             for ss in range(2):
                 for qq in range(2):
                     for jj in range(2):
@@ -486,16 +538,22 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             for i in range(n):
                 Vst[s, i] = rhs[s * n + i]
         change = 0.0
+        phi_change = 0.0
         for s in range(2):
             ps = 0.0
             for i in range(n):
-                Phi[s, i] = ph[i] + h * (A[s, 0] * Vst[0, i] + A[s, 1] * Vst[1, i])
+                pn = ph[i] + h * (A[s, 0] * Vst[0, i] + A[s, 1] * Vst[1, i])
+                if stiff:
+                    dd = abs(pn - Phi[s, i])
+                    if dd > phi_change:
+                        phi_change = dd
+                Phi[s, i] = pn
                 ps += dWl[i] * Phi[s, i]
             d = abs(ps - psi[s])
             if d > change:
                 change = d
             psi[s] = ps
-        if change <= tol and not set_changed:
+        if change <= tol and not set_changed and phi_change <= 1e-13:
             break
     # ---- new state: modal coordinates, moments, path integrals ---------------
     W1 = 0.0
@@ -514,7 +572,7 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     for i in range(n):
         f = ms[1, 3] - tipcorr * ms[1, 2] * psi[1] + Ks * (gk[1, i] + G[1, 0, i] * W1 + G[1, 1, i] * W2) \
             + fpre[i]
-        if dead:
+        if nonlin:
             f += dF[1, i]
             for j in range(n):
                 f -= dK[1, i, j] * Phi[1, j]

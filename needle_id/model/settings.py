@@ -73,6 +73,9 @@ class ModelOptions:
         Model extension: angle of the needle axis at the clamp against the
         insertion axis (positive toward +w); the cut path is carried sideways
         by ``angle (l - x)`` relative to the needle.  Null: 0.
+    stiffening_1_m2 : float
+        Model extension: strain-stiffening path springs, force per length
+        ``K_s u (1 + b u^2)`` with u the tissue deformation [1/m^2].  Null: 0.
     """
 
     entry: Literal["ramped", "literal"] = "ramped"
@@ -87,6 +90,7 @@ class ModelOptions:
     layer_ratio: float = 1.0
     pre_curvature_1_m: float = 0.0
     base_angle_rad: float = 0.0
+    stiffening_1_m2: float = 0.0
 
     def __post_init__(self) -> None:
         _check_extensions(self)
@@ -107,6 +111,7 @@ def _check_extensions(o: "ModelOptions") -> None:
         ("rotation_span_m", 0.0, 0.2), ("stiffness_gradient_1_m", -100.0, 100.0),
         ("layer_depth_m", 0.0, 1.0), ("layer_ratio", 1e-3, 1e3),
         ("pre_curvature_1_m", -20.0, 20.0), ("base_angle_rad", -0.3, 0.3),
+        ("stiffening_1_m2", 0.0, 1e9),
     )
     for name, lo, hi in checks:
         v = getattr(o, name)
@@ -247,6 +252,7 @@ class SimulationSettings:
     layer_ratio: float = 1.0
     pre_curvature_1_m: float = 0.0
     base_angle_rad: float = 0.0
+    stiffening_1_m2: float = 0.0
     max_slope_iterations: int = 6
     slope_tolerance: float = 1e-12
     stepping: Literal["adaptive", "fixed"] = "fixed"

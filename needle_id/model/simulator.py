@@ -22,7 +22,7 @@ from .forces import check_cutting_force, cutting_force_N, lugre_segments
 from .grid import graded_time_grid
 from .base_forces import base_forces
 from .extensions import (base_angle_integrals, deadband_nodes, lag_event_times, pre_curvature_force,
-                         weighted_tables)
+                         stiffening_base_loads, weighted_tables)
 from .kernel import run_kernel
 from .modes import mode_set
 from .profile import InsertionProfile, RotationSchedule
@@ -164,6 +164,8 @@ def _dummy_tables(n: int) -> tuple:
 
 
 _NO_NODES = (np.zeros(1), np.zeros(1))
+#: sub-intervals (2 Gauss points each) over the inserted length for the strain-stiffening term
+_STIFF_SUB = 48
 
 
 def _extension_data(opts: ModelOptions, n: int, l: float, EI: float, table_step_m: float,
@@ -182,8 +184,9 @@ def _extension_data(opts: ModelOptions, n: int, l: float, EI: float, table_step_
     else:
         fpre, phi0 = np.zeros(n), np.zeros(n)
     g, dl, r = float(opts.stiffness_gradient_1_m), float(opts.layer_depth_m), float(opts.layer_ratio)
+    sq = deadband_nodes(_STIFF_SUB) if opts.stiffening_1_m2 != 0.0 else _NO_NODES
     ext = (clear_on, float(opts.template_clearance_m), shape, tis_on, g, dl, r, wt, theta, fpre,
-           tq[0], tq[1])
+           tq[0], tq[1], float(opts.stiffening_1_m2), sq[0], sq[1])
     bext = (clear_on, float(opts.template_clearance_m), tq[0], tq[1], tis_on, g, dl, r, wt)
     return ext, phi0, bext
 
@@ -320,6 +323,11 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
         X, V_n, acc_n, phi, dphi, ddphi, P0, P1, Fxi_n, Feta_n, qf_n, dWl, shape, btabs, tmpl_b,
         (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
          rhoA, carrier.mass_kg, carrier.gravity_m_s2), bext)
+    if opts.stiffening_1_m2 != 0.0:
+        fs, ms = stiffening_base_loads(X, phi, modes, pdepth, pval, tissue.stiffness_Ks_N_m2,
+                                       float(opts.stiffening_1_m2), float(opts.base_angle_rad), ext[4],
+                                       ext[5], ext[6], deadband_nodes(_STIFF_SUB))
+        Fy, Mz = Fy + fs, Mz - ms
 
     info = dict(
         label=profile.label,

@@ -229,6 +229,7 @@ class EffectsTruth:
     layer_ratio: float = 1.0
     pre_curvature_1_m: float = 0.0
     base_angle_rad: float = 0.0
+    stiffening_1_m2: float = 0.0
 
     def options(self) -> dict[str, float]:
         """The non-null values, as ``ModelOptions`` / ``SimulationSettings`` keywords."""
