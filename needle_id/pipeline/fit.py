@@ -215,6 +215,12 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
         warnings += [f"insertion '{k}' left out of its condition: {v}" for k, v in ff.result.dropped.items()]
     warnings += [o.message.splitlines()[0] for o in outcomes.values() if o.status in ("failed", "skipped")
                  and not (ff_ok and o.name.startswith("track-"))]
+    from ..identify.checks import collect_warnings   # issue 9: bounds, weak parameters, design, misfit
+
+    def _ok(name: str) -> Any:
+        o = outcomes.get(name)
+        return o.result if o is not None and o.status in ("done", "cached") else None
+    warnings += collect_warnings(_ok("final-fit"), _ok("validation"), _ok("cutting"))
     return Execution(ds, cfg, out_dir, outcomes, tuple(warnings), chk.result, time.perf_counter() - t0)
 
 

@@ -74,6 +74,14 @@ class CuttingResult(_Plain):
     rmse_N: float
     E_Pa: float
     E_source: str
+    #: issue 9: covariance of (K_I0, u, m), V_l = vmax (1 + e^u), and the per-velocity data
+    #: (for propagating the cutting uncertainty and the experiment-design advice)
+    covariance_internal: list[list[float]] | None = None
+    vmax_m_s: float | None = None
+    velocities_m_s: list[float] | None = None
+    mean_N: list[float] | None = None
+    std_N: list[float | None] | None = None
+    n_trials: list[int] | None = None
 
 
 @register_result("camera", 1)
@@ -116,6 +124,8 @@ class FinalFitResult(_Plain):
     calibration_conditions: list[str]
     conditions: list[dict[str, Any]]
     dropped: dict[str, str] = field(default_factory=dict)
+    #: issue 9: start scan, design advice, repeat spread, identifiable flags and notes, loud warnings
+    extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         d = super().to_dict()

@@ -16,6 +16,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from ..data import Dataset, Experiment
@@ -48,7 +49,7 @@ STAGE_CODE: dict[str, tuple[str, ...]] = {
     "cutting": ("needle_id.identify.runners", "needle_id.data"),
     "camera": ("needle_id.tracking.calibration", "needle_id.data"),
     "track": ("needle_id.tracking", "needle_id.data"),
-    "final-fit": ("needle_id.identify.final_fit", "needle_id.identify.problem", "needle_id.pipeline.insertions",
+    "final-fit": ("needle_id.identify.final_stage", "needle_id.identify.final_fit", "needle_id.identify.problem", "needle_id.pipeline.insertions",
                   "needle_id.pipeline.config", f"{_HERE}:_tissue", f"{_HERE}:_measurements",
                   f"{_HERE}:_final_fit"),
     "validation": ("needle_id.pipeline.validation_stage", "needle_id.pipeline.insertions",
@@ -90,8 +91,14 @@ def _cutting(ds: Dataset):
         e_used = float(ds.phantom.get("youngs_modulus_Pa") or e_fb)
         est = {p.name: dict(value=p.value, stderr=p.stderr, identifiable=p.identifiable, note=p.note)
                for p in fit.parameters}
+        cov = fit.covariance_internal
         return CuttingResult(dict(fit.best_fit), est, fit.rmse, e_used,
-                             "manifest" if ds.phantom.get("youngs_modulus_Pa") else "relaxation (SLS long-time)")
+                             "manifest" if ds.phantom.get("youngs_modulus_Pa") else "relaxation (SLS long-time)",
+                             covariance_internal=None if cov is None else np.asarray(cov).tolist(),
+                             vmax_m_s=fit.vmax_m_s, velocities_m_s=fit.data.velocity_m_s.tolist(),
+                             mean_N=fit.data.mean_N.tolist(),
+                             std_N=[None if not np.isfinite(x) else float(x) for x in fit.data.std_N],
+                             n_trials=[int(n) for n in fit.data.n_trials])
     return run
 
 
@@ -159,7 +166,7 @@ def _measurements(ds: Dataset, ctx: StageContext, cfg: PipelineConfig):
 
 def _final_fit(ds: Dataset, cfg: PipelineConfig):
     def run(ctx: StageContext) -> FinalFitResult:
-        from ..identify.final_fit import fit_tissue
+        from ..identify.final_stage import run_final_fit
         from ..identify.problem import DeflectionProblem
 
         tissue, start, bounds = _tissue(ds, ctx.upstream, cfg)
@@ -170,8 +177,9 @@ def _final_fit(ds: Dataset, cfg: PipelineConfig):
             raise StageError(f"final fit: no insertion of '{ds.name}' matches the calibration set of "
                              f"pipeline '{cfg.name}' (velocities {cfg.calibration_velocities_mm_s} mm/s)")
         model = _model(ds, tissue, cfg)
-        fit = fit_tissue(DeflectionProblem(model, cal), start, bounds, n_starts=cfg.n_starts,
-                         seed=cfg.seed, profile_intervals=cfg.profile_intervals)
+        fit, extra = run_final_fit(DeflectionProblem(model, cal), {"cutting": ctx.upstream["cutting"].to_dict()},
+                                   start, bounds, all_measurements=meas, n_starts=cfg.n_starts, seed=cfg.seed,
+                                   profile_intervals=cfg.profile_intervals)
         rows = [dict(condition=m.condition.name, depth_mm=1e3 * d, mean_mm=1e3 * w, std_mm=1e3 * s,
                      n_repeats=m.n_repeats)
                 for m in meas for d, w, s in zip(m.depth_m, m.deflection_m, m.std_m)]
@@ -183,7 +191,7 @@ def _final_fit(ds: Dataset, cfg: PipelineConfig):
                               tissue=dataclasses.replace(tissue, **fit.values),
                               calibration_conditions=[m.condition.name for m in cal],
                               conditions=[dataclasses.asdict(m.condition) for m in meas],
-                              dropped=dict(found.dropped))
+                              dropped=dict(found.dropped), extra=extra)
     return run
 
 

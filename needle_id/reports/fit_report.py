@@ -73,11 +73,14 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
             rows = {r["field"]: r for r in ff.fit["parameters"]}
             r = rows.get(k, {})
             recs.append(dict(parameter=k, value=v, stderr=ff.stderr.get(k), ci95=ci95(ff.intervals.get(k)),
-                             unit=unit, identifiable=True, start=r.get("start"),
+                             unit=unit, identifiable=bool(r.get("identifiable", True)), note=r.get("note", ""),
+                             on_bound=bool(r.get("on_bound", False)), start=r.get("start"),
                              bounds=[r.get("lower_bound"), r.get("upper_bound")],
                              obtained=("nonlinear least squares through the simulator on "
                                        + ", ".join(ff.calibration_conditions)
-                                       + "; start and bounds from the relaxation (Kelvin-Voigt) fits")))
+                                       + "; start from a log-grid scan of the calibration residuals, bounds the "
+                                       "scanned box; 95 % interval trial-clustered (repeat scatter) with the "
+                                       "cutting-fit covariance propagated (docs/identification.md)")))
     return recs
 
 
@@ -188,9 +191,13 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
                f"over {fit['n_points']} points; {fit['n_calls']} simulator calls in {fit['fit_time_s']:.1f} s; "
                f"convergence guard: max change {1e3 * fit['guard']['max_change_m']:.4f} mm at half step "
                f"({'converged' if fit['guard']['converged'] else 'NOT converged'}).", "",
-               to_markdown(pd.DataFrame(fit["parameters"])[["parameter", "value", "stderr", "ci95_low",
-                                                            "ci95_high", "unit", "start", "lower_bound",
-                                                            "upper_bound"]]),
+               to_markdown(pd.DataFrame(fit["parameters"])[[c for c in (
+                   "parameter", "value", "stderr", "ci95_low", "ci95_high", "unit", "identifiable", "start",
+                   "lower_bound", "upper_bound", "note") if c in fit["parameters"][0]]]),
+               f"95 % intervals: {fit.get('interval_method', '')}. Start: {fit.get('start_rule', '')}.", "",
+               *(["Experiment design (Fisher information of the cutting protocol):", ""]
+                 + [f"- {a}" for a in (getattr(ff, "extra", None) or {}).get("design_advice", [])] + [""]
+                 if (getattr(ff, "extra", None) or {}).get("design_advice") else []),
                "Multi-start optima:", "", to_markdown(pd.DataFrame(fit["multistart"])), ""]
     if val and val.validation_rmse_mm is not None:
         md += [f"Validation RMSE (RMS over the insertions not used for calibration of each condition's "
