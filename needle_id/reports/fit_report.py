@@ -9,6 +9,8 @@ report is written into a folder given by the caller (see
 
 from __future__ import annotations
 
+from datetime import datetime, timezone
+
 import base64
 import html
 import math
@@ -202,6 +204,15 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
     if val and val.validation_rmse_mm is not None:
         md += [f"Validation RMSE (RMS over the insertions not used for calibration of each condition's "
                f"RMSE): {val.validation_rmse_mm:.3f} mm. Per-condition RMSEs are in Table III.", ""]
+    diag = stages.parent / "diagnosis" / "diagnosis.md"
+    if diag.exists():
+        when = datetime.fromtimestamp(diag.stat().st_mtime, timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+        md += [f"Sim-to-real diagnosis: [diagnosis/diagnosis.md](diagnosis/diagnosis.md) (written {when}; "
+               "rerun `needle-id diagnose` after a new fit).", ""]
+    else:
+        md += [f"No sim-to-real diagnosis yet: `needle-id diagnose {getattr(dataset, 'root', dataset.name)} "
+               f"--fit {stages.parent}` "
+               "localises the misfit and tests the catalogue of unmodelled effects.", ""]
     md += ["## Table I (identified parameters)", "", to_markdown(t1),
            "## Table III (tip deflection per condition)", "", to_markdown(t3) if len(t3) else "not available\n",
            "## Table IV (kinematic bicycle model per condition)", "", to_markdown(t4) if len(t4) else "not available\n",
