@@ -9,12 +9,11 @@ report is written into a folder given by the caller (see
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
-
 import base64
 import html
 import math
 import shutil
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping
 
