@@ -69,7 +69,7 @@ def _kill_once(marker: str, wait_for: str):
     return run
 
 
-def _slow_value(v, seconds, done_flag=None):
+def _slow_value(v, seconds):
     def run(ctx):
         time.sleep(seconds)
         return {"v": v}
