@@ -12,7 +12,9 @@ from needle_id.cli import main
 from needle_id.errors import NeedleIdError
 from needle_id.pipeline.catalogue import (catalogue_records, parse_where, read_catalogue, table1_entries,
                                           write_records)
+from needle_id.params import tissue_preset
 from needle_id.pipeline.runner import StageOutcome
+from needle_id.pipeline.stage_results import CuttingResult, FinalFitResult, FrictionResult
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -20,15 +22,18 @@ pytestmark = pytest.mark.timeout(120)
 def _outcomes(ks: float, vl_identifiable: bool = True) -> dict:
     lugre = dict(coulomb_N_m=1.0, static_N_m=1.2, stribeck_velocity_m_s=0.01, viscous_Ns_m2=5.0,
                  bristle_stiffness_N_m2=1e4, bristle_damping_Ns_m2=10.0)
-    fr = dict(lugre=lugre, table=dict(parameters={k: dict(stderr=0.1 * v, identifiable=True) for k, v in lugre.items()}))
-    cu = dict(estimates=dict(limiting_crack_speed_m_s=dict(value=0.5, stderr=0.05, identifiable=vl_identifiable),
-                             K_I0_Pa_sqrt_m=dict(value=6000.0, stderr=100.0, identifiable=True),
-                             crack_exponent_m=dict(value=1.5, stderr=0.1, identifiable=True)),
-              E_Pa=30e3, E_source="manifest", rmse_N=0.02)
-    ff = dict(values=dict(stiffness_Ks_N_m2=ks, damping_Cs_Ns_m2=500.0),
-              stderr=dict(stiffness_Ks_N_m2=0.02 * ks, damping_Cs_Ns_m2=20.0),
-              intervals=dict(stiffness_Ks_N_m2=[0.9 * ks, 1.1 * ks], damping_Cs_Ns_m2=None),
-              fit=dict(parameters=[], rmse_m=2e-4), calibration_conditions=["v10"])
+    fr = FrictionResult.from_dict(dict(lugre=lugre, rmse_N=0.01, table=dict(
+        parameters={k: dict(stderr=0.1 * v, identifiable=True) for k, v in lugre.items()})))
+    cu = CuttingResult(best_fit={}, estimates=dict(
+        limiting_crack_speed_m_s=dict(value=0.5, stderr=0.05, identifiable=vl_identifiable),
+        K_I0_Pa_sqrt_m=dict(value=6000.0, stderr=100.0, identifiable=True),
+        crack_exponent_m=dict(value=1.5, stderr=0.1, identifiable=True)),
+        E_Pa=30e3, E_source="manifest", rmse_N=0.02)
+    ff = FinalFitResult(values=dict(stiffness_Ks_N_m2=ks, damping_Cs_Ns_m2=500.0),
+                        stderr=dict(stiffness_Ks_N_m2=0.02 * ks, damping_Cs_Ns_m2=20.0),
+                        intervals=dict(stiffness_Ks_N_m2=[0.9 * ks, 1.1 * ks], damping_Cs_Ns_m2=None),
+                        fit=dict(parameters=[], rmse_m=2e-4), calibration_conditions=["v10"],
+                        tissue=tissue_preset("gelatin"), conditions=[])
     return {n: StageOutcome(n, "done", r, 1.0) for n, r in (("friction", fr), ("cutting", cu), ("final-fit", ff))}
 
 

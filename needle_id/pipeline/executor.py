@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from .runner import (Stage, StageOutcome, _order, cached_outcome, execute_stage, skipped_outcome,
-                     stage_key_of)
+from .runner import (Stage, StageOutcome, _order, blocking_upstream, cached_outcome, execute_stage,
+                     skipped_outcome, stage_key_of)
 
 __all__ = ["Executor", "DaskExecutor", "SyncExecutor", "make_executor", "GraphJob", "JobResult",
            "run_jobs", "stage_kind"]
@@ -375,9 +375,9 @@ def run_jobs(jobs: Sequence[GraphJob], executor: Executor | None = None, *,
         keys: dict[str, str] = {}
         hs: dict[str, str] = {}
         for st in _order(job.stages):
-            bad_up = [d for d in st.depends_on if d in kn and kn[d].status in ("failed", "skipped")]
+            bad_up = blocking_upstream(st, kn)
             if bad_up:
-                kn[st.name] = skipped_outcome(st.name, bad_up)
+                kn[st.name] = skipped_outcome(st.name, bad_up, kn)
                 tell(job.label, st.name, "skipped")
                 continue
             try:
@@ -437,8 +437,8 @@ def run_jobs(jobs: Sequence[GraphJob], executor: Executor | None = None, *,
             if isinstance(v, StageOutcome):
                 outcomes[st.name] = v
                 continue
-            bad_up = [d for d in st.depends_on if outcomes[d].status in ("failed", "skipped")]
-            outcomes[st.name] = skipped_outcome(st.name, bad_up) if bad_up else \
+            bad_up = blocking_upstream(st, outcomes)
+            outcomes[st.name] = skipped_outcome(st.name, bad_up, outcomes) if bad_up else \
                 _lost(st.name, v if isinstance(v, BaseException) else RuntimeError(repr(v)))
         fk = finish_keys.get(job.label)
         fin = values.get(fk) if fk else None
