@@ -71,14 +71,17 @@ def _build(ds, cfg, out_root):
             Stage("fit", _fit, depends_on=("read", "extra"))]
 
 
-def _finish(ds, cfg, out_dir, input_hash, commit, outcomes):
+def _finish(ds, cfg, out_dir, input_hash, commit, outcomes, diagnose=False, diagnose_pipeline=None):
     fit = outcomes["fit"]
     rows = [] if fit.result is None else [
         dict(dataset=ds.name, pipeline=cfg.name, parameter=p, kind="parameter", value=v, unit="-",
              identifiable=1, tissue=ds.phantom["tissue"], input_hash=input_hash, git_commit=commit)
         for p, v in (("k", fit.result["k"]), ("half_k", fit.result["k"] / 2))]
     (Path(out_dir) / "report.md").write_text(f"{ds.name}\n")
-    return dict(files={"report": str(Path(out_dir) / "report.md")}, rows=rows)
+    out = dict(files={"report": str(Path(out_dir) / "report.md")}, rows=rows)
+    if diagnose:
+        out["diagnosis_error"] = f"diagnosis of '{ds.name}' failed: test"
+    return out
 
 
 @pytest.fixture()
@@ -192,8 +195,10 @@ def test_dataset_list_and_command_line_errors(fake, tmp_path, capsys):
     (tmp_path / "empty.txt").write_text("# nothing\n")
     with pytest.raises(NeedleIdError, match="empty"):
         read_dataset_list(tmp_path / "empty.txt")
-    assert main(["batch", str(a), "--diagnose", "--out", str(tmp_path / "o")]) == 2
-    assert "not available yet" in capsys.readouterr().err
+    assert main(["batch", str(a), "--diagnose", "--workers", "1", "--quiet", "--out", str(tmp_path / "d")]) == 2
+    out = capsys.readouterr().out
+    assert "diagnosis of 'r1' failed: test" in out             # the flag reaches the report task
+    assert "diagnosis of 'r1' failed" in (tmp_path / "d/r1/batch.log").read_text()
     assert main(["batch", "--out", str(tmp_path / "o")]) == 2
     assert "give DATASET folders or --list FILE" in capsys.readouterr().err
     code = main(["batch", "--list", str(lst), str(tmp_path / "missing"), "--workers", "1", "--quiet",

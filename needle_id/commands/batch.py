@@ -66,7 +66,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="text file with one dataset folder a line (relative to the file)")
     p.add_argument("--pipeline", metavar="FILE", default=None,
                    help="pipeline file (default: pipelines/paper-protocol.toml)")
-    p.add_argument("--diagnose", action="store_true", help="also run the diagnosis (not available yet)")
+    p.add_argument("--diagnose", action="store_true", help="also run the sim-to-real diagnosis of every fitted dataset "
+                                                              "(into OUT/<dataset>/diagnosis/)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--workers", type=workers_arg, default=None, metavar="N",
                    help="local Dask worker processes (default: one per core; 1: in this process)")

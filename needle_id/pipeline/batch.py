@@ -94,8 +94,9 @@ def _git_commit() -> str | None:
 
 
 def _finish(ds: Any, cfg: Any, out_dir: Path, input_hash: str, git_commit: str | None,
-            outcomes: dict[str, StageOutcome]) -> dict:
-    """Report task of one dataset (runs on a worker): report files and catalogue rows."""
+            outcomes: dict[str, StageOutcome], *, diagnose_pipeline: str | None = None,
+            diagnose: bool = False) -> dict:
+    """Report task of one dataset (runs on a worker): report files, catalogue rows, the diagnosis."""
     from ..reports.fit_report import write_fit_report
 
     secs = float(sum(o.seconds for o in outcomes.values()))
@@ -103,7 +104,17 @@ def _finish(ds: Any, cfg: Any, out_dir: Path, input_hash: str, git_commit: str |
     rows = catalogue_records(ds.name, cfg.name, outcomes, tissue=ds.phantom.get("tissue"),
                              dataset_path=str(ds.root), report_dir=str(out_dir), input_hash=input_hash,
                              package_version=__version__, git_commit=git_commit)
-    return dict(files={k: str(v) for k, v in files.items()}, rows=rows)
+    out = dict(files={k: str(v) for k, v in files.items()}, rows=rows)
+    if diagnose and all(o.status in ("done", "cached") for o in outcomes.values()):
+        from ..diagnose import diagnose as run_diagnose
+        from ..diagnose.report import write_diagnosis
+
+        try:  # in this task, one candidate after the other: the batch already fills every worker
+            d = run_diagnose(ds.root, out_dir, None, workers=1, pipeline=diagnose_pipeline)
+            out["files"]["diagnosis"] = str(write_diagnosis(d, out_dir / "diagnosis")["md"])
+        except Exception as exc:  # reported in the summary; the fit's results stand
+            out["diagnosis_error"] = f"diagnosis of '{ds.name}' failed: {type(exc).__name__}: {exc}"
+    return out
 
 
 def _input_hash(ds: Any, stages: Sequence[Any]) -> str:
@@ -188,7 +199,8 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
     catalogue : path, optional
         Results catalogue (default ``out/catalogue.sqlite``).
     diagnose : bool
-        Also run the diagnosis (not available yet: raises).
+        Also run the sim-to-real diagnosis (:func:`needle_id.diagnose.diagnose`) of every
+        fully fitted dataset in its report task, into ``out/<dataset>/diagnosis/``.
     force : bool
         Recompute every stage.
     progress : bool
@@ -198,9 +210,6 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
     from .config import load_pipeline
     from .stages import build_stages
 
-    if diagnose:
-        raise NeedleIdError("--diagnose: the sim-to-real diagnosis (issue 11) is not available yet in "
-                            f"needle-id {__version__}; run the batch without --diagnose")
     if not datasets:
         raise NeedleIdError("batch: no dataset given")
     t0 = time.perf_counter()
@@ -212,6 +221,7 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
     early: dict[str, DatasetResult] = {}
     order: list[str] = []
     meta: dict[str, tuple[str, Path]] = {}
+    extra = dict(diagnose=True, diagnose_pipeline=None if pipeline is None else str(pipeline)) if diagnose else {}
     for d in datasets:
         try:
             ds = open_dataset(d)
@@ -231,7 +241,7 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
         stages = build_stages(ds, cfg, out_dir)
         ih = _input_hash(ds, stages)
         jobs.append(GraphJob(ds.name, tuple(stages), out_dir, force=force,
-                             finish=functools.partial(_finish, ds, cfg, out_dir, ih, commit)))
+                             finish=functools.partial(_finish, ds, cfg, out_dir, ih, commit, **extra)))
         meta[ds.name] = (str(d), out_dir)
         order.append(ds.name)
 
@@ -265,6 +275,11 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
             logs.log(label, f"catalogue {cat}: {exc}")
             return
         logs.log(label, f"report {value['files'].get('report', '')}; {rows_written[label]} catalogue row(s)")
+        if value.get("diagnosis_error"):
+            errors[label].append(value["diagnosis_error"])
+            logs.log(label, value["diagnosis_error"])
+        elif value["files"].get("diagnosis"):
+            logs.log(label, f"diagnosis {value['files']['diagnosis']}")
 
     dash = None
     try:
