@@ -1,8 +1,8 @@
 """``needle-id batch`` on a LocalCluster on loopback with 2 workers.
 
 The orchestration is tested on small fake datasets whose stages are tiny
-functions (the real stages cost minutes); one slow test runs the real chain on
-the bundled demo dataset.
+functions (the real stages cost minutes; the real chain through the executor is
+covered by tests/test_fit_pipeline.py, whose 'needle-id fit' runs on a LocalCluster).
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from needle_id.pipeline.catalogue import read_catalogue
 from needle_id.pipeline.executor import DaskExecutor
 
 pytestmark = pytest.mark.timeout(300)
-DEMO = Path(__file__).resolve().parents[1] / "datasets" / "demo-gelatin"
 
 
 @dataclass(frozen=True)
@@ -207,43 +206,3 @@ def test_dataset_list_and_command_line_errors(fake, tmp_path, capsys):
     assert code == 2 and "2 of 3 dataset(s) fitted" in out and "cannot open dataset" in out
     assert main(["catalogue", "--catalogue", str(tmp_path / "o/catalogue.sqlite")]) == 0
     assert "4 row(s), 2 dataset(s)" in capsys.readouterr().out
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(900)
-def test_real_batch_of_the_demo_and_a_broken_copy(tmp_path, cluster):
-    """The real chain through the batch: the demo fitted, a copy with blank calibration images reported."""
-    import shutil
-
-    import numpy as np
-
-    from needle_id.cli import main
-
-    broken = tmp_path / "broken"
-    shutil.copytree(DEMO, broken)
-    man = broken / "manifest.toml"
-    man.write_text(man.read_text().replace('name = "demo-gelatin"', 'name = "broken-copy"', 1))
-    import cv2
-
-    for img in (broken / "calibration").glob("*.png"):     # no checkerboard to find any more
-        cv2.imwrite(str(img), np.full((384, 1152), 128, np.uint8))
-    run = run_batch([DEMO, broken], out=tmp_path / "out", executor=cluster, progress=False)
-    demo, bad = run.datasets
-    assert demo.ok and not bad.ok, demo.errors
-    assert len(bad.errors) == 1 and "stage 'camera' failed" in bad.errors[0]
-    assert "calibration images of" in bad.errors[0] and "broken" in bad.errors[0]
-    assert bad.outcomes["track-ins-v10-r1"].status == "skipped" and bad.outcomes["friction"].status == "done"
-    cat = read_catalogue(run.catalogue)
-    assert set(cat.dataset) == {"demo-gelatin"}
-    ks = cat[cat.parameter == "stiffness_Ks_N_m2"].iloc[0]
-    assert ks.value > 0 and ks.stderr > 0 and ks.unit == "N/m^2" and ks.kind == "parameter"
-    assert ks.tissue == "gelatin" and len(ks.input_hash) == 64
-    params = json.loads((tmp_path / "out/demo-gelatin/params.json").read_text())
-    by = cat.set_index("parameter")["value"]
-    for r in params["parameters"]:                       # the catalogue and the report agree
-        if isinstance(r["value"], (int, float)):
-            assert by[r["parameter"]] == pytest.approx(r["value"])
-    assert main(["report", "table1", "--catalogue", str(run.catalogue), "--where", "tissue=gelatin",
-                 "--out", str(tmp_path / "t1")]) == 0
-    t1 = pd.read_csv(tmp_path / "t1/table1.csv")
-    assert list(t1.tissue) == ["demo-gelatin"] and t1["K_s [N/m^2]"].iloc[0] == pytest.approx(ks.value)
