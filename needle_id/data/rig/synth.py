@@ -21,7 +21,7 @@ from ...model import (
     simulate,
 )
 from ...params import CarrierParams, TissueParams
-from ._toml import dumps_toml
+from ...io.toml import dumps_toml
 from .camera import (
     Scene,
     board_poses,
