@@ -52,6 +52,7 @@ from scipy.signal import lfilter
 
 from ..errors import ParameterError
 from ..io import provenance, write_json
+from ..io.toml import write_toml
 from ._fitresult import (
     FitResult,
     ParameterEstimate,
@@ -295,27 +296,13 @@ def start_values_for_tissue(relaxation_fits: Sequence[RelaxationFit], *, tissue:
                     "sls_rmse_N": [f.sls.rmse for f in relaxation_fits]}}
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(float(v)) if isinstance(v, float) else str(v)
+def _no_none(v: Any) -> Any:
+    """TOML has no null: ``None`` is written as the string ``"none"``."""
+    if isinstance(v, dict):
+        return {k: _no_none(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if v is None:
-        return '"none"'
-    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def _toml(d: dict, prefix: str = "") -> str:
-    flat = [f"{_toml_value(str(k))} = {_toml_value(v)}" for k, v in d.items()
-            if not isinstance(v, dict)]
-    out = "\n".join(flat) + ("\n" if flat else "")
-    for k, v in d.items():
-        if isinstance(v, dict):
-            name = f"{prefix}{_toml_value(str(k))}"
-            out += f"\n[{name}]\n" + _toml(v, name + ".")
-    return out
+        return [_no_none(x) for x in v]
+    return "none" if v is None else v
 
 
 def write_tissue_start_file(path: str | os.PathLike, start_values: dict[str, Any], *,
@@ -329,9 +316,7 @@ def write_tissue_start_file(path: str | os.PathLike, start_values: dict[str, Any
     doc = dict(schema="needle-id tissue start values v1", **start_values,
                provenance=provenance([Path(p) for p in inputs]))
     if path.suffix == ".toml":
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(_toml(doc))
-        os.replace(tmp, path)
+        write_toml(path, _no_none(doc))
     elif path.suffix == ".json":
         write_json(path, doc)
     else:
