@@ -68,6 +68,12 @@ def test_fit_recovers_truth_within_5_percent(needle, truth):
     assert np.all(table["stderr"] > 0)
     assert fit.uncertainty["df"] == 6 and all(fit.identifiable.values())
     assert fit.on_bound == ()
+    # lmfit's own result stays reachable: its chi-square is the cost of the best start
+    mr = fit.minimizer_result
+    assert mr.chisqr == pytest.approx(fit.starts["cost"].min(), rel=1e-9)
+    stats = fit.to_dict()["lmfit"]
+    assert stats["aic"] == pytest.approx(mr.aic) and stats["bic"] > stats["aic"]
+    assert stats["nvarys"] == 2 and "[[Fit Statistics]]" in stats["fit_report"]
 
 
 def test_four_modes_are_biased_against_a_mode_converged_truth(needle, truth):

@@ -77,6 +77,10 @@ class TissueFit:
         (independent-points) and the upstream-propagated standard errors in log space.
     profile_intervals : dict
         Profile-likelihood intervals (independent points; for comparison only).
+    minimizer_result : lmfit.minimizer.MinimizerResult
+        lmfit's result of the best start (``chisqr``, ``aic``, ``bic``, ``fit_report``);
+        in memory only. Its statistics treat every residual as independent, which the
+        repeat scatter makes untrue: the intervals above are the honest ones.
     """
 
     names: tuple[str, ...]
@@ -100,6 +104,7 @@ class TissueFit:
     uncertainty: dict[str, Any] = field(default_factory=dict)
     profile_intervals: dict[str, tuple[float, float] | None] = field(default_factory=dict)
     start_rule: str = "given"
+    minimizer_result: Any = field(default=None, repr=False, compare=False)
 
     @property
     def on_bound(self) -> tuple[str, ...]:
@@ -130,7 +135,17 @@ class TissueFit:
                     multistart=self.starts.to_dict(orient="records"), guard=self.guard,
                     message=self.message, on_bound=list(self.on_bound), start_rule=self.start_rule,
                     interval_method=self.interval_method, uncertainty=self.uncertainty,
-                    profile_intervals={k: list(v) if v else None for k, v in self.profile_intervals.items()})
+                    profile_intervals={k: list(v) if v else None for k, v in self.profile_intervals.items()},
+                    lmfit=self.lmfit_statistics())
+
+    def lmfit_statistics(self) -> dict[str, Any] | None:
+        """lmfit's fit statistics of the best start (independent residuals assumed) and its report."""
+        r = self.minimizer_result
+        if r is None:
+            return None
+        return dict(chisqr=float(r.chisqr), redchi=float(r.redchi), aic=float(r.aic), bic=float(r.bic),
+                    nfev=int(r.nfev), ndata=int(r.ndata), nvarys=int(r.nvarys),
+                    fit_report=lmfit.fit_report(r, show_correl=False))
 
     def plot(self, problem: DeflectionProblem, ax: Any = None) -> Any:
         """Measured mean +- std and fitted deflection against depth for each calibration condition."""
@@ -387,4 +402,4 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
                      n_calls=problem.model.n_calls - calls0 + (scan.n_calls if scan is not None else 0),
                      fit_time_s=time.perf_counter() - t0, starts=pd.DataFrame(rows), guard=guard,
                      message="; ".join(messages), residuals_m=r_all, identifiable=ident, notes=notes,
-                     uncertainty=uncert, profile_intervals=prof, start_rule=rule)
+                     uncertainty=uncert, profile_intervals=prof, start_rule=rule, minimizer_result=res)
