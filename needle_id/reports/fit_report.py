@@ -60,10 +60,19 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
                              obtained="LuGre fit of the friction experiment (steady map + pre-sliding)"))
     cu = _res(outcomes, "cutting")
     if cu:
+        ffr = _res(outcomes, "final-fit")
+        design = ((getattr(ffr, "extra", None) or {}).get("design") or {}) if ffr else {}
+        weak = set(design.get("weak") or ())
+        corr = (design.get("current") or {}).get("corr_V_l_m")
         for k, e in cu.estimates.items():
+            note = e.get("note", "") or ""
+            if {"limiting_crack_speed_m_s": "V_l", "crack_exponent_m": "m"}.get(k) in weak:
+                note = "; ".join(x for x in (note, "weakly determined by the cutting velocities"
+                                             + (f" (corr(V_l, m) = {corr:.2f})" if corr is not None else "")
+                                             + ": see the experiment-design advice") if x)
             recs.append(dict(parameter=k, value=e["value"], stderr=e["stderr"], ci95=None,
                              unit={"K_I0_Pa_sqrt_m": "Pa sqrt(m)", "limiting_crack_speed_m_s": "m/s"}.get(k, "-"),
-                             identifiable=e["identifiable"], note=e.get("note", ""),
+                             identifiable=e["identifiable"], note=note,
                              obtained="fracture model (20)-(22) fitted to the axial cutting force per velocity"))
         recs.append(dict(parameter="youngs_modulus_Pa", value=cu.E_Pa, stderr=None, ci95=None, unit="Pa",
                          identifiable=True, obtained=f"from the {cu.E_source}"))
