@@ -58,10 +58,19 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     base = tmp_path_factory.mktemp("rig")
     truth = base / "tiny.toml"
     truth.write_text(TINY)
+    calls: list[tuple[str, int, int]] = []
     return {"truth": truth,
-            "a": synthesize_dataset(truth, base / "a", seed=1),
+            "a": synthesize_dataset(truth, base / "a", seed=1, progress=lambda *c: calls.append(c)),
+            "progress": calls,
             "b": synthesize_dataset(truth, base / "b", seed=1),
             "c": synthesize_dataset(truth, base / "c", seed=2)}
+
+
+def test_synth_reports_progress_per_experiment(tiny) -> None:
+    calls = tiny["progress"]
+    assert [c[1] for c in calls] == list(range(1, len(calls) + 1))       # one call per experiment, in order
+    assert all(c[2] == len(calls) for c in calls) and len(calls) >= 4
+    assert len({c[0] for c in calls}) == len(calls)                      # each names its experiment
 
 
 def _csvs(root: Path) -> dict[str, bytes]:

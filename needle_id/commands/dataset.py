@@ -36,7 +36,15 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     print(f"synthesizing {args.out} from {truth} (seed {args.seed}); the demo takes about 2 min ...",
           file=sys.stderr, flush=True)
-    synthesize_dataset(truth, Path(args.out), seed=args.seed)
+    from tqdm import tqdm
+
+    with tqdm(desc=f"synth {Path(args.out).name}", unit="experiment", file=sys.stderr) as bar:
+        def tick(exp_id: str, done: int, total: int) -> None:
+            bar.total = total
+            bar.set_postfix_str(exp_id)
+            bar.update(done - bar.n)
+
+        synthesize_dataset(truth, Path(args.out), seed=args.seed, progress=tick)
     print(f"synthesized in {time.perf_counter() - t0:.0f} s; validating ...", file=sys.stderr, flush=True)
     report = validate_dataset(args.out)
     print(f"wrote {args.out}")

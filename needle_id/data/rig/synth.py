@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import zlib
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -308,14 +308,22 @@ def manifest_dict(truth: Truth, specs: list[ExperimentSpec]) -> dict[str, Any]:
     }
 
 
-def synthesize_from_truth(truth: Truth, out_dir: str | Path, *, seed: int = 0) -> Path:
-    """Synthesise a dataset from an in-memory :class:`Truth` (see :func:`synthesize_dataset`)."""
+def synthesize_from_truth(truth: Truth, out_dir: str | Path, *, seed: int = 0,
+                          progress: Callable[[str, int, int], None] | None = None) -> Path:
+    """Synthesise a dataset from an in-memory :class:`Truth` (see :func:`synthesize_dataset`).
+
+    ``progress(experiment_id, done, total)`` is called after each experiment.
+    """
     specs = experiment_specs(truth)
     out = Path(out_dir)
     with atomic_output_dir(out) as root:
         scene = make_scene(truth.camera, experiment_rng(seed, "scene")) \
             if any(s.kind == "insertion" for s in specs) else None
-        trials = [_run(root, truth, s, seed, scene) for s in specs]
+        trials = []
+        for k, spec in enumerate(specs):
+            trials.append(_run(root, truth, spec, seed, scene))
+            if progress is not None:
+                progress(spec.id, k + 1, len(specs))
         header = ("needle-id virtual-rig dataset (synthetic).\n"
                   f"Regenerate: needle-id dataset synth --truth TRUTH_FILE --out DIR --seed {seed}")
         (root / "manifest.toml").write_text(dumps_toml(manifest_dict(truth, specs), header))
@@ -327,7 +335,8 @@ def synthesize_from_truth(truth: Truth, out_dir: str | Path, *, seed: int = 0) -
     return out.resolve()
 
 
-def synthesize_dataset(truth_path: str | Path, out_dir: str | Path, *, seed: int = 0) -> Path:
+def synthesize_dataset(truth_path: str | Path, out_dir: str | Path, *, seed: int = 0,
+                       progress: Callable[[str, int, int], None] | None = None) -> Path:
     """Make a complete raw dataset (``docs/datasets.md`` layout) from a truth TOML file.
 
     Parameters
@@ -338,10 +347,12 @@ def synthesize_dataset(truth_path: str | Path, out_dir: str | Path, *, seed: int
         Dataset folder to create or replace (written atomically).
     seed : int
         Seed of every random draw; the same seed gives byte-identical CSVs.
+    progress : callable, optional
+        ``progress(experiment_id, done, total)`` after each experiment (e.g. a progress bar).
 
     Returns
     -------
     Path
         The dataset folder.
     """
-    return synthesize_from_truth(load_truth(truth_path), out_dir, seed=seed)
+    return synthesize_from_truth(load_truth(truth_path), out_dir, seed=seed, progress=progress)
