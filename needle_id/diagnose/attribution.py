@@ -313,9 +313,17 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             continue
         stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha)
         if c.at_bounds:
-            msgs.append(f"candidate {c.name!r}: {', '.join(c.at_bounds)} hit the bounds "
-                        f"({', '.join(f'{n} = {c.values[n]:.4g}' for n in c.at_bounds)}): the refit is held there, so the "
-                        f"data do not support the effect within its bounds, or it stands in for another effect")
+            pars = {p.name: p for p in by_name[c.name].parameters} if c.name in by_name else {}
+            at_null = [n for n in c.at_bounds if n in pars
+                       and abs(c.values[n] - pars[n].null) <= 1e-6 * (pars[n].bounds[1] - pars[n].bounds[0])]
+            held = [n for n in c.at_bounds if n not in at_null]
+            if at_null:
+                msgs.append(f"candidate {c.name!r}: {', '.join(at_null)} stay(s) at the null value (no effect): "
+                            f"the data give no sign of it")
+            if held:
+                msgs.append(f"candidate {c.name!r}: {', '.join(held)} hit the bounds "
+                            f"({', '.join(f'{n} = {c.values[n]:.4g}' for n in held)}): the refit is held there, so "
+                            f"the data do not support the effect within its bounds, or it stands in for another effect")
     singles = [_intervals(c, by_name, inflate) if c.status == "ok" else c for c in singles]
     ranked = sorted(singles, key=lambda c: (c.status != "ok", -(base.heldout_rmse_m - c.heldout_rmse_m)
                                             if c.status == "ok" else 0))
