@@ -51,6 +51,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.signal import lfilter
 
 from ..errors import ParameterError
+from ..params import tissue_preset
 from ..io import provenance, write_json
 from ..io.toml import write_toml
 from ._fitresult import (
@@ -74,8 +75,8 @@ __all__ = [
 ]
 
 #: K_s / E of the paper's Table I [N/m^2 per Pa].
-TABLE1_KS_OVER_E = {"gelatin": 1.583e5 / 59.9e3, "plastisol": 0.598e5 / 25.6e3,
-                    "beef": 3.202e5 / 24.5e3}
+TABLE1_KS_OVER_E = {name: tissue_preset(name).stiffness_Ks_N_m2 / tissue_preset(name).youngs_modulus_Pa
+                    for name in ("gelatin", "plastisol", "beef")}
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

@@ -44,18 +44,22 @@ from typing import Any
 
 import numpy as np
 
+from ...params import tissue_preset
+
 __all__ = ["DEMO", "RANGES", "small_protocol", "phantom_family"]
 
 #: Demo gelatin values the ranges are relative to.
-DEMO = dict(stiffness_Ks_N_m2=1.583e5, damping_Cs_Ns_m2=8569.0, youngs_modulus_Pa=59.9e3,
-            limiting_crack_speed_m_s=0.145, crack_exponent_m=1.117, K_I0_Pa_sqrt_m=6000.0,
+_GEL = tissue_preset("gelatin")      # Table I gelatin (the demo's tissue preset)
+DEMO = dict(stiffness_Ks_N_m2=_GEL.stiffness_Ks_N_m2, damping_Cs_Ns_m2=_GEL.damping_Cs_Ns_m2,
+            youngs_modulus_Pa=_GEL.youngs_modulus_Pa, limiting_crack_speed_m_s=_GEL.limiting_crack_speed_m_s,
+            crack_exponent_m=_GEL.crack_exponent_m, K_I0_Pa_sqrt_m=6000.0,   # demo truth file's cutting scale
             coulomb_N_m=1.5, viscous_Ns_m2=30.0)
 
 #: (low, high, "log" | "lin") in absolute units.
 RANGES: dict[str, tuple[float, float, str]] = {
-    "stiffness_Ks_N_m2": (0.3 * 1.583e5, 5.0 * 1.583e5, "log"),
-    "damping_Cs_Ns_m2": (0.2 * 8569.0, 10.0 * 8569.0, "log"),
-    "youngs_modulus_Pa": (0.3 * 59.9e3, 4.0 * 59.9e3, "log"),
+    "stiffness_Ks_N_m2": (0.3 * DEMO["stiffness_Ks_N_m2"], 5.0 * DEMO["stiffness_Ks_N_m2"], "log"),
+    "damping_Cs_Ns_m2": (0.2 * DEMO["damping_Cs_Ns_m2"], 10.0 * DEMO["damping_Cs_Ns_m2"], "log"),
+    "youngs_modulus_Pa": (0.3 * DEMO["youngs_modulus_Pa"], 4.0 * DEMO["youngs_modulus_Pa"], "log"),
     "limiting_crack_speed_m_s": (0.08, 0.5, "log"),
     "crack_exponent_m": (0.6, 1.6, "lin"),
     "K_I0_Pa_sqrt_m": (3000.0, 12000.0, "log"),
