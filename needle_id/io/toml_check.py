@@ -1,4 +1,5 @@
-"""The one checker of parsed TOML files (dataset manifests; the schema types of ``docs/datasets.md``).
+"""The one checker of parsed TOML files (dataset manifests, pipeline files; the schema types of
+``docs/datasets.md``).
 
 :class:`TomlChecker` checks values against named schema types and tables against
 schemas, and collects every problem as a :class:`~needle_id.errors.DatasetError`
@@ -22,7 +23,7 @@ SCHEMA_TYPES = {
     "num": "a finite number", "pos": "a finite number > 0", "nonneg": "a finite number >= 0",
     "int": "an integer >= 0", "bool": "true or false", "str": "a non-empty string",
     "numlist": "a list of finite numbers", "corners": "a list of two integers >= 2",
-    "vec2": "a list of two finite numbers",
+    "vec2": "a list of two finite numbers", "text": "a string", "list": "a list", "table": "a table",
 }
 UNIT_SUFFIXES = ("_m", "_mm", "_mm_s", "_m_s", "_Pa", "_Hz", "_s", "_deg", "_N", "_N_m",
                   "_kg_m3", "_Nm", "_rad")
@@ -53,6 +54,12 @@ class TomlChecker:
             ok = isinstance(value, bool)
         elif kind == "str":
             ok = isinstance(value, str) and value.strip() != ""
+        elif kind == "text":
+            ok = isinstance(value, str)
+        elif kind == "list":
+            ok = isinstance(value, list)
+        elif kind == "table":
+            ok = isinstance(value, dict)
         elif kind in ("numlist", "vec2"):
             ok = isinstance(value, list) and all(number(v) for v in value)
             ok = ok and (kind == "numlist" or len(value) == 2)

@@ -16,6 +16,7 @@ from typing import Any
 from ..errors import DatasetError, NeedleIdError
 from ..identify.problem import FITTABLE_PARAMETERS
 from ..io.toml import TOMLDecodeError, read_toml
+from ..io.toml_check import TomlChecker
 
 __all__ = ["PipelineConfig", "load_pipeline", "DEFAULT_PIPELINE", "PACKAGED_PIPELINES", "MODEL_OPTIONS"]
 
@@ -84,18 +85,21 @@ class PipelineConfig:
         return SimulationSettings(n_modes=self.n_modes, step_m=1e-3 * self.step_mm, **self.model_options)
 
 
-def _get(table: dict, key: str, kind: type | tuple, path: Path, where: str, default: Any = None,
+#: Python type asked for by :func:`_get` -> schema type of :class:`~needle_id.io.toml_check.TomlChecker`.
+_KINDS = {dict: "table", list: "list", int: "int", float: "num", str: "text", bool: "bool"}
+
+
+def _get(table: dict, key: str, kind: type, path: Path, where: str, default: Any = None,
          required: bool = False) -> Any:
+    """``table[key]`` checked by the one TOML checker (raises the DatasetError naming file and key)."""
     if key not in table:
         if required:
             raise DatasetError(f"missing key {where}{key}", path=path)
         return default
-    v = table[key]
-    if kind is float and isinstance(v, int) and not isinstance(v, bool):
-        v = float(v)
-    if not isinstance(v, kind) or (kind is not bool and isinstance(v, bool)):
-        names = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
-        raise DatasetError(f"{where}{key} = {v!r}: must be {names}", path=path)
+    chk = TomlChecker(path)
+    ok, v = chk.value(f"{where}{key}", table[key], _KINDS[kind])
+    if not ok:
+        raise chk.errors[0]
     return v
 
 
