@@ -36,7 +36,8 @@ def test_runs_in_order_and_reuses_finished_stages(tmp_path):
     (tmp_path / "in.txt").write_text("abc")
     calls = []
     out = run_stages(_stages(tmp_path, calls), tmp_path / "run")
-    assert calls == ["read", "double", "other"]
+    # each stage runs once, a stage after the ones it reads; independent stages in any order (Dask decides)
+    assert sorted(calls) == ["double", "other", "read"] and calls.index("read") < calls.index("double")
     assert out["double"].result == {"n2": 6}
     assert (tmp_path / "run/stages/read/copy.txt").read_text() == "abc"
     calls.clear()
