@@ -282,3 +282,60 @@ def test_missing_dataset_folder_is_named_as_such(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "nowhere: no such file or folder" in err and "manifest" not in err
+
+
+MINI = """
+name = "mini-three-cutting-velocities"
+[protocol]
+insertion_depth_mm = 40.0
+pre_s = 1.0
+post_s = 0.3
+[protocol.friction]
+trials = 1
+duration_s = 20.0
+amplitude_mm = 4.0
+mean_depth_mm = 20.0
+[protocol.cutting]
+velocities_mm_s = [5.0, 20.0, 50.0]
+trials = 2
+depth_mm = 20.0
+[protocol.relaxation]
+depths_mm = [5.0]
+hold_s = 5.0
+[[protocol.insertions]]
+velocity_mm_s = 10.0
+repeats = 2
+[[protocol.insertions]]
+velocity_mm_s = 20.0
+repeats = 2
+[[protocol.insertions]]
+velocity_mm_s = 50.0
+repeats = 2
+[[protocol.insertions]]
+velocity_mm_s = 30.0
+repeats = 2
+[board]
+n_poses = 4
+"""
+
+
+@pytest.mark.slow
+def test_a_protocol_too_small_for_the_cutting_model_still_fits_and_says_what_it_cannot_back(tmp_path, capsys):
+    """Three cutting velocities (V_l, m not identifiable: velocity-independent fallback, V_l = inf) and
+    short, shallow insertions: the default pipeline runs to the end, every reported interval of K_s and
+    C_s either covers the rig's truth or the parameter is flagged, and the advice names the fix."""
+    from needle_id.data.rig import synthesize_dataset
+
+    (tmp_path / "mini.toml").write_text(MINI)
+    ds = synthesize_dataset(tmp_path / "mini.toml", tmp_path / "ds", seed=1)
+    truth = tomllib.loads((ds / "truth.toml").read_text())["tissue"]
+    assert main(["fit", str(ds), "--out", str(tmp_path / "rep"), "--workers", "1", "--quiet"]) == 0
+    params = json.loads((tmp_path / "rep" / "params.json").read_text())
+    rec = {r["parameter"]: r for r in params["parameters"]}
+    for k in ("limiting_crack_speed_m_s", "crack_exponent_m"):
+        assert rec[k]["identifiable"] is False
+    for k in ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2"):
+        lo, hi = rec[k]["ci95"]
+        assert rec[k]["identifiable"] is False or lo <= truth[k] <= hi, (k, rec[k], truth[k])
+    err = capsys.readouterr().err
+    assert "too few to identify V_l" in (tmp_path / "rep" / "report.md").read_text() + err

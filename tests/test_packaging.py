@@ -113,3 +113,14 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
     assert r.returncode == 2 and "no such file or folder" in r.stderr
     r = subprocess.run([str(cli), "liver"], cwd=away, capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 2 and "no such folder" in r.stderr and "NEEDLE_ID_LIVER_ROOT" in r.stderr
+    # real jobs on dataset paths, from outside the source tree (the simulator kernel would be compiled
+    # anew for the venv's copy, minutes, so `fit` itself is exercised by tests/test_fit_pipeline.py)
+    r = subprocess.run([str(cli), "dataset", "validate", str(ROOT / "datasets" / "demo-gelatin")], cwd=away,
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0 and "0 error(s)" in r.stdout, r.stdout[-500:] + r.stderr[-500:]
+    liver = ROOT.parent / "shared" / "real" / "liver-axial-force"
+    if liver.is_dir():
+        r = subprocess.run([str(cli), "liver", str(liver), "--out", str(away / "liver")], cwd=away,
+                           capture_output=True, text=True, timeout=600, env=env)
+        assert r.returncode == 0 and "39/39 trials analysed" in r.stdout, r.stdout[-500:] + r.stderr[-500:]
+        assert (away / "liver").is_dir()

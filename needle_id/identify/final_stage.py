@@ -65,12 +65,18 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
     if vel and cut.get("best_fit"):
         bf = cut["best_fit"]
         fastest = max(m.condition.velocity_m_s for m in (all_measurements or problem.measurements))
-        try:
-            design = cutting_design(vel, cut["mean_N"], cut["std_N"], cut["n_trials"],
-                                    bf["limiting_crack_speed_m_s"], bf["crack_exponent_m"], fastest)
-            advice = design_advice_lines(design)
-        except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
-            advice = [f"experiment-design advice unavailable: {exc}"]
+        vl = bf.get("limiting_crack_speed_m_s")
+        if vl is None or not math.isfinite(float(vl)):       # the velocity-independent fallback
+            advice = [f"The cutting protocol has {len(set(vel))} distinct velocities: too few to identify V_l "
+                      f"and m, so the cutting force is taken velocity-independent. Add cutting trials at >= 4 "
+                      f"velocities up to the fastest insertion ({1e3 * fastest:.3g} mm/s) and beyond."]
+        else:
+            try:
+                design = cutting_design(vel, cut["mean_N"], cut["std_N"], cut["n_trials"],
+                                        bf["limiting_crack_speed_m_s"], bf["crack_exponent_m"], fastest)
+                advice = design_advice_lines(design)
+            except (ValueError, TypeError, ZeroDivisionError, FloatingPointError) as exc:
+                advice = [f"experiment-design advice unavailable: {exc}"]
     spread = pooled_spread_mm(all_measurements or problem.measurements)
     extra = dict(start_scan=dict(rule=scan.rule, start=scan.start, bounds={k: list(v) for k, v in scan.bounds.items()},
                                  rmse_m=scan.rmse_m, edge=list(scan.edge), n_calls=scan.n_calls),

@@ -13,6 +13,7 @@ run while every condition keeps a repeat).
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
@@ -134,10 +135,18 @@ def _track(ds: Dataset, exp: Experiment, cfg: PipelineConfig):
     return run
 
 
+#: V_l [m/s] standing for "no velocity dependence" (the cutting fit's fallback V_l = inf when the
+#: protocol has too few velocities): at 0.1 m/s, (V/V_l)^m changes K_ID by < 1e-7.
+VELOCITY_INDEPENDENT_V_L_M_S = 1.0e6
+
+
 def _tissue(ds: Dataset, up: dict, cfg: PipelineConfig) -> tuple[TissueParams, dict, dict]:
     cut, rel = up["cutting"], up["relaxation"]
     start = rel.start
-    bf = cut.best_fit
+    bf = dict(cut.best_fit)
+    vl = bf.get("limiting_crack_speed_m_s")
+    if vl is None or not math.isfinite(float(vl)):      # velocity-independent cutting force
+        bf["limiting_crack_speed_m_s"] = VELOCITY_INDEPENDENT_V_L_M_S
     tissue = TissueParams(
         name=str(ds.phantom.get("tissue") or ds.name),
         stiffness_Ks_N_m2=float(start["K_s_N_m2"]["value"]),
