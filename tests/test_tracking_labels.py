@@ -16,22 +16,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from _real import REAL  # tests/_real.py
 
-
-def _find_real() -> Path:
-    """``$NEEDLE_ID_REAL``, else the first ``shared/real`` beside the repository or above it."""
-    import os
-
-    if os.environ.get("NEEDLE_ID_REAL"):
-        return Path(os.environ["NEEDLE_ID_REAL"])
-    repo = Path(__file__).resolve().parents[1]
-    for up in repo.parents:
-        if (up / "shared" / "real").is_dir():
-            return up / "shared" / "real"
-    return repo.parent / "shared" / "real"
-
-
-REAL = _find_real()
 LABELS = Path(__file__).resolve().parent / "data" / "tip_labels.csv"
 pytestmark = [
     pytest.mark.realdata,

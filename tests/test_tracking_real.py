@@ -12,22 +12,8 @@ from needle_id.tracking import TrackerSettings, build_result, open_frame_source,
 from needle_id.tracking import track_frames
 from needle_id.tracking.qa import PHANTOM_GRID_PITCH_MM, run_real
 
+from _real import REAL  # tests/_real.py
 
-
-def _find_real() -> Path:
-    """``$NEEDLE_ID_REAL``, else the first ``shared/real`` beside the repository or above it."""
-    import os
-
-    if os.environ.get("NEEDLE_ID_REAL"):
-        return Path(os.environ["NEEDLE_ID_REAL"])
-    repo = Path(__file__).resolve().parents[1]
-    for up in repo.parents:
-        if (up / "shared" / "real").is_dir():
-            return up / "shared" / "real"
-    return repo.parent / "shared" / "real"
-
-
-REAL = _find_real()
 pytestmark = [
     pytest.mark.realdata,
     pytest.mark.skipif(not (REAL / "phantom-frames").is_dir() or not (REAL / "gelatin-video").is_dir(),
