@@ -33,3 +33,16 @@ def frictionless(name: str):
 def gelatin_nf():
     """Frictionless gelatin preset."""
     return frictionless("gelatin")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A 2-worker Dask LocalCluster on loopback (one per test module), always closed."""
+    from needle_id.pipeline.executor import DaskExecutor
+
+    ex = DaskExecutor(workers=2, dashboard=False)
+    try:
+        ex.client.wait_for_workers(2, timeout=60)
+        yield ex
+    finally:
+        ex.close()

@@ -102,16 +102,6 @@ def fake(monkeypatch, tmp_path):
     return make
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    ex = DaskExecutor(workers=2, dashboard=False)
-    try:
-        ex.client.wait_for_workers(2, timeout=60)
-        yield ex
-    finally:
-        ex.close()
-
-
 def _statuses(run):
     return {d.name: {n: o.status for n, o in d.outcomes.items()} for d in run.datasets}
 

@@ -19,16 +19,6 @@ from needle_id.pipeline.executor import DaskExecutor, GraphJob, SyncExecutor, ma
 pytestmark = pytest.mark.timeout(240)
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    ex = DaskExecutor(workers=2, dashboard=False)
-    try:
-        ex.client.wait_for_workers(2, timeout=60)
-        yield ex
-    finally:
-        ex.close()
-
-
 def _wait_for(path: Path, timeout: float = 30.0) -> bool:
     t = time.monotonic()
     while not path.exists():

@@ -16,23 +16,6 @@ from .kernel_step import herm2, mode_values
 __all__ = ["base_forces"]
 
 
-@njit(cache=True, inline="always")
-def _herm_vec(vals, ders, step, x, out):
-    nmax = vals.shape[0] - 1
-    k = int(x / step)
-    if k < 0:
-        k = 0
-    if k > nmax - 1:
-        k = nmax - 1
-    t = (x - k * step) / step
-    h00 = (1 + 2 * t) * (1 - t) ** 2
-    h10 = t * (1 - t) ** 2 * step
-    h01 = t * t * (3 - 2 * t)
-    h11 = t * t * (t - 1) * step
-    for i in range(vals.shape[1]):
-        out[i] = h00 * vals[k, i] + h10 * ders[k, i] + h01 * vals[k + 1, i] + h11 * ders[k + 1, i]
-
-
 @njit(cache=True)
 def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, tabs, tmpl, par, bext):
     """Tip deflection, slope, friction force and carrier Fx, Fy, Mz per node.
@@ -78,8 +61,8 @@ def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, 
             Wi = (-gam[i] * np.cos(z) + np.sin(z)
                   + 0.5 * (gm1[i] * np.exp(z - beta[i]) + (gam[i] + 1.0) * np.exp(-z))) / kap[i]
             we += Wi * phi[k, i]
-        _herm_vec(a0, da0, tstep, x, a0X)
-        _herm_vec(a1, da1, tstep, x, a1X)
+        herm2(a0, da0, tstep, x, a0X)
+        herm2(a1, da1, tstep, x, a1X)
         a0p = 0.0
         a1p = 0.0
         a0v = 0.0
@@ -141,12 +124,12 @@ def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, 
         elif has_t:
             lo = min(max(l - x - dist_t - len_t, 0.0), l)
             hi = min(max(l - x - dist_t, 0.0), l)
-            _herm_vec(a0, da0, tstep, l - lo, s0)
-            _herm_vec(a0, da0, tstep, l - hi, s1)
+            herm2(a0, da0, tstep, l - lo, s0)
+            herm2(a0, da0, tstep, l - hi, s1)
             for i in range(n):
                 templ_y -= kdist * (s0[i] - s1[i]) * phi[k, i]
-            _herm_vec(a1, da1, tstep, l - lo, s0)
-            _herm_vec(a1, da1, tstep, l - hi, s1)
+            herm2(a1, da1, tstep, l - lo, s0)
+            herm2(a1, da1, tstep, l - hi, s1)
             for i in range(n):
                 templ_m -= kdist * (s0[i] - s1[i]) * phi[k, i]
         q = qf[k]

@@ -21,18 +21,22 @@ def state_size(n: int) -> int:
 
 
 @njit(cache=True, inline="always")
-def herm(vals, ders, step, x, out):
-    nmax = vals.shape[0] - 1
+def _hermite_cell(nmax, step, x):
+    """Cell index k of ``x`` on a grid of ``nmax + 1`` nodes and the cubic Hermite weights."""
     k = int(x / step)
     if k < 0:
         k = 0
     if k > nmax - 1:
         k = nmax - 1
     t = (x - k * step) / step
-    h00 = (1 + 2 * t) * (1 - t) ** 2
-    h10 = t * (1 - t) ** 2 * step
-    h01 = t * t * (3 - 2 * t)
-    h11 = t * t * (t - 1) * step
+    return (k, (1 + 2 * t) * (1 - t) ** 2, t * (1 - t) ** 2 * step, t * t * (3 - 2 * t),
+            t * t * (t - 1) * step)
+
+
+@njit(cache=True, inline="always")
+def herm(vals, ders, step, x, out):
+    """Cubic Hermite interpolation of a table of matrices (first axis = grid)."""
+    k, h00, h10, h01, h11 = _hermite_cell(vals.shape[0] - 1, step, x)
     n = vals.shape[1]
     for i in range(n):
         for j in range(n):
@@ -43,17 +47,7 @@ def herm(vals, ders, step, x, out):
 @njit(cache=True, inline="always")
 def herm2(vals, ders, step, x, out):
     """Cubic Hermite interpolation of a table of vectors (first axis = grid)."""
-    nmax = vals.shape[0] - 1
-    k = int(x / step)
-    if k < 0:
-        k = 0
-    if k > nmax - 1:
-        k = nmax - 1
-    t = (x - k * step) / step
-    h00 = (1 + 2 * t) * (1 - t) ** 2
-    h10 = t * (1 - t) ** 2 * step
-    h01 = t * t * (3 - 2 * t)
-    h11 = t * t * (t - 1) * step
+    k, h00, h10, h01, h11 = _hermite_cell(vals.shape[0] - 1, step, x)
     for i in range(vals.shape[1]):
         out[i] = h00 * vals[k, i] + h10 * ders[k, i] + h01 * vals[k + 1, i] + h11 * ders[k + 1, i]
 
