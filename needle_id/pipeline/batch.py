@@ -27,7 +27,7 @@ from typing import Any, Sequence
 from .. import __version__
 from ..errors import NeedleIdError
 from ..io.atomic import write_json
-from .catalogue import catalogue_records, write_records
+from .catalogue import catalogue_records, create_catalogue, write_records
 from .executor import DaskExecutor, Executor, GraphJob, make_executor, run_jobs, stage_kind
 from .runner import StageOutcome
 
@@ -216,6 +216,7 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
     cfg = load_pipeline(pipeline)
     out_root = Path(out).resolve()
     cat = Path(catalogue).resolve() if catalogue is not None else out_root / "catalogue.sqlite"
+    create_catalogue(cat)
     commit = _git_commit()
     jobs: list[GraphJob] = []
     early: dict[str, DatasetResult] = {}

@@ -26,7 +26,7 @@ import pandas as pd
 
 from ..errors import NeedleIdError
 
-__all__ = ["COLUMNS", "catalogue_records", "write_records", "read_catalogue", "parse_where",
+__all__ = ["COLUMNS", "catalogue_records", "create_catalogue", "write_records", "read_catalogue", "parse_where",
            "table1_entries"]
 
 #: columns of the ``parameters`` table, in order
@@ -89,6 +89,20 @@ def _connect(path: Path) -> sqlite3.Connection:
     con = sqlite3.connect(str(path), timeout=60.0, isolation_level=None)
     con.execute("PRAGMA busy_timeout = 60000")
     return con
+
+
+def create_catalogue(path: str | Path) -> Path:
+    """Create the catalogue's (empty) table at ``path`` unless it exists; returns the path.
+
+    A batch run calls this first, so its catalogue can be read even when no dataset
+    of the run finished (an empty table, not a missing file).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with closing(_connect(path)) as con:
+        con.execute("PRAGMA journal_mode = WAL")
+        con.execute(_SCHEMA)
+    return path
 
 
 def write_records(path: str | Path, rows: Sequence[Mapping[str, Any]],
