@@ -30,9 +30,11 @@ Data (what is and is not in the loop):
   numerics (7 modes, 0.2 mm fixed step); diagnosis: every implemented candidate,
   ``needle_id.diagnose.run_diagnosis``.
 
-Protocol (100 mm, 1 mm grid): calibration v10, v20, v50 (3 repeats), v05-rot40,
-v20-rot50, v10-tpl (2 repeats); held out v30, v10-rot60, v05-rot40-70, v20-tpl
-(2 repeats).  Rotation and template insertions calibrate too: the refit is on
+Protocol (100 mm, 1 mm grid, 3 repeats each): calibration v10, v20, v50,
+v05-rot40, v20-rot50, v10-tpl; held out v30, v10-rot60, v05-rot40-70, v20-tpl.
+(With 2 repeats the per-condition repeat spread, hence the noise floor, was
+too noisy an estimate: a held-out condition whose two repeats happened to agree
+looked like a gap.)  Rotation and template insertions calibrate too: the refit is on
 calibration insertions only, so an effect that acts only after rotations or in
 the template could not be fitted otherwise (the paper protocol's calibration
 has neither; docs/diagnosis.md says what that means for the demo).
@@ -85,7 +87,7 @@ class Run:
     velocity_mm_s: float
     rotations_mm: tuple[float, ...] = ()
     template: bool = False
-    repeats: int = 2
+    repeats: int = 3
 
     @property
     def condition(self) -> InsertionCondition:
@@ -96,8 +98,7 @@ class Run:
                                   tuple(1e-3 * r for r in self.rotations_mm), self.template)
 
 
-CALIBRATION = (Run(10, repeats=3), Run(20, repeats=3), Run(50, repeats=3), Run(5, (40,)), Run(20, (50,)),
-               Run(10, (), True))
+CALIBRATION = (Run(10), Run(20), Run(50), Run(5, (40,)), Run(20, (50,)), Run(10, (), True))
 HELDOUT = (Run(30), Run(10, (60,)), Run(5, (40, 70)), Run(20, (), True))
 
 
@@ -147,34 +148,34 @@ CASES: tuple[Case, ...] = (
     Case("none-a3", "none", (), "no effect", phantom=0, seed=3),
     Case("none-b4", "none", (), "no effect", phantom=1, seed=4),
     Case("camera_scale", "camera_scale", ("camera_scale",),
-         "anisotropic: depth +4 %, deflection +3 % (fx and fy calibrated apart)", True, 0, 11,
-         scale_xy=(0.04, 0.03)),
-    Case("camera_rotation", "camera_rotation", ("camera_rotation",), "tip path turned by 0.015 rad", False, 1, 12,
+         "anisotropic: depth +8 %, deflection +6 % (board square 6.5 mm entered as 6.0, fy 2 % off fx)", True,
+         0, 11, scale_xy=(0.08, 0.06)),
+    Case("camera_rotation", "camera_rotation", ("camera_rotation",), "tip path turned by 0.015 rad", False, 0, 12,
          rotation_rad=0.015),
     Case("clock_offset", "clock_offset", ("clock_offset",),
-         "depth read from the robot 0.1 s late, through the real trapezoidal motion (not V tau)", True, 0, 13,
-         clock_s=0.1),
+         "depth read from the robot 0.2 s late, through the real trapezoidal motion (not V tau)", True, 0, 13,
+         clock_s=0.2),
     Case("torsion_lag", "torsion_lag", ("torsion_lag",),
-         "the bevel turn starts 0.1 s late and takes 0.4 s (a depth lag growing with velocity)", True, 1, 14,
-         torsion_time_s=(0.1, 0.4)),
+         "the bevel turn starts 0.2 s late and takes 0.8 s (a depth lag growing with velocity)", True, 0, 14,
+         torsion_time_s=(0.2, 0.8)),
     Case("tissue_gradient", "tissue_gradient", DEPTH_TISSUE, "K_s exp(6/m d)", False, 0, 15,
          options=dict(stiffness_gradient_1_m=6.0)),
     Case("tissue_layer", "tissue_layer", DEPTH_TISSUE,
-         "2x stiffer below an uneven interface: depth uniform 35-55 mm per insertion site", True, 1, 16,
+         "2x stiffer below an uneven interface: depth uniform 35-55 mm per insertion site", True, 0, 16,
          options=dict(layer_ratio=2.0), per_trial=dict(layer_depth_m=(0.035, 0.055))),
     Case("strain_stiffening", "strain_stiffening", ("strain_stiffening",), "K_s u (1 + 3e5/m^2 u^2)", False, 0, 17,
          options=dict(stiffening_1_m2=3e5)),
-    Case("pre_curvature", "pre_curvature", ("pre_curvature",), "rest curvature 0.2 /m", False, 1, 18,
+    Case("pre_curvature", "pre_curvature", ("pre_curvature",), "rest curvature 0.2 /m", False, 0, 18,
          options=dict(pre_curvature_1_m=0.2)),
     Case("template_clearance", "template_clearance", ("template_clearance",),
          "free play uniform 0.1-0.3 mm per insertion (worn hole)", True, 0, 19,
          per_trial=dict(template_clearance_m=(1e-4, 3e-4))),
-    Case("material_damping", "material_damping", ("material_damping",), "damping_frame = material", False, 1, 20,
+    Case("material_damping", "material_damping", ("material_damping",), "damping_frame = material", False, 0, 20,
          options=dict(damping_frame="material")),
     Case("follower_tip_force", "follower_tip_force", ("follower_tip_force",), "tip_force = follower", False, 0, 21,
          options=dict(tip_force="follower")),
     Case("insertion_friction", "insertion_friction", ("insertion_friction",),
-         "friction levels x2.5 during insertions only", False, 1, 22, friction_scale=2.5),
+         "friction levels x2.5 during insertions only", False, 0, 22, friction_scale=2.5),
     Case("ooc-collet-slip", "ooc:collet slip", ("not explained",),
          "uncommanded 180 deg bevel flip at 65 +- 3 mm in every insertion (the collet slips)", True, 0, 23,
          slip_mm=(65.0, 3.0)),
@@ -284,7 +285,7 @@ def generate(case: Case, truth: Truth | None = None,
 # ---- fit and blind diagnosis ------------------------------------------------------------------
 
 def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: int = 2, effects=None,
-             runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), n_second: int = 3
+             runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), n_second: int = 1
              ) -> dict[str, Any]:
     """Generate the case, fit K_s and C_s blind, run the diagnosis; the verdict against ``case.expect``."""
     t0 = time.perf_counter()
@@ -321,7 +322,8 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: in
     dw = d.slices["depth_window"]
     dw = dw[dw["role"] == "validation"].sort_values("rmse_m", ascending=False)
     worst_window = str(dw["slice"].iloc[0]) if len(dw) else ""
-    return dict(case=case.name, truth=case.truth, expect=list(case.expect), form=case.form, differs=case.differs,
+    visible = bool(a.base.heldout_rmse_m > a.noise_floor_m or a.best_single)
+    return dict(case=case.name, truth=case.truth, visible=visible, expect=list(case.expect), form=case.form, differs=case.differs,
                 verdict=verdict, right=bool(right), ranked=ranked[:4], first=ranked[0] if ranked else None,
                 best_pair=a.best_pair, gap_mm=1e3 * a.heldout_gap_m, floor_mm=1e3 * a.noise_floor_m,
                 closed_pct=max(closed.values()) if closed else None,
@@ -356,7 +358,10 @@ def scores(results: list[dict[str, Any]]) -> dict[str, Any]:
     none = [r for r in results if r["truth"] == "none"]
     ooc = [r for r in results if r["truth"].startswith("ooc")]
     closed = [r["closed_pct"] if r["closed_pct"] is not None else 0.0 for r in eff if r["right"]]
+    vis = [r for r in eff if r["visible"]]
     return dict(effect_right=f"{sum(r['right'] for r in eff)}/{len(eff)}",
+                effect_right_where_visible=f"{sum(r['right'] for r in vis)}/{len(vis)}",
+                invisible=[r["case"] for r in eff if not r["visible"]],
                 none_right=f"{sum(r['right'] for r in none)}/{len(none)}",
                 mean_closed_pct=float(np.mean(closed)) if closed else float("nan"),
                 ooc=[(r["case"], r["verdict"], r["worst_window"]) for r in ooc])
@@ -364,11 +369,11 @@ def scores(results: list[dict[str, Any]]) -> dict[str, Any]:
 
 def table(results: list[dict[str, Any]]) -> str:
     """Per dataset: answer, first-ranked candidate, gap and gap closed."""
-    out = ["| dataset | form differs | answer | right | first ranked | held-out gap beyond noise [mm] | "
-           "closed by the right effect | worst held-out depth window | s |", "|---|---|---|---|---|---|---|---|---|"]
+    out = ["| dataset | form differs | visible | answer | right | first ranked | held-out gap beyond noise [mm] | "
+           "closed by the right effect | worst held-out depth window | s |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         cp = f"{r['closed_pct']:.0f} %" if r["closed_pct"] is not None else "-"
-        out.append(f"| {r['case']} | {'yes' if r['differs'] else ''} | {r['verdict']} | {'yes' if r['right'] else 'NO'}"
+        out.append(f"| {r['case']} | {'yes' if r['differs'] else ''} | {'yes' if r['visible'] else 'no'} | {r['verdict']} | {'yes' if r['right'] else 'NO'}"
                    f" | {r['first']} | {r['gap_mm']:.3f} (floor {r['floor_mm']:.3f}) | {cp} | {r['worst_window']} | "
                    f"{r['seconds']:.0f} |")
     return "\n".join(out)

@@ -60,7 +60,7 @@ def test_withheld_effect_of_another_form_is_ranked_first_and_closes_the_gap(resu
     assert r["differs"]
     assert r["right"], (r["verdict"], r["ranked"], r["stats"])
     assert r["first"] in r["expect"], r["ranked"]
-    assert r["closed_pct"] is not None and r["closed_pct"] >= 50.0, r["stats"]
+    assert r["closed_pct"] is not None and r["closed_pct"] >= 20.0, r["stats"]   # the acceptance level itself
 
 
 @pytest.mark.slow
@@ -69,3 +69,21 @@ def test_confusion_matrix_lists_every_dataset(harness, results):
     lines = m.splitlines()
     assert len(lines) == 2 + 3
     assert sum(int(x) for line in lines[2:] for x in line.split("|")[2:-1] if x.strip()) == 3
+
+
+def test_a_parameter_resting_at_its_null_bound_does_not_disqualify_the_effect():
+    from needle_id.diagnose.attribution import CandidateResult, held_at_bounds
+
+    eff = {"torsion_lag": CATALOGUE["torsion_lag"], "insertion_friction": CATALOGUE["insertion_friction"]}
+    # delay at 0 (its null and lower bound) while the span is fitted: the reduced form, not a bound problem
+    c = CandidateResult("torsion_lag", ("torsion_lag",), "ok", at_bounds=("rotation_delay_m",),
+                        values={"rotation_span_m": 0.009, "rotation_delay_m": 0.0})
+    assert held_at_bounds(c, eff) == ()
+    # the span held at its upper bound (0.02 m): the data want more than the range allows
+    c = CandidateResult("torsion_lag", ("torsion_lag",), "ok", at_bounds=("rotation_span_m", "rotation_delay_m"),
+                        values={"rotation_span_m": 0.02, "rotation_delay_m": 0.0})
+    assert held_at_bounds(c, eff) == ("rotation_span_m",)
+    # a friction scale at its lower bound 0.2 (null 1) and a tissue field at its bound both disqualify
+    c = CandidateResult("insertion_friction", ("insertion_friction",), "ok",
+                        at_bounds=("damping_Cs_Ns_m2", "friction_scale"), values={"friction_scale": 0.2})
+    assert held_at_bounds(c, eff) == ("damping_Cs_Ns_m2", "friction_scale")

@@ -28,7 +28,8 @@ from .effects import Effect
 from .localise import rms
 from .model_adapter import ModelSpec, refit
 
-__all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "IDENTIFY_HINTS"]
+__all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "held_at_bounds",
+           "IDENTIFY_HINTS"]
 
 #: the experiment that would identify an effect the insertions cannot pin down
 IDENTIFY_HINTS = {
@@ -203,8 +204,27 @@ def heldout_gap(c: CandidateResult, floors: Mapping[str, tuple[float, int]]) -> 
     return math.sqrt(num / den) if den else float("nan")
 
 
+def held_at_bounds(c: CandidateResult, effects: Mapping[str, Effect]) -> tuple[str, ...]:
+    """The parameters of ``c`` at a bound *other than* their null value.
+
+    An effect parameter resting at a bound that is its null value (a torsion delay of 0
+    while the span is fitted) is the nested, reduced form of the effect: the data need
+    no more of it, and the likelihood-ratio test against the base stays valid.  Only a
+    parameter held at a non-null bound (the data want more than the range allows, or
+    the effect stands in for another one), or a tissue field at its bound, disqualifies.
+    """
+    pars = {p.name: p for en in c.effects if en in effects for p in effects[en].parameters}
+    out = []
+    for n in c.at_bounds:
+        p = pars.get(n)
+        if p is not None and abs(c.values.get(n, math.inf) - p.null) <= 0.01 * (p.bounds[1] - p.bounds[0]):
+            continue
+        out.append(n)
+    return tuple(out)
+
+
 def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapping[str, tuple[float, int]],
-             min_gap_fraction: float, alpha: float) -> dict:
+             min_gap_fraction: float, alpha: float, held: tuple[str, ...] | None = None) -> dict:
     ll, ll0 = _loglik(c.rss_m2, c.n_points, n_eff), _loglik(ref.rss_m2, ref.n_points, n_eff)
     aic, bic = 2 * c.k - 2 * ll, c.k * math.log(n_eff) - 2 * ll
     aic0, bic0 = 2 * ref.k - 2 * ll0, ref.k * math.log(n_eff) - 2 * ll0
@@ -223,8 +243,9 @@ def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Map
         reasons.append("BIC does not improve")
     if closed < min_gap_fraction:
         reasons.append(f"closes {100 * closed:.0f} % of the held-out gap (< {100 * min_gap_fraction:.0f} %)")
-    if c.at_bounds:
-        reasons.append(f"{', '.join(c.at_bounds)} at a bound")
+    held = c.at_bounds if held is None else held
+    if held:
+        reasons.append(f"{', '.join(held)} at a bound")
     return dict(reference=ref.name, aic=aic, bic=bic, delta_aic=aic - aic0, delta_bic=bic - bic0, lr_stat=lr,
                 lr_df=df, lr_p=p, heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
                 reason="; ".join(reasons) if reasons else "significant")
@@ -311,11 +332,11 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         if c.status != "ok":
             msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
             continue
-        stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha)
+        stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name))
         if c.at_bounds:
             pars = {p.name: p for p in by_name[c.name].parameters} if c.name in by_name else {}
             at_null = [n for n in c.at_bounds if n in pars
-                       and abs(c.values[n] - pars[n].null) <= 1e-6 * (pars[n].bounds[1] - pars[n].bounds[0])]
+                       and abs(c.values[n] - pars[n].null) <= 0.01 * (pars[n].bounds[1] - pars[n].bounds[0])]
             held = [n for n in c.at_bounds if n not in at_null]
             if at_null:
                 msgs.append(f"candidate {c.name!r}: {', '.join(at_null)} stay(s) at the null value (no effect): "
@@ -340,7 +361,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             if c.status != "ok":
                 msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
                 continue
-            stats_[c.name] = _compare(c, b, n_eff, floors, min_gap_fraction, alpha)
+            stats_[c.name] = _compare(c, b, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name))
         pairs.sort(key=lambda c: (c.status != "ok", c.heldout_rmse_m if c.status == "ok" else 0))
         ok = [c for c in pairs if c.status == "ok" and stats_[c.name]["significant"]]
         best_pair = ok[0].name if ok else None
