@@ -329,7 +329,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: in
                 closed_pct=max(closed.values()) if closed else None,
                 first_closed_pct=100 * a.stats[ranked[0]]["gap_closed"] if ranked else None,
                 stats={n: {k: a.stats[n][k] for k in ("lr_p", "delta_bic", "gap_closed", "reason")}
-                       for n in ranked[:4]},
+                       for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},
                 worst_window=worst_window, summary=d.summary, messages=d.messages,
                 n_calls=d.n_calls, seconds=time.perf_counter() - t0, data_seconds=t_data)

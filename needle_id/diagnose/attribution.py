@@ -274,7 +274,8 @@ def _intervals(c: CandidateResult, effects: Mapping[str, Effect], inflate: float
 def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence[DeflectionMeasurement],
               roles: Mapping[str, str], start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
               *, workers: int = 2, alpha: float = 0.01, min_gap_fraction: float = 0.2, n_second: int = 3,
-              max_nfev: int = 60, progress: Callable[[str], None] | None = None) -> Attribution:
+              max_nfev: int = 60, equivalent_gap: float = 0.1,
+              progress: Callable[[str], None] | None = None) -> Attribution:
     """Refit the base and every candidate, rank them, then forward-select a second effect.
 
     Parameters
@@ -291,6 +292,9 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         Smallest fraction of the held-out gap (beyond the noise floor) an accepted effect must close.
     n_second : int
         How many of the best other singles are tried as the second effect.
+    equivalent_gap : float
+        Significant candidates closing at least the first-ranked one's fraction of the held-out gap minus
+        this are held-out equivalent to it; among them the best BIC (calibration evidence) is the best single.
     """
     msgs: list[str] = []
     by_name = {e.name: e for e in effects}
@@ -349,6 +353,18 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     ranked = sorted(singles, key=lambda c: (c.status != "ok", -(base.heldout_rmse_m - c.heldout_rmse_m)
                                             if c.status == "ok" else 0))
     sig = [c for c in ranked if c.status == "ok" and stats_[c.name]["significant"]]
+    if sig:
+        # held-out equivalent explanations (gap closed at least that of the first-ranked minus `equivalent_gap`):
+        # the held-out closure saturates once the rest is inside the noise, so the calibration evidence decides
+        top = stats_[sig[0].name]["gap_closed"]
+        near = [c for c in sig if stats_[c.name]["gap_closed"] >= top - equivalent_gap]
+        chosen = min(near, key=lambda c: stats_[c.name]["delta_bic"])
+        if chosen is not sig[0]:
+            msgs.append(f"{chosen.name!r} and {sig[0].name!r} close the held-out gap about equally "
+                        f"({100 * stats_[chosen.name]['gap_closed']:.0f} % vs {100 * stats_[sig[0].name]['gap_closed']:.0f} %); "
+                        f"{chosen.name!r} is taken for its better BIC on the calibration insertions "
+                        f"({stats_[chosen.name]['delta_bic']:.1f} vs {stats_[sig[0].name]['delta_bic']:.1f})")
+        sig = [chosen] + [c for c in sig if c is not chosen]
     best_single = sig[0].name if sig else None
     pairs: list[CandidateResult] = []
     best_pair = None
