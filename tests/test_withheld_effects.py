@@ -43,7 +43,7 @@ def results(harness):
     truth = h.phantom_truth(0)
     base = h.upstream_tissue(truth, 0, "nominal", Path("."))
     cases = {c.name: c for c in h.CASES}
-    return {n: h.run_case(cases[n], base, truth, workers=2, effects=effects, runs=runs, n_second=1)
+    return {n: h.run_case(cases[n], base, truth, workers=2, effects=effects, runs=runs, n_second=0)
             for n in ("none-a1", "tissue_layer", "torsion_lag")}
 
 
