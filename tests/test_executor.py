@@ -182,3 +182,41 @@ def test_an_existing_scheduler_is_the_same_code_path(cluster, tmp_path):
         assert ex.description == f"Dask scheduler {address}"
     assert out["b"].result == {"v": 2} and out["b"].status == "done"
     assert cluster.client.status == "running"           # closing our client left the cluster alone
+
+
+def _worker_state():
+    import cv2
+
+    from needle_id.pipeline import worker
+
+    return dict(setup=worker._SETUP_DONE, malloc=os.environ.get("MALLOC_TRIM_THRESHOLD_"),
+                omp=os.environ.get("OMP_NUM_THREADS"), numba=os.environ.get("NUMBA_NUM_THREADS"),
+                cv2=cv2.getNumThreads())
+
+
+def test_local_workers_have_one_thread_and_plain_malloc(cluster):
+    # distributed's default MALLOC_TRIM_THRESHOLD_ made stage code page-fault (docs/scaling.md)
+    states = list(cluster.client.run(_worker_state).values())
+    assert len(states) == 2
+    for st in states:
+        assert st["malloc"] is None and st["omp"] == "1" and st["numba"] == "1" and st["cv2"] == 1
+        assert st["setup"]["on_worker"] and not st["setup"]["malloc_adjusted"]
+
+
+def test_workers_of_an_existing_cluster_get_their_malloc_thresholds_restored():
+    from distributed import Client, LocalCluster
+
+    # a cluster started by someone else, with distributed's default nanny environment
+    with LocalCluster(n_workers=1, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as lc, \
+            Client(lc) as c:
+        assert list(c.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_").values()) == ["65536"]
+        with make_executor(scheduler=lc.scheduler_address) as ex:
+            ex.start()
+            (st,) = ex.client.run(_worker_state).values()
+    assert st["setup"]["malloc_adjusted"] and st["cv2"] == 1
+
+
+def test_the_in_process_executor_leaves_this_process_alone():
+    from needle_id.pipeline.worker import worker_setup
+
+    assert worker_setup() == {"on_worker": False}

@@ -120,13 +120,19 @@ class DaskExecutor(Executor):
         Serve the Dask dashboard of the local cluster.
     host : str
         Interface of the local cluster (loopback by default).
+    warm_up : bool
+        Import the stage code in every worker as soon as it is up (a task per
+        worker), so the first stage of each worker does not pay for it.
 
-    The cluster starts at the first :meth:`compute`, so a run that finds every
+    Every worker gets :class:`~needle_id.pipeline.worker.WorkerSetup` (OpenCV on one thread; glibc's malloc
+    thresholds back to plain-process values when the worker's nanny set
+    ``MALLOC_TRIM_THRESHOLD_``).  The cluster starts at the first :meth:`compute`, so a run that finds every
     stage cached starts none.
     """
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None, *,
-                 processes: bool = True, dashboard: bool = True, host: str = "127.0.0.1") -> None:
+                 processes: bool = True, dashboard: bool = True, host: str = "127.0.0.1",
+                 warm_up: bool = True) -> None:
         if workers is not None and workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers or os.cpu_count() or 1
@@ -134,8 +140,10 @@ class DaskExecutor(Executor):
         self.processes = processes
         self.dashboard = dashboard
         self.host = host
+        self.warm_up = warm_up
         self._cluster: Any = None
         self._client: Any = None
+        self._warm: list[Any] = []
 
     @property
     def client(self) -> Any:
@@ -143,16 +151,36 @@ class DaskExecutor(Executor):
         if self._client is None:
             from distributed import Client, LocalCluster
 
+            import dask
+
+            from .worker import WORKER_ENV, WorkerSetup, _warm_up
+
             if self.scheduler is not None:
                 self._client = Client(self.scheduler, timeout="30s")
             else:
-                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
-                                             processes=self.processes, host=self.host,
-                                             dashboard_address=":8787" if self.dashboard else None)
+                # The nanny's default environment sets MALLOC_TRIM_THRESHOLD_, which costs
+                # stage code 20-40 % more CPU in page faults (docs/scaling.md): ours has
+                # only the one-thread limits.
+                with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV)}):
+                    self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
+                                                 processes=self.processes, host=self.host,
+                                                 dashboard_address=":8787" if self.dashboard else None)
                 self._client = Client(self._cluster)
                 # all workers up before the first tasks, or they queue on the first one
                 self._client.wait_for_workers(self.workers, timeout=120)
+            self._client.register_plugin(WorkerSetup(), name=WorkerSetup.name)
+            if self.warm_up:
+                # imports in every worker while the client still hashes inputs (futures kept
+                # until the first compute, so they are not cancelled)
+                self._warm = [self._client.submit(_warm_up, workers=[w], allow_other_workers=False,
+                                                  pure=False, key=f"needle-id-warm-up-{w}")
+                              for w in self._client.scheduler_info()["workers"]]
         return self._client
+
+    def start(self) -> "DaskExecutor":
+        """Start (or connect to) the cluster now, e.g. so workers warm up while the client works."""
+        self.client
+        return self
 
     @property
     def started(self) -> bool:
@@ -165,6 +193,7 @@ class DaskExecutor(Executor):
 
         keys = list(tasks)
         futures = self.client.compute([tasks[k] for k in keys], optimize_graph=False)
+        self._warm = []
         by_future = {f.key: k for f, k in zip(futures, keys)}
         out: dict[str, Any] = {}
         for fut in as_completed(futures):
@@ -193,6 +222,7 @@ class DaskExecutor(Executor):
             f"Dask LocalCluster, {self.workers} worker thread(s)"
 
     def close(self) -> None:
+        self._warm = []
         if self._client is not None:
             self._client.close(timeout=20)
             self._client = None
@@ -266,36 +296,10 @@ class _StageTask:
         self.stage, self.key, self.folder, self.known, self.deps = stage, key, folder, known, deps
 
 
-_ON_WORKER_LIMITED = False
-
-
-def _one_thread_per_worker() -> None:
-    """On a Dask worker (one task at a time per core), OpenCV gets one thread too.
-
-    distributed already sets OMP/MKL/OpenBLAS to one thread in its workers;
-    OpenCV's own pool would otherwise start a thread per core in every worker
-    and oversubscribe the cores.
-    """
-    global _ON_WORKER_LIMITED
-    if _ON_WORKER_LIMITED:
-        return
-    _ON_WORKER_LIMITED = True
-    try:
-        from distributed import get_worker
-
-        get_worker()
-    except (ImportError, ValueError):
-        return                                   # not on a worker: leave this process alone
-    try:
-        import cv2
-
-        cv2.setNumThreads(1)
-    except ImportError:  # pragma: no cover - cv2 is a dependency
-        pass
-
-
 def _run_stage_task(task: _StageTask, *pending: StageOutcome) -> StageOutcome:
-    _one_thread_per_worker()
+    from .worker import worker_setup
+
+    worker_setup()                      # (the plugin did it already; a no-op then)
     # Dask recomputes a task whose result was lost with its worker: the stage cache makes that free.
     hit = cached_outcome(task.stage, task.key, task.folder)
     if hit is not None:

@@ -1,0 +1,109 @@
+"""Set-up of the Dask workers that run stage tasks: threads, malloc, imports.
+
+Measured on this machine (``docs/scaling.md``): with distributed's default nanny
+environment, stage code took 20-40 % more CPU in a worker than in a plain
+process, all of it in page faults caused by ``MALLOC_TRIM_THRESHOLD_``; with the
+settings here, a worker runs the same stage within a few per cent of a plain
+process.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from typing import Any
+
+from distributed.diagnostics.plugin import WorkerPlugin
+
+__all__ = ["WORKER_ENV", "WorkerSetup", "worker_setup"]
+
+#: Environment of the local cluster's worker processes (set before they start): one
+#: thread for the BLAS libraries and numba, as distributed's default, but not its
+#: ``MALLOC_TRIM_THRESHOLD_=65536``.  Setting that variable switches off glibc's
+#: dynamic mmap threshold, so every array above 128 kB is a fresh ``mmap`` whose pages
+#: fault in one by one: measured here, 93,000-194,000 minor faults and +20-40 % CPU per
+#: stage (tracking, relaxation) against under 4,000 faults in a plain process.
+WORKER_ENV: dict[str, str] = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                              "NUMBA_NUM_THREADS": "1"}
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3     # glibc mallopt parameters (malloc.h)
+_SETUP_DONE: dict[str, Any] | None = None
+
+
+def _on_worker() -> bool:
+    try:
+        from distributed import get_worker
+
+        get_worker()
+    except (ImportError, ValueError):
+        return False
+    return True
+
+
+def worker_setup(on_worker: bool | None = None) -> dict[str, Any]:
+    """Make this Dask worker process run stage code as fast as a plain process (idempotent).
+
+    * OpenCV gets one thread (one task at a time per core; distributed already
+      limits OMP/MKL/OpenBLAS).
+    * When ``MALLOC_TRIM_THRESHOLD_`` is set (a nanny with distributed's default
+      environment, e.g. ``dask worker`` of an existing cluster), glibc's mmap and
+      trim thresholds are raised to the values its dynamic threshold reaches in a
+      plain process (32 MiB, 64 MiB), so large temporary arrays reuse heap memory
+      instead of page-faulting fresh ``mmap`` pages.
+
+    Parameters
+    ----------
+    on_worker : bool, optional
+        Whether this process is a Dask worker (default: ask distributed, which
+        knows only inside a task).
+
+    Returns what was done (for tests and logs).  Outside a worker it does nothing.
+    """
+    global _SETUP_DONE
+    if _SETUP_DONE is not None:
+        return _SETUP_DONE
+    if not (_on_worker() if on_worker is None else on_worker):
+        return {"on_worker": False}
+    done: dict[str, Any] = {"on_worker": True, "malloc_adjusted": False}
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+        done["cv2_threads"] = cv2.getNumThreads()
+    except ImportError:  # pragma: no cover - cv2 is a dependency
+        pass
+    if "MALLOC_TRIM_THRESHOLD_" in os.environ and sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL("libc.so.6")
+            done["malloc_adjusted"] = bool(libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)) and \
+                bool(libc.mallopt(_M_TRIM_THRESHOLD, 64 << 20))
+        except (OSError, AttributeError):        # not glibc: leave malloc alone
+            pass
+    _SETUP_DONE = done
+    return done
+
+
+class WorkerSetup(WorkerPlugin):
+    """Dask worker plugin running :func:`worker_setup` on every (also restarted) worker."""
+
+    name = "needle-id-worker-setup"
+
+    def setup(self, worker: Any) -> None:
+        """Called by distributed when the plugin is registered or a worker starts."""
+        worker_setup(on_worker=True)
+
+    def teardown(self, worker: Any) -> None:
+        """Nothing to release."""
+
+
+def _warm_up() -> float:
+    """Import the code the stages run (seconds taken); a task sent to each new worker."""
+    t = time.perf_counter()
+    worker_setup()
+    import needle_id.pipeline.stages  # noqa: F401  (pulls in identify, tracking, the model)
+    import needle_id.pipeline.validation_stage  # noqa: F401
+    import needle_id.reports.fit_report  # noqa: F401
+    return time.perf_counter() - t
