@@ -1,24 +1,30 @@
-"""Batch processing on Dask: 1 vs 2 workers, Dask overhead, and the demo fit on 2 workers.
+"""Batch processing on Dask: 1 vs 2 workers, Dask's overhead against a plain loop, robust to load.
 
-Usage (from the repository root; takes ~10-15 min on a 2-core machine)::
+Usage (from the repository root; ~10-20 min on a shared 2-core machine)::
 
-    nice -n 10 python benchmarks/bench_batch.py [--work /tmp/needle-id-bench-batch] [--n 4]
+    nice -n 10 python benchmarks/bench_batch.py [--work DIR] [--n 4] [--repeats 3] [--demo]
 
-1. Makes ``--n`` small virtual-rig datasets (once; kept in ``--work``) with
+1. Makes ``--n`` (>= 4) small virtual-rig datasets once (kept in ``--work``) with
    ``needle-id dataset synth`` from ``datasets/truth/demo-gelatin.toml`` with a
    reduced protocol (4 insertions of 60 mm, 4 cutting runs, 2 relaxations, a 60 s
-   friction sweep) and seeds 1..n, and a light pipeline (1 start, no profile intervals).
-2. Fits them all, cold, three ways: a plain sequential loop over the stages (no
-   Dask: the runner's own stage functions called one after the other, in a fresh
-   process with a Dask worker's thread limits), ``needle-id batch`` on a 1-worker
-   LocalCluster, and on a 2-worker one.  The sum of the stage functions' own
-   times is printed beside each wall time (wall minus it = scheduling overhead).
-   Prints wall times, the speed-up 1 -> 2 workers (target >= 1.7x) and the Dask
-   overhead on 1 worker against the plain loop (target <= 10 %).
-3. In a fresh process: ``needle-id fit datasets/demo-gelatin`` cold and cached on
-   2 workers, with the peak RSS of the client and of each worker.
+   friction sweep), seeds 1..n, and a light pipeline (1 start, no profile intervals).
+2. Fits them all, cold, three ways, each in a fresh process (which pays its own
+   imports and cluster start): ``plain`` -- a sequential loop calling the runner's
+   stage functions one after the other, no Dask, with a worker's thread limits;
+   ``w1`` -- ``run_batch`` on a 1-worker LocalCluster; ``w2`` -- on 2 workers.
+   The three are interleaved ``--repeats`` times (round r runs them in a rotated
+   order) so that a change of load hits all of them; medians are printed, and the
+   ratios within each round (paired) as well.
+3. For every run: wall time, the CPU time of the whole process tree (client,
+   scheduler, workers; from ``RUSAGE_CHILDREN``), the load average before and
+   after, and per stage the wall and the CPU time of the thread that ran it.
+   CPU times hardly depend on the load; with them, the per-stage table says
+   whether a stage costs the same inside a worker as in the plain loop, and the
+   concurrency (sum of stage walls / batch wall) whether 2 workers overlap.
+4. ``--demo``: ``needle-id fit datasets/demo-gelatin`` cold and cached on 2 workers,
+   peak RSS of client and workers.
 
-Times are wall-clock on a shared machine: compare the ratios of one run.
+Times are wall-clock on a shared machine: compare ratios of one run.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import os
 import re
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -113,17 +120,21 @@ def make_datasets(work: Path, n: int) -> list[Path]:
     return out
 
 
-def plain_loop(datasets: list[Path], pipeline: Path, out: Path) -> float:
-    """Every stage of every dataset, one after the other, no Dask (the pre-Dask runner)."""
+def plain_loop(datasets: list[Path], pipeline: Path, out: Path) -> list[tuple[str, float, float]]:
+    """Every stage of every dataset, one after the other, no Dask (the pre-Dask runner).
+
+    Returns (stage, wall s, thread CPU s) of every stage.
+    """
     from needle_id.data import open_dataset
     from needle_id.pipeline.batch import _finish, _input_hash
-    from needle_id.pipeline.catalogue import write_records
+    from needle_id.pipeline.catalogue import create_catalogue, write_records
     from needle_id.pipeline.config import load_pipeline
     from needle_id.pipeline.runner import _order, execute_stage, stage_key_of
     from needle_id.pipeline.stages import build_stages
 
-    t = time.perf_counter()
+    times = []
     cfg = load_pipeline(pipeline)
+    create_catalogue(out / "catalogue.sqlite")
     for d in datasets:
         ds = open_dataset(d)
         o = (out / ds.name).resolve()
@@ -131,23 +142,31 @@ def plain_loop(datasets: list[Path], pipeline: Path, out: Path) -> float:
         keys, outcomes = {}, {}
         for st in _order(stages):
             keys[st.name] = stage_key_of(st, keys)[0]
+            w, c = time.perf_counter(), time.thread_time()
             outcomes[st.name] = execute_stage(st, keys[st.name], o / "stages" / st.name, outcomes)
+            times.append((st.name, time.perf_counter() - w, time.thread_time() - c))
             assert outcomes[st.name].status == "done", outcomes[st.name].message
         res = _finish(ds, cfg, o, _input_hash(ds, stages), None, outcomes)
         write_records(out / "catalogue.sqlite", res["rows"])
-    return time.perf_counter() - t
+    return times
 
 
-def batch(datasets: list[Path], pipeline: Path, out: Path, workers: int) -> float:
+def batch(datasets: list[Path], pipeline: Path, out: Path, workers: int) -> dict:
+    """``run_batch`` on a ``workers``-worker LocalCluster: stage times and the task stream."""
+    from needle_id.pipeline import executor
     from needle_id.pipeline.batch import run_batch
     from needle_id.pipeline.executor import DaskExecutor
 
-    t = time.perf_counter()
+    from distributed import get_task_stream
+
     with DaskExecutor(workers=workers, dashboard=False) as ex:
-        run = run_batch(datasets, pipeline, out, executor=ex, progress=False)
-    secs = time.perf_counter() - t
+        with get_task_stream(ex.client) as ts:
+            run = run_batch(datasets, pipeline, out, executor=ex, progress=False)
+        times = [t for v in ex.client.run(lambda: executor.TASK_TIMES).values() for t in v]
+    stream = [(ss["start"], ss["stop"]) for s in ts.data if not str(s.get("key", "")).startswith("needle-id-warm")
+              for ss in s.get("startstops", ()) if ss.get("action") == "compute"]
     assert run.ok, [d.errors for d in run.datasets]
-    return secs
+    return dict(times=times, stream=stream)
 
 
 def demo_part(work: Path) -> dict:
@@ -184,69 +203,118 @@ def demo_part(work: Path) -> dict:
                 stage_s=stage_s)
 
 
-def stage_sum(out: Path) -> float:
-    """Sum of the stage functions' own times in an output root (compute, without scheduling)."""
-    return sum(json.loads(f.read_text())["seconds"] for f in out.glob("*/stages/*/stage.json"))
+def kind(name: str) -> str:
+    return "track" if name.startswith("track-") else name
+
+
+def median(v: list[float]) -> float:
+    return statistics.median(v) if v else float("nan")
+
+
+def run_part(mode: str, args: argparse.Namespace, out: Path) -> dict:
+    """One cold run of ``mode`` in a fresh process: wall, CPU of the whole process tree, loads, stage times."""
+    shutil.rmtree(out, ignore_errors=True)
+    env = dict(os.environ)
+    if mode == "plain":   # the thread limits of a Dask worker (needle_id.pipeline.worker.WORKER_ENV)
+        env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    load0 = os.getloadavg()[0]
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    res = subprocess.run([sys.executable, __file__, "--part", mode, "--out", str(out), "--work", str(args.work),
+                          "--n", str(args.n)], cwd=ROOT, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if res.returncode != 0:
+        raise SystemExit(f"{mode} failed:\n{res.stderr[-3000:]}")
+    d = json.loads(res.stdout.strip().splitlines()[-1])
+    d.update(mode=mode, wall=wall, cpu=r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime,
+             load=(load0, os.getloadavg()[0]))
+    return d
+
+
+def part_main(args: argparse.Namespace) -> None:
+    datasets = make_datasets(args.work, args.n)
+    pipe = args.work / "bench-pipeline.toml"
+    if args.part == "plain":
+        import cv2
+
+        cv2.setNumThreads(1)                     # as in a Dask worker (needle_id.pipeline.worker)
+        print(json.dumps(dict(times=plain_loop(datasets, pipe, args.out), stream=[])))
+    else:
+        print(json.dumps(batch(datasets, pipe, args.out, int(args.part[1:]))))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "needle-id-bench-batch")
     ap.add_argument("--n", type=int, default=4, help="number of datasets (>= 4)")
-    ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of plain, w1, w2")
+    ap.add_argument("--demo", action="store_true", help="also the demo fit on 2 workers (slow)")
     ap.add_argument("--demo-part", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--plain-part", type=Path, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--part", choices=("plain", "w1", "w2"), default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--out", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     if args.demo_part:
         print(json.dumps(demo_part(args.work)))
         return
-    if args.plain_part is not None:
-        import cv2
-
-        cv2.setNumThreads(1)                     # as in a Dask worker (needle_id.pipeline.executor)
-        datasets = make_datasets(args.work, args.n)
-        print(json.dumps(dict(seconds=plain_loop(datasets, args.work / "bench-pipeline.toml", args.plain_part))))
+    if args.part is not None:
+        part_main(args)
         return
-    print(f"needle-id batch benchmark in {args.work}; load average {os.getloadavg()[0]:.1f} "
-          f"on {os.cpu_count()} cores")
-    datasets = make_datasets(args.work, args.n)
-    pipe = args.work / "bench-pipeline.toml"
-    pipe.write_text(PIPELINE)
-    for sub in ("w1", "w2"):
-        shutil.rmtree(args.work / sub, ignore_errors=True)
-    # The plain loop runs in a fresh process with the thread limits a Dask worker has
-    # (OMP/MKL/OpenBLAS 1 thread, set by distributed's nanny), so the comparison is of
-    # the scheduling, not of BLAS threads competing for the two cores.
-    shutil.rmtree(args.work / "plain1", ignore_errors=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    res = subprocess.run([sys.executable, __file__, "--plain-part", str(args.work / "plain1"), "--work",
-                          str(args.work), "--n", str(args.n)], cwd=ROOT, env=env, capture_output=True,
-                         text=True, check=True)
-    t_plain = json.loads(res.stdout.strip().splitlines()[-1])["seconds"]
-    print(f"plain sequential loop (no Dask), {args.n} datasets: {t_plain:7.1f} s  "
-          f"(stages {stage_sum(args.work / 'plain1'):.1f} s)", flush=True)
-    t1 = batch(datasets, pipe, args.work / "w1", 1)
-    print(f"needle-id batch, LocalCluster 1 worker:     {t1:7.1f} s  (stages {stage_sum(args.work / 'w1'):.1f} s; "
-          f"Dask overhead {100 * (t1 / t_plain - 1):+.1f} %, target <= 10 %)", flush=True)
-    t2 = batch(datasets, pipe, args.work / "w2", 2)
-    print(f"needle-id batch, LocalCluster 2 workers:    {t2:7.1f} s  (stages {stage_sum(args.work / 'w2'):.1f} s; "
-          f"speed-up {t1 / t2:.2f}x over 1 worker, target >= 1.7x)", flush=True)
-    print(f"load average now {os.getloadavg()[0]:.1f}")
-    stages = {}
-    for f in (args.work / "w2").glob("*/stages/*/stage.json"):
-        name = f.parent.name
-        kind = "track" if name.startswith("track-") else name
-        stages.setdefault(kind, []).append(json.loads(f.read_text())["seconds"])
-    print("stage times on 2 workers, per stage (median over datasets and insertions):")
-    for k, v in sorted(stages.items()):
-        v = sorted(v)
-        print(f"  {k:>11}: {v[len(v) // 2]:6.2f} s  (n={len(v)})")
-    if not args.skip_demo:
+    if args.n < 4:
+        ap.error("--n must be >= 4")
+    print(f"needle-id batch benchmark in {args.work}: {args.n} datasets, {args.repeats} interleaved rounds; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
+    make_datasets(args.work, args.n)
+    (args.work / "bench-pipeline.toml").write_text(PIPELINE)
+    modes = ["plain", "w1", "w2"]
+    runs: dict[str, list[dict]] = {m: [] for m in modes}
+    for r in range(args.repeats):
+        for m in modes[r % 3:] + modes[:r % 3]:
+            d = run_part(m, args, args.work / f"{m}-r{r}")
+            runs[m].append(d)
+            st = d["times"]
+            print(f"  round {r + 1} {m:>5}: wall {d['wall']:6.1f} s, CPU of all processes {d['cpu']:6.1f} s, "
+                  f"stages wall {sum(t[1] for t in st):6.1f} s / thread CPU {sum(t[2] for t in st):6.1f} s; "
+                  f"load {d['load'][0]:.1f} -> {d['load'][1]:.1f}", flush=True)
+    wall = {m: median([d["wall"] for d in runs[m]]) for m in modes}
+    cpu = {m: median([d["cpu"] for d in runs[m]]) for m in modes}
+    paired_over = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["w1"], runs["plain"])]
+    paired_speed = [a["wall"] / b["wall"] for a, b in zip(runs["w1"], runs["w2"])]
+    print(f"\nmedians over {args.repeats} rounds ({args.n} datasets, cold):")
+    print(f"  plain sequential loop, no Dask:   wall {wall['plain']:7.1f} s   CPU {cpu['plain']:7.1f} s")
+    print(f"  run_batch, LocalCluster 1 worker: wall {wall['w1']:7.1f} s   CPU {cpu['w1']:7.1f} s")
+    print(f"  run_batch, LocalCluster 2 workers: wall {wall['w2']:6.1f} s   CPU {cpu['w2']:7.1f} s")
+    print(f"  speed-up 1 -> 2 workers (target >= 1.7x): {wall['w1'] / wall['w2']:.2f}x "
+          f"(per round: {', '.join(f'{x:.2f}' for x in paired_speed)})")
+    print(f"  Dask overhead, 1 worker vs plain loop (target <= 10 %): {100 * (wall['w1'] / wall['plain'] - 1):+.1f} % "
+          f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_over)} %); "
+          f"in CPU time {100 * (cpu['w1'] / cpu['plain'] - 1):+.1f} %")
+    for m in ("w2",):
+        conc = []
+        for d in runs[m]:
+            if d["stream"]:
+                span = max(s for _, s in d["stream"]) - min(s for s, _ in d["stream"])
+                conc.append(sum(s - a for a, s in d["stream"]) / span)
+        if conc:
+            print(f"  2 workers, tasks running at once (task stream: sum of task times / span): "
+                  f"{', '.join(f'{c:.2f}' for c in conc)}")
+    print(f"  load average now {os.getloadavg()[0]:.1f}")
+    print("\nper stage kind, median over datasets, insertions and rounds: wall s | thread CPU s")
+    print(f"  {'stage':>11}  {'plain':>13}  {'1 worker':>13}  {'2 workers':>13}  CPU w1/plain")
+    kinds = sorted({kind(t[0]) for t in runs["plain"][0]["times"]})
+    for k in kinds:
+        cells, c = [], {}
+        for m in modes:
+            ts = [t for d in runs[m] for t in d["times"] if kind(t[0]) == k]
+            c[m] = median([t[2] for t in ts])
+            cells.append(f"{median([t[1] for t in ts]):5.2f} | {c[m]:5.2f}")
+        print(f"  {k:>11}  {cells[0]:>13}  {cells[1]:>13}  {cells[2]:>13}  {c['w1'] / c['plain']:.2f}")
+    if args.demo:
         res = subprocess.run([sys.executable, __file__, "--demo-part", "--work", str(args.work)], cwd=ROOT,
                              capture_output=True, text=True, check=True)
         d = json.loads(res.stdout.strip().splitlines()[-1])
-        print(f"needle-id fit datasets/demo-gelatin, 2 workers: cold {d['cold_s']:.1f} s "
+        print(f"\nneedle-id fit datasets/demo-gelatin, 2 workers: cold {d['cold_s']:.1f} s "
               f"(tracking stages sum {d['track_stage_s_sum']:.1f} s), cached rerun {d['cached_s']:.2f} s "
               f"({d['n_cached']} stages reused, cluster started: {d['cached_started_cluster']})")
         print(f"  peak RSS: client {d['client_peak_rss_mb']:.0f} MB, workers "

@@ -196,3 +196,90 @@ def test_dataset_list_and_command_line_errors(fake, tmp_path, capsys):
     assert code == 2 and "2 of 3 dataset(s) fitted" in out and "cannot open dataset" in out
     assert main(["catalogue", "--catalogue", str(tmp_path / "o/catalogue.sqlite")]) == 0
     assert "4 row(s), 2 dataset(s)" in capsys.readouterr().out
+
+
+def _pid_after(seconds: float) -> int:
+    import time
+
+    time.sleep(seconds)
+    return os.getpid()
+
+
+def _inner_work(n: int):
+    def run(ctx):
+        from needle_id.pipeline.batch import inner_executor
+
+        with inner_executor() as pool:
+            if pool == 1:
+                return {"pids": [os.getpid()], "on_cluster": False}
+            futs = [pool.submit(_pid_after, 0.3) for _ in range(n)]
+            return {"pids": sorted({f.result() for f in futs}), "on_cluster": True}
+    return run
+
+
+def test_inner_parallel_work_goes_to_the_same_cluster_without_a_deadlock(cluster, tmp_path):
+    from needle_id.pipeline import run_stages
+
+    # two outer tasks fill both single-thread workers and wait for inner tasks: they must secede
+    stages = [Stage("outer-a", _inner_work(6)), Stage("outer-b", _inner_work(6))]
+    out = run_stages(stages, tmp_path / "run", executor=cluster)
+    workers = set(cluster.client.run(os.getpid).values())
+    for name in ("outer-a", "outer-b"):
+        assert out[name].status == "done", out[name].message
+        assert out[name].result["on_cluster"] and set(out[name].result["pids"]) <= workers
+    assert set(out["outer-a"].result["pids"]) | set(out["outer-b"].result["pids"]) == workers
+    # in process: one after the other, here
+    seq = run_stages([Stage("outer", _inner_work(3))], tmp_path / "seq")
+    assert seq["outer"].result == {"pids": [os.getpid()], "on_cluster": False}
+
+
+def _tree(root: Path) -> dict:
+    return {str(p): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*"))}
+
+
+def test_real_recordings_in_a_batch_are_named_errors_and_left_untouched(tmp_path, capsys):
+    """The real recordings (../shared/real) are not needle-id datasets (no manifest.toml; they
+    are read by 'needle-id liver' and the tracking tests): a batch over them names each one
+    and what is missing, fits the good dataset beside them, and modifies none of their files."""
+    from _real import REAL
+
+    from needle_id.cli import main
+
+    folders = sorted(p for p in REAL.glob("*") if p.is_dir()) if REAL.is_dir() else []
+    if not folders:
+        pytest.skip(f"real recordings not found at {REAL} (see ../shared/real/README.md)")
+    before = {str(f): _tree(f) for f in folders}
+    code = main(["batch", *map(str, folders), "--workers", "1", "--quiet", "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    assert code == 2 and f"0 of {len(folders)} dataset(s) fitted" in out
+    summary = json.loads((tmp_path / "out" / "batch-summary.json").read_text())
+    assert len(summary["datasets"]) == len(folders)
+    for d, f in zip(summary["datasets"], folders):
+        assert not d["ok"] and len(d["errors"]) == 1
+        assert f"cannot open dataset {f}" in d["errors"][0] and "manifest.toml" in d["errors"][0]
+    assert {str(f): _tree(f) for f in folders} == before          # raw data is never modified
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_batch_with_diagnose_on_a_small_rig_dataset_sends_the_candidates_to_the_cluster(cluster, tmp_path):
+    from distributed import get_task_stream
+    from test_fit_pipeline import PIPE, TINY
+
+    from needle_id.data.rig import synthesize_dataset
+
+    (tmp_path / "tiny.toml").write_text(TINY)
+    (tmp_path / "pipe.toml").write_text(PIPE)
+    ds = synthesize_dataset(tmp_path / "tiny.toml", tmp_path / "ds", seed=5)
+    with get_task_stream(cluster.client) as ts:
+        run = run_batch([ds.root], tmp_path / "pipe.toml", tmp_path / "out", executor=cluster, diagnose=True,
+                        progress=False)
+    (d,) = run.datasets
+    assert d.ok, d.errors
+    diag = json.loads((tmp_path / "out" / ds.name / "diagnosis" / "diagnosis.json").read_text())
+    names = [c["name"] for c in diag["which"]["candidates"]]
+    assert names[0] == "base" and len(names) >= 2
+    # every candidate refit (base included) ran as its own task on the cluster
+    n_inner = sum(str(t["key"]).startswith("fit_candidate") for t in ts.data)
+    assert n_inner >= len(names)
+    assert f"diagnosis {tmp_path / 'out' / ds.name / 'diagnosis'}" in (tmp_path / "out" / ds.name / "batch.log").read_text()

@@ -13,6 +13,7 @@ would make any extra parameter "significant".
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import itertools
 import math
 import time
@@ -252,7 +253,7 @@ def _intervals(c: CandidateResult, effects: Mapping[str, Effect], inflate: float
 
 def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence[DeflectionMeasurement],
               roles: Mapping[str, str], start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
-              *, workers: int = 2, alpha: float = 0.01, min_gap_fraction: float = 0.2, n_second: int = 3,
+              *, workers: int | cf.Executor = 2, alpha: float = 0.01, min_gap_fraction: float = 0.2, n_second: int = 3,
               max_nfev: int = 60, progress: Callable[[str], None] | None = None) -> Attribution:
     """Refit the base and every candidate, rank them, then forward-select a second effect.
 
@@ -262,8 +263,9 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         Base model, all measured conditions and their roles, start/bounds of the tissue fields.
     effects : sequence of Effect
         Implemented candidates.
-    workers : int
-        Worker processes (1: in this process).
+    workers : int or concurrent.futures.Executor
+        Worker processes (1: in this process), or an executor to submit the candidate
+        fits to (e.g. the Dask cluster of ``needle-id batch``; it is not shut down).
     alpha : float
         Level of the likelihood-ratio test.
     min_gap_fraction : float
@@ -279,14 +281,15 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 
     def run_all(groups: list[tuple[Effect, ...]]) -> list[CandidateResult]:
         args = [(spec, g, measurements, roles, start, bounds, max_nfev) for g in groups]
-        if workers <= 1:
+        if not isinstance(workers, cf.Executor) and workers <= 1:
             out = []
             for a in args:
                 out.append(fit_candidate(*a))
                 if progress:
                     progress(out[-1].name)
             return out
-        with cf.ProcessPoolExecutor(max_workers=workers) as ex:
+        own = not isinstance(workers, cf.Executor)
+        with (cf.ProcessPoolExecutor(max_workers=workers) if own else contextlib.nullcontext(workers)) as ex:
             futs = {ex.submit(fit_candidate, *a): i for i, a in enumerate(args)}
             res: list[Any] = [None] * len(args)
             for f in cf.as_completed(futs):

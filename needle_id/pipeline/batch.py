@@ -14,6 +14,7 @@ a crash resumes from them.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -22,7 +23,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 from .. import __version__
 from ..errors import NeedleIdError
@@ -31,7 +32,7 @@ from .catalogue import catalogue_records, create_catalogue, write_records
 from .executor import DaskExecutor, Executor, GraphJob, make_executor, run_jobs, stage_kind
 from .runner import StageOutcome
 
-__all__ = ["DatasetResult", "BatchRun", "run_batch", "read_dataset_list"]
+__all__ = ["DatasetResult", "BatchRun", "run_batch", "read_dataset_list", "inner_executor"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,27 @@ def _git_commit() -> str | None:
     return gc()
 
 
+@contextlib.contextmanager
+def inner_executor() -> Iterator[Any]:
+    """Where a task sends its inner parallel work (e.g. the diagnosis candidates).
+
+    On a Dask worker: a ``concurrent.futures`` executor on the same cluster; the
+    task secedes from its worker's thread pool while it waits
+    (``distributed.worker_client``), so the inner tasks can run on every worker,
+    this one included, without a deadlock.  Elsewhere (the in-process executor):
+    ``1``, i.e. one after the other in this process.
+    """
+    try:
+        from distributed import get_worker, worker_client
+
+        get_worker()
+    except (ImportError, ValueError):
+        yield 1
+        return
+    with worker_client() as client:
+        yield client.get_executor(pure=False)
+
+
 def _finish(ds: Any, cfg: Any, out_dir: Path, input_hash: str, git_commit: str | None,
             outcomes: dict[str, StageOutcome], *, diagnose_pipeline: str | None = None,
             diagnose: bool = False) -> dict:
@@ -109,8 +131,9 @@ def _finish(ds: Any, cfg: Any, out_dir: Path, input_hash: str, git_commit: str |
         from ..diagnose import diagnose as run_diagnose
         from ..diagnose.report import write_diagnosis
 
-        try:  # in this task, one candidate after the other: the batch already fills every worker
-            d = run_diagnose(ds.root, out_dir, None, workers=1, pipeline=diagnose_pipeline)
+        try:  # the candidate fits go to the batch's own cluster (in-process: one after the other)
+            with inner_executor() as pool:
+                d = run_diagnose(ds.root, out_dir, None, workers=pool, pipeline=diagnose_pipeline)
             out["files"]["diagnosis"] = str(write_diagnosis(d, out_dir / "diagnosis")["md"])
         except Exception as exc:  # reported in the summary; the fit's results stand
             out["diagnosis_error"] = f"diagnosis of '{ds.name}' failed: {type(exc).__name__}: {exc}"
@@ -223,31 +246,39 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
     order: list[str] = []
     meta: dict[str, tuple[str, Path]] = {}
     extra = dict(diagnose=True, diagnose_pipeline=None if pipeline is None else str(pipeline)) if diagnose else {}
-    for d in datasets:
-        try:
-            ds = open_dataset(d)
-        except (NeedleIdError, OSError) as exc:
-            label = f"{d}"
-            early[label] = DatasetResult(Path(d).name, str(d), None, errors=(f"cannot open dataset {d}: {exc}",))
-            order.append(label)
-            continue
-        if ds.name in meta or ds.name in early:
-            label = f"{d}"
-            early[label] = DatasetResult(ds.name, str(d), None, errors=(
-                f"dataset {d}: another dataset of this batch ({meta[ds.name][0]}) has the name "
-                f"'{ds.name}'; their reports would share {out_root / ds.name}",))
-            order.append(label)
-            continue
-        out_dir = out_root / ds.name
-        stages = build_stages(ds, cfg, out_dir)
-        ih = _input_hash(ds, stages)
-        jobs.append(GraphJob(ds.name, tuple(stages), out_dir, force=force,
-                             finish=functools.partial(_finish, ds, cfg, out_dir, ih, commit, **extra)))
-        meta[ds.name] = (str(d), out_dir)
-        order.append(ds.name)
-
     own = executor is None
     ex = make_executor(workers, scheduler) if own else executor
+    try:
+        if isinstance(ex, DaskExecutor):
+            ex.start()          # now, so the workers import the stage code while this process hashes the inputs
+        for d in datasets:
+            try:
+                ds = open_dataset(d)
+            except (NeedleIdError, OSError) as exc:
+                label = f"{d}"
+                early[label] = DatasetResult(Path(d).name, str(d), None,
+                                             errors=(f"cannot open dataset {d}: {exc}",))
+                order.append(label)
+                continue
+            if ds.name in meta or ds.name in early:
+                label = f"{d}"
+                early[label] = DatasetResult(ds.name, str(d), None, errors=(
+                    f"dataset {d}: another dataset of this batch ({meta[ds.name][0]}) has the name "
+                    f"'{ds.name}'; their reports would share {out_root / ds.name}",))
+                order.append(label)
+                continue
+            out_dir = out_root / ds.name
+            stages = build_stages(ds, cfg, out_dir)
+            ih = _input_hash(ds, stages)
+            jobs.append(GraphJob(ds.name, tuple(stages), out_dir, force=force,
+                                 finish=functools.partial(_finish, ds, cfg, out_dir, ih, commit, **extra)))
+            meta[ds.name] = (str(d), out_dir)
+            order.append(ds.name)
+    except BaseException:
+        if own:
+            ex.close()
+        raise
+
     logs = _Logs(jobs, progress, f"pipeline {cfg.name}, {ex.description}")
     errors: dict[str, list[str]] = {j.label: [] for j in jobs}
     rows_written: dict[str, int] = {}
@@ -285,7 +316,6 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
     dash = None
     try:
         if isinstance(ex, DaskExecutor) and jobs:
-            ex.client  # start the cluster now, to print its dashboard
             dash = ex.dashboard_link
             if progress:
                 print(f"needle-id batch: {ex.description}; dashboard: "

@@ -296,7 +296,14 @@ class _StageTask:
         self.stage, self.key, self.folder, self.known, self.deps = stage, key, folder, known, deps
 
 
+#: (stage name, wall s, CPU s of the task's thread) of every stage this process ran as a
+#: task; read by ``benchmarks/bench_batch.py`` (``client.run``) to compare stage CPU times.
+TASK_TIMES: list[tuple[str, float, float]] = []
+
+
 def _run_stage_task(task: _StageTask, *pending: StageOutcome) -> StageOutcome:
+    import time
+
     from .worker import worker_setup
 
     worker_setup()                      # (the plugin did it already; a no-op then)
@@ -306,7 +313,10 @@ def _run_stage_task(task: _StageTask, *pending: StageOutcome) -> StageOutcome:
         return hit
     upstream = dict(task.known)
     upstream.update(zip(task.deps, pending))
-    return execute_stage(task.stage, task.key, task.folder, upstream)
+    w, c = time.perf_counter(), time.thread_time()
+    out = execute_stage(task.stage, task.key, task.folder, upstream)
+    TASK_TIMES.append((task.stage.name, time.perf_counter() - w, time.thread_time() - c))
+    return out
 
 
 class _FinishTask:
