@@ -265,6 +265,12 @@ def main() -> None:
         ap.error("--n must be >= 4")
     print(f"needle-id batch benchmark in {args.work}: {args.n} datasets, {args.repeats} interleaved rounds; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
+    try:   # with autogroup, CPU is shared per session first: more workers get no more of a busy machine
+        auto = Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+        print(f"  scheduler autogroup {'on' if auto else 'off'}"
+              + (": this run shares the CPU equally with every other busy session" if auto else ""))
+    except OSError:
+        pass
     make_datasets(args.work, args.n)
     (args.work / "bench-pipeline.toml").write_text(PIPELINE)
     modes = ["plain", "w1", "w2"]
@@ -274,7 +280,8 @@ def main() -> None:
             d = run_part(m, args, args.work / f"{m}-r{r}")
             runs[m].append(d)
             st = d["times"]
-            print(f"  round {r + 1} {m:>5}: wall {d['wall']:6.1f} s, CPU of all processes {d['cpu']:6.1f} s, "
+            print(f"  round {r + 1} {m:>5}: wall {d['wall']:6.1f} s, CPU of all processes {d['cpu']:6.1f} s "
+                  f"({d['cpu'] / d['wall']:.2f} cores obtained), "
                   f"stages wall {sum(t[1] for t in st):6.1f} s / thread CPU {sum(t[2] for t in st):6.1f} s; "
                   f"load {d['load'][0]:.1f} -> {d['load'][1]:.1f}", flush=True)
     wall = {m: median([d["wall"] for d in runs[m]]) for m in modes}
@@ -285,6 +292,8 @@ def main() -> None:
     print(f"  plain sequential loop, no Dask:   wall {wall['plain']:7.1f} s   CPU {cpu['plain']:7.1f} s")
     print(f"  run_batch, LocalCluster 1 worker: wall {wall['w1']:7.1f} s   CPU {cpu['w1']:7.1f} s")
     print(f"  run_batch, LocalCluster 2 workers: wall {wall['w2']:6.1f} s   CPU {cpu['w2']:7.1f} s")
+    print("  cores obtained (CPU / wall, median): " + ", ".join(
+        f"{m} {median([d['cpu'] / d['wall'] for d in runs[m]]):.2f}" for m in modes))
     print(f"  speed-up 1 -> 2 workers (target >= 1.7x): {wall['w1'] / wall['w2']:.2f}x "
           f"(per round: {', '.join(f'{x:.2f}' for x in paired_speed)})")
     print(f"  Dask overhead, 1 worker vs plain loop (target <= 10 %): {100 * (wall['w1'] / wall['plain'] - 1):+.1f} % "

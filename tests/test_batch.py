@@ -268,18 +268,19 @@ def test_batch_with_diagnose_on_a_small_rig_dataset_sends_the_candidates_to_the_
 
     from needle_id.data.rig import synthesize_dataset
 
-    (tmp_path / "tiny.toml").write_text(TINY)
+    # two repeats per insertion: the diagnosis compares gaps with the repeat spread
+    (tmp_path / "tiny.toml").write_text(TINY.replace("repeats = 1", "repeats = 2"))
     (tmp_path / "pipe.toml").write_text(PIPE)
     ds = synthesize_dataset(tmp_path / "tiny.toml", tmp_path / "ds", seed=5)
     with get_task_stream(cluster.client) as ts:
-        run = run_batch([ds.root], tmp_path / "pipe.toml", tmp_path / "out", executor=cluster, diagnose=True,
+        run = run_batch([ds], tmp_path / "pipe.toml", tmp_path / "out", executor=cluster, diagnose=True,
                         progress=False)
     (d,) = run.datasets
     assert d.ok, d.errors
-    diag = json.loads((tmp_path / "out" / ds.name / "diagnosis" / "diagnosis.json").read_text())
+    diag = json.loads((d.out_dir / "diagnosis" / "diagnosis.json").read_text())
     names = [c["name"] for c in diag["which"]["candidates"]]
     assert names[0] == "base" and len(names) >= 2
     # every candidate refit (base included) ran as its own task on the cluster
     n_inner = sum(str(t["key"]).startswith("fit_candidate") for t in ts.data)
     assert n_inner >= len(names)
-    assert f"diagnosis {tmp_path / 'out' / ds.name / 'diagnosis'}" in (tmp_path / "out" / ds.name / "batch.log").read_text()
+    assert f"diagnosis {d.out_dir / 'diagnosis'}" in (d.out_dir / "batch.log").read_text()

@@ -220,3 +220,13 @@ def test_the_in_process_executor_leaves_this_process_alone():
     from needle_id.pipeline.worker import worker_setup
 
     assert worker_setup() == {"on_worker": False}
+
+
+def test_default_workers_is_one_per_idle_core(monkeypatch):
+    from needle_id.pipeline import executor
+
+    monkeypatch.setattr(executor.os, "cpu_count", lambda: 2)
+    for load, n in ((0.0, 2), (0.4, 2), (0.6, 1), (1.4, 1), (12.0, 1)):
+        monkeypatch.setattr(executor.os, "getloadavg", lambda load=load: (load, load, load))
+        assert executor.default_workers() == n
+    assert isinstance(make_executor(executor.default_workers()), SyncExecutor)   # busy: in process

@@ -64,8 +64,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     from .batch import workers_arg
 
     p.add_argument("--workers", type=workers_arg, default=None, metavar="N",
-                   help="Dask worker processes for the independent stages (default: one per core; "
-                        "1: in this process)")
+                   help="Dask worker processes for the independent stages (default: one per idle core "
+                        "by the load average, at least 1; 1: in this process)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="use an existing Dask scheduler (tcp://host:port) instead of a local cluster")
     p.set_defaults(func=_cmd_fit)

@@ -33,7 +33,7 @@ from .runner import (Stage, StageOutcome, _order, blocking_upstream, cached_outc
                      skipped_outcome, stage_key_of)
 
 __all__ = ["Executor", "DaskExecutor", "SyncExecutor", "make_executor", "GraphJob", "JobResult",
-           "run_jobs", "stage_kind"]
+           "run_jobs", "stage_kind", "default_workers"]
 
 Progress = Callable[[str, str, str], None]
 
@@ -229,6 +229,23 @@ class DaskExecutor(Executor):
         if self._cluster is not None:
             self._cluster.close(timeout=20)
             self._cluster = None
+
+
+def default_workers() -> int:
+    """Worker count for ``needle-id fit`` when none is given: one per idle core, at least 1.
+
+    Idle cores are the cores minus the 1-minute load average, rounded.  A second
+    worker only pays on a core nobody else is using: on this shared machine (load
+    10-18 on 2 cores, CPU shared per session) 2 workers were no faster than 1 and
+    paid a cluster start (``docs/scaling.md``); on an idle machine every core gets a
+    worker.  ``1`` means the in-process executor (no Dask cluster).
+    """
+    n = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # pragma: no cover - not on Unix
+        return n
+    return max(1, min(n, int(n - load + 0.5)))
 
 
 def make_executor(workers: int | None = None, scheduler: str | None = None, *,

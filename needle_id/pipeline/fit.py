@@ -197,9 +197,11 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
             bar.set_postfix_str(f"{name}: {status}")
             bar.update(1)
 
-    from .executor import make_executor
+    from .executor import default_workers, make_executor
 
     own = executor is None
+    if own and workers is None and scheduler is None:
+        workers = default_workers()               # one per idle core (docs/scaling.md)
     ex = make_executor(workers, scheduler) if own else executor
     try:
         outcomes = run_stages(stages, out_dir, force=force, progress=tick, executor=ex)
@@ -246,7 +248,8 @@ def run_fit(dataset: str | Path, pipeline: str | Path | None = None, out: str | 
     workers : int, optional
         Dask worker processes for the independent stages (tracking of every
         insertion, the force fits); ``1`` runs them in this process with Dask's
-        synchronous scheduler, ``None`` uses one worker per core.
+        synchronous scheduler, ``None`` uses one worker per idle core
+        (:func:`~needle_id.pipeline.executor.default_workers`).
     scheduler : str, optional
         Address of an existing Dask scheduler instead of a local cluster.
     executor : needle_id.pipeline.executor.Executor, optional
