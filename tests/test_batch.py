@@ -1,8 +1,9 @@
 """``needle-id batch`` on a LocalCluster on loopback with 2 workers.
 
 The orchestration is tested on small fake datasets whose stages are tiny
-functions (the real stages cost minutes; the real chain through the executor is
-covered by tests/test_fit_pipeline.py, whose 'needle-id fit' runs on a LocalCluster).
+functions; the real chain (a synthesised rig dataset: tracking, force fits, final
+fit, validation, the diagnosis with its candidates as inner tasks) runs on the
+LocalCluster in the slow --diagnose test at the end.
 """
 
 from __future__ import annotations
