@@ -83,11 +83,10 @@ def test_diagnose_end_to_end_on_a_fit_folder(tmp_path, capsys):
     pipe = Path(__file__).resolve().parents[1] / "pipelines" / "paper-protocol.toml"
     coarse = tmp_path / "coarse.toml"      # coarse numerics keep the test fast
     coarse.write_text(pipe.read_text().replace("n_modes = 7", "n_modes = 3").replace("step_mm = 0.2", "step_mm = 1.0"))
-    rc = main(["diagnose", str(DEMO), "--fit", str(fit), "--effects", "camera_scale,sls_springs", "--workers", "1",
+    rc = main(["diagnose", str(DEMO), "--fit", str(fit), "--effects", "camera_scale", "--workers", "1",
                "--pipeline", str(coarse), "--quiet"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
-    assert "effect 'sls_springs'" in cap.err and "pending: needs kernel support" in cap.err
     assert "held-out insertions the model misses" in cap.out and "camera_scale" in cap.out
     out = fit / "diagnosis"
     js = json.loads((out / "diagnosis.json").read_text())

@@ -75,8 +75,9 @@ def test_measurement_transforms_have_their_analytic_form(spec):
 def test_catalogue_covers_the_classes_and_every_effect_is_well_formed():
     assert {"camera_scale", "camera_rotation", "clock_offset", "mode_count", "follower_tip_force",
             "material_damping", "insertion_friction", "torsion_lag", "tissue_gradient", "tissue_layer",
-            "pre_curvature", "template_clearance", "strain_stiffening"} == {e.name for e in implemented_effects()}
-    assert {"sls_springs"} == {e.name for e in pending_effects()}
+            "pre_curvature", "template_clearance", "strain_stiffening", "sls_springs"} == {
+                e.name for e in implemented_effects()}
+    assert not pending_effects()
     for e in CATALOGUE.values():
         assert 1 <= len(e.parameters) <= 3
         assert e.reference.startswith("docs/diagnosis.md#")
@@ -90,6 +91,5 @@ def test_effect_names_unknown_and_pending():
     with pytest.raises(ParameterError, match="unknown effect.*'bogus'.*camera_scale"):
         get_effects("camera_scale,bogus")
     eff, msgs = get_effects("camera_scale,sls_springs")
-    assert [e.name for e in eff] == ["camera_scale"]
-    assert len(msgs) == 1 and "pending: needs kernel support" in msgs[0] and "sls_springs" in msgs[0]
+    assert [e.name for e in eff] == ["camera_scale", "sls_springs"] and msgs == []
     assert len(get_effects(None)[0]) == len(implemented_effects())

@@ -46,7 +46,7 @@ def _tip(r) -> float:
 
 NULLS = dict(template_clearance_m=0.0, rotation_delay_m=0.0, rotation_span_m=0.0,
              stiffness_gradient_1_m=0.0, layer_depth_m=0.07, layer_ratio=1.0,
-             pre_curvature_1_m=0.0, base_angle_rad=0.0, stiffening_1_m2=0.0)
+             pre_curvature_1_m=0.0, base_angle_rad=0.0, stiffening_1_m2=0.0, sls_tau_s=5.0, sls_ratio=0.0)
 
 
 @pytest.mark.parametrize("stepping", STEPPINGS)

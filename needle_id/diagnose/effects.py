@@ -207,6 +207,18 @@ def _stiffening_settings(values: Mapping[str, float], s: SimulationSettings) -> 
     return _option_settings(("stiffening_1_m2",), values, s)
 
 
+#: smallest SLS relaxation time the effect passes to the simulator [s]
+SLS_MIN_TAU_S = 1e-3
+
+
+def _sls_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
+    r = float(values["sls_ratio"])
+    if r == 0.0:
+        return s if s.sls_ratio == 0.0 else dataclasses.replace(s, sls_ratio=0.0, sls_tau_s=0.0)
+    tau = max(float(values["sls_tau_s"]), SLS_MIN_TAU_S)
+    return _option_settings(("sls_tau_s", "sls_ratio"), {"sls_tau_s": tau, "sls_ratio": r}, s)
+
+
 def _curvature_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
     return _option_settings(("pre_curvature_1_m", "base_angle_rad"), values, s)
 
@@ -288,12 +300,13 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
            "strain-stiffening path springs: force per length K_s u (1 + b u^2), u the tissue deformation",
            (EffectParameter("stiffening_1_m2", "1/m^2", (0.0, 1e6), 0.0, "cubic coefficient", 1e4),),
            f"{_DOC}#pending", settings=_stiffening_settings),
-    Effect("sls_springs", "viscoelasticity beyond Kelvin-Voigt", "standard linear solid springs along the path",
+    Effect("sls_springs", "viscoelasticity beyond Kelvin-Voigt",
+           "standard-linear-solid path springs: each spring is an elastic arm (1 - r) K_s in parallel with a "
+           "Maxwell arm r K_s of relaxation time tau (a held spring relaxes from K_s to (1 - r) K_s), next to "
+           "the Kelvin-Voigt damper C_s; tau is floored at 1 ms (below that the arm is relaxed within a step)",
            (EffectParameter("sls_tau_s", "s", (0.0, 100.0), 0.0, "relaxation time", 5.0),
             EffectParameter("sls_ratio", "1", (0.0, 0.9), 0.0, "relaxing fraction of K_s", 0.3)),
-           f"{_DOC}#pending", status="pending",
-           planned_form="each path spring is a SLS: K_s (1 - r) + a Maxwell arm r K_s with time constant "
-                        "tau (kernel: one internal state per path point)"),
+           f"{_DOC}#sls_springs", settings=_sls_settings),
     Effect("pre_curvature", "needle pre-curvature / base misalignment",
            "a needle bent at rest (rest shape kappa x^2/2 in the bending energy; the tip path is measured from "
            "the entry point), or the needle axis at an angle to the robot axis at the clamp (the cut path is "

@@ -72,6 +72,8 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
     """
     n = mats[0].shape[0]
     ns = 7 * n + 3
+    if ext[15][0]:
+        ns += 4 * n + 2          # SLS path springs: Maxwell-arm moments, V0, V1 (kernel_sls)
     cap = grid.shape[0] if not adaptive else 256
     T_out = np.zeros(cap)
     S_out = np.zeros((cap, ns))
@@ -95,6 +97,9 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
     wsx = (np.zeros((2, n, n)), np.zeros((2, NQ, n)), np.zeros((2, n, n)), np.zeros((2, n)),
            np.zeros((2, NQ)), np.zeros((2, NQ)), np.zeros(n), np.zeros(n), np.zeros((2, NS, n)),
            np.zeros((2, NS)), np.zeros((2, NS)), np.zeros((2, NS)))
+    wsl = (np.zeros((2, 4 * n, n)), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, n)),
+           np.zeros((2, n)), np.zeros((2, 2)), np.zeros(2), np.zeros((2, 4)), np.zeros(4),
+           np.zeros((2, n)), np.zeros(n))
     # initial state: at rest (in the rest shape of a pre-curved needle; phi0 = 0 otherwise)
     dWl = mats[3]
     for i in range(n):
@@ -114,7 +119,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
         Snew = np.zeros(ns)
         for k in range(grid.shape[0] - 1):
             it = step(S, grid[k], grid[k + 1] - grid[k], Snew, mats, tabs, mot, tmpl, xi, wq,
-                       pd, pv, npath, par, node, ws, ext, wsx)
+                       pd, pv, npath, par, node, ws, ext, wsx, wsl)
             solves += 1
             itsum += it
             if it > itmax:
@@ -149,11 +154,11 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
         elif 2.0 * hh > rem:
             hh = 0.5 * rem
         # whole interval
-        it = step(S, t, hh, Sb, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx)
+        it = step(S, t, hh, Sb, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx, wsl)
         itmax = max(itmax, it)
         itsum += it
         # two halves; the first half's path node is provisional
-        it = step(S, t, 0.5 * hh, S1, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx)
+        it = step(S, t, 0.5 * hh, S1, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx, wsl)
         itmax = max(itmax, it)
         itsum += it
         if npath + 2 >= pcap:
@@ -166,7 +171,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
             pv[npath] = node[2]
             npath += 1
         t_mid = t + 0.5 * hh
-        it = step(S1, t_mid, 0.5 * hh, S2, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node2, ws, ext, wsx)
+        it = step(S1, t_mid, 0.5 * hh, S2, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node2, ws, ext, wsx, wsl)
         itmax = max(itmax, it)
         itsum += it
         solves += 3

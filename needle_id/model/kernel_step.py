@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .kernel_sls import sls_stage_terms, sls_update
+
 __all__ = ["step", "motion", "herm", "herm2", "mode_values", "state_size"]
 
 # Radau IIA, 2 stages
@@ -35,11 +37,10 @@ def _hermite_cell(nmax, step, x):
 
 @njit(cache=True, inline="always")
 def herm(vals, ders, step, x, out):
-    """Cubic Hermite interpolation of a table of matrices (first axis = grid)."""
+    """Cubic Hermite interpolation of a table of (rectangular) matrices (first axis = grid)."""
     k, h00, h10, h01, h11 = _hermite_cell(vals.shape[0] - 1, step, x)
-    n = vals.shape[1]
-    for i in range(n):
-        for j in range(n):
+    for i in range(vals.shape[1]):
+        for j in range(vals.shape[2]):
             out[i, j] = (h00 * vals[k, i, j] + h10 * ders[k, i, j]
                          + h01 * vals[k + 1, i, j] + h11 * ders[k + 1, i, j])
 
@@ -195,13 +196,14 @@ def motion(mot, tau, out):
 
 
 @njit(cache=True)
-def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx):
+def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx, wsl):
     """One Radau IIA step from state ``S`` at ``t0`` over ``h`` into ``out``.
 
     ``ext`` = (clearance on, clearance, mode shape constants, tissue variation on,
     g, d_l, r, weighted tables (B, dB, b0, db0, b1, db1, step), base angle,
-    pre-curvature force, dead-band nodes, weights) of the model extensions
-    (:mod:`needle_id.model.extensions`), ``wsx`` their workspace.
+    pre-curvature force, dead-band nodes, weights, SLS data) of the model extensions
+    (:mod:`needle_id.model.extensions`, :mod:`needle_id.model.kernel_sls`), ``wsx``
+    and ``wsl`` their workspaces.
 
     ``node`` receives (append flag, depth, value) of the new path node and the
     stage-2 prescribed quantities (X, V, F_xi, F_eta, q_f).  Returns the slope
@@ -223,7 +225,8 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     (Amat, Q1m, Em, Tk, Keff, Lm, gk, G, segK, seg, segP, segP1, big, rhs, psi, Phi, Vst,
      tmpm, tmp2, mq, ms, fst, big0, rhs0, q0ph) = ws
     (clear_on, clr, mshape, tis_on, grad, dlay, rlay, wtabs, theta, fpre, tqx, tqw,
-     bst, sqx, sqw) = ext
+     bst, sqx, sqw, sl) = ext
+    sls_on = sl[0]
     tB, tdB, tb0, tdb0, tb1, tdb1, wstep = wtabs
     AK, Wt, dK, dF, chi, wtq, va, vb, Ws, wsw, rref, ffr = wsx
     NQ = tqx.shape[0]
@@ -234,6 +237,9 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     seg[:] = 0.0
     segP[:] = 0.0
     segP1[:] = 0.0
+    if sls_on:
+        wsl[1][:] = 0.0
+        wsl[2][:] = 0.0
     motion(mot, t0, mq)
     Xk = mq[0]
     wk = 0.0
@@ -302,6 +308,13 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
                     seg[s, 1, i, 1] += ks * c2
                     seg[s, 1, i, 2] += ke * c2
                     seg[s, 1, i, 3] += kf * c2
+            if sls_on:
+                wsl[1][s, 0] += om * known
+                wsl[1][s, 1] += om * c1
+                wsl[1][s, 2] += om * c2
+                wsl[2][s, 0] += om * sd * known
+                wsl[2][s, 1] += om * sd * c1
+                wsl[2][s, 2] += om * sd * c2
             if s == 1:
                 segP[0] += om * known
                 segP[1] += om * c1
@@ -407,6 +420,13 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
                     if jj == mm:
                         v += Keff[jj, i, j]
                     Lm[jj, mm, i, j] = v
+    if sls_on:
+        # Maxwell arms of the SLS path springs: cross-stage stiffness and a force F0 (wsl[3])
+        for s in range(2):
+            herm(sl[3], sl[4], sl[5], ms[s, 0], wsl[0][s])
+            herm2(sl[6], sl[7], sl[5], ms[s, 0], wsl[4][s])
+            herm2(sl[8], sl[9], sl[5], ms[s, 0], wsl[9][s])
+        sls_stage_terms(sl, wsl, S, n, h, Xk, ms, segK, seg, b, ccoef, Ks, A, Lm)
     for i in range(n):
         r = 0.0
         for j in range(n):
@@ -433,6 +453,8 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             acc = 0.0
             for jj in range(2):
                 f = ms[jj, 3] + Ks * gk[jj, i] + fpre[i]
+                if sls_on:
+                    f += wsl[3][jj, i]
                 for mm in range(2):
                     for j in range(n):
                         f -= Lm[jj, mm, i, j] * ph[j]
@@ -562,10 +584,15 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     out[7 * n + 1] = p1 + dX2 * p0 + segP1[0] + segP1[1] * W1 + segP1[2] * W2
     out[7 * n] = p0 + segP[0] + segP[1] * W1 + segP[2] * W2
     out[7 * n + 2] = psi[1]
+    fsl = wsl[10]
+    if sls_on:
+        sls_update(sl, wsl, S, out, n, Xk, ms, segK, seg, b, ccoef, Ks, Phi, W1, W2, p0, p1, length, fsl)
     # stage-2 acceleration (stiffly accurate: stage 2 is the step end)
     for i in range(n):
         f = ms[1, 3] - tipcorr * ms[1, 2] * psi[1] + Ks * (gk[1, i] + G[1, 0, i] * W1 + G[1, 1, i] * W2) \
             + fpre[i]
+        if sls_on:
+            f += fsl[i]
         if nonlin:
             f += dF[1, i]
             for j in range(n):

@@ -76,6 +76,14 @@ class ModelOptions:
     stiffening_1_m2 : float
         Model extension: strain-stiffening path springs, force per length
         ``K_s u (1 + b u^2)`` with u the tissue deformation [1/m^2].  Null: 0.
+    sls_tau_s, sls_ratio : float
+        Model extension: standard-linear-solid path springs, an elastic arm
+        ``(1 - r) K_s`` in parallel with a Maxwell arm ``r K_s`` of relaxation
+        time ``tau`` [s] (a held spring relaxes from ``K_s`` to ``(1 - r) K_s``);
+        see :mod:`needle_id.model.kernel_sls`.  Null: ratio 0 (then tau is
+        ignored); ``tau > 0`` is required when ``r > 0``.  Not combined with the
+        depth-varying, strain-stiffening or base-angle extensions, nor with
+        profiles that retract the tip.
     """
 
     entry: Literal["ramped", "literal"] = "ramped"
@@ -91,6 +99,8 @@ class ModelOptions:
     pre_curvature_1_m: float = 0.0
     base_angle_rad: float = 0.0
     stiffening_1_m2: float = 0.0
+    sls_tau_s: float = 0.0
+    sls_ratio: float = 0.0
 
     def __post_init__(self) -> None:
         _check_extensions(self)
@@ -111,12 +121,22 @@ def _check_extensions(o: "ModelOptions") -> None:
         ("rotation_span_m", 0.0, 0.2), ("stiffness_gradient_1_m", -100.0, 100.0),
         ("layer_depth_m", 0.0, 1.0), ("layer_ratio", 1e-3, 1e3),
         ("pre_curvature_1_m", -20.0, 20.0), ("base_angle_rad", -0.3, 0.3),
-        ("stiffening_1_m2", 0.0, 1e9),
+        ("stiffening_1_m2", 0.0, 1e9), ("sls_tau_s", 0.0, 1e5), ("sls_ratio", 0.0, 0.99),
     )
     for name, lo, hi in checks:
         v = getattr(o, name)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
             raise ParameterError(f"options.{name} = {v!r}: must be a number in [{lo:g}, {hi:g}]")
+    if o.sls_ratio > 0.0:
+        if not o.sls_tau_s >= 1e-6:
+            raise ParameterError(f"options.sls_tau_s = {o.sls_tau_s!r} s with sls_ratio = {o.sls_ratio!r}: "
+                                 "the relaxation time must be >= 1e-6 s (tau -> 0 is a plain spring "
+                                 "(1 - ratio) K_s)")
+        clash = [k for k, null in (("stiffness_gradient_1_m", 0.0), ("layer_ratio", 1.0),
+                                   ("stiffening_1_m2", 0.0), ("base_angle_rad", 0.0)) if getattr(o, k) != null]
+        if clash:
+            raise ParameterError(f"options: the SLS path springs (sls_ratio = {o.sls_ratio!r}) are not "
+                                 f"implemented together with {', '.join(clash)}")
 
 
 @dataclass(frozen=True)
@@ -253,6 +273,8 @@ class SimulationSettings:
     pre_curvature_1_m: float = 0.0
     base_angle_rad: float = 0.0
     stiffening_1_m2: float = 0.0
+    sls_tau_s: float = 0.0
+    sls_ratio: float = 0.0
     max_slope_iterations: int = 6
     slope_tolerance: float = 1e-12
     stepping: Literal["adaptive", "fixed"] = "fixed"

@@ -24,6 +24,7 @@ from .base_forces import base_forces
 from .extensions import (base_angle_integrals, deadband_nodes, lag_event_times, pre_curvature_force,
                          stiffening_base_loads, weighted_tables)
 from .kernel import run_kernel
+from .kernel_sls import sls_tables
 from .modes import mode_set
 from .profile import InsertionProfile, RotationSchedule
 from .result import SimulationResult
@@ -168,6 +169,25 @@ _NO_NODES = (np.zeros(1), np.zeros(1))
 _STIFF_SUB = 48
 
 
+_NO_SLS: dict[int, tuple] = {}
+
+
+def _sls_data(opts: ModelOptions, n: int, l: float, table_step_m: float) -> tuple:
+    """Kernel data of the SLS path springs: (on, 1/tau, ratio, B, dB, step, a0, da0, a1, da1)."""
+    if opts.sls_ratio == 0.0:
+        if n not in _NO_SLS:
+            # read-only like the real tables, so both cases share one compiled kernel
+            z3, z2 = np.zeros((2, 4 * n, n)), np.zeros((2, n))
+            z3.setflags(write=False)
+            z2.setflags(write=False)
+            _NO_SLS[n] = (False, 0.0, 0.0, z3, z3, 1.0, z2, z2, z2, z2)
+        return _NO_SLS[n]
+    B, dB, step = sls_tables(n, l, table_step_m)
+    tabs = galerkin_tables(n, l, table_step_m)
+    return (True, 1.0 / float(opts.sls_tau_s), float(opts.sls_ratio), B, dB, step,
+            tabs.a0, tabs.da0, tabs.a1, tabs.da1)
+
+
 def _extension_data(opts: ModelOptions, n: int, l: float, EI: float, table_step_m: float,
                     shape: tuple, has_template: bool) -> tuple[tuple, np.ndarray, tuple]:
     """Kernel data of the model extensions: ``ext`` for the step, rest state, ``bext`` for base forces."""
@@ -186,7 +206,7 @@ def _extension_data(opts: ModelOptions, n: int, l: float, EI: float, table_step_
     g, dl, r = float(opts.stiffness_gradient_1_m), float(opts.layer_depth_m), float(opts.layer_ratio)
     sq = deadband_nodes(_STIFF_SUB) if opts.stiffening_1_m2 != 0.0 else _NO_NODES
     ext = (clear_on, float(opts.template_clearance_m), shape, tis_on, g, dl, r, wt, theta, fpre,
-           tq[0], tq[1], float(opts.stiffening_1_m2), sq[0], sq[1])
+           tq[0], tq[1], float(opts.stiffening_1_m2), sq[0], sq[1], _sls_data(opts, n, l, table_step_m))
     bext = (clear_on, float(opts.template_clearance_m), tq[0], tq[1], tis_on, g, dl, r, wt)
     return ext, phi0, bext
 
@@ -236,6 +256,9 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     rotations = rotations or RotationSchedule()
     carrier = carrier or CarrierParams()
     _check_geometry(needle, profile, template)
+    if opts.sls_ratio != 0.0 and np.any(profile.segment_velocity_m_s < 0.0):
+        raise ProfileError("the SLS path springs (sls_ratio > 0) need a profile that never retracts the "
+                           "tip (the Maxwell state of withdrawn tissue is not tracked)")
     n, l = sol.n_modes, needle.length_m
     modes = mode_set(n, l)
     rhoA, EI = needle.mass_per_length_kg_m, needle.bending_stiffness_Nm2
@@ -302,6 +325,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
         raise ParameterError(f"adaptive stepping did not finish within {max_steps} steps "
                              f"(tolerance {sol.effective_tolerance_m:g} m); loosen the tolerance")
     phi, dphi, ddphi = (np.ascontiguousarray(st[:, k * n:(k + 1) * n]) for k in range(3))
+    sls_v = st[:, 11 * n + 3:11 * n + 5] if opts.sls_ratio != 0.0 else None
     P0, P1 = st[:, 7 * n].copy(), st[:, 7 * n + 1].copy()
     X, Fxi_n, Feta_n, qf_n = (pres[:, k].copy() for k in (0, 2, 3, 4))
     h = np.diff(t)
@@ -328,6 +352,11 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
                                        float(opts.stiffening_1_m2), float(opts.base_angle_rad), ext[4],
                                        ext[5], ext[6], deadband_nodes(_STIFF_SUB))
         Fy, Mz = Fy + fs, Mz - ms
+    if sls_v is not None:
+        # Maxwell arms: + r K_s v per length on the needle (V0 = int v, V1 = int v (X - d))
+        rk = float(opts.sls_ratio) * tissue.stiffness_Ks_N_m2
+        Fy = Fy - rk * sls_v[:, 0]
+        Mz = Mz + rk * (l * sls_v[:, 0] - sls_v[:, 1])
 
     info = dict(
         label=profile.label,

@@ -41,6 +41,7 @@ from .sensors import (
     write_csv_gz,
 )
 from .truth import Truth, load_truth, truth_to_dict
+from .truth_model import ForeignRun, TruthModelInput, run_truth_model
 
 __all__ = [
     "experiment_rng",
@@ -126,8 +127,10 @@ def simulate_experiment(truth: Truth, spec: ExperimentSpec, tissue: TissueParams
         True motion.
     profile : InsertionProfile
         The simulator's profile through the plan.
-    result : SimulationResult
-        Simulator output on its own time grid (DAQ clock, t = 0 at the start of the record).
+    result : SimulationResult or ForeignRun
+        Simulator output on its own time grid (DAQ clock, t = 0 at the start of the record);
+        a :class:`~needle_id.data.rig.truth_model.ForeignRun` when the truth names a
+        ``[model] callable``.
     rotation_times_s : ndarray
         Times of the 180-degree rotations.
     """
@@ -140,6 +143,12 @@ def simulate_experiment(truth: Truth, spec: ExperimentSpec, tissue: TissueParams
     settings = SimulationSettings(n_modes=truth.simulation.n_modes, step_m=truth.simulation.step_m,
                                   **truth.effects.options())
     carrier = CarrierParams(mass_kg=truth.phantom.carrier_mass_kg)
+    if truth.model.callable:
+        inp = TruthModelInput(kind=spec.kind, experiment_id=spec.id, needle=needle, tissue=tissue,
+                              profile=prof, rotations=rot, template=templ, carrier=carrier,
+                              options=settings.split()[0], n_modes=truth.simulation.n_modes,
+                              step_m=truth.simulation.step_m, parameters=dict(truth.model.parameters))
+        return plan, prof, run_truth_model(truth.model.callable, inp), rot.event_times_s(prof)
     res = simulate(needle, tissue, prof, rotations=rot, template=templ, carrier=carrier, settings=settings)
     return plan, prof, res, rot.event_times_s(prof)
 
@@ -153,11 +162,15 @@ def _loads(plan: MotionPlan, prof: InsertionProfile, res: SimulationResult,
     acc_n = prof.acceleration(t)
     acc_1k = plan.acceleration_m_s2
     fx = res.Fx_N - mass_kg * acc_n
-    xs = np.linspace(0.0, res.modes.length_m, 801)
-    a0l = np.trapezoid(res.modes.W(xs), xs, axis=0)                 # int_0^l W_i dx
+    if isinstance(res, ForeignRun):
+        wint = res.deflection_integral()                             # int_0^l w dx
+    else:
+        xs = np.linspace(0.0, res.modes.length_m, 801)
+        a0l = np.trapezoid(res.modes.W(xs), xs, axis=0)             # int_0^l W_i dx
+        wint = res.phi @ a0l
     rho_a = needle_mass_per_length
-    mz = res.Mz_Nm + rho_a * acc_n * (res.phi @ a0l)
-    mz_1k = np.interp(plan.time_s, t, mz) - rho_a * acc_1k * np.interp(plan.time_s, t, res.phi @ a0l)
+    mz = res.Mz_Nm + rho_a * acc_n * wint
+    mz_1k = np.interp(plan.time_s, t, mz) - rho_a * acc_1k * np.interp(plan.time_s, t, wint)
     return {"Fx_N": np.interp(plan.time_s, t, fx) + mass_kg * acc_1k,
             "Fy_N": np.interp(plan.time_s, t, res.Fy_N),
             "Mz_Nm": mz_1k}
@@ -209,7 +222,7 @@ def _write_frames(root: Path, truth: Truth, spec: ExperimentSpec, scene: Scene, 
                   duration_s: float, needle_radius_mm: float, rng: np.random.Generator) -> int:
     cam = truth.camera
     ks, td = frame_schedule(truth, res, duration_s)
-    l = float(res.modes.length_m)
+    l = float(res.length_m if isinstance(res, ForeignRun) else res.modes.length_m)
     x = np.concatenate([np.linspace(0.0, l - 0.02, 60), np.linspace(l - 0.02, l, 41)[1:]])
     e, d = np.asarray(cam.entry_point_mm, float), np.asarray(cam.insertion_direction, float)
     occ = []
@@ -277,7 +290,7 @@ def _run(root: Path, truth: Truth, spec: ExperimentSpec, seed: int, scene: Scene
                K_I0_Pa_sqrt_m=tissue.K_I0_Pa_sqrt_m, coulomb_N_m=fr.coulomb_N_m, static_N_m=fr.static_N_m,
                viscous_Ns_m2=fr.viscous_Ns_m2, rotation_times_s=[float(v) for v in rot_t],
                final_tip_deflection_mm=1e3 * res.final_tip_deflection_m)
-    if spec.kind == "cutting":
+    if spec.kind == "cutting" and res.cutting_axial_N is not None:
         i = int(np.argmin(np.abs(res.depth_m - 0.75 * res.depth_m.max())))
         rec.update(cutting_axial_N_at_75pct=float(res.cutting_axial_N[i]))
     if spec.kind == "insertion":

@@ -38,6 +38,7 @@ __all__ = [
     "FrictionProtocol",
     "FrictionTruth",
     "InsertionRun",
+    "ModelTruth",
     "PhantomTruth",
     "ProtocolTruth",
     "RelaxationProtocol",
@@ -230,12 +231,28 @@ class EffectsTruth:
     pre_curvature_1_m: float = 0.0
     base_angle_rad: float = 0.0
     stiffening_1_m2: float = 0.0
+    sls_tau_s: float = 0.0
+    sls_ratio: float = 0.0
 
     def options(self) -> dict[str, float]:
         """The non-null values, as ``ModelOptions`` / ``SimulationSettings`` keywords."""
         null = EffectsTruth()
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                 if getattr(self, f.name) != getattr(null, f.name)}
+
+
+@dataclass(frozen=True)
+class ModelTruth:
+    """Which model renders the insertions (``[model]``).
+
+    ``callable = "module:function"`` names a truth model following the protocol
+    of :mod:`needle_id.data.rig.truth_model` (``docs/datasets.md``); empty
+    (default) means needle-id's own simulator.  ``parameters`` is a free table
+    handed to that callable unchanged.
+    """
+
+    callable: str = ""
+    parameters: dict[str, Any] = field(default_factory=dict, hash=False)
 
 
 @dataclass(frozen=True)
@@ -320,6 +337,7 @@ class Truth:
     scatter: ScatterTruth = field(default_factory=ScatterTruth)
     simulation: SimulationTruth = field(default_factory=SimulationTruth)
     effects: EffectsTruth = field(default_factory=EffectsTruth)
+    model: ModelTruth = field(default_factory=ModelTruth)
     protocol: ProtocolTruth = field(default_factory=ProtocolTruth)
 
     # ---- resolved model parameter sets ---------------------------------------
@@ -427,6 +445,11 @@ def _check(t: Truth) -> None:
     except ParameterError as exc:
         raise ParameterError(f"truth: [effects] {exc}") from None
     LuGreParams(**{k: v for k, v in dataclasses.asdict(t.tissue_params().friction).items()})
+    if not isinstance(t.model.parameters, dict):
+        raise ParameterError("truth: [model] parameters must be a table")
+    if t.model.callable:
+        from .truth_model import resolve_truth_model
+        resolve_truth_model(t.model.callable)
 
 
 def truth_to_dict(truth: Truth) -> dict[str, Any]:
@@ -440,4 +463,6 @@ def truth_to_dict(truth: Truth) -> dict[str, Any]:
     out = clean(dataclasses.asdict(truth))
     if not truth.effects.options():
         del out["effects"]          # base-model datasets keep their truth.toml unchanged
+    if not truth.model.callable and not truth.model.parameters:
+        del out["model"]
     return out
