@@ -273,3 +273,122 @@ def test_rig_effects_table_parses_validates_and_reaches_the_simulator():
     res1 = simulate_experiment(layered, spec, tis)[2]
     assert res1.info["options"]["layer_ratio"] == 2.5
     assert abs(res1.final_tip_deflection_m) < abs(res0.final_tip_deflection_m)   # stiffer below 30 mm
+
+
+# ---- standard-linear-solid path springs ---------------------------------------------------------
+
+@pytest.mark.parametrize("stepping", STEPPINGS)
+def test_sls_with_a_vanishing_ratio_is_the_base_model_to_roundoff(setup, stepping):
+    base = _run(setup, stepping)
+    tiny = _run(setup, stepping, sls_tau_s=2.0, sls_ratio=1e-12)      # the SLS code path is taken
+    # adaptive steps may move by round-off (the error estimate sees the 1e-12 change)
+    np.testing.assert_allclose(tiny.time_s, base.time_s, rtol=1e-9, atol=0)
+    assert np.abs(tiny.tip_deflection_m - base.tip_deflection_m).max() < 1e-12
+    assert np.abs(tiny.Fy_N - base.Fy_N).max() < 1e-12
+    assert np.abs(tiny.Mz_Nm - base.Mz_Nm).max() < 1e-12
+
+
+def test_sls_long_and_short_relaxation_time_limits(setup):
+    needle, tis, prof = setup
+    r = 0.3
+    base = _run(setup)
+    # tau >> insertion time (20 s): the Maxwell arm never relaxes, the springs stay K_s
+    slow = _run(setup, sls_tau_s=1e5, sls_ratio=r)
+    rel = abs(_tip(slow) - _tip(base)) / _tip(base)
+    assert 0 < rel < r * 20.0 / 1e5
+    assert _tip(slow) > _tip(base)                      # a softer spring deflects more
+    # tau -> 0: the arm is always relaxed, the springs are (1 - r) K_s; the gap shrinks like tau
+    soft = dataclasses.replace(tis, stiffness_Ks_N_m2=(1 - r) * tis.stiffness_Ks_N_m2)
+    ref = _run(setup, tissue=soft)
+    gaps = [abs(_tip(_run(setup, sls_tau_s=tau, sls_ratio=r)) - _tip(ref)) for tau in (1e-2, 1e-3)]
+    assert gaps[1] < 0.2 * gaps[0] and gaps[1] < 2e-3 * _tip(ref)
+    fast = _run(setup, sls_tau_s=1e-4, sls_ratio=r)         # carrier loads: the Maxwell moments V0, V1
+    assert fast.Fy_N[-1] == pytest.approx(ref.Fy_N[-1], rel=2e-3)
+    assert fast.Mz_Nm[-1] == pytest.approx(ref.Mz_Nm[-1], rel=2e-3)
+    assert abs(fast.Fy_N[-1] - base.Fy_N[-1]) > 0.1 * abs(base.Fy_N[-1])
+
+
+def test_sls_hold_relaxation_follows_the_modal_equations_to_the_relaxed_state(setup):
+    """Insert 100 mm, then hold: the needle relaxes as M phi'' + C_s A phi' + (K + K_s A) phi = K_s g
+    + r K_s f, tau f' = A phi - g - f (exact in the hold), to the state of springs (1 - r) K_s."""
+    from scipy.linalg import expm
+
+    from needle_id.model.tables import galerkin_tables, hermite_eval, mass_stiffness
+    from needle_id.params import LuGreParams
+
+    needle, tis, _ = setup
+    tis = dataclasses.replace(tis, friction=LuGreParams())
+    tau, r, X = 2.0, 0.4, 0.1
+    prof = InsertionProfile.from_samples([0.0, 5.0, 50.0], [0.0, X, X])
+    res = simulate(needle, tis, prof, options=ModelOptions(sls_tau_s=tau, sls_ratio=r),
+                   solver=SolverSettings(stepping="fixed", step_m=1e-4))
+    n, l = res.modes.n, res.modes.length_m
+    Ks, Cs = tis.stiffness_Ks_N_m2, tis.damping_Cs_Ns_m2
+    M, K = mass_stiffness(needle.mass_per_length_kg_m, needle.bending_stiffness_Nm2, res.modes)
+    T = galerkin_tables(n, l)
+    A = hermite_eval(T.A, T.dA, T.step_m, np.array(X))
+    d = np.linspace(0.0, X, 20001)
+    p = np.interp(d, np.r_[0.0, res.path_depth_m], np.r_[0.0, res.path_deflection_m])
+    g = np.trapezoid(p[:, None] * res.modes.W(d + l - X), d, axis=0)
+    k1 = int(np.searchsorted(res.time_s, 5.5))
+    t1 = res.time_s[k1]
+    ph, dph, ddph = res.phi[k1], res.dphi[k1], res.ddphi[k1]
+    f1 = np.linalg.solve(r * Ks * np.eye(n), M @ ddph + Cs * A @ dph + (K + Ks * A) @ ph - Ks * g)
+    Mi = np.linalg.inv(M)
+    Z, I = np.zeros((n, n)), np.eye(n)
+    J = np.block([[Z, I, Z], [-Mi @ (K + Ks * A), -Cs * Mi @ A, r * Ks * Mi], [A / tau, Z, -I / tau]])
+    c = np.r_[np.zeros(n), Ks * Mi @ g, -g / tau]
+    y_inf = np.linalg.solve(J, -c)
+    later = res.time_s >= t1
+    tip_pred = [np.sum((y_inf + expm(J * (t - t1)) @ (np.r_[ph, dph, f1] - y_inf))[:n])
+                for t in res.time_s[later][::50]]
+    tip_sim = res.tip_deflection_m[later][::50]
+    # the relaxed state: springs (1 - r) K_s against the same cut path
+    phi_inf = np.linalg.solve(K + (1 - r) * Ks * A, (1 - r) * Ks * g)
+    np.testing.assert_allclose(y_inf[:n], phi_inf, rtol=1e-9, atol=1e-15)
+    amp = abs(tip_sim[0] - phi_inf.sum())
+    # without the cutting force the springs hold only what the needle's own spring-back leaves
+    # (the path was cut by the needle): the hold moves the tip by a few um
+    assert amp > 2e-6
+    err = np.abs(np.array(tip_pred) - tip_sim).max()
+    assert err < 1e-3 * amp, (err, amp)
+    # the slowest relaxation rate is (1 - r lambda)/tau, lambda < 1 the tissue share of the modal
+    # stiffness, so about tau / (1 - r) = 3.3 s here: 45 s later the needle is relaxed
+    assert abs(res.final_tip_deflection_m - phi_inf.sum()) < 1e-3 * amp
+
+
+def test_sls_options_are_checked(setup):
+    needle, tis, _ = setup
+    with pytest.raises(ParameterError, match="sls_tau_s"):
+        ModelOptions(sls_ratio=0.3)
+    with pytest.raises(ParameterError, match="sls_ratio"):
+        ModelOptions(sls_tau_s=1.0, sls_ratio=1.5)
+    with pytest.raises(ParameterError, match="not implemented together with layer_ratio"):
+        ModelOptions(sls_tau_s=1.0, sls_ratio=0.3, layer_ratio=2.0)
+    back = InsertionProfile.from_samples([0.0, 4.0, 6.0], [0.0, 0.02, 0.01])
+    from needle_id.errors import ProfileError
+    with pytest.raises(ProfileError, match="never retracts"):
+        simulate(needle, tis, back, options=ModelOptions(sls_tau_s=1.0, sls_ratio=0.3))
+
+
+def test_sls_converges_under_step_refinement(setup):
+    kw = dict(sls_tau_s=1.0, sls_ratio=0.3, rotations=RotationSchedule.at_depths_mm(40))
+    fine = _run(setup, "fixed", step_m=5e-5, **kw)
+    for stepping, step in (("fixed", 2e-4), ("adaptive", 2e-4)):
+        r = _run(setup, stepping, step_m=step, **kw)
+        d = fine.depth_m[1:]
+        # as the base model (benchmarks/bench_simulator.py): final tip < 1e-4 mm, along the path
+        # < 5e-3 mm (the adaptive output nodes near the rotation)
+        assert abs(_tip(r) - _tip(fine)) < 1e-4, stepping
+        assert 1e3 * np.abs(r.tip_deflection_at_depth(d) - fine.tip_deflection_m[1:]).max() < 5e-3, stepping
+    assert abs(_tip(fine) - _tip(_run(setup, rotations=kw["rotations"]))) > 2e-3   # 30x the error above
+
+
+def test_rig_effects_table_takes_the_sls_springs():
+    from needle_id.data.rig.truth import truth_from_dict, truth_to_dict
+
+    t = truth_from_dict({"effects": {"sls_tau_s": 2.0, "sls_ratio": 0.3}})
+    assert t.effects.options() == {"sls_tau_s": 2.0, "sls_ratio": 0.3}
+    assert truth_to_dict(t)["effects"]["sls_ratio"] == 0.3
+    with pytest.raises(ParameterError, match=r"\[effects\].*sls_tau_s"):
+        truth_from_dict({"effects": {"sls_ratio": 0.3}})
