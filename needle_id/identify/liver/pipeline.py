@@ -17,6 +17,7 @@ from .punctures import _PUNCTURE_COLUMNS
 from .report import _write
 from .settings import DEFAULT_OUT, QUANTITIES, LiverSettings
 from .summary import LiverAnalysis, _not_identifiable
+from .force_diagnosis import diagnose_trial_forces
 from .trial import analyse_liver_trial
 
 
@@ -101,7 +102,10 @@ def analyse_liver(root: str | os.PathLike = "../shared/real/liver-axial-force",
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
-                row, p, traces = analyse_liver_trial(tr, cfg, keep_traces=ex_name in (None, tr.name))
+                row, p, traces = analyse_liver_trial(tr, cfg, keep_traces=True)
+                row.update(diagnose_trial_forces(traces))       # force-side diagnosis (issue 11)
+                if ex_name not in (None, tr.name):
+                    traces = None
             except Exception as exc:  # noqa: BLE001 -- a trial must never stop the pipeline
                 where = traceback.extract_tb(exc.__traceback__)[-1]
                 rows.append({**base, "status": "failed",

@@ -10,6 +10,7 @@ import pandas as pd
 
 from ...errors import ParameterError
 from ...io import atomic_output_dir, provenance, write_json
+from .force_diagnosis import force_diagnosis_markdown
 from .settings import QUANTITIES, LiverSettings
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -81,6 +82,7 @@ def _report_md(a: LiverAnalysis) -> str:
         "only K_I0/sqrt(E') at 5 mm/s assuming V << V_l, w_c = 1.26 mm and alpha = 20 deg."),
         "",
     ]
+    lines += force_diagnosis_markdown(ok)
     fails = df[df["status"] != "ok"]
     if len(fails):
         lines += ["## Failed trials", "", "| trial | reason |", "|---|---|"]
