@@ -66,6 +66,7 @@ def test_synthetic_trial_recovers_the_extensions_it_was_made_with():
     assert z["diag_ins_base_rmse_N"] < 3 * z["diag_floor_ins_N"] + 1e-3
 
 
+@pytest.mark.realdata
 def test_real_liver_force_diagnosis():
     root = _real_root()
     if root is None:
