@@ -72,7 +72,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
     """
     n = mats[0].shape[0]
     ns = 7 * n + 3
-    if ext[15][0]:
+    if ext[15][0] != 0.0:
         ns += 4 * n + 2          # SLS path springs: Maxwell-arm moments, V0, V1 (kernel_sls)
     cap = grid.shape[0] if not adaptive else 256
     T_out = np.zeros(cap)
@@ -97,9 +97,9 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
     wsx = (np.zeros((2, n, n)), np.zeros((2, NQ, n)), np.zeros((2, n, n)), np.zeros((2, n)),
            np.zeros((2, NQ)), np.zeros((2, NQ)), np.zeros(n), np.zeros(n), np.zeros((2, NS, n)),
            np.zeros((2, NS)), np.zeros((2, NS)), np.zeros((2, NS)))
-    wsl = (np.zeros((2, 4 * n, n)), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, n)),
-           np.zeros((2, n)), np.zeros((2, 2)), np.zeros(2), np.zeros((2, 4)), np.zeros(4),
-           np.zeros((2, n)), np.zeros(n))
+    # flat SLS workspace (kernel_sls.sls_wviews); one element when the option is off
+    wsl = np.zeros(2 * 4 * n * n + 6 + 6 + 2 * n + 2 * n + 4 + 2 + 8 + 4 + 2 * n + n
+                   if ext[15][0] != 0.0 else 1)
     # initial state: at rest (in the rest shape of a pre-curved needle; phi0 = 0 otherwise)
     dWl = mats[3]
     for i in range(n):

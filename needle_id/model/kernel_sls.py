@@ -40,7 +40,8 @@ from numpy.typing import NDArray
 
 from .modes import mode_set
 
-__all__ = ["sls_tables", "sls_stage_terms", "sls_update", "sls_extra"]
+__all__ = ["sls_tables", "sls_pack", "sls_workspace_size", "sls_table_views", "sls_wviews",
+           "sls_stage_terms", "sls_update", "sls_extra"]
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(10)
 
@@ -82,6 +83,80 @@ def sls_tables(n: int, length_m: float, step_m: float) -> tuple[NDArray, NDArray
     B.setflags(write=False)
     dB.setflags(write=False)
     return B, dB, float(X[1] - X[0])
+
+
+def sls_pack(n: int, length_m: float, step_m: float, tau_s: float, ratio: float) -> NDArray:
+    """The kernel's SLS data as one flat array (the off case: ``[0, 0, 0, 0, 0]``).
+
+    Layout: ``[on, 1/tau, ratio, grid step, G]``, then ``B`` and ``dB`` (2, G, 4 n, n),
+    then ``a0, da0, a1, da1`` (each G, n) of :func:`~needle_id.model.tables.galerkin_tables`.
+    One array, not a tuple of tables: the dispatcher types each tuple element in
+    Python and a step call copies each array argument, so the base model pays
+    nothing measurable for the option.
+    """
+    return _with_scalars(_packed(n, length_m, step_m), tau_s, ratio)
+
+
+def _with_scalars(packed: NDArray, tau_s: float, ratio: float) -> NDArray:
+    out = packed.copy()
+    out[0], out[1], out[2] = 1.0, 1.0 / tau_s, ratio
+    return out
+
+
+@lru_cache(maxsize=16)
+def _packed(n: int, length_m: float, step_m: float) -> NDArray:
+    from .tables import galerkin_tables
+
+    B, dB, step = sls_tables(n, length_m, step_m)
+    t = galerkin_tables(n, length_m, step_m)
+    G = B.shape[0]
+    head = np.array([0.0, 0.0, 0.0, step, float(G)])
+    out = np.concatenate([head, B.ravel(), dB.ravel(), t.a0.ravel(), t.da0.ravel(), t.a1.ravel(),
+                          t.da1.ravel()])
+    out.setflags(write=False)
+    return out
+
+
+def sls_workspace_size(n: int) -> int:
+    """Length of the flat SLS workspace of the kernel (see :func:`sls_wviews`)."""
+    return 2 * 4 * n * n + 6 + 6 + 2 * n + 2 * n + 4 + 2 + 8 + 4 + 2 * n + n
+
+
+@njit(cache=True)
+def sls_table_views(sl, n):
+    """Views ``B, dB`` (G, 4 n, n) and ``a0, da0, a1, da1`` (G, n) into the packed data."""
+    G = int(sl[4])
+    o = 5
+    m = G * 4 * n * n
+    B = sl[o:o + m].reshape((G, 4 * n, n))
+    dB = sl[o + m:o + 2 * m].reshape((G, 4 * n, n))
+    o += 2 * m
+    k = G * n
+    return (B, dB, sl[o:o + k].reshape((G, n)), sl[o + k:o + 2 * k].reshape((G, n)),
+            sl[o + 2 * k:o + 3 * k].reshape((G, n)), sl[o + 3 * k:o + 4 * k].reshape((G, n)))
+
+
+@njit(cache=True)
+def sls_wviews(w, n):
+    """Views into the flat workspace: (Bq, P0s, P1s, F0, a0q, Hm, Gi0, U, u4, a1q, fs)."""
+    o = 0
+    m = 8 * n * n
+    Bq = w[o:o + m].reshape((2, 4 * n, n))
+    o += m
+    P0s = w[o:o + 6].reshape((2, 3))
+    P1s = w[o + 6:o + 12].reshape((2, 3))
+    o += 12
+    F0 = w[o:o + 2 * n].reshape((2, n))
+    a0q = w[o + 2 * n:o + 4 * n].reshape((2, n))
+    o += 4 * n
+    Hm = w[o:o + 4].reshape((2, 2))
+    Gi0 = w[o + 4:o + 6]
+    U = w[o + 6:o + 14].reshape((2, 4))
+    u4 = w[o + 14:o + 18]
+    o += 18
+    a1q = w[o:o + 2 * n].reshape((2, n))
+    fs = w[o + 2 * n:o + 3 * n]
+    return Bq, P0s, P1s, F0, a0q, Hm, Gi0, U, u4, a1q, fs
 
 
 @njit(cache=True, inline="always")
@@ -127,7 +202,7 @@ def _collocation(h, rate, A, Gi0, Hm):
 
 
 @njit(cache=True)
-def sls_stage_terms(sl, wsl, S, n, h, Xk, ms, segK, seg, b, ccoef, Ks, A, Lm):
+def sls_stage_terms(rate, ratio, wsl, S, n, h, Xk, ms, segK, seg, b, ccoef, Ks, A, Lm):
     """Add the SLS Maxwell-arm terms to the stage stiffness ``Lm``; return nothing.
 
     ``wsl[0]`` holds the stage tables ``B(X_s)`` (and ``wsl[4]``, ``wsl[9]`` the
@@ -135,8 +210,7 @@ def sls_stage_terms(sl, wsl, S, n, h, Xk, ms, segK, seg, b, ccoef, Ks, A, Lm):
     slope-independent stage force ``F0`` and ``wsl[5]``, ``wsl[6]`` the
     collocation weights for :func:`sls_update`.
     """
-    rate, ratio = sl[1], sl[2]
-    Bq, F0, Hm, Gi0, ct = wsl[0], wsl[3], wsl[5], wsl[6], wsl[8]
+    Bq, F0, Hm, Gi0, ct = wsl[0], wsl[3], wsl[5], wsl[6], wsl[8]   # views of sls_wviews
     _collocation(h, rate, A, Gi0, Hm)
     rk = ratio * Ks
     base = 7 * n + 3
@@ -173,14 +247,13 @@ def sls_stage_terms(sl, wsl, S, n, h, Xk, ms, segK, seg, b, ccoef, Ks, A, Lm):
 
 
 @njit(cache=True)
-def sls_update(sl, wsl, S, out, n, Xk, ms, segK, seg, b, ccoef, Ks, Phi, W1, W2, p0, p1, length, fs):
+def sls_update(ratio, wsl, S, out, n, Xk, ms, segK, seg, b, ccoef, Ks, Phi, W1, W2, p0, p1, length, fs):
     """New SLS state (moments, V0, V1) into ``out`` and the step-end Maxwell force into ``fs``.
 
     ``wsl[1]``, ``wsl[2]`` (2, 3) hold the stage path moments P0, P1 as (known,
     coefficient of W1, of W2) without the step-start part; ``wsl[4]``, ``wsl[9]``
     the stage a0, a1 (filled by the caller).
     """
-    ratio = sl[2]
     Bq, P0s, P1s, a0q, Hm, Gi0, U, u4 = wsl[0], wsl[1], wsl[2], wsl[4], wsl[5], wsl[6], wsl[7], wsl[8]
     a1q = wsl[9]
     base = 7 * n + 3

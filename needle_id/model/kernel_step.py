@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .kernel_sls import sls_stage_terms, sls_update
+from .kernel_sls import sls_stage_terms, sls_table_views, sls_update, sls_wviews
 
 __all__ = ["step", "motion", "herm", "herm2", "mode_values", "state_size"]
 
@@ -37,7 +37,18 @@ def _hermite_cell(nmax, step, x):
 
 @njit(cache=True, inline="always")
 def herm(vals, ders, step, x, out):
-    """Cubic Hermite interpolation of a table of (rectangular) matrices (first axis = grid)."""
+    """Cubic Hermite interpolation of a table of square matrices (first axis = grid)."""
+    k, h00, h10, h01, h11 = _hermite_cell(vals.shape[0] - 1, step, x)
+    n = vals.shape[1]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = (h00 * vals[k, i, j] + h10 * ders[k, i, j]
+                         + h01 * vals[k + 1, i, j] + h11 * ders[k + 1, i, j])
+
+
+@njit(cache=True)
+def herm_rect(vals, ders, step, x, out):
+    """Cubic Hermite interpolation of a table of rectangular matrices (the SLS table B)."""
     k, h00, h10, h01, h11 = _hermite_cell(vals.shape[0] - 1, step, x)
     for i in range(vals.shape[1]):
         for j in range(vals.shape[2]):
@@ -196,6 +207,41 @@ def motion(mot, tau, out):
 
 
 @njit(cache=True)
+def _sls_path_moments(mot, t0, h, xi, wq, pd, pv, npath, wk, ms, P0s, P1s, mq):
+    """Stage path moments P0, P1 of the step's new segment as (known, coefficient of W1, of W2).
+
+    The same Gauss-Legendre sums over the collocation polynomial of the tip as
+    the path moments of :func:`step` (no tissue weighting: the SLS springs are
+    not combined with the depth-varying ones), for both stages (kernel_sls).
+    """
+    P0s[:] = 0.0
+    P1s[:] = 0.0
+    for s in range(2):
+        Xst = ms[s, 0]
+        for q in range(xi.shape[0]):
+            tau = _C[s] * xi[q]
+            motion(mot, t0 + tau * h, mq)
+            om = _C[s] * wq[q] * h * mq[1]
+            if om == 0.0:
+                continue
+            sd = Xst - mq[0]
+            if mq[5] != 0.0:
+                known = 3.0 * (tau - 1.0 / 3.0) * (tau - 1.0) * wk
+                c1 = -4.5 * tau * (tau - 1.0)
+                c2 = 1.5 * tau * (tau - 1.0 / 3.0)
+            else:
+                known = _interp_path(pd, pv, npath, mq[0])
+                c1 = 0.0
+                c2 = 0.0
+            P0s[s, 0] += om * known
+            P0s[s, 1] += om * c1
+            P0s[s, 2] += om * c2
+            P1s[s, 0] += om * sd * known
+            P1s[s, 1] += om * sd * c1
+            P1s[s, 2] += om * sd * c2
+
+
+@njit(cache=True)
 def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node, ws, ext, wsx, wsl):
     """One Radau IIA step from state ``S`` at ``t0`` over ``h`` into ``out``.
 
@@ -226,7 +272,7 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
      tmpm, tmp2, mq, ms, fst, big0, rhs0, q0ph) = ws
     (clear_on, clr, mshape, tis_on, grad, dlay, rlay, wtabs, theta, fpre, tqx, tqw,
      bst, sqx, sqw, sl) = ext
-    sls_on = sl[0]
+    sls_on = sl[0] != 0.0
     tB, tdB, tb0, tdb0, tb1, tdb1, wstep = wtabs
     AK, Wt, dK, dF, chi, wtq, va, vb, Ws, wsw, rref, ffr = wsx
     NQ = tqx.shape[0]
@@ -237,9 +283,6 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     seg[:] = 0.0
     segP[:] = 0.0
     segP1[:] = 0.0
-    if sls_on:
-        wsl[1][:] = 0.0
-        wsl[2][:] = 0.0
     motion(mot, t0, mq)
     Xk = mq[0]
     wk = 0.0
@@ -308,13 +351,6 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
                     seg[s, 1, i, 1] += ks * c2
                     seg[s, 1, i, 2] += ke * c2
                     seg[s, 1, i, 3] += kf * c2
-            if sls_on:
-                wsl[1][s, 0] += om * known
-                wsl[1][s, 1] += om * c1
-                wsl[1][s, 2] += om * c2
-                wsl[2][s, 0] += om * sd * known
-                wsl[2][s, 1] += om * sd * c1
-                wsl[2][s, 2] += om * sd * c2
             if s == 1:
                 segP[0] += om * known
                 segP[1] += om * c1
@@ -422,11 +458,14 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
                     Lm[jj, mm, i, j] = v
     if sls_on:
         # Maxwell arms of the SLS path springs: cross-stage stiffness and a force F0 (wsl[3])
+        tsB, tsdB, ta0, tda0, ta1, tda1 = sls_table_views(sl, n)
+        wv = sls_wviews(wsl, n)
         for s in range(2):
-            herm(sl[3], sl[4], sl[5], ms[s, 0], wsl[0][s])
-            herm2(sl[6], sl[7], sl[5], ms[s, 0], wsl[4][s])
-            herm2(sl[8], sl[9], sl[5], ms[s, 0], wsl[9][s])
-        sls_stage_terms(sl, wsl, S, n, h, Xk, ms, segK, seg, b, ccoef, Ks, A, Lm)
+            herm_rect(tsB, tsdB, sl[3], ms[s, 0], wv[0][s])
+            herm2(ta0, tda0, sl[3], ms[s, 0], wv[4][s])
+            herm2(ta1, tda1, sl[3], ms[s, 0], wv[9][s])
+        sls_stage_terms(sl[1], sl[2], wv, S, n, h, Xk, ms, segK, seg, b, ccoef, Ks, A, Lm)
+        _sls_path_moments(mot, t0, h, xi, wq, pd, pv, npath, wk, ms, wv[1], wv[2], mq)
     for i in range(n):
         r = 0.0
         for j in range(n):
@@ -453,13 +492,16 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             acc = 0.0
             for jj in range(2):
                 f = ms[jj, 3] + Ks * gk[jj, i] + fpre[i]
-                if sls_on:
-                    f += wsl[3][jj, i]
                 for mm in range(2):
                     for j in range(n):
                         f -= Lm[jj, mm, i, j] * ph[j]
                 acc += A[ss, jj] * f
             rhs0[ss * n + i] = r + h * acc
+    if sls_on:
+        F0 = sls_wviews(wsl, n)[3]
+        for ss in range(2):
+            for i in range(n):
+                rhs0[ss * n + i] += h * (A[ss, 0] * F0[0, i] + A[ss, 1] * F0[1, i])
     psi_used = psi[1]
     if nonlin:
         for s in range(2):
@@ -584,15 +626,13 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     out[7 * n + 1] = p1 + dX2 * p0 + segP1[0] + segP1[1] * W1 + segP1[2] * W2
     out[7 * n] = p0 + segP[0] + segP[1] * W1 + segP[2] * W2
     out[7 * n + 2] = psi[1]
-    fsl = wsl[10]
     if sls_on:
-        sls_update(sl, wsl, S, out, n, Xk, ms, segK, seg, b, ccoef, Ks, Phi, W1, W2, p0, p1, length, fsl)
+        wv = sls_wviews(wsl, n)
+        sls_update(sl[2], wv, S, out, n, Xk, ms, segK, seg, b, ccoef, Ks, Phi, W1, W2, p0, p1, length, wv[10])
     # stage-2 acceleration (stiffly accurate: stage 2 is the step end)
     for i in range(n):
         f = ms[1, 3] - tipcorr * ms[1, 2] * psi[1] + Ks * (gk[1, i] + G[1, 0, i] * W1 + G[1, 1, i] * W2) \
             + fpre[i]
-        if sls_on:
-            f += fsl[i]
         if nonlin:
             f += dF[1, i]
             for j in range(n):
@@ -601,6 +641,10 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
             f -= ((Keff[1, i, j] + ms[1, 3] * psi_used * Q0[i, j]) * Phi[1, j]
                   + Cs * Amat[1, i, j] * Vst[1, j])
         fst[i] = f
+    if sls_on:
+        fs = sls_wviews(wsl, n)[10]
+        for i in range(n):
+            fst[i] += fs[i]
     for i in range(n):
         tmpm[i, :] = M[i, :]
     _solve(tmpm, fst, n)

@@ -24,7 +24,7 @@ from .base_forces import base_forces
 from .extensions import (base_angle_integrals, deadband_nodes, lag_event_times, pre_curvature_force,
                          stiffening_base_loads, weighted_tables)
 from .kernel import run_kernel
-from .kernel_sls import sls_tables
+from .kernel_sls import sls_pack
 from .modes import mode_set
 from .profile import InsertionProfile, RotationSchedule
 from .result import SimulationResult
@@ -169,23 +169,14 @@ _NO_NODES = (np.zeros(1), np.zeros(1))
 _STIFF_SUB = 48
 
 
-_NO_SLS: dict[int, tuple] = {}
+_NO_SLS = np.zeros(5)
 
 
-def _sls_data(opts: ModelOptions, n: int, l: float, table_step_m: float) -> tuple:
-    """Kernel data of the SLS path springs: (on, 1/tau, ratio, B, dB, step, a0, da0, a1, da1)."""
+def _sls_data(opts: ModelOptions, n: int, l: float, table_step_m: float) -> np.ndarray:
+    """Kernel data of the SLS path springs, one flat array (:func:`~needle_id.model.kernel_sls.sls_pack`)."""
     if opts.sls_ratio == 0.0:
-        if n not in _NO_SLS:
-            # read-only like the real tables, so both cases share one compiled kernel
-            z3, z2 = np.zeros((2, 4 * n, n)), np.zeros((2, n))
-            z3.setflags(write=False)
-            z2.setflags(write=False)
-            _NO_SLS[n] = (False, 0.0, 0.0, z3, z3, 1.0, z2, z2, z2, z2)
-        return _NO_SLS[n]
-    B, dB, step = sls_tables(n, l, table_step_m)
-    tabs = galerkin_tables(n, l, table_step_m)
-    return (True, 1.0 / float(opts.sls_tau_s), float(opts.sls_ratio), B, dB, step,
-            tabs.a0, tabs.da0, tabs.a1, tabs.da1)
+        return _NO_SLS
+    return sls_pack(n, l, table_step_m, float(opts.sls_tau_s), float(opts.sls_ratio))
 
 
 def _extension_data(opts: ModelOptions, n: int, l: float, EI: float, table_step_m: float,
