@@ -41,14 +41,9 @@ from numpy.typing import NDArray
 from .modes import mode_set
 
 __all__ = ["sls_tables", "sls_pack", "sls_workspace_size", "sls_table_views", "sls_wviews",
-           "sls_stage_terms", "sls_update", "sls_extra"]
+           "sls_stage_terms", "sls_update"]
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(10)
-
-
-def sls_extra(n: int) -> int:
-    """State entries the SLS springs append to the kernel state: 4 n moments, V0, V1."""
-    return 4 * n + 2
 
 
 @lru_cache(maxsize=16)
