@@ -392,3 +392,17 @@ def test_rig_effects_table_takes_the_sls_springs():
     assert truth_to_dict(t)["effects"]["sls_ratio"] == 0.3
     with pytest.raises(ParameterError, match=r"\[effects\].*sls_tau_s"):
         truth_from_dict({"effects": {"sls_ratio": 0.3}})
+
+
+def test_sls_catalogue_hook_is_identity_at_null_and_floors_tau():
+    from needle_id.diagnose.effects import CATALOGUE, SLS_MIN_TAU_S
+
+    e = CATALOGUE["sls_springs"]
+    s = SimulationSettings(n_modes=4)
+    assert e.implemented and e.settings(e.null_values, s) is s
+    assert e.settings({"sls_tau_s": 7.0, "sls_ratio": 0.0}, s) is s          # ratio 0: tau is ignored
+    on = e.settings({"sls_tau_s": 0.0, "sls_ratio": 0.3}, s)
+    assert (on.sls_tau_s, on.sls_ratio) == (SLS_MIN_TAU_S, 0.3)
+    assert e.settings({"sls_tau_s": 2.0, "sls_ratio": 0.3}, s).sls_tau_s == 2.0
+    off = e.settings({"sls_tau_s": 2.0, "sls_ratio": 0.0}, on)
+    assert off.sls_ratio == 0.0 and off.split()[0] == s.split()[0]

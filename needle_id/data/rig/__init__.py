@@ -6,6 +6,10 @@ simulator and passing its outputs through models of the lab's sensors.  The
 identification pipelines then read it exactly like lab data, and their
 results can be compared with the truth.
 
+A truth file's ``[model] callable = "module:function"`` renders the insertions
+with any other model instead of the simulator (protocol:
+:mod:`needle_id.data.rig.truth_model`, ``docs/datasets.md``).
+
 >>> from needle_id.data.rig import synthesize_dataset
 >>> synthesize_dataset("datasets/truth/demo-gelatin.toml", "datasets/demo-gelatin", seed=1)  # doctest: +SKIP
 
