@@ -117,3 +117,56 @@ def test_static_edge_is_flagged_and_cli_exits_3(tmp_path, capsys):
     assert main(["track", str(folder), "--out", str(tmp_path / "cli")]) == 3
     out = capsys.readouterr()
     assert "implausible: " in out.out and "does not advance" in out.err
+
+
+def test_list_images_natural_order_like_the_frame_source(tmp_path):
+    """Calibration folders (``list_images``) and frame folders (``FrameSource``) share one order."""
+    from needle_id.data.loaders import list_images
+
+    for name in ("img10.png", "img2.png", "IMG3.jpg", "img1.png", "img11.tif"):
+        cv2.imwrite(str(tmp_path / name), np.full((8, 8), 100, np.uint8))
+    (tmp_path / "notes.txt").write_text("not an image")
+    names = [p.name for p in list_images(tmp_path)]
+    assert names == ["img1.png", "img2.png", "IMG3.jpg", "img10.png", "img11.tif"]  # not img10 before img2
+    assert names == [p.name for p in FrameSource(tmp_path).files]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DatasetError, match="no images"):
+        list_images(empty)
+
+
+def test_ambiguous_axis_is_said_and_names_the_flag(tmp_path, capsys):
+    """Two equally advancing needles (from the top and from the left): no axis is better evidenced.
+
+    ``track`` warns that the axis is ambiguous and names both ``--axis`` flags; the command
+    line prints the same warning on stderr.
+    """
+    from needle_id.cli import main
+
+    rng = np.random.default_rng(1)
+    folder = tmp_path / "two"
+    folder.mkdir()
+    for i in range(14):
+        img = np.full((240, 320), 170.0) + rng.normal(0, 2, (240, 320))
+        d = 30 + 12 * i
+        cv2.line(img, (100, 0), (100, min(d, 230)), 60, 5, cv2.LINE_AA)  # along +y
+        cv2.line(img, (0, 180), (min(d, 300), 180), 60, 5, cv2.LINE_AA)  # along +x, same advance
+        cv2.imwrite(str(folder / f"f{i}.png"), np.clip(img, 0, 255).astype(np.uint8))
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        res = track(folder, tmp_path / "out")
+    msgs = [str(x.message) for x in w if issubclass(x.category, TrackingWarning)]
+    amb = [m for m in msgs if "axis ambiguous" in m]
+    assert amb, msgs
+    assert "--axis +y" in amb[0] and "--axis +x" in amb[0]
+    ev = {e["axis"]: e["score"] for e in res.info["axis_evidence"]}
+    assert min(ev["+x"], ev["+y"]) >= 0.6 * max(ev.values())
+    assert main(["track", str(folder), "--out", str(tmp_path / "cli")]) == 0
+    err = capsys.readouterr().err
+    assert "needle-id: warning:" in err and "axis ambiguous" in err and "--axis" in err
+    # with the flag given there is nothing to decide and no warning
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        res = track(folder, tmp_path / "given", axis="+y")
+    assert res.info["axis"] == "+y" and res.info["axis_source"] == "given"
+    assert not any("ambiguous" in str(x.message) for x in w)

@@ -41,9 +41,14 @@ _CLIP_FRACTION = 0.01  # > 1 % of the pixels at 255
 
 
 def list_images(folder: Path) -> list[Path]:
-    """The images of a folder sorted by name; raises :class:`DatasetError` if there are none."""
+    """The images of a folder in natural order (``img2`` before ``img10``), as :class:`FrameSource`.
+
+    Raises :class:`DatasetError` if there are none.
+    """
+    from .frames import natural_key  # the one ordering rule of needle_id.data.frames
+
     found = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
-                   key=lambda p: p.name)
+                   key=natural_key)
     if not found:
         raise DatasetError(f"empty folder: no images ({', '.join(IMAGE_EXTENSIONS)})", path=folder)
     return found
