@@ -27,18 +27,21 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .tipmodel import cross_blur, fit_tip_end
+from .tipmodel import cross_blur, fit_end_local
 
-__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION"]
+__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "CENTRE_HALF_PX"]
 
 #: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
 BRIGHT_LIMIT = 0.15
 #: ... nor darkens again after a dip by more than this fraction (smoothed over 1.5 px)
 RISE_LIMIT = 0.12
-#: the reported tip of a fading end lies this fraction of the fade length before the model's end
-#: ``e`` (where 10 % of the shaft's darkness is left): the visible end.  Chosen on half of the
-#: labelled real frames (DC_0 alvo1/alvo3, DC_25, DC_90; docs/tracking.md); 0 would report ``e``
-FADE_FRACTION = 0.1
+#: the reported tip of a fading end is where this fraction of the shaft's darkness on the axis is
+#: left, ``e - FADE_FRACTION * L`` of the fitted ramp (the end an observer sees).  Chosen on the
+#: labelled real frames of DC_0 alvo1/alvo3, DC_25, DC_90 and the video's advance; checked on the
+#: held-out DC_0 alvo2/alvo4, DC_50 and the video's retraction (docs/tracking.md); 0 would report ``e``
+FADE_FRACTION = 0.15
+#: the along-needle profile is the darkness within this distance of the local axis [px]
+CENTRE_HALF_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -230,6 +233,7 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     zero = float(np.clip(zero, -0.2 * level, 0.2 * level))
     t = _half_crossing(profile, 0.5 * (level + zero), start, step, subpixel=True)
     overrun = False
+    search_from = start
     if t <= start and ok[:start].sum() >= 4:
         # already below half where the search starts: the coarse tip ran on over dark clutter
         # ahead of the needle, so the end lies within the assumed shaft -- search it from the
@@ -245,36 +249,50 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
             # start (a dip of a thin, glinting needle is not an end)
             if gap.stop - gap.start >= 2.0 / step and ok[gap].mean() < 0.2 \
                     and (profile[gap] < 0.5 * (lev_e + zero)).mean() > 0.8:
-                t, level, overrun = t_e, lev_e, True
-    # along: fitted blurred, possibly fading end (tipmodel.py), the blur measured across the shaft
+                t, level, overrun, search_from = t_e, lev_e, True, early
     t_half = t
+    # lateral: a line (or constant) through the station centres against arc, extrapolated to the
+    # tip; near the tip it is the local axis along which the end is read
+    st = ok & (idx < t_half - 1.0 / step) & (idx >= t_half - (back_px - 2.0) / step)
+    p_lat = None
+    if st.sum() >= 6:
+        x_arc = (idx[st] - t_half) * step
+        span = float(-x_arc.min())
+        deg = 1 if span >= max(10.0, 2.0 * w_meas) else 0
+        p_lat = _robust_polyfit(x_arc, centre[st], depth[st].clip(1e-3, None), deg)
+    lat = np.polyval(p_lat, (idx - t_half) * step) if p_lat is not None else np.zeros(s.size)
+    # along: the darkness on the local axis (+-1 px), whose end an observer follows; a fitted
+    # blurred, possibly fading end with the blur measured across the shaft (tipmodel.py)
     rows = np.nonzero(ok[: max(4, int(t) - int(2 * w_meas / step))])[0]
-    sigma = cross_blur(offs - float(np.median(centre[rows])) if rows.size else offs,
-                       np.median(dark[rows], axis=0) if rows.size >= 4 else np.median(dark[shaft], axis=0),
+    sigma = cross_blur(offs - float(np.median(centre[rows])), np.median(dark[rows], axis=0),
                        w_meas) if rows.size >= 4 else 1.0
-    # the model sees the whole fall: from a few px before the last shaft-level sample ahead of
-    # the half-level crossing (a tip may fade over 20 px or more)
-    kt = int(t)
-    hi = np.nonzero(profile[: kt + 1] >= zero + 0.8 * (level - zero))[0]
-    k80 = int(hi[-1]) if hi.size else max(0, kt - int(10.0 / step))
-    k0 = max(0, k80 - int(10.0 / step))
-    # ... up to a little beyond where the darkness has gone (clutter further ahead stays out)
-    low = np.nonzero(profile[kt:] <= zero + 0.1 * (level - zero))[0]
-    kz = kt + int(low[0]) if low.size else idx[-1]
-    k1 = int(min(idx[-1], kz + (4.0 * sigma + 4.0) / step)) + 1
-    fit = fit_tip_end(idx[k0:k1] * step, profile[k0:k1], sigma, t * step - 3.0,
-                      min(kz * step + sigma, idx[-1] * step - 2.0 * sigma - 1.0), sample_px=step,
-                      noise=noise)
-    # the model's half-level point (middle of the fall) must agree with the measured one; if not,
-    # the profile is no clean end (clutter such as a bubble ring touching the tip): keep the latter
-    mid = fit.end - 0.5 * fit.taper
+    on_axis = np.abs(offs[None, :] - lat[:, None]) <= CENTRE_HALF_PX
+    prof_c = np.where(on_axis, dark, 0.0).sum(axis=1) / np.maximum(on_axis.sum(axis=1), 1)
+    c_start = search_from
+    lev_c = float(np.median(prof_c[:c_start]))
+    kc = _half_crossing(prof_c, 0.5 * lev_c, c_start, step)
+    ahead_c = idx > kc + (0.75 * w_meas + 3.0) / step
+    zero_c = float(np.median(prof_c[ahead_c])) if ahead_c.sum() >= 4 else 0.0
+    zero_c = float(np.clip(zero_c, -0.2 * lev_c, 0.2 * lev_c))
+    tc = _half_crossing(prof_c, 0.5 * (lev_c + zero_c), c_start, step, subpixel=True)
+    # the fit window: from just before the half-level crossing to a little beyond where the
+    # darkness has gone (the shaft and clutter further ahead stay out)
+    ktc = int(tc)
+    low = np.nonzero(prof_c[ktc:] <= zero_c + 0.1 * (lev_c - zero_c))[0]
+    kz = ktc + int(low[0]) if low.size else idx[-1]
+    k0 = max(0, ktc - int(1.0 / step))
+    k1 = int(min(idx[-1], kz + (3.0 * sigma + 3.0) / step)) + 1
+    sub = max(1, int(round(1.0 / step)))  # 1 px samples carry the information of the bilinear 0.5 px ones
+    fit = fit_end_local(idx[k0:k1:sub] * step, prof_c[k0:k1:sub], lev_c, zero_c, sigma, tc * step - 2.0,
+                        min(kz * step + 2.0 * sigma + 2.0, idx[-1] * step - 1.0), sample_px=step * sub,
+                        fraction=FADE_FRACTION)
     clean = True
     if fit.taper > 0:
         # a fading tip is needle-like: its darkness stays within the needle's width (a bubble ring
         # or other clutter touching the end spreads beside it)
         fade = (idx >= (fit.end - fit.taper) / step) & (idx <= fit.end / step)
-        beside = (np.abs(offs[None, :] - np.where(ok, centre, 0.0)[:, None]) > 0.5 * w_meas + 2.0) \
-            & (np.abs(offs[None, :] - np.where(ok, centre, 0.0)[:, None]) <= w_meas + 4.0)
+        dist = np.abs(offs[None, :] - lat[:, None])
+        beside = (dist > 0.5 * w_meas + 2.0) & (dist <= w_meas + 4.0)
         side = np.where(beside, np.maximum(dark, 0.0), 0.0).sum(axis=1) * lstep
         clean = fade.sum() >= 2 and float(np.median(side[fade])) < 0.35 * max(float(np.median(profile[fade]) - zero), 1e-9)
         if clean:
@@ -284,22 +302,13 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
             # ... and does not darken again after it has faded (the far side of such a ring)
             pf = np.convolve(profile[fade], np.ones(3) / 3.0, mode="valid") if fade.sum() >= 3 else profile[fade]
             clean = float(np.max(pf - np.minimum.accumulate(pf))) < RISE_LIMIT * (level - zero)
-    if np.isfinite(fit.end) and fit.contrast > 0.15 * (level - zero) and clean \
-            and abs(mid - t * step) <= 2.0 * fit.sigma + 2.0:
-        t = float(np.clip((fit.end - FADE_FRACTION * fit.taper) / step, 0.0, idx[-1]))
+    if np.isfinite(fit.end) and clean and abs(fit.end - 0.5 * fit.taper - tc * step) <= 2.0 * fit.sigma + 2.0:
+        t = float(np.clip(fit.visible / step, 0.0, idx[-1]))
         sd_tip = fit.sd
     else:
-        sd_tip = float("nan")
-    # lateral: polynomial of the station centres against arc, extrapolated to the tip
-    st = ok & (idx < t_half - 1.0 / step) & (idx >= t_half - (back_px - 2.0) / step)
-    lat_tip, lat = 0.0, np.zeros(s.size)
-    if st.sum() >= 6:
-        x_arc = (idx[st] - t) * step
-        span = float(-x_arc.min())
-        deg = 1 if span >= max(10.0, 2.0 * w_meas) else 0
-        p = _robust_polyfit(x_arc, centre[st], depth[st].clip(1e-3, None), deg)
-        lat = np.polyval(p, (idx - t) * step)
-        lat_tip = float(np.polyval(p, 0.0))
+        # no clean end model (clutter such as a bubble ring touching the tip): the half-level point
+        t, sd_tip = (tc if np.isfinite(tc) and abs(tc - t) <= (2.0 * w_meas + 2.0) / step else t), float("nan")
+    lat_tip = float(np.polyval(p_lat, (t - t_half) * step)) if p_lat is not None else 0.0
     s_t = float(np.interp(t, idx, s))
     c_t = float(np.interp(t, idx, c))
     ns_t, nc_t = float(np.interp(t, idx, ns)), float(np.interp(t, idx, nc))

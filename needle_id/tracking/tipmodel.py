@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-__all__ = ["TAPER_EVIDENCE", "TipEnd", "fit_tip_end", "cross_blur", "ramp_profile"]
+__all__ = ["TAPER_EVIDENCE", "TipEnd", "fit_tip_end", "fit_end_local", "cross_blur", "ramp_profile"]
 
 _SQ2PI = np.sqrt(2.0 * np.pi)
 #: drop of the residual sum of squares (in noise variances) a fading end must bring over a sharp one
@@ -60,6 +60,12 @@ class TipEnd:
     offset: float
     sigma: float
     rms: float
+    fraction: float = 0.0
+
+    @property
+    def visible(self) -> float:
+        """The visible end ``e - fraction * L``: where ``fraction`` of the shaft's darkness is left."""
+        return self.end - self.fraction * self.taper
 
 
 def _psi(z: np.ndarray, sigma: float) -> np.ndarray:
@@ -198,6 +204,105 @@ def fit_tip_end(x: np.ndarray, p: np.ndarray, sigma: float, e_lo: float, e_hi: f
     e, L, a, b = best
     sd = float(np.sqrt(var1 * corr))
     return TipEnd(float(e), sd, float(L), float(a), float(b), sigma, float(np.sqrt(sse1 / max(1, x.size - 4))))
+
+
+_LOCAL_TAPERS = np.array([0.0, 1.0, 2.0, 3.0, 4.5, 6.0, 8.0, 10.0, 13.0, 16.0, 20.0, 25.0, 32.0, 40.0, 50.0, 64.0])
+
+
+def _fit_e_l(x: np.ndarray, y: np.ndarray, sigma: float, e: float, L: float, free_taper: bool,
+             e_lo: float, e_hi: float, fraction: float = 0.0) -> tuple[float, float, float, float]:
+    """Gauss-Newton on ``y ~ u_sigma(x; e, L)`` (``L`` held when not free).
+
+    Returns e, L, SSE and the variance of ``e - fraction * L``.
+    """
+    n_iter = 8
+    for it in range(n_iter):
+        u, du_de, du_dl = _ramp_and_derivs(x, e, L, sigma)
+        r = y - u
+        J = np.c_[du_de, du_dl] if free_taper else du_de[:, None]
+        if it == n_iter - 1:
+            break
+        H = J.T @ J
+        try:
+            step = np.linalg.solve(H + 1e-9 * np.eye(H.shape[0]), J.T @ r)
+        except np.linalg.LinAlgError:
+            break
+        de = float(np.clip(step[0], -1.0, 1.0))
+        dl = float(np.clip(step[1], -2.0, 2.0)) if free_taper else 0.0
+        e = float(np.clip(e + de, e_lo - 2.0, e_hi + 2.0))
+        L = float(np.clip(L + dl, 0.0, _LOCAL_TAPERS[-1] + 16.0))
+        if abs(de) < 0.005 and abs(dl) < 0.01:
+            u, du_de, du_dl = _ramp_and_derivs(x, e, L, sigma)
+            r = y - u
+            J = np.c_[du_de, du_dl] if free_taper else du_de[:, None]
+            break
+    sse = float(r @ r)
+    g = np.array([1.0, -fraction]) if free_taper else np.array([1.0])
+    try:
+        var = float(g @ np.linalg.inv(J.T @ J) @ g) * sse / max(1, x.size - J.shape[1])
+    except np.linalg.LinAlgError:
+        var = float("inf")
+    return e, L, sse, max(var, 0.0)
+
+
+def fit_end_local(x: np.ndarray, p: np.ndarray, level: float, zero: float, sigma: float, e_lo: float,
+                  e_hi: float, sample_px: float = 1.0, fraction: float = 0.0) -> TipEnd:
+    """Fit the blurred, possibly fading end near the fall, with the shaft contrast held.
+
+    ``p(x) = zero + (level - zero) u_sigma(x; e, L)``: the shaft darkness ``level`` and the
+    level ahead ``zero`` come from the profile itself (far behind and ahead of the end), so
+    only the end ``e`` and the fade length ``L`` are fitted, over a window around the fall
+    (a tip whose darkness falls along a curve over 30 px or more is matched where it ends,
+    not by one straight ramp through the whole fall).  Grid search over ``(e, L)``, then
+    Gauss-Newton.  The sharp end (``L = 0``) is kept unless the fade lowers the residual sum
+    of squares by more than :data:`TAPER_EVIDENCE` residual variances (counted per independent
+    sample): noise alone must not grow a fade.
+
+    Parameters
+    ----------
+    x, p : ndarray
+        Arc positions [px] and darkness along the needle (the window to fit).
+    level, zero : float
+        Shaft darkness and darkness ahead of the needle.
+    sigma : float
+        Blur [px] (:func:`cross_blur`).
+    e_lo, e_hi : float
+        Range searched for the end.
+    sample_px : float
+        Spacing of the samples (samples closer than ~1 px are correlated).
+    fraction : float
+        The visible end is reported where this fraction of the shaft darkness is left,
+        ``TipEnd.visible = e - fraction * L``; ``TipEnd.sd`` is its standard error.
+
+    Returns
+    -------
+    TipEnd
+        ``contrast = level - zero``, ``offset = zero``.
+    """
+    sigma = float(np.clip(sigma, 0.4, 6.0))
+    A = float(level - zero)
+    if not A > 0:
+        return TipEnd(float("nan"), float("nan"), 0.0, A, float(zero), sigma, float("nan"), fraction)
+    y = (np.asarray(p, float) - zero) / A
+    es = np.arange(e_lo, e_hi + 1e-9, 0.25)
+    if es.size == 0:
+        es = np.array([0.5 * (e_lo + e_hi)])
+    M = ramp_profile(x[None, None, :], es[:, None, None], _LOCAL_TAPERS[None, :, None], sigma)
+    sse = ((M - y) ** 2).sum(-1)
+    i0 = int(np.argmin(sse[:, 0]))
+    e0, _, sse0, var0 = _fit_e_l(x, y, sigma, float(es[i0]), 0.0, False, e_lo, e_hi)
+    i, j = np.unravel_index(int(np.argmin(sse)), sse.shape)
+    corr = max(1.0, 1.0 / sample_px)
+    e, L, sse1, var1 = e0, 0.0, sse0, var0
+    if j > 0 and _LOCAL_TAPERS[j] >= 0.5 * sigma:
+        ef, lf, ssef, varf = _fit_e_l(x, y, sigma, float(es[i]), float(_LOCAL_TAPERS[j]), True, e_lo, e_hi,
+                                      fraction)
+        s2 = ssef / max(1, x.size - 2)
+        if lf >= 0.5 * sigma and (sse0 - ssef) / max(s2 * corr, 1e-12) > TAPER_EVIDENCE:
+            e, L, sse1, var1 = ef, lf, ssef, varf
+    sd = float(np.sqrt(var1 * corr))
+    return TipEnd(float(e), sd, float(L), A, float(zero), sigma, float(np.sqrt(sse1 / max(1, x.size - 2))) * A,
+                  fraction)
 
 
 def cross_blur(offs: np.ndarray, profile: np.ndarray, width_px: float) -> float:
