@@ -3,9 +3,14 @@
 Renders a synthetic insertion (dark curved needle advancing over a textured,
 unevenly lit background with noise), tracks it with ``cv2.setNumThreads(1)`` and
 prints the median frames per second over the sequence and the median per-frame cost
-of each step (segmentation = normalisation + line filter, band tracing + centreline fit,
-sub-pixel tip: stations + along profile, of which the end model fit and the blur
-measurement); the last line is ``track_1080p_fps=<number>``.
+of each step (segmentation = region-of-interest reduction, normalisation and line filter;
+band tracing; centreline fit; sub-pixel tip, of which the band resampling and edge stations,
+the blur measurement and the end model fit; "other" = the rest of the tracker).
+
+Each figure is given twice: wall time, and the CPU time of the tracking thread
+(``time.thread_time``), which leaves out the time the thread waits for a core on a loaded
+machine; on an idle core the two agree.  The last lines are
+``track_1080p_fps=<wall>`` and ``track_1080p_fps_cpu=<cpu>``.
 Run: ``python benchmarks/bench_tracking.py``.
 """
 
@@ -22,18 +27,20 @@ import needle_id.tracking.tracker as tracker_mod
 from needle_id.tracking import TipTracker, TrackerSettings
 
 _COST: dict[str, list[float]] = defaultdict(list)
+_CPU: dict[str, list[float]] = defaultdict(list)
 
 
 def _timed(module: object, name: str, label: str) -> None:
-    """Wrap ``module.name`` so each call adds its wall time to ``_COST[label]``."""
+    """Wrap ``module.name`` so each call adds its wall and CPU time to ``_COST[label]`` / ``_CPU[label]``."""
     fn = getattr(module, name)
 
     def wrapper(*a, **k):  # type: ignore[no-untyped-def]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             return fn(*a, **k)
         finally:
             _COST[label].append(time.perf_counter() - t0)
+            _CPU[label].append(time.thread_time() - c0)
 
     setattr(module, name, wrapper)
 
@@ -58,35 +65,46 @@ def render(n_frames: int = 120, h: int = 1080, w: int = 1920, seed: int = 0) -> 
     return frames
 
 
-def _run(frames: list[np.ndarray]) -> tuple[np.ndarray, int]:
+def _run(frames: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, int]:
     tr = TipTracker(frames[0].shape, TrackerSettings(axis="+y", needle_width_px=6.0))
-    dt = []
+    dt, dc = [], []
     found = 0
     for i, g in enumerate(frames):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         r = tr.process(i, g)
         dt.append(time.perf_counter() - t0)
+        dc.append(time.thread_time() - c0)
         found += r.found
-    return np.array(dt[5:]), found
+    return np.array(dt[5:]), np.array(dc[5:]), found
 
 
 def main() -> None:
     cv2.setNumThreads(1)
     frames = render()
-    dt, found = _run(frames)  # untimed steps: the figure that counts
+    _run(frames[:20])  # warm-up (imports, caches)
+    dt, dc, found = _run(frames)  # untimed steps: the figures that count
     print(f"frames={len(frames)} found={found} median_ms={1e3 * np.median(dt):.2f} "
-          f"p90_ms={1e3 * np.percentile(dt, 90):.2f} max_ms={1e3 * dt.max():.2f}")
+          f"p90_ms={1e3 * np.percentile(dt, 90):.2f} max_ms={1e3 * dt.max():.2f} "
+          f"cpu_median_ms={1e3 * np.median(dc):.2f} cpu_p90_ms={1e3 * np.percentile(dc, 90):.2f}")
     # per-step cost (a second run with the steps wrapped in timers; medians per frame)
     _timed(tracker_mod.TipTracker, "_response", "segmentation")
     _timed(tracker_mod, "trace_band", "band trace")
     _timed(tracker_mod, "fit_centerline", "centreline fit")
     _timed(tracker_mod, "refine_tip", "sub-pixel tip (total)")
-    _timed(tip_mod, "fit_tip_end", "  end model fit")
+    _timed(tip_mod, "_stations", "  band + edge stations")
     _timed(tip_mod, "cross_blur", "  blur across")
+    _timed(tip_mod, "fit_end_local", "  end model fit")
+    _timed(tracker_mod.TipTracker, "process", "frame (total)")
     _run(frames)
-    for label, v in _COST.items():
-        print(f"step {label:24s} median_ms={1e3 * np.median(v[5:]):.2f} calls={len(v)}")
+    frame = np.array(_CPU["frame (total)"][5:])
+    top = ("segmentation", "band trace", "centreline fit", "sub-pixel tip (total)")
+    other = frame - sum(np.array(_CPU[k][-len(frame):]) for k in top if len(_CPU[k]) >= len(frame))
+    for label in _COST:
+        print(f"step {label:24s} median_ms={1e3 * np.median(_COST[label][5:]):.2f} "
+              f"cpu_median_ms={1e3 * np.median(_CPU[label][5:]):.2f} calls={len(_COST[label])}")
+    print(f"step {'other (tracker)':24s} cpu_median_ms={1e3 * np.median(other):.2f}")
     print(f"track_1080p_fps={1.0 / np.median(dt):.1f}")
+    print(f"track_1080p_fps_cpu={1.0 / np.median(dc):.1f}")
 
 
 if __name__ == "__main__":

@@ -35,28 +35,38 @@ class Centerline:
     s1: float
     rms_px: float = 0.0
 
+    def __post_init__(self) -> None:
+        # the derivative and the end slopes, once (the curve is evaluated many times per frame)
+        d = np.polyder(self.coeffs) if len(self.coeffs) > 1 else np.zeros(1)
+        object.__setattr__(self, "_deriv", d)
+        object.__setattr__(self, "_slope_ends", (float(np.polyval(d, self.s0)), float(np.polyval(d, self.s1))))
+
     def __call__(self, s: np.ndarray | float) -> np.ndarray:
         """Lateral position at ``s``; linear continuation of the tip tangent beyond ``s1``."""
         s = np.asarray(s, dtype=np.float64)
-        inside = np.clip(s, self.s0, self.s1)
-        c = np.polyval(self.coeffs, inside)
-        slope_end = np.polyval(np.polyder(self.coeffs), self.s1) if len(self.coeffs) > 1 else 0.0
-        slope_start = np.polyval(np.polyder(self.coeffs), self.s0) if len(self.coeffs) > 1 else 0.0
-        c = c + np.where(s > self.s1, (s - self.s1) * slope_end, 0.0)
-        return c + np.where(s < self.s0, (s - self.s0) * slope_start, 0.0)
+        c = np.polyval(self.coeffs, np.clip(s, self.s0, self.s1))
+        slope_start, slope_end = self._slope_ends
+        return c + (np.maximum(s - self.s1, 0.0) * slope_end + np.minimum(s - self.s0, 0.0) * slope_start)
 
     def slope(self, s: np.ndarray | float) -> np.ndarray:
         """``dc/ds`` (clamped to the tip slope beyond ``s1``)."""
         s = np.clip(np.asarray(s, dtype=np.float64), self.s0, self.s1)
-        if len(self.coeffs) < 2:
-            return np.zeros_like(s)
-        return np.polyval(np.polyder(self.coeffs), s)
+        return np.polyval(self._deriv, s)
 
     def scaled(self, f: float) -> "Centerline":
         """The same curve in coordinates multiplied by ``f``."""
         n = len(self.coeffs) - 1
         coeffs = np.array([a * f ** (1 - (n - i)) for i, a in enumerate(self.coeffs)])
         return Centerline(coeffs, self.s0 * f, self.s1 * f, self.rms_px * f)
+
+
+def _shift(p: np.ndarray, sm: float) -> np.ndarray:
+    """Coefficients of ``q(s) = p(s - sm)`` (Horner's scheme on coefficient arrays)."""
+    q = np.array([float(p[0])])
+    for a in p[1:]:
+        q = np.convolve(q, [1.0, -sm])
+        q[-1] += a
+    return q
 
 
 def _degree_for(length: float) -> int:
@@ -97,8 +107,7 @@ def fit_centerline(s: np.ndarray, c: np.ndarray, w: np.ndarray | None = None,
             break
         keep = new
     # shift polynomial from (s - sm) to s
-    coeffs = np.polyval(np.poly1d(p), np.poly1d([1.0, -sm])).coeffs if deg > 0 else p
-    coeffs = np.atleast_1d(np.asarray(coeffs, float))
+    coeffs = _shift(p, sm) if deg > 0 else np.atleast_1d(np.asarray(p, float))
     if coeffs.size < deg + 1:
         coeffs = np.concatenate([np.zeros(deg + 1 - coeffs.size), coeffs])
     rms = float(np.sqrt(np.mean(res[keep] ** 2))) if keep.any() else 0.0

@@ -87,12 +87,39 @@ class TipEstimate:
         return self.contrast / max(self.noise, 1e-6)
 
 
+def _med(a: np.ndarray) -> float:
+    """Median of a small 1-D array (``np.median`` without its overhead; NaN when empty)."""
+    a = np.asarray(a, float).ravel()
+    n = a.size
+    if n == 0:
+        return float("nan")
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    q = np.partition(a, (k - 1, k))
+    return 0.5 * float(q[k - 1] + q[k])
+
+
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """Median of each row (three columns: sum minus extremes, no sort)."""
+    if a.shape[1] == 3:
+        return a.sum(axis=1) - a.max(axis=1) - a.min(axis=1)
+    return np.median(a, axis=1)
+
+
 def _band(image: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, ns: np.ndarray,
           nc: np.ndarray, offs: np.ndarray) -> np.ndarray:
     S = s[:, None] + ns[:, None] * offs[None, :]
     C = c[:, None] + nc[:, None] * offs[None, :]
     X, Y = to_image(S, C)
-    return cv2.remap(image, np.asarray(X, np.float32), np.asarray(Y, np.float32), cv2.INTER_LINEAR,
+    # only the band's bounding box is converted to float (a 1080p frame would cost more than the band)
+    h, w = image.shape[:2]
+    x0 = int(np.clip(np.floor(np.min(X)) - 2, 0, w - 1))
+    x1 = int(np.clip(np.ceil(np.max(X)) + 3, x0 + 1, w))
+    y0 = int(np.clip(np.floor(np.min(Y)) - 2, 0, h - 1))
+    y1 = int(np.clip(np.ceil(np.max(Y)) + 3, y0 + 1, h))
+    crop = np.asarray(image[y0:y1, x0:x1], np.float32)
+    return cv2.remap(crop, np.asarray(X - x0, np.float32), np.asarray(Y - y0, np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -134,18 +161,18 @@ def _stations(img: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray,
     offs = np.arange(-half, half + 1e-9, lstep)
     band = _band(img, to_image, s, c, ns, nc, offs)
     n_out = max(2, int(round(1.5 / lstep)))
-    bg_l = np.median(band[:, :n_out], axis=1)
-    bg_r = np.median(band[:, -n_out:], axis=1)
+    bg_l = _row_median(band[:, :n_out])
+    bg_r = _row_median(band[:, -n_out:])
     m = offs.size
     core = slice(n_out + 1, m - n_out - 1)
     xl, xr, depth = _edges(bg_l[:, None] - band, bg_r[:, None] - band, offs, core)
     centre, wid = 0.5 * (xl + xr), xr - xl
-    shaft_depth = float(np.median(depth[: max(4, n_back - int(2 * width_px / step))]))
+    shaft_depth = _med(depth[: max(4, n_back - int(2 * width_px / step))])
     ok = (depth > 0.5 * shaft_depth) & (wid > 0.3 * width_px) & (wid < 2 * half - 2.0) \
         & (xl > offs[0] + 1.0) & (xr < offs[-1] - 1.0)
     if s_min is not None:
         ok &= s > s_min + 2.0 * width_px
-    w_meas = float(np.median(wid[:n_back][ok[:n_back]])) if ok[:n_back].sum() >= 5 else float("nan")
+    w_meas = _med(wid[:n_back][ok[:n_back]]) if ok[:n_back].sum() >= 5 else float("nan")
     return offs, band, bg_l, bg_r, n_out, centre, wid, depth, ok, w_meas
 
 
@@ -157,7 +184,7 @@ def _robust_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, deg: int, n_ite
             break
         p = np.polyfit(x[keep], y[keep], deg, w=np.sqrt(w[keep]))
         res = y - np.polyval(p, x)
-        sig = 1.4826 * np.median(np.abs(res[keep])) + 0.02
+        sig = 1.4826 * _med(np.abs(res[keep])) + 0.02
         new = (np.abs(res) < 3.0 * sig) & (w > 0)
         if np.array_equal(new, keep):
             break
@@ -188,7 +215,7 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     s_min : float, optional
         First row where the needle is visible (stations stay behind it).
     """
-    img = np.asarray(image, np.float32)
+    img = np.asarray(image)
     step = 0.5
     slope_tip = float(slope_s(np.array([s_tip]))[0])
     ds = step / np.hypot(1.0, slope_tip)
@@ -220,16 +247,16 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     dark = bg[:, None] - band
     profile = np.where(inner, dark, 0.0).sum(axis=1) * lstep
     shaft = slice(0, max(4, n_back - int(max(2 * width_px, 1.5 * w_meas) / step)))
-    level = float(np.median(profile[shaft]))
+    level = _med(profile[shaft])
     outer = np.zeros(m, bool)
     outer[:n_out], outer[-n_out:] = True, True
     resid = band[:, outer] - np.where(offs[outer] < 0, bg_l[:, None], bg_r[:, None])
-    noise = float(1.4826 * np.median(np.abs(resid))) * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
+    noise = 1.4826 * _med(np.abs(resid)) * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
     # the level ahead of the needle (compression and blur leave a small offset)
     start = shaft.stop
     k_t = _half_crossing(profile, 0.5 * level, start, step)
     ahead = idx > k_t + (0.75 * w_meas + 3.0) / step
-    zero = float(np.median(profile[ahead])) if ahead.sum() >= 4 else 0.0
+    zero = _med(profile[ahead]) if ahead.sum() >= 4 else 0.0
     zero = float(np.clip(zero, -0.2 * level, 0.2 * level))
     t = _half_crossing(profile, 0.5 * (level + zero), start, step, subpixel=True)
     overrun = False
@@ -242,7 +269,7 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
         cum = np.cumsum(ok)
         early = int(np.searchsorted(cum, n_need)) + 1 if cum[-1] >= n_need else start
         if early < start:
-            lev_e = float(np.median(profile[:early][ok[:early]]))
+            lev_e = _med(profile[:early][ok[:early]])
             t_e = _half_crossing(profile, 0.5 * (lev_e + zero), early, step, subpixel=True)
             gap = slice(int(t_e + 2.0 / step), start)
             # only a clean end counts: no needle-like cross profiles between it and the search
@@ -264,15 +291,15 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     # along: the darkness on the local axis (+-1 px), whose end an observer follows; a fitted
     # blurred, possibly fading end with the blur measured across the shaft (tipmodel.py)
     rows = np.nonzero(ok[: max(4, int(t) - int(2 * w_meas / step))])[0]
-    sigma = cross_blur(offs - float(np.median(centre[rows])), np.median(dark[rows], axis=0),
+    sigma = cross_blur(offs - _med(centre[rows]), np.median(dark[rows], axis=0),
                        w_meas) if rows.size >= 4 else 1.0
     on_axis = np.abs(offs[None, :] - lat[:, None]) <= CENTRE_HALF_PX
     prof_c = np.where(on_axis, dark, 0.0).sum(axis=1) / np.maximum(on_axis.sum(axis=1), 1)
     c_start = search_from
-    lev_c = float(np.median(prof_c[:c_start]))
+    lev_c = _med(prof_c[:c_start])
     kc = _half_crossing(prof_c, 0.5 * lev_c, c_start, step)
     ahead_c = idx > kc + (0.75 * w_meas + 3.0) / step
-    zero_c = float(np.median(prof_c[ahead_c])) if ahead_c.sum() >= 4 else 0.0
+    zero_c = _med(prof_c[ahead_c]) if ahead_c.sum() >= 4 else 0.0
     zero_c = float(np.clip(zero_c, -0.2 * lev_c, 0.2 * lev_c))
     tc = _half_crossing(prof_c, 0.5 * (lev_c + zero_c), c_start, step, subpixel=True)
     # the fit window: from just before the half-level crossing to a little beyond where the
@@ -294,7 +321,7 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
         dist = np.abs(offs[None, :] - lat[:, None])
         beside = (dist > 0.5 * w_meas + 2.0) & (dist <= w_meas + 4.0)
         side = np.where(beside, np.maximum(dark, 0.0), 0.0).sum(axis=1) * lstep
-        clean = fade.sum() >= 2 and float(np.median(side[fade])) < 0.35 * max(float(np.median(profile[fade]) - zero), 1e-9)
+        clean = fade.sum() >= 2 and _med(side[fade]) < 0.35 * max(_med(profile[fade]) - zero, 1e-9)
         if clean:
             # ... and holds no spot brighter than the background (a bubble inside a dark ring)
             clean = float(np.min(profile[fade])) > zero - BRIGHT_LIMIT * (level - zero)

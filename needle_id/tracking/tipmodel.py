@@ -284,19 +284,22 @@ def fit_end_local(x: np.ndarray, p: np.ndarray, level: float, zero: float, sigma
     if not A > 0:
         return TipEnd(float("nan"), float("nan"), 0.0, A, float(zero), sigma, float("nan"), fraction)
     y = (np.asarray(p, float) - zero) / A
-    es = np.arange(e_lo, e_hi + 1e-9, 0.25)
+    # sharp end: a 0.5 px grid (Gauss-Newton refines); fading end: a 1 px x taper grid
+    es = np.arange(e_lo, e_hi + 1e-9, 0.5)
     if es.size == 0:
         es = np.array([0.5 * (e_lo + e_hi)])
-    M = ramp_profile(x[None, None, :], es[:, None, None], _LOCAL_TAPERS[None, :, None], sigma)
-    sse = ((M - y) ** 2).sum(-1)
-    i0 = int(np.argmin(sse[:, 0]))
+    sse_s = ((ndtr((es[:, None] - x[None, :]) / sigma) - y) ** 2).sum(-1)
+    i0 = int(np.argmin(sse_s))
     e0, _, sse0, var0 = _fit_e_l(x, y, sigma, float(es[i0]), 0.0, False, e_lo, e_hi)
+    ef_grid = es[::2]
+    M = ramp_profile(x[None, None, :], ef_grid[:, None, None], _LOCAL_TAPERS[None, 1:, None], sigma)
+    sse = ((M - y) ** 2).sum(-1)
     i, j = np.unravel_index(int(np.argmin(sse)), sse.shape)
     corr = max(1.0, 1.0 / sample_px)
     e, L, sse1, var1 = e0, 0.0, sse0, var0
-    if j > 0 and _LOCAL_TAPERS[j] >= 0.5 * sigma:
-        ef, lf, ssef, varf = _fit_e_l(x, y, sigma, float(es[i]), float(_LOCAL_TAPERS[j]), True, e_lo, e_hi,
-                                      fraction)
+    if _LOCAL_TAPERS[j + 1] >= 0.5 * sigma and sse[i, j] < sse0:
+        ef, lf, ssef, varf = _fit_e_l(x, y, sigma, float(ef_grid[i]), float(_LOCAL_TAPERS[j + 1]), True, e_lo,
+                                      e_hi, fraction)
         s2 = ssef / max(1, x.size - 2)
         if lf >= 0.5 * sigma and (sse0 - ssef) / max(s2 * corr, 1e-12) > TAPER_EVIDENCE:
             e, L, sse1, var1 = ef, lf, ssef, varf

@@ -195,15 +195,23 @@ class TipTracker:
         response is computed inside the box only (zero elsewhere): the fast path
         while a track exists.
         """
-        g = gray[: self.hc, : self.wc]
-        work = g.astype(np.float32) if self.f == 1 else cv2.resize(
-            g, (self.wc // self.f, self.hc // self.f), interpolation=cv2.INTER_AREA).astype(np.float32)
-        norm = normalise(work, self.bg.scale_px)
-        h, w = norm.shape
+        f = self.f
+        h, w = self.hc // f, self.wc // f
         pad = int(np.ceil(3 * self.sigma + 3 * self.width_w + 3))
-        r0, r1, c0, c1 = (0, h, 0, w) if box is None else (
-            max(0, box[0] - pad), min(h, box[1] + pad), max(0, box[2] - pad), min(w, box[3] + pad))
-        sub = norm[r0:r1, c0:c1]
+        if box is None:
+            r0, r1, c0, c1 = 0, h, 0, w
+            R0, R1, C0, C1 = 0, h, 0, w
+        else:
+            r0, r1, c0, c1 = max(0, box[0] - pad), min(h, box[1] + pad), max(0, box[2] - pad), min(w, box[3] + pad)
+            # only a region of interest is reduced and normalised: the box plus the reach of the
+            # illumination blur (3 scales), so the normalisation inside the box is that of the whole frame
+            m = int(np.ceil(3.0 * self.bg.scale_px))
+            R0, R1, C0, C1 = max(0, r0 - m), min(h, r1 + m), max(0, c0 - m), min(w, c1 + m)
+        g = gray[R0 * f: R1 * f, C0 * f: C1 * f]
+        work = g.astype(np.float32) if f == 1 else cv2.resize(
+            g, (C1 - C0, R1 - R0), interpolation=cv2.INTER_AREA).astype(np.float32)
+        norm = normalise(work, self.bg.scale_px)
+        sub = norm[r0 - R0: r1 - R0, c0 - C0: c1 - C0]
         diff = None
         if self.mode == "leading" and self.bg.image is not None:
             diff = self.bg.image[r0:r1, c0:c1] - sub
@@ -212,7 +220,7 @@ class TipTracker:
             r_sub = line_filter(darkness(sub, None, self.width_w), self.sigma)
         if box is None:
             return norm, r_sub, diff
-        resp = np.zeros_like(norm)
+        resp = np.zeros((h, w), np.float32)
         resp[r0:r1, c0:c1] = r_sub
         return norm, resp, None
 
