@@ -12,7 +12,7 @@ from needle_id.data import FrameSource as DataFrameSource
 from needle_id.data.frames import FrameSource
 from needle_id.errors import DatasetError
 from needle_id.tracking import STATES, FrameTip, TrackingWarning, open_frame_source, state_counts, track
-from needle_id.tracking.tipmodel import cross_blur, fit_tip_end, ramp_profile
+from needle_id.tracking.tipmodel import cross_blur, fit_end_local, ramp_profile
 
 
 def test_one_reader_for_data_and_tracking(tmp_path):
@@ -66,25 +66,40 @@ def test_states_and_quality():
 
 @pytest.mark.parametrize("taper", [0.0, 6.0, 25.0])
 def test_end_model_recovers_sharp_and_fading_ends(taper):
-    """Noisy profiles made by another route (sampled ramp, blurred by a discrete kernel)."""
+    """Noisy profiles made by another route (sampled ramp, blurred by a discrete kernel).
+
+    The shaft level and the level ahead are estimated from the profile itself (far behind and
+    far ahead of the end), as the tracker does; only the window around the fall is fitted.
+    """
     rng = np.random.default_rng(3)
     fine = np.arange(-40, 100, 0.05)
-    errs, sds = [], []
+    errs, sds, tapers, vis = [], [], [], []
     for _ in range(40):
         e = 30.0 + rng.uniform(-1, 1)
         u = np.clip((e - fine) / taper, 0, 1) if taper else (fine < e).astype(float)
         k = np.exp(-0.5 * (np.arange(-200, 201) * 0.05 / 1.3) ** 2)
         ub = np.convolve(u, k / k.sum(), mode="same")
-        x = np.arange(0, 60, 0.5)
+        x = np.arange(-20, 60, 1.0)
         p = 80.0 * np.interp(x, fine, ub) + 4.0 + rng.normal(0, 2.0, x.size)
-        f = fit_tip_end(x, p, 1.3, e - 8, 55)
+        level, zero = np.median(p[x < e - taper - 6]), np.median(p[x > e + 6])
+        half = x[np.argmax(p < 0.5 * (level + zero))]
+        win = (x >= half - taper - 2) & (x <= e + 10)
+        f = fit_end_local(x[win], p[win], level, zero, 1.3, half - 2, e + 6, sample_px=1.0, fraction=0.15)
         errs.append(f.end - e)
         sds.append(f.sd)
+        tapers.append(f.taper)
+        vis.append(f.visible - (e - 0.15 * taper))
+        assert f.visible == pytest.approx(f.end - 0.15 * f.taper)
     errs = np.array(errs)
-    assert abs(np.mean(errs)) < 0.3
-    assert np.std(errs) < 0.6
-    # the standard error is of the right size (not a coverage proof: 40 draws)
-    assert 0.3 < np.std(errs) / np.median(sds) < 3.0
+    assert abs(np.mean(errs)) < 0.35
+    assert np.std(errs) < 0.8
+    assert np.median(tapers) == pytest.approx(taper, abs=0.25 * taper + 0.5)
+    if taper == 0.0:  # noise alone does not grow a fade
+        assert np.mean(np.array(tapers) == 0.0) >= 0.9
+    # the standard error (of the visible end e - 0.15 L) is of the right size (not a coverage
+    # proof: 40 draws)
+    assert abs(np.mean(vis)) < 0.35
+    assert 0.3 < np.std(vis) / np.median(sds) < 3.0
 
 
 def test_cross_blur():

@@ -13,10 +13,15 @@ contrast-weighted, outlier-resistant low-order polynomial of the station centres
 against arc length is extrapolated to the tip -- the lateral tip position then
 rests on tens of stations instead of the few rows nearest the (blurred) end.
 
-Along the needle, the band is re-sampled around the refined centreline and the
-darkness integrated across the measured needle width (proportional to the
-needle's coverage); the tip is where it falls half way from its shaft value to
-the level ahead of the needle -- the edge position of a blurred flat end.
+Along the needle, the darkness integrated across the measured width gives the shaft
+contrast, the noise (quality) and the half-level point; the end itself is read on the
+*local axis* (the station line, +-``CENTRE_HALF_PX``): its darkness profile is fitted near
+the fall by a blurred, possibly fading end with the shaft level held
+(:func:`~needle_id.tracking.tipmodel.fit_end_local`), and the tip reported where
+``FADE_FRACTION`` of the shaft's darkness is left (the visible end of a fading bevel tip;
+the end itself for a sharp one).  A fade that is not needle-like (darkness beside the
+needle, a bright spot, darkening again: a bubble ring touching the tip) is refused and the
+half-level point on the axis is reported, without a standard error.
 """
 
 from __future__ import annotations

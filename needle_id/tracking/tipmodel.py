@@ -1,6 +1,6 @@
 """A fitted model of the needle's end: a blurred, possibly tapering (fading) tip.
 
-Along the needle the darkness integrated across it, ``p(x)``, is modelled as
+Along the needle the darkness on its axis, ``p(x)``, is modelled near the end as
 
     p(x) = B + A * u_sigma(x),   u(x) = clip((e - x) / L, 0, 1)
 
@@ -10,12 +10,15 @@ a Gaussian blur of width ``sigma``.  The blurred ramp has the closed form
 ``u_sigma = (psi(e - x) - psi(e - L - x)) / L`` with
 ``psi(z) = z Phi(z / sigma) + sigma phi(z / sigma)`` (``L -> 0``: ``Phi((e - x) / sigma)``).
 
-The blur is not fitted along the needle (a short ramp and a blur look alike there,
-which would bias ``e``): it is measured across the needle, where the shaft profile is
-a box of the needle width seen through the same blur (:func:`cross_blur`).  ``e``
-and ``L`` are found by a grid search (``A``, ``B`` solved linearly for each grid
-point) refined by Gauss-Newton; the standard error of ``e`` comes from the
-Jacobian, the residual scatter and the correlation of 0.5 px samples.
+``A`` and ``B`` are measured on the profile (the shaft far behind, the background far
+ahead) and held, and only a window around the fall is fitted (:func:`fit_end_local`):
+a real bevel tip's darkness falls along a curve over 20-40 px, which one straight ramp
+through the whole fall would not follow to its end.  The blur is not fitted along the
+needle (a short ramp and a blur look alike there): it is measured across it, where the
+shaft profile is a box of the needle width seen through the same blur (:func:`cross_blur`).
+``e`` and ``L`` come from a grid search refined by Gauss-Newton; the standard error from the
+Jacobian, the residual scatter and the correlation of samples closer than 1 px.  The
+*visible* end, where a given fraction of the shaft's darkness is left, is ``e - fraction L``.
 """
 
 from __future__ import annotations
@@ -25,12 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-__all__ = ["TAPER_EVIDENCE", "TipEnd", "fit_tip_end", "fit_end_local", "cross_blur", "ramp_profile"]
+__all__ = ["TAPER_EVIDENCE", "TipEnd", "fit_end_local", "cross_blur", "ramp_profile"]
 
 _SQ2PI = np.sqrt(2.0 * np.pi)
 #: drop of the residual sum of squares (in noise variances) a fading end must bring over a sharp one
 TAPER_EVIDENCE = 30.0
-_TAPERS = np.array([2.0, 3.5, 5.0, 7.0, 10.0, 14.0, 19.0, 25.0, 32.0])
 
 
 @dataclass(frozen=True)
@@ -104,106 +106,6 @@ def _ramp_and_derivs(x: np.ndarray, e: float, L: float, sigma: float) -> tuple[n
     phi_lo = ndtr((z - L) / sigma)
     du_de = (ndtr(z / sigma) - phi_lo) / L
     return u, du_de, (phi_lo - u) / L
-
-
-def _gauss_newton(x: np.ndarray, p: np.ndarray, sigma: float, theta: np.ndarray, free_taper: bool,
-                  e_lo: float, e_hi: float) -> tuple[np.ndarray, float, float]:
-    """Refine ``(e, L, A, B)`` (``L`` held when not free); returns theta, SSE and the variance of ``e``."""
-    cols = [0, 1, 2, 3] if free_taper else [0, 2, 3]
-    J = np.empty((x.size, 4))
-    theta = theta.astype(float).copy()
-    n_iter = 6
-    for it in range(n_iter):
-        e, L, a, b = theta
-        u, du_de, du_dl = _ramp_and_derivs(x, e, L, sigma)
-        r = p - (b + a * u)
-        J[:, 0], J[:, 1], J[:, 2], J[:, 3] = a * du_de, a * du_dl, u, 1.0
-        if it == n_iter - 1:
-            break
-        Jc = J[:, cols]
-        try:
-            step = np.linalg.solve(Jc.T @ Jc, Jc.T @ r)
-        except np.linalg.LinAlgError:
-            break
-        full = np.zeros(4)
-        full[cols] = step
-        full[0] = min(2.0, max(-2.0, full[0]))
-        full[1] = min(2.0, max(-2.0, full[1]))
-        theta = theta + full
-        theta[1] = min(_TAPERS[-1] + 8.0, max(0.0, theta[1]))
-        theta[0] = min(e_hi + 2.0, max(e_lo - 2.0, theta[0]))
-        if abs(full[0]) < 0.01 and abs(full[1]) < 0.01:
-            e, L, a, b = theta
-            u, du_de, du_dl = _ramp_and_derivs(x, e, L, sigma)
-            r = p - (b + a * u)
-            J[:, 0], J[:, 1], J[:, 2], J[:, 3] = a * du_de, a * du_dl, u, 1.0
-            break
-    sse = float(r @ r)
-    Jc = J[:, cols]
-    try:
-        var = float(np.linalg.inv(Jc.T @ Jc)[0, 0]) * sse / max(1, x.size - len(cols))
-    except np.linalg.LinAlgError:
-        var = float("inf")
-    return theta, sse, max(var, 0.0)
-
-
-def fit_tip_end(x: np.ndarray, p: np.ndarray, sigma: float, e_lo: float, e_hi: float,
-                sample_px: float = 0.5, noise: float | None = None) -> TipEnd:
-    """Fit the blurred (possibly fading) end to the along-needle profile ``p(x)``.
-
-    A sharp end (``L = 0``) is kept unless the fading end explains the profile clearly
-    better (a drop of the residual sum of squares of more than :data:`TAPER_EVIDENCE`
-    noise variances, counted per independent sample): a short ramp and a blur look
-    alike, and a spurious ramp would push the end out.
-
-    Parameters
-    ----------
-    x, p : ndarray
-        Arc positions [px] (increasing towards the tip and beyond) and integrated darkness.
-    sigma : float
-        Blur [px] (from :func:`cross_blur`).
-    e_lo, e_hi : float
-        Range searched for the end.
-    sample_px : float
-        Spacing of the samples (their correlation enters the standard error).
-    noise : float, optional
-        Noise of one profile sample; when the sharp end already fits to within twice it
-        (RMS), no fade is tried (the fast path of a clean, sharp end).
-    """
-    sigma = float(np.clip(sigma, 0.4, 6.0))
-    if sample_px < 1.0 and x.size > 40:
-        # 1 px samples carry the information of the 0.5 px ones (bilinear resampling) at half the cost
-        k = int(round(1.0 / sample_px))
-        x, p, sample_px = x[::k], p[::k], sample_px * k
-    es = np.arange(e_lo, e_hi + 1e-9, 0.5)
-    if es.size == 0:
-        es = np.array([0.5 * (e_lo + e_hi)])
-    M0 = ndtr((es[:, None] - x[None, :]) / sigma)
-    A0, B0, sse0_grid = _linear_ab(M0, p)
-    sse0_grid = np.where(A0 > 0, sse0_grid, np.inf)
-    i0 = int(np.argmin(sse0_grid))
-    sharp, sse0, var0 = _gauss_newton(x, p, sigma, np.array([es[i0], 0.0, A0[i0], B0[i0]]), False, e_lo, e_hi)
-    best, sse1, var1 = sharp, sse0, var0
-    if noise is not None and sse0 / max(1, x.size - 3) < (2.0 * noise) ** 2:
-        e, L, a, b = best
-        sd = float(np.sqrt(var1 * max(1.0, 1.0 / sample_px)))
-        return TipEnd(float(e), sd, 0.0, float(a), float(b), sigma, float(np.sqrt(sse1 / max(1, x.size - 3))))
-    ef = es[::2]
-    M = ramp_profile(x[None, None, :], ef[:, None, None], _TAPERS[None, :, None], sigma)
-    A, B, sse = _linear_ab(M, p)
-    sse = np.where(A > 0, sse, np.inf)
-    i, j = np.unravel_index(int(np.argmin(sse)), sse.shape)
-    corr = max(1.0, 1.0 / sample_px)  # samples closer than ~1 px are correlated (bilinear resampling)
-    s2_0 = sse0 / max(1, x.size - 3)
-    if _TAPERS[j] >= sigma and (sse0 - sse[i, j]) / max(s2_0 * corr, 1e-12) > 0.3 * TAPER_EVIDENCE:
-        fade, sse_f, var_f = _gauss_newton(x, p, sigma, np.array([ef[i], _TAPERS[j], A[i, j], B[i, j]]), True,
-                                           e_lo, e_hi)
-        s2 = sse_f / max(1, x.size - 4)
-        if fade[1] >= sigma and (sse0 - sse_f) / max(s2 * corr, 1e-12) > TAPER_EVIDENCE:
-            best, sse1, var1 = fade, sse_f, var_f
-    e, L, a, b = best
-    sd = float(np.sqrt(var1 * corr))
-    return TipEnd(float(e), sd, float(L), float(a), float(b), sigma, float(np.sqrt(sse1 / max(1, x.size - 4))))
 
 
 _LOCAL_TAPERS = np.array([0.0, 1.0, 2.0, 3.0, 4.5, 6.0, 8.0, 10.0, 13.0, 16.0, 20.0, 25.0, 32.0, 40.0, 50.0, 64.0])
