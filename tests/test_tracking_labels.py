@@ -97,15 +97,37 @@ def test_video_no_needle_yet_before_entry(tracked):
 def test_along_needle_error_against_labels(errors):
     """Median / 90th percentile of the along-needle error over all labelled needle frames.
 
-    Measured (docs/tracking.md): median 2.3 px, 90th percentile 8 px -- the issue's target
-    (1 px / 3 px) is not reached on the phantom stills, whose bevel tips fade over 20-40 px.
-    The bounds here guard what is reached.
+    Measured (docs/tracking.md): median 1.05 px, 90th percentile 3.6 px (the issue's target:
+    1 px / 3 px; before the on-axis end model 2.3 / 7.0 px).  The bounds guard what is reached.
     """
+    for seq, e in errors.items():
+        a = np.abs(e.along.dropna().to_numpy())
+        print(f"{seq}: along |error| median {np.median(a):.2f} px, p90 {np.percentile(a, 90):.2f} px, "
+              f"signed median {np.median(e.along.dropna()):+.2f} px ({a.size} frames)")
     a = np.abs(pd.concat(errors.values()).along.dropna().to_numpy())
     med, p90 = float(np.median(a)), float(np.percentile(a, 90))
     print(f"along-needle |error|: median {med:.2f} px, p90 {p90:.2f} px over {a.size} frames")
-    assert med <= 3.0
-    assert p90 <= 10.0
+    assert med <= 1.3
+    assert p90 <= 4.5
+
+
+#: the labelled sequences the end model's one constant (FADE_FRACTION) was chosen on; the others
+#: (and the video's retraction) are held out
+TUNED_ON = ("DC_0_feedbackfinal_alvo1", "DC_0_feedbackfinal_alvo3", "DC_25_feedbackfinal_alvo1",
+            "DC_90_feedbackfinal_alvo1")
+
+
+def test_held_out_labels(errors):
+    """The error on labels the end model was not tuned on (3 phantom sequences, the retraction)."""
+    held = [e for seq, e in errors.items() if seq.startswith("phantom") and not seq.endswith(TUNED_ON)]
+    vid = errors["gelatin-video/side_view.avi"]
+    held.append(vid[vid.direction == "retract"])
+    a = np.abs(pd.concat(held).along.dropna().to_numpy())
+    print(f"held-out along |error|: median {np.median(a):.2f} px, p90 {np.percentile(a, 90):.2f} px "
+          f"over {a.size} frames")
+    assert a.size >= 20
+    assert np.median(a) <= 1.3
+    assert np.percentile(a, 90) <= 4.0
 
 
 @pytest.mark.parametrize("direction", ["advance", "retract"])
@@ -114,6 +136,6 @@ def test_video_error_in_both_directions(errors, direction):
     a = np.abs(e[e.direction == direction].along.dropna().to_numpy())
     print(f"video {direction}: along |error| median {np.median(a):.2f} px, p90 {np.percentile(a, 90):.2f} px")
     assert a.size >= 8
-    assert np.median(a) <= 2.5
+    assert np.median(a) <= 2.0  # measured 1.3 (advance) and 1.7 px (retraction)
     across = np.abs(e[e.direction == direction].across.dropna().to_numpy())
     assert np.median(across) <= 1.5
