@@ -32,7 +32,9 @@ _CPU: dict[str, list[float]] = defaultdict(list)
 
 def _timed(module: object, name: str, label: str) -> None:
     """Wrap ``module.name`` so each call adds its wall and CPU time to ``_COST[label]`` / ``_CPU[label]``."""
-    fn = getattr(module, name)
+    fn = getattr(module, name, None)
+    if fn is None:  # a step this version of the tracker does not have
+        return
 
     def wrapper(*a, **k):  # type: ignore[no-untyped-def]
         t0, c0 = time.perf_counter(), time.thread_time()
