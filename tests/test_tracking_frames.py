@@ -185,3 +185,33 @@ def test_ambiguous_axis_is_said_and_names_the_flag(tmp_path, capsys):
         res = track(folder, tmp_path / "given", axis="+y")
     assert res.info["axis"] == "+y" and res.info["axis_source"] == "given"
     assert not any("ambiguous" in str(x.message) for x in w)
+
+
+@pytest.mark.parametrize("mode", ["none", "leading"])
+def test_region_of_interest_response_is_the_full_frame_one(mode):
+    """While tracking only a box is reduced and normalised: inside it the line response is that of
+    the whole frame (the illumination blur's reach is included around the box; without that margin
+    the bright panel beside the box shifts the response by ~4 %)."""
+    from needle_id.tracking import TipTracker, TrackerSettings
+
+    rng = np.random.default_rng(5)
+    h, w = 960, 1440  # downsampling factor 2
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    bg = 150 + 40 * np.sin(xx / 300) * np.cos(yy / 200)
+    bg[:, 830:900] += 90  # a bright panel beside the box, within the reach of the illumination blur
+    frame = bg + rng.normal(0, 3, (h, w))
+    cv2.line(frame, (700, 0), (760, 600), 60, 6, cv2.LINE_AA)
+    gray = np.clip(frame, 0, 255).astype(np.uint8)
+    tr = TipTracker((h, w), TrackerSettings(axis="+y", background=mode))
+    tr.mode = mode
+    if mode == "leading":
+        tr.bg.update(tr._response(np.clip(bg, 0, 255).astype(np.uint8))[0])
+    box = (0, 320, 330, 400)  # working pixels (r0, r1, c0, c1) around the needle
+    _, full, _ = tr._response(gray)
+    _, roi, _ = tr._response(gray, box)
+    inner = (slice(box[0], box[1]), slice(box[2], box[3]))
+    scale = float(full[inner].max())
+    assert scale > 0
+    print(f"{mode}: max |ROI - full| / max = {np.max(np.abs(roi[inner] - full[inner])) / scale:.4f}")
+    assert np.max(np.abs(roi[inner] - full[inner])) < 0.02 * scale
+    assert not roi[:, :250].any()  # nothing computed far outside the box
