@@ -48,7 +48,7 @@ def _errors(res, labels: pd.DataFrame) -> pd.DataFrame:
         t = res.tips[r.frame]
         if r.state != "found":
             rows.append(dict(frame=r.frame, state=r.state, found=t.found, along=np.nan, across=np.nan,
-                             direction=""))
+                             direction="", sigma=np.nan))
             continue
         along = across = np.nan
         if t.found:
@@ -58,7 +58,7 @@ def _errors(res, labels: pd.DataFrame) -> pd.DataFrame:
             e = np.array([t.x - r.x_px, t.y - r.y_px])
             along, across = float(e @ d), float(e @ np.array([-d[1], d[0]]))
         rows.append(dict(frame=r.frame, state=r.state, found=t.found, along=along, across=across,
-                         direction=r.direction))
+                         direction=r.direction, sigma=t.sigma_px))
     return pd.DataFrame(rows)
 
 
@@ -128,6 +128,20 @@ def test_held_out_labels(errors):
     assert a.size >= 20
     assert np.median(a) <= 1.3
     assert np.percentile(a, 90) <= 4.0
+
+
+def test_tip_sigma_covers_the_labels(errors):
+    """``tip_sigma_px`` (fit error + where along a fade the end is seen) is an honest uncertainty.
+
+    Measured: 1.96 sigma covers 84 % of the tuned-on and 92 % of the held-out labels; the misses
+    are mostly sharp-looking ends cut at a glint in the video (sigma = the fit error only there).
+    """
+    e = pd.concat(errors.values())
+    e = e[np.isfinite(e.along) & np.isfinite(e.sigma)]
+    cover = float(np.mean(np.abs(e.along) <= 1.96 * e.sigma))
+    print(f"1.96 tip_sigma_px covers {cover:.0%} of {len(e)} labels (median sigma {np.median(e.sigma):.2f} px)")
+    assert len(e) >= 45
+    assert 0.75 <= cover <= 0.99
 
 
 @pytest.mark.parametrize("direction", ["advance", "retract"])

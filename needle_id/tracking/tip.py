@@ -34,7 +34,7 @@ import numpy as np
 
 from .tipmodel import cross_blur, fit_end_local
 
-__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "CENTRE_HALF_PX"]
+__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX"]
 
 #: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
 BRIGHT_LIMIT = 0.15
@@ -45,6 +45,11 @@ RISE_LIMIT = 0.12
 #: labelled real frames of DC_0 alvo1/alvo3, DC_25, DC_90 and the video's advance; checked on the
 #: held-out DC_0 alvo2/alvo4, DC_50 and the video's retraction (docs/tracking.md); 0 would report ``e``
 FADE_FRACTION = 0.15
+#: scatter (standard deviation) of the fraction of the shaft's darkness left where the end of a fade
+#: is seen: 0.11 on the labels FADE_FRACTION was chosen on; enters ``TipEstimate.sd`` as
+#: ``FRACTION_SD * L`` beside the fit's statistical error (which alone covered 25-31 % of the
+#: labels at 1.96 sd; with this term 84 % of the tuned-on and 92 % of the held-out ones)
+FRACTION_SD = 0.11
 #: the along-needle profile is the darkness within this distance of the local axis [px]
 CENTRE_HALF_PX = 1.0
 
@@ -69,7 +74,9 @@ class TipEstimate:
         The coarse tip had run on beyond the needle's end (the end was searched within
         the assumed shaft); the refined tip may then lie far behind the coarse one.
     sd : float
-        Standard error of the tip along the needle [px] (the end model's fit).
+        Standard error of the tip along the needle [px]: the end model's statistical error and,
+        for a fading end, ``FRACTION_SD * taper`` (where along the fade the end is seen); NaN
+        where the end model was refused.
     taper, blur : float
         Fitted length over which the tip fades and the blur measured across the shaft [px].
     """
@@ -336,7 +343,8 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
             clean = float(np.max(pf - np.minimum.accumulate(pf))) < RISE_LIMIT * (level - zero)
     if np.isfinite(fit.end) and clean and abs(fit.end - 0.5 * fit.taper - tc * step) <= 2.0 * fit.sigma + 2.0:
         t = float(np.clip(fit.visible / step, 0.0, idx[-1]))
-        sd_tip = fit.sd
+        # the fit's statistical error and the scatter of where along a fade the end is seen
+        sd_tip = float(np.hypot(fit.sd, FRACTION_SD * fit.taper))
     else:
         # no clean end model (clutter such as a bubble ring touching the tip): the half-level point
         t, sd_tip = (tc if np.isfinite(tc) and abs(tc - t) <= (2.0 * w_meas + 2.0) / step else t), float("nan")

@@ -104,7 +104,8 @@ class FrameTip:
     needle is not re-found) or ``implausible`` (a candidate was seen but rejected: a jump
     beyond the gate, a tip at noise level, or a track that does not advance along its
     axis).  ``reason`` says why for every state but ``found``; ``x``/``y`` are NaN then.
-    ``sigma_px`` is the tip's standard error along the needle (the end model's fit).
+    ``sigma_px`` is the tip's standard error along the needle (the end model's fit and where
+    along a fade the end is seen).
     """
 
     frame: int
