@@ -13,10 +13,15 @@ contrast-weighted, outlier-resistant low-order polynomial of the station centres
 against arc length is extrapolated to the tip -- the lateral tip position then
 rests on tens of stations instead of the few rows nearest the (blurred) end.
 
-Along the needle, the band is re-sampled around the refined centreline and the
-darkness integrated across the measured needle width (proportional to the
-needle's coverage); the tip is where it falls half way from its shaft value to
-the level ahead of the needle -- the edge position of a blurred flat end.
+Along the needle, the darkness integrated across the measured width gives the shaft
+contrast, the noise (quality) and the half-level point; the end itself is read on the
+*local axis* (the station line, +-``CENTRE_HALF_PX``): its darkness profile is fitted near
+the fall by a blurred, possibly fading end with the shaft level held
+(:func:`~needle_id.tracking.tipmodel.fit_end_local`), and the tip reported where
+``FADE_FRACTION`` of the shaft's darkness is left (the visible end of a fading bevel tip;
+the end itself for a sharp one).  A fade that is not needle-like (darkness beside the
+needle, a bright spot, darkening again: a bubble ring touching the tip) is refused and the
+half-level point on the axis is reported, without a standard error.
 """
 
 from __future__ import annotations
@@ -27,18 +32,26 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .tipmodel import cross_blur, fit_tip_end
+from .tipmodel import cross_blur, fit_end_local
 
-__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION"]
+__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX"]
 
 #: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
 BRIGHT_LIMIT = 0.15
 #: ... nor darkens again after a dip by more than this fraction (smoothed over 1.5 px)
 RISE_LIMIT = 0.12
-#: the reported tip of a fading end lies this fraction of the fade length before the model's end
-#: ``e`` (where 10 % of the shaft's darkness is left): the visible end.  Chosen on half of the
-#: labelled real frames (DC_0 alvo1/alvo3, DC_25, DC_90; docs/tracking.md); 0 would report ``e``
-FADE_FRACTION = 0.1
+#: the reported tip of a fading end is where this fraction of the shaft's darkness on the axis is
+#: left, ``e - FADE_FRACTION * L`` of the fitted ramp (the end an observer sees).  Chosen on the
+#: labelled real frames of DC_0 alvo1/alvo3, DC_25, DC_90 and the video's advance; checked on the
+#: held-out DC_0 alvo2/alvo4, DC_50 and the video's retraction (docs/tracking.md); 0 would report ``e``
+FADE_FRACTION = 0.15
+#: scatter (standard deviation) of the fraction of the shaft's darkness left where the end of a fade
+#: is seen: 0.11 on the labels FADE_FRACTION was chosen on; enters ``TipEstimate.sd`` as
+#: ``FRACTION_SD * L`` beside the fit's statistical error (which alone covered 25-31 % of the
+#: labels at 1.96 sd; with this term 84 % of the tuned-on and 92 % of the held-out ones)
+FRACTION_SD = 0.11
+#: the along-needle profile is the darkness within this distance of the local axis [px]
+CENTRE_HALF_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -61,7 +74,9 @@ class TipEstimate:
         The coarse tip had run on beyond the needle's end (the end was searched within
         the assumed shaft); the refined tip may then lie far behind the coarse one.
     sd : float
-        Standard error of the tip along the needle [px] (the end model's fit).
+        Standard error of the tip along the needle [px]: the end model's statistical error and,
+        for a fading end, ``FRACTION_SD * taper`` (where along the fade the end is seen); NaN
+        where the end model was refused.
     taper, blur : float
         Fitted length over which the tip fades and the blur measured across the shaft [px].
     """
@@ -84,12 +99,39 @@ class TipEstimate:
         return self.contrast / max(self.noise, 1e-6)
 
 
+def _med(a: np.ndarray) -> float:
+    """Median of a small 1-D array (``np.median`` without its overhead; NaN when empty)."""
+    a = np.asarray(a, float).ravel()
+    n = a.size
+    if n == 0:
+        return float("nan")
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    q = np.partition(a, (k - 1, k))
+    return 0.5 * float(q[k - 1] + q[k])
+
+
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """Median of each row (three columns: sum minus extremes, no sort)."""
+    if a.shape[1] == 3:
+        return a.sum(axis=1) - a.max(axis=1) - a.min(axis=1)
+    return np.median(a, axis=1)
+
+
 def _band(image: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, ns: np.ndarray,
           nc: np.ndarray, offs: np.ndarray) -> np.ndarray:
     S = s[:, None] + ns[:, None] * offs[None, :]
     C = c[:, None] + nc[:, None] * offs[None, :]
     X, Y = to_image(S, C)
-    return cv2.remap(image, np.asarray(X, np.float32), np.asarray(Y, np.float32), cv2.INTER_LINEAR,
+    # only the band's bounding box is converted to float (a 1080p frame would cost more than the band)
+    h, w = image.shape[:2]
+    x0 = int(np.clip(np.floor(np.min(X)) - 2, 0, w - 1))
+    x1 = int(np.clip(np.ceil(np.max(X)) + 3, x0 + 1, w))
+    y0 = int(np.clip(np.floor(np.min(Y)) - 2, 0, h - 1))
+    y1 = int(np.clip(np.ceil(np.max(Y)) + 3, y0 + 1, h))
+    crop = np.asarray(image[y0:y1, x0:x1], np.float32)
+    return cv2.remap(crop, np.asarray(X - x0, np.float32), np.asarray(Y - y0, np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -131,18 +173,18 @@ def _stations(img: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray,
     offs = np.arange(-half, half + 1e-9, lstep)
     band = _band(img, to_image, s, c, ns, nc, offs)
     n_out = max(2, int(round(1.5 / lstep)))
-    bg_l = np.median(band[:, :n_out], axis=1)
-    bg_r = np.median(band[:, -n_out:], axis=1)
+    bg_l = _row_median(band[:, :n_out])
+    bg_r = _row_median(band[:, -n_out:])
     m = offs.size
     core = slice(n_out + 1, m - n_out - 1)
     xl, xr, depth = _edges(bg_l[:, None] - band, bg_r[:, None] - band, offs, core)
     centre, wid = 0.5 * (xl + xr), xr - xl
-    shaft_depth = float(np.median(depth[: max(4, n_back - int(2 * width_px / step))]))
+    shaft_depth = _med(depth[: max(4, n_back - int(2 * width_px / step))])
     ok = (depth > 0.5 * shaft_depth) & (wid > 0.3 * width_px) & (wid < 2 * half - 2.0) \
         & (xl > offs[0] + 1.0) & (xr < offs[-1] - 1.0)
     if s_min is not None:
         ok &= s > s_min + 2.0 * width_px
-    w_meas = float(np.median(wid[:n_back][ok[:n_back]])) if ok[:n_back].sum() >= 5 else float("nan")
+    w_meas = _med(wid[:n_back][ok[:n_back]]) if ok[:n_back].sum() >= 5 else float("nan")
     return offs, band, bg_l, bg_r, n_out, centre, wid, depth, ok, w_meas
 
 
@@ -154,7 +196,7 @@ def _robust_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, deg: int, n_ite
             break
         p = np.polyfit(x[keep], y[keep], deg, w=np.sqrt(w[keep]))
         res = y - np.polyval(p, x)
-        sig = 1.4826 * np.median(np.abs(res[keep])) + 0.02
+        sig = 1.4826 * _med(np.abs(res[keep])) + 0.02
         new = (np.abs(res) < 3.0 * sig) & (w > 0)
         if np.array_equal(new, keep):
             break
@@ -185,7 +227,7 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     s_min : float, optional
         First row where the needle is visible (stations stay behind it).
     """
-    img = np.asarray(image, np.float32)
+    img = np.asarray(image)
     step = 0.5
     slope_tip = float(slope_s(np.array([s_tip]))[0])
     ds = step / np.hypot(1.0, slope_tip)
@@ -217,19 +259,20 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     dark = bg[:, None] - band
     profile = np.where(inner, dark, 0.0).sum(axis=1) * lstep
     shaft = slice(0, max(4, n_back - int(max(2 * width_px, 1.5 * w_meas) / step)))
-    level = float(np.median(profile[shaft]))
+    level = _med(profile[shaft])
     outer = np.zeros(m, bool)
     outer[:n_out], outer[-n_out:] = True, True
     resid = band[:, outer] - np.where(offs[outer] < 0, bg_l[:, None], bg_r[:, None])
-    noise = float(1.4826 * np.median(np.abs(resid))) * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
+    noise = 1.4826 * _med(np.abs(resid)) * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
     # the level ahead of the needle (compression and blur leave a small offset)
     start = shaft.stop
     k_t = _half_crossing(profile, 0.5 * level, start, step)
     ahead = idx > k_t + (0.75 * w_meas + 3.0) / step
-    zero = float(np.median(profile[ahead])) if ahead.sum() >= 4 else 0.0
+    zero = _med(profile[ahead]) if ahead.sum() >= 4 else 0.0
     zero = float(np.clip(zero, -0.2 * level, 0.2 * level))
     t = _half_crossing(profile, 0.5 * (level + zero), start, step, subpixel=True)
     overrun = False
+    search_from = start
     if t <= start and ok[:start].sum() >= 4:
         # already below half where the search starts: the coarse tip ran on over dark clutter
         # ahead of the needle, so the end lies within the assumed shaft -- search it from the
@@ -238,45 +281,59 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
         cum = np.cumsum(ok)
         early = int(np.searchsorted(cum, n_need)) + 1 if cum[-1] >= n_need else start
         if early < start:
-            lev_e = float(np.median(profile[:early][ok[:early]]))
+            lev_e = _med(profile[:early][ok[:early]])
             t_e = _half_crossing(profile, 0.5 * (lev_e + zero), early, step, subpixel=True)
             gap = slice(int(t_e + 2.0 / step), start)
             # only a clean end counts: no needle-like cross profiles between it and the search
             # start (a dip of a thin, glinting needle is not an end)
             if gap.stop - gap.start >= 2.0 / step and ok[gap].mean() < 0.2 \
                     and (profile[gap] < 0.5 * (lev_e + zero)).mean() > 0.8:
-                t, level, overrun = t_e, lev_e, True
-    # along: fitted blurred, possibly fading end (tipmodel.py), the blur measured across the shaft
+                t, level, overrun, search_from = t_e, lev_e, True, early
     t_half = t
+    # lateral: a line (or constant) through the station centres against arc, extrapolated to the
+    # tip; near the tip it is the local axis along which the end is read
+    st = ok & (idx < t_half - 1.0 / step) & (idx >= t_half - (back_px - 2.0) / step)
+    p_lat = None
+    if st.sum() >= 6:
+        x_arc = (idx[st] - t_half) * step
+        span = float(-x_arc.min())
+        deg = 1 if span >= max(10.0, 2.0 * w_meas) else 0
+        p_lat = _robust_polyfit(x_arc, centre[st], depth[st].clip(1e-3, None), deg)
+    lat = np.polyval(p_lat, (idx - t_half) * step) if p_lat is not None else np.zeros(s.size)
+    # along: the darkness on the local axis (+-1 px), whose end an observer follows; a fitted
+    # blurred, possibly fading end with the blur measured across the shaft (tipmodel.py)
     rows = np.nonzero(ok[: max(4, int(t) - int(2 * w_meas / step))])[0]
-    sigma = cross_blur(offs - float(np.median(centre[rows])) if rows.size else offs,
-                       np.median(dark[rows], axis=0) if rows.size >= 4 else np.median(dark[shaft], axis=0),
+    sigma = cross_blur(offs - _med(centre[rows]), np.median(dark[rows], axis=0),
                        w_meas) if rows.size >= 4 else 1.0
-    # the model sees the whole fall: from a few px before the last shaft-level sample ahead of
-    # the half-level crossing (a tip may fade over 20 px or more)
-    kt = int(t)
-    hi = np.nonzero(profile[: kt + 1] >= zero + 0.8 * (level - zero))[0]
-    k80 = int(hi[-1]) if hi.size else max(0, kt - int(10.0 / step))
-    k0 = max(0, k80 - int(10.0 / step))
-    # ... up to a little beyond where the darkness has gone (clutter further ahead stays out)
-    low = np.nonzero(profile[kt:] <= zero + 0.1 * (level - zero))[0]
-    kz = kt + int(low[0]) if low.size else idx[-1]
-    k1 = int(min(idx[-1], kz + (4.0 * sigma + 4.0) / step)) + 1
-    fit = fit_tip_end(idx[k0:k1] * step, profile[k0:k1], sigma, t * step - 3.0,
-                      min(kz * step + sigma, idx[-1] * step - 2.0 * sigma - 1.0), sample_px=step,
-                      noise=noise)
-    # the model's half-level point (middle of the fall) must agree with the measured one; if not,
-    # the profile is no clean end (clutter such as a bubble ring touching the tip): keep the latter
-    mid = fit.end - 0.5 * fit.taper
+    on_axis = np.abs(offs[None, :] - lat[:, None]) <= CENTRE_HALF_PX
+    prof_c = np.where(on_axis, dark, 0.0).sum(axis=1) / np.maximum(on_axis.sum(axis=1), 1)
+    c_start = search_from
+    lev_c = _med(prof_c[:c_start])
+    kc = _half_crossing(prof_c, 0.5 * lev_c, c_start, step)
+    ahead_c = idx > kc + (0.75 * w_meas + 3.0) / step
+    zero_c = _med(prof_c[ahead_c]) if ahead_c.sum() >= 4 else 0.0
+    zero_c = float(np.clip(zero_c, -0.2 * lev_c, 0.2 * lev_c))
+    tc = _half_crossing(prof_c, 0.5 * (lev_c + zero_c), c_start, step, subpixel=True)
+    # the fit window: from just before the half-level crossing to a little beyond where the
+    # darkness has gone (the shaft and clutter further ahead stay out)
+    ktc = int(tc)
+    low = np.nonzero(prof_c[ktc:] <= zero_c + 0.1 * (lev_c - zero_c))[0]
+    kz = ktc + int(low[0]) if low.size else idx[-1]
+    k0 = max(0, ktc - int(1.0 / step))
+    k1 = int(min(idx[-1], kz + (3.0 * sigma + 3.0) / step)) + 1
+    sub = max(1, int(round(1.0 / step)))  # 1 px samples carry the information of the bilinear 0.5 px ones
+    fit = fit_end_local(idx[k0:k1:sub] * step, prof_c[k0:k1:sub], lev_c, zero_c, sigma, tc * step - 2.0,
+                        min(kz * step + 2.0 * sigma + 2.0, idx[-1] * step - 1.0), sample_px=step * sub,
+                        fraction=FADE_FRACTION)
     clean = True
     if fit.taper > 0:
         # a fading tip is needle-like: its darkness stays within the needle's width (a bubble ring
         # or other clutter touching the end spreads beside it)
         fade = (idx >= (fit.end - fit.taper) / step) & (idx <= fit.end / step)
-        beside = (np.abs(offs[None, :] - np.where(ok, centre, 0.0)[:, None]) > 0.5 * w_meas + 2.0) \
-            & (np.abs(offs[None, :] - np.where(ok, centre, 0.0)[:, None]) <= w_meas + 4.0)
+        dist = np.abs(offs[None, :] - lat[:, None])
+        beside = (dist > 0.5 * w_meas + 2.0) & (dist <= w_meas + 4.0)
         side = np.where(beside, np.maximum(dark, 0.0), 0.0).sum(axis=1) * lstep
-        clean = fade.sum() >= 2 and float(np.median(side[fade])) < 0.35 * max(float(np.median(profile[fade]) - zero), 1e-9)
+        clean = fade.sum() >= 2 and _med(side[fade]) < 0.35 * max(_med(profile[fade]) - zero, 1e-9)
         if clean:
             # ... and holds no spot brighter than the background (a bubble inside a dark ring)
             clean = float(np.min(profile[fade])) > zero - BRIGHT_LIMIT * (level - zero)
@@ -284,22 +341,14 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
             # ... and does not darken again after it has faded (the far side of such a ring)
             pf = np.convolve(profile[fade], np.ones(3) / 3.0, mode="valid") if fade.sum() >= 3 else profile[fade]
             clean = float(np.max(pf - np.minimum.accumulate(pf))) < RISE_LIMIT * (level - zero)
-    if np.isfinite(fit.end) and fit.contrast > 0.15 * (level - zero) and clean \
-            and abs(mid - t * step) <= 2.0 * fit.sigma + 2.0:
-        t = float(np.clip((fit.end - FADE_FRACTION * fit.taper) / step, 0.0, idx[-1]))
-        sd_tip = fit.sd
+    if np.isfinite(fit.end) and clean and abs(fit.end - 0.5 * fit.taper - tc * step) <= 2.0 * fit.sigma + 2.0:
+        t = float(np.clip(fit.visible / step, 0.0, idx[-1]))
+        # the fit's statistical error and the scatter of where along a fade the end is seen
+        sd_tip = float(np.hypot(fit.sd, FRACTION_SD * fit.taper))
     else:
-        sd_tip = float("nan")
-    # lateral: polynomial of the station centres against arc, extrapolated to the tip
-    st = ok & (idx < t_half - 1.0 / step) & (idx >= t_half - (back_px - 2.0) / step)
-    lat_tip, lat = 0.0, np.zeros(s.size)
-    if st.sum() >= 6:
-        x_arc = (idx[st] - t) * step
-        span = float(-x_arc.min())
-        deg = 1 if span >= max(10.0, 2.0 * w_meas) else 0
-        p = _robust_polyfit(x_arc, centre[st], depth[st].clip(1e-3, None), deg)
-        lat = np.polyval(p, (idx - t) * step)
-        lat_tip = float(np.polyval(p, 0.0))
+        # no clean end model (clutter such as a bubble ring touching the tip): the half-level point
+        t, sd_tip = (tc if np.isfinite(tc) and abs(tc - t) <= (2.0 * w_meas + 2.0) / step else t), float("nan")
+    lat_tip = float(np.polyval(p_lat, (t - t_half) * step)) if p_lat is not None else 0.0
     s_t = float(np.interp(t, idx, s))
     c_t = float(np.interp(t, idx, c))
     ns_t, nc_t = float(np.interp(t, idx, ns)), float(np.interp(t, idx, nc))
