@@ -392,6 +392,23 @@ def test_rig_effects_table_takes_the_sls_springs():
     assert truth_to_dict(t)["effects"]["sls_ratio"] == 0.3
     with pytest.raises(ParameterError, match=r"\[effects\].*sls_tau_s"):
         truth_from_dict({"effects": {"sls_ratio": 0.3}})
+    # every kind renders: the friction test (back and forth) without the SLS springs
+    from needle_id.data.rig.protocol import experiment_specs
+    from needle_id.data.rig.synth import simulate_experiment, trial_tissue
+
+    small = truth_from_dict({"simulation": {"n_modes": 4, "step_m": 2e-4},
+                             "effects": {"sls_tau_s": 2.0, "sls_ratio": 0.3},
+                             "protocol": {"insertion_depth_mm": 30.0,
+                                          "friction": {"duration_s": 4.0, "amplitude_mm": 4.0,
+                                                       "mean_depth_mm": 12.0},
+                                          "cutting": {"velocities_mm_s": [20.0], "trials": 1, "depth_mm": 15.0},
+                                          "insertions": [{"velocity_mm_s": 20.0, "repeats": 1}]}})
+    got = {}
+    for spec in experiment_specs(small):
+        if spec.kind in ("friction", "cutting", "insertion"):
+            res = simulate_experiment(small, spec, trial_tissue(small, 1, spec.id))[2]
+            got[spec.kind] = res.info["options"]["sls_ratio"]
+    assert got == {"friction": 0.0, "cutting": 0.3, "insertion": 0.3}
 
 
 def test_sls_catalogue_hook_is_identity_at_null_and_floors_tau():

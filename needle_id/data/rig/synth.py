@@ -140,8 +140,14 @@ def simulate_experiment(truth: Truth, spec: ExperimentSpec, tissue: TissueParams
     needle = truth.needle_params(s.get("needle_length_mm") if spec.kind == "cutting" else None)
     rot = RotationSchedule.at_depths_mm(*s.get("rotations_mm", []))
     templ = truth.template_params() if s.get("template") else None
+    effects = truth.effects.options()
+    if spec.kind == "friction":
+        # the friction test moves back and forth in the cut path, which the SLS path springs do
+        # not support (no Maxwell state for withdrawn tissue); it records the axial friction,
+        # which the lateral springs do not load, so it is rendered with Kelvin-Voigt springs
+        effects = {k: v for k, v in effects.items() if k not in ("sls_tau_s", "sls_ratio")}
     settings = SimulationSettings(n_modes=truth.simulation.n_modes, step_m=truth.simulation.step_m,
-                                  **truth.effects.options())
+                                  **effects)
     carrier = CarrierParams(mass_kg=truth.phantom.carrier_mass_kg)
     if truth.model.callable:
         inp = TruthModelInput(kind=spec.kind, experiment_id=spec.id, needle=needle, tissue=tissue,
