@@ -19,6 +19,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from _real import REAL as _REAL_ROOT
+
 from needle_id.identify.liver import (
     QUANTITIES,
     PunctureDetector,
@@ -26,7 +28,7 @@ from needle_id.identify.liver import (
     detect_punctures,
 )
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real" / "liver-axial-force"
+REAL = _REAL_ROOT / "liver-axial-force"
 needs_real = pytest.mark.skipif(
     not REAL.is_dir(),
     reason=f"real liver dataset not found at {REAL} (see ../shared/real/README.md)")

@@ -20,11 +20,11 @@ from needle_id.identify.liver.force_diagnosis import (FORCE_DIAGNOSIS_COLUMNS, d
                                                       force_diagnosis_markdown)
 from needle_id.identify.liver.trial import _fit_hold
 
+from _real import REAL
+
 
 def _real_root() -> Path | None:
-    here = Path(__file__).resolve()
-    cands = [os.environ.get("NEEDLE_ID_LIVER_ROOT")] + [
-        str(p / "shared" / "real" / "liver-axial-force") for p in (here.parents[2], here.parents[3])]
+    cands = [os.environ.get("NEEDLE_ID_LIVER_ROOT"), str(REAL / "liver-axial-force")]
     for c in cands:
         if c and (Path(c) / "Data0").is_dir():
             return Path(c)
