@@ -15,6 +15,14 @@ Profile-likelihood intervals (independent points, too narrow) can still be
 computed for comparison. A multi-start reports the spread of the optima, and a
 convergence guard re-simulates the calibration conditions at half the step.
 See ``docs/identification.md``.
+
+Numerics (issue 12): by default the fit simulates with adaptive stepping at the
+model's accuracy level (``step_m``, modes and model options unchanged) on time
+grids frozen per start and re-frozen at each optimum, with a difference-quotient
+Jacobian on those grids (:mod:`needle_id.identify.problem_grid`) given to the
+optimiser, to the profile likelihood and to the sandwich. ``stepping="model"``,
+``jacobian="finite-difference"`` is the older path (the model's own stepping,
+lmfit's finite differences across separate runs), kept for comparison.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import pandas as pd
 from ..errors import ParameterError
 from .chain import Nuisance
 from .problem import FITTABLE_PARAMETERS, DeflectionProblem, TissueModel
+from .problem_grid import GridObjective, fit_from_start, log_parameters
 from .starts import StartScan, on_bound, scan_start
 from .uncertainty import finite_jacobian, propagate, t_interval, trial_sandwich
 
@@ -77,6 +86,8 @@ class TissueFit:
         (independent-points) and the upstream-propagated standard errors in log space.
     profile_intervals : dict
         Profile-likelihood intervals (independent points; for comparison only).
+    numerics : dict
+        How the fit simulated: stepping, Jacobian, modes, step, steps of the frozen grids.
     minimizer_result : lmfit.minimizer.MinimizerResult
         lmfit's result of the best start (``chisqr``, ``aic``, ``bic``, ``fit_report``);
         in memory only. Its statistics treat every residual as independent, which the
@@ -105,6 +116,7 @@ class TissueFit:
     profile_intervals: dict[str, tuple[float, float] | None] = field(default_factory=dict)
     start_rule: str = "given"
     minimizer_result: Any = field(default=None, repr=False, compare=False)
+    numerics: dict[str, Any] = field(default_factory=dict)
 
     @property
     def on_bound(self) -> tuple[str, ...]:
@@ -135,6 +147,7 @@ class TissueFit:
                     multistart=self.starts.to_dict(orient="records"), guard=self.guard,
                     message=self.message, on_bound=list(self.on_bound), start_rule=self.start_rule,
                     interval_method=self.interval_method, uncertainty=self.uncertainty,
+                    numerics=self.numerics,
                     profile_intervals={k: list(v) if v else None for k, v in self.profile_intervals.items()},
                     lmfit=self.lmfit_statistics())
 
@@ -168,12 +181,14 @@ class TissueFit:
         return ax.figure
 
 
-def _log_params(names, start, bounds) -> lmfit.Parameters:
-    p = lmfit.Parameters()
-    for i, n in enumerate(names):
-        lo, hi = bounds[n]
-        p.add(f"p{i}", value=math.log(start[n]), min=math.log(lo), max=math.log(hi))
-    return p
+def _scan_brackets(scan: StartScan | None, names, vals: Mapping[str, float]) -> bool:
+    """Whether ``scan`` brackets the optimum ``vals``: its best point is inside the scanned box
+    and every free parameter of the optimum lies strictly inside the refined cell around it
+    (the region the extra starts, within a factor 3 of the scanned start, would explore)."""
+    if scan is None or scan.edge or "stage" not in scan.grid:
+        return False
+    ref = scan.grid[scan.grid["stage"] == "refine"]
+    return bool(len(ref)) and all(n in ref and ref[n].min() < vals[n] < ref[n].max() for n in names)
 
 
 def _curves_jacobian(problem: DeflectionProblem, names, log_vals: np.ndarray, h: float) -> list[np.ndarray]:
@@ -186,7 +201,7 @@ def _curves_jacobian(problem: DeflectionProblem, names, log_vals: np.ndarray, h:
 
 
 def _nuisance_propagation(problem: DeflectionProblem, Jc: list[np.ndarray], vals: list[float],
-                          nuis: Nuisance) -> np.ndarray:
+                          nuis: Nuisance, objective: GridObjective | None = None) -> np.ndarray:
     """Covariance added by the upstream parameters (delta method along their covariance's eigen-directions).
 
     For every eigenvector ``e_k`` (variance ``lambda_k``) of the upstream covariance the
@@ -194,7 +209,9 @@ def _nuisance_propagation(problem: DeflectionProblem, Jc: list[np.ndarray], vals
     (halved if the simulator refuses a point): a local derivative, consistent with
     the cutting fit's own linearised covariance. Along the V_l-m ridge F_c(V) over
     the tested velocities hardly changes, and the directional derivative sees that
-    directly instead of relying on cancelling derivatives along u and m.
+    directly instead of relying on cancelling derivatives along u and m. With an
+    ``objective`` the curves are simulated on its frozen grids (smooth in the
+    cutting parameters as well).
     """
     m0 = problem.model
     lam, vec = np.linalg.eigh(np.asarray(nuis.covariance, float))
@@ -203,7 +220,10 @@ def _nuisance_propagation(problem: DeflectionProblem, Jc: list[np.ndarray], vals
     def curves(z: np.ndarray) -> np.ndarray:
         mod = TissueModel(m0.needle, nuis.tissue(m0.tissue, z), free=m0.free, template=m0.template,
                           carrier=m0.carrier, settings=m0.settings)
-        r = DeflectionProblem(mod, problem.measurements).residuals(vals)
+        if objective is not None:
+            r = np.concatenate(objective.curves(vals, model=mod))
+        else:
+            r = DeflectionProblem(mod, problem.measurements).residuals(vals)
         m0.n_calls += mod.n_calls
         return r
     cols = []
@@ -233,7 +253,8 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
                bounds: Mapping[str, tuple[float, float]] | None = None, *, n_starts: int = 3,
                seed: int = 0, profile_intervals: bool = False, guard_tolerance_m: float = 5e-5,
                max_nfev: int = 200, nuisance: Nuisance | None = None, jacobian_step: float = 0.02,
-               scan: StartScan | None = None) -> TissueFit:
+               scan: StartScan | None = None, skip_bracketed_starts: bool = True,
+               stepping: str = "adaptive", jacobian: str = "grid") -> TissueFit:
     """Fit the free tissue parameters of ``problem.model`` to the measurements.
 
     Parameters
@@ -259,12 +280,35 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
     nuisance : Nuisance, optional
         Uncertain upstream (cutting) parameters whose covariance is propagated.
     jacobian_step : float
-        Central-difference step in log parameters for the sandwich Jacobian.
+        Central-difference step in log parameters for the sandwich Jacobian of the
+        ``"finite-difference"`` path (the grid path uses
+        :data:`~needle_id.identify.problem_grid.INTERVAL_LOG_STEP` on frozen grids).
     scan : StartScan, optional
         A scan already made (its start and bounds are used when none are given).
+    skip_bracketed_starts : bool
+        Skip the extra starts when the first optimum lies inside the scan's refined
+        cell around its best point (the scan has already searched that cell and the
+        whole box); the skip is recorded in ``message``.
+    stepping : {"adaptive", "model"}
+        ``"adaptive"`` (default): simulate with adaptive stepping at the accuracy
+        level of the model's settings (same ``step_m``, modes, options);
+        ``"model"``: the model's own settings (fixed steps for a default
+        :class:`~needle_id.model.SimulationSettings`).
+    jacobian : {"grid", "finite-difference"}
+        ``"grid"`` (default): frozen-grid residuals with their difference-quotient
+        Jacobian (module docstring); ``"finite-difference"``: lmfit's own
+        2-point Jacobian across separate runs (only smooth with fixed steps).
     """
     t0 = time.perf_counter()
+    if stepping not in ("adaptive", "model"):
+        raise ParameterError(f"fit_tissue: stepping = {stepping!r}: must be 'adaptive' or 'model'")
+    if jacobian not in ("grid", "finite-difference"):
+        raise ParameterError(f"fit_tissue: jacobian = {jacobian!r}: must be 'grid' or 'finite-difference'")
     calls0 = problem.model.n_calls
+    user_problem = problem
+    if stepping == "adaptive" and problem.model.settings.stepping != "adaptive":
+        problem = DeflectionProblem(problem.model.with_settings(
+            replace(problem.model.settings, stepping="adaptive")), problem.measurements)
     names = problem.model.free
     rule = "given"
     if start is None and bounds is None:
@@ -294,36 +338,52 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
     for _ in range(max(n_starts, 1) - 1):
         starts.append({n: float(math.exp(rng.uniform(math.log(box[n][0]), math.log(box[n][1]))))
                        for n in names})
-    rows, best = [], None
+    rows, best, messages = [], None, []
     for k, s in enumerate(starts):
-        mini = lmfit.Minimizer(resid, _log_params(names, s, bounds))
-        res = mini.minimize(method="least_squares", max_nfev=max_nfev)
+        if jacobian == "grid":
+            out = fit_from_start(problem, names, s, bounds, max_nfev=max_nfev)
+            mini, res = out.minimizer, out.result
+        else:
+            out = None
+            mini = lmfit.Minimizer(resid, log_parameters(names, s, bounds))
+            res = mini.minimize(method="least_squares", max_nfev=max_nfev)
         row = {"start": k}
         row.update({f"start_{FITTABLE_PARAMETERS[n][0]}": s[n] for n in names})
         row.update({f"opt_{FITTABLE_PARAMETERS[n][0]}": math.exp(res.params[f"p{i}"].value)
                     for i, n in enumerate(names)})
         row["cost"] = float(np.sum(res.residual**2))
         row["success"] = bool(res.success)
+        row["nfev"] = out.nfev if out is not None else int(res.nfev)
+        row["grid_rounds"] = out.rounds if out is not None else 0
         rows.append(row)
         if best is None or row["cost"] < best[2]["cost"]:
-            best = (mini, res, row)
-    mini, res, _ = best
+            best = (mini, res, row, out)
+        opt = {n: row[f"opt_{FITTABLE_PARAMETERS[n][0]}"] for n in names}
+        if k == 0 and len(starts) > 1 and skip_bracketed_starts and _scan_brackets(scan, names, opt):
+            messages.append(f"{len(starts) - 1} extra start(s) skipped: the optimum lies inside the start "
+                            "scan's refined cell, which the scan searched (and the scanned box around it)")
+            break
+    mini, res, _, best_out = best
+    objective = best_out.objective if best_out is not None else None
     vals = {n: math.exp(res.params[f"p{i}"].value) for i, n in enumerate(names)}
     best_vals = [vals[n] for n in names]
     logv = np.log(best_vals)
-    messages: list[str] = []
 
     # ---- trial-clustered sandwich (+ propagated upstream uncertainty) --------------------
     meas = problem.measurements
-    Jc = _curves_jacobian(problem, names, logv, jacobian_step)
-    r_all = problem.residuals(best_vals)
+    if objective is not None:
+        Jc = objective.curve_jacobian(best_vals, central=True)
+        r_all = objective.residuals(best_vals)
+    else:
+        Jc = _curves_jacobian(problem, names, logv, jacobian_step)
+        r_all = problem.residuals(best_vals)
     cuts = np.cumsum([m.depth_m.size for m in meas])[:-1]
     sw = trial_sandwich(Jc, [m.repeats_m - m.deflection_m for m in meas], np.split(r_all, cuts))
     V = sw.covariance.copy()
     V_nuis = np.zeros_like(V)
     if nuisance is not None:
         try:
-            V_nuis = _nuisance_propagation(problem, Jc, best_vals, nuisance)
+            V_nuis = _nuisance_propagation(problem, Jc, best_vals, nuisance, objective)
         except Exception as exc:  # noqa: BLE001 - the simulator refuses e.g. V >= V_l at a perturbed point
             messages.append(f"cutting uncertainty not propagated ({type(exc).__name__}: {exc}); "
                             "the intervals ignore it")
@@ -396,10 +456,15 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
         warnings.warn(f"simulator not converged at the fitted values: halving the step changes a final "
                       f"deflection by {1e3 * worst:.3f} mm (> {1e3 * guard_tolerance_m:.3f} mm)",
                       RuntimeWarning, stacklevel=2)
+    numerics = dict(stepping=problem.model.settings.stepping, jacobian=jacobian,
+                    n_modes=problem.model.settings.n_modes, step_m=problem.model.settings.step_m,
+                    frozen_grid_steps=objective.n_steps if objective is not None else None)
+    n_calls = user_problem.model.n_calls - calls0 + (problem.model.n_calls if problem is not user_problem else 0)
     return TissueFit(names=tuple(names), values=vals, stderr=stderr, intervals=intervals,
                      correlation=corr, start=dict(start), bounds={n: tuple(bounds[n]) for n in names},
                      rmse_m=float(np.sqrt(np.mean(r_all**2))), n_points=int(r_all.size),
-                     n_calls=problem.model.n_calls - calls0 + (scan.n_calls if scan is not None else 0),
+                     n_calls=n_calls + (scan.n_calls if scan is not None else 0),
                      fit_time_s=time.perf_counter() - t0, starts=pd.DataFrame(rows), guard=guard,
                      message="; ".join(messages), residuals_m=r_all, identifiable=ident, notes=notes,
-                     uncertainty=uncert, profile_intervals=prof, start_rule=rule, minimizer_result=res)
+                     uncertainty=uncert, profile_intervals=prof, start_rule=rule, minimizer_result=res,
+                     numerics=numerics)

@@ -138,7 +138,9 @@ class TissueModel:
 
     Notes
     -----
-    ``n_calls`` counts simulator runs; it is the only mutable state.
+    ``n_calls`` counts simulator runs; besides it the model only keeps one
+    insertion profile per condition, so the simulator's per-profile caches
+    (knots, events, friction segments) hit on every repeated run.
     """
 
     def __init__(self, needle: NeedleParams, tissue: TissueParams,
@@ -152,6 +154,7 @@ class TissueModel:
         self.template, self.carrier = template, carrier
         self.settings = settings or SimulationSettings()
         self.n_calls = 0
+        self._motion: dict[InsertionCondition, tuple[InsertionProfile, RotationSchedule]] = {}
 
     @property
     def n_parameters(self) -> int:
@@ -163,20 +166,27 @@ class TissueModel:
         return dataclasses.replace(self.tissue, **dict(zip(self.free, map(float, values))))
 
     def run(self, values: Sequence[float], condition: InsertionCondition,
-            settings: SimulationSettings | None = None) -> SimulationResult:
-        """Full simulation of one condition."""
+            settings: SimulationSettings | None = None, time_grid: NDArray | None = None) -> SimulationResult:
+        """Full simulation of one condition (on ``time_grid`` if given, see :func:`~needle_id.model.simulate`)."""
         if condition.template and self.template is None:
             raise ParameterError(f"condition {condition.name!r} uses the template but the model has none")
         self.n_calls += 1
-        return simulate(self.needle, self.tissue_with(values), condition.profile(),
-                        rotations=condition.rotations(),
+        if condition not in self._motion:
+            self._motion[condition] = (condition.profile(), condition.rotations())
+        profile, rotations = self._motion[condition]
+        return simulate(self.needle, self.tissue_with(values), profile, rotations=rotations,
                         template=self.template if condition.template else None,
-                        carrier=self.carrier, settings=settings or self.settings)
+                        carrier=self.carrier, settings=settings or self.settings, time_grid=time_grid)
 
     def simulate(self, values: Sequence[float], condition: InsertionCondition,
-                 depth_m: ArrayLike) -> NDArray:
-        """Simulated tip deflection [m] at the requested depths."""
-        return self.run(values, condition).tip_deflection_at_depth(depth_m)
+                 depth_m: ArrayLike, time_grid: NDArray | None = None) -> NDArray:
+        """Simulated tip deflection [m] at the requested depths (on ``time_grid`` if given)."""
+        return self.run(values, condition, time_grid=time_grid).tip_deflection_at_depth(depth_m)
+
+    def with_settings(self, settings: SimulationSettings) -> "TissueModel":
+        """The same model with other numerical settings (a fresh call counter)."""
+        return TissueModel(self.needle, self.tissue, free=self.free, template=self.template,
+                           carrier=self.carrier, settings=settings)
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,4 +1,4 @@
-"""Sensitivities of the tip-deflection series to the tissue's K_s and C_s.
+"""Sensitivities of the tip-deflection series to tissue parameters on a frozen time grid.
 
 :func:`simulate_sensitivities` runs the simulation once (adaptive by default)
 and then replays *its own time grid* at ``K_s (1 +- delta)`` and
@@ -10,12 +10,16 @@ K_s x 0.99 and x 1.01 for the 100 mm reference) the difference quotient picks up
 a jump of the order of the discretisation error.  This is a finite-difference tangent on a frozen
 grid, not an analytic forward-sensitivity integration: four extra simulations
 (about 1 ms each for the reference insertion).
+
+:func:`grid_derivatives` is the general form used by the final fit's Jacobian
+(:mod:`needle_id.identify.problem_grid`): any numeric tissue fields, forward or
+central differences, on a given grid.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -26,7 +30,7 @@ from .profile import InsertionProfile
 from .result import SimulationResult
 from .simulator import simulate
 
-__all__ = ["Sensitivities", "simulate_sensitivities"]
+__all__ = ["Sensitivities", "simulate_sensitivities", "grid_derivatives"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,6 +66,54 @@ class Sensitivities:
                      (self.result.tip_deflection_m, self.d_tip_d_Ks, self.d_tip_d_Cs))
 
 
+def grid_derivatives(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfile,
+                     names: Sequence[str], time_grid: NDArray, *args: Any, rel_step: float = 1e-4,
+                     central: bool = True, base: SimulationResult | None = None,
+                     **kwargs: Any) -> list[NDArray]:
+    """d(tip deflection)/d(tissue field) along ``time_grid`` by differences on that frozen grid.
+
+    Parameters
+    ----------
+    needle, tissue, profile, *args, **kwargs
+        As for :func:`~needle_id.model.simulate` (rotations, template, carrier,
+        settings / options / solver); ``time_grid`` is fixed here.
+    names : sequence of str
+        Positive numeric fields of :class:`~needle_id.params.TissueParams`.
+    time_grid : ndarray
+        The frozen grid (e.g. ``result.time_s`` of an adaptive run).
+    rel_step : float
+        Relative parameter step delta, in (0, 0.1).
+    central : bool
+        Central differences (2 runs per field, error O(delta^2)); else forward
+        differences from ``base`` (1 run per field, error O(delta)).
+    base : SimulationResult, optional
+        The run at ``tissue`` on ``time_grid`` (forward differences; made when missing).
+
+    Returns
+    -------
+    list of ndarray
+        One derivative series per name, at ``time_grid`` [m per unit of the field].
+    """
+    if not (0 < rel_step < 0.1):
+        raise ParameterError(f"rel_step = {rel_step!r}: must lie in (0, 0.1)")
+    if not central and base is None:
+        base = simulate(needle, tissue, profile, *args, time_grid=time_grid, **kwargs)
+    out = []
+    for name in names:
+        p = getattr(tissue, name)
+        if not p > 0:
+            raise ParameterError(f"tissue.{name} = {p!r}: sensitivities need a positive value")
+        dp = rel_step * p
+        up = simulate(needle, replace(tissue, **{name: p + dp}), profile, *args, time_grid=time_grid, **kwargs)
+        if central:
+            dn = simulate(needle, replace(tissue, **{name: p - dp}), profile, *args, time_grid=time_grid,
+                          **kwargs)
+            out.append((up.tip_deflection_m - dn.tip_deflection_m) / (2 * dp))
+        else:
+            out.append((up.tip_deflection_m - base.tip_deflection_m) / dp)
+    return out
+
+
 def simulate_sensitivities(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfile,
                            *args: Any, rel_step: float = 1e-4, **kwargs: Any) -> Sensitivities:
     """Simulate and return d(tip deflection)/d(K_s, C_s) along the run.
@@ -83,14 +135,6 @@ def simulate_sensitivities(needle: NeedleParams, tissue: TissueParams, profile: 
     if "time_grid" in kwargs:
         raise ParameterError("simulate_sensitivities chooses the time grid itself")
     base = simulate(needle, tissue, profile, *args, **kwargs)
-    grid = base.time_s
-    out = []
-    for name in ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2"):
-        p = getattr(tissue, name)
-        if p <= 0:
-            raise ParameterError(f"tissue.{name} = {p!r}: sensitivities need a positive value")
-        dp = rel_step * p
-        up = simulate(needle, replace(tissue, **{name: p + dp}), profile, *args, time_grid=grid, **kwargs)
-        dn = simulate(needle, replace(tissue, **{name: p - dp}), profile, *args, time_grid=grid, **kwargs)
-        out.append((up.tip_deflection_m - dn.tip_deflection_m) / (2 * dp))
-    return Sensitivities(result=base, d_tip_d_Ks=out[0], d_tip_d_Cs=out[1])
+    dks, dcs = grid_derivatives(needle, tissue, profile, ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2"),
+                                base.time_s, *args, rel_step=rel_step, **kwargs)
+    return Sensitivities(result=base, d_tip_d_Ks=dks, d_tip_d_Cs=dcs)
