@@ -66,7 +66,7 @@ def test_simulate_csv(default_run):
     df = pd.read_csv(out / "simulation.csv")
     for col in REQUIRED_COLUMNS:
         assert col in df.columns, col
-    assert len(df) > 100
+    assert len(df) > 20        # adaptive steps (default): tens of output nodes over 30 mm
     assert df["depth_mm"].iloc[-1] == pytest.approx(30.0, abs=1e-9)
     assert df["depth_mm"].iloc[0] == 0.0
     assert df["time_s"].iloc[-1] == pytest.approx(3.0, abs=1e-9)
@@ -338,3 +338,15 @@ def test_convergence_bad_input_leaves_nothing(tmp_path, capsys):
     assert _run(["convergence", "--velocity", "40", "--depth", "250", "--out", out]) == 2
     assert capsys.readouterr().err.startswith("needle-id: error:")
     assert not out.exists()
+
+
+def test_simulate_is_adaptive_by_default_and_fixed_on_request(tmp_path, default_run):
+    """Adaptive steps by default (fewer steps), ``--stepping fixed`` the graded grid; same deflection."""
+    meta = json.loads((default_run[1] / "simulation.json").read_text())
+    assert meta["stepping"] == "adaptive" and meta["inputs_cli"]["stepping"] == "adaptive"
+    out = tmp_path / "fixed"
+    assert _simulate(out, "--stepping", "fixed") == 0
+    fixed = json.loads((out / "simulation.json").read_text())
+    assert fixed["stepping"] == "fixed" and fixed["settings"]["stepping"] == "fixed"
+    assert meta["n_steps"] < fixed["n_steps"]
+    assert _final_deflection(out) == pytest.approx(_final_deflection(default_run[1]), abs=0.01)

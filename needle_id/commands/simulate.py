@@ -26,7 +26,11 @@ def _add_insertion_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--template", action="store_true", help="insert through the grid template")
     p.add_argument("--modes", type=modes_arg, default=4, metavar="N", help="Galerkin modes 1..8 (default 4)")
     p.add_argument("--step-mm", type=positive_float("step-mm"), default=None, metavar="S",
-                   help="nominal insertion step [mm] (default: converged default 0.2)")
+                   help="nominal insertion step [mm]: the step with --stepping fixed, the accuracy level "
+                        "of the adaptive steps otherwise (default: converged default 0.2)")
+    p.add_argument("--stepping", choices=("adaptive", "fixed"), default="adaptive",
+                   help="error-controlled adaptive steps (default) or the fixed graded grid of the "
+                        "nominal step")
     p.add_argument("--entry", choices=("ramped", "literal"), default="ramped",
                    help="cutting-force build-up at entry (default: %(default)s)")
     p.add_argument("--no-friction", action="store_true", help="switch LuGre friction off")
@@ -48,7 +52,7 @@ def _build_inputs(args: argparse.Namespace):
     profile = InsertionProfile.constant_velocity(1e-3 * args.velocity, 1e-3 * args.depth)
     rotations = RotationSchedule.at_depths_mm(*args.rotations)
     template = template_preset() if args.template else None
-    kw = dict(n_modes=args.modes, entry=args.entry)
+    kw = dict(n_modes=args.modes, entry=args.entry, stepping=args.stepping)
     if args.step_mm is not None:
         kw["step_m"] = 1e-3 * args.step_mm
     settings = SimulationSettings(**kw)
@@ -72,16 +76,18 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         meta["inputs_cli"] = dict(needle=args.needle, tissue=args.tissue, velocity_mm_s=args.velocity,
                                   depth_mm=args.depth, rotations_mm=list(args.rotations),
                                   template=args.template, modes=args.modes, entry=args.entry,
-                                  friction=not args.no_friction)
+                                  friction=not args.no_friction, stepping=args.stepping)
         meta["final_tip_deflection_mm"] = 1e3 * result.final_tip_deflection_m
         meta["provenance"] = provenance()
         write_json(tmp / "simulation.json", meta)
         fig = result.plot()
         fig.savefig(tmp / "simulation.png", dpi=120)
         plt.close(fig)
+    info = result.info
+    steps = (f"{info['n_steps']} adaptive steps, tolerance {info['tolerance_m']:.3g} m"
+             if info["stepping"] == "adaptive" else f"{info['n_steps']} steps of {info['step_mm']:g} mm")
     print(f"final tip deflection {1e3 * result.final_tip_deflection_m:.3f} mm at depth "
-          f"{args.depth:g} mm ({result.info['n_steps']} steps of {result.info['step_mm']:g} mm, "
-          f"{1e3 * result.info['run_time_s']:.0f} ms); wrote {args.out}")
+          f"{args.depth:g} mm ({steps}, {1e3 * info['run_time_s']:.1f} ms); wrote {args.out}")
     return 0
 
 
