@@ -116,3 +116,96 @@ def test_bad_fit_inputs(needle, truth):
     with pytest.raises(ParameterError, match="lower <= start <= upper"):
         fit_tissue(DeflectionProblem(model, meas), start=dict(stiffness_Ks_N_m2=1.0, damping_Cs_Ns_m2=1.0),
                    bounds=dict(stiffness_Ks_N_m2=(3e4, 6e5), damping_Cs_Ns_m2=(1e3, 1e5)))
+
+
+# ---------------------------------------------------------------------------
+# frozen-grid Jacobian and adaptive stepping (issue 12)
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def small_problem(needle, truth):
+    """Two conditions, two repeats, 100 mm: data from n = 8 at a 0.05 mm fixed step plus noise."""
+    return _measurements(needle, truth, seed=11, velocities=(0.01, 0.05), repeats=2, depth=0.1)
+
+
+def test_grid_jacobian_matches_finite_differences_of_fine_fixed_runs(needle, truth, small_problem):
+    """The frozen-grid Jacobian (adaptive grids) against central differences (5 %) of independent
+    0.05 mm fixed-step runs, in log parameters, at a point away from the optimum."""
+    from needle_id.identify.problem_grid import GridObjective
+
+    settings = SimulationSettings(n_modes=4, stepping="adaptive")
+    vals = [1.3e5, 1.2e4]
+    obj = GridObjective(DeflectionProblem(TissueModel(needle, truth, settings=settings), small_problem))
+    obj.freeze(vals)
+    assert all(n < 400 for n in obj.n_steps)            # adaptive grids, not the 500-step fixed grid
+    central = obj.curve_jacobian(vals, central=True)
+    forward = obj.curve_jacobian(vals)
+    fine = TissueModel(needle, truth, settings=SimulationSettings(n_modes=4, step_m=5e-5))
+    for k, m in enumerate(small_problem):
+        for i in range(2):
+            up, dn = list(vals), list(vals)
+            up[i] *= 1.05
+            dn[i] /= 1.05
+            want = (fine.simulate(up, m.condition, m.depth_m)
+                    - fine.simulate(dn, m.condition, m.depth_m)) / (2 * np.log(1.05))
+            scale = np.abs(want).max()
+            assert scale > 1e-5                          # the column is not trivially small
+            assert np.abs(central[k][:, i] - want).max() < 0.02 * scale
+            assert np.abs(forward[k][:, i] - central[k][:, i]).max() < 1e-3 * scale
+    # lmfit's Dfun: rows are residuals, only the varying columns (profile likelihood fixes one)
+    from needle_id.identify.problem_grid import log_parameters
+
+    p = log_parameters(("stiffness_Ks_N_m2", "damping_Cs_Ns_m2"),
+                       dict(stiffness_Ks_N_m2=vals[0], damping_Cs_Ns_m2=vals[1]),
+                       dict(stiffness_Ks_N_m2=(1e3, 1e7), damping_Cs_Ns_m2=(1.0, 1e6)))
+    assert obj.lmfit_jacobian(p).shape == (sum(m.depth_m.size for m in small_problem), 2)
+    p["p0"].vary = False
+    np.testing.assert_allclose(obj.lmfit_jacobian(p)[:, 0], np.concatenate([f[:, 1] for f in forward]))
+
+
+def test_grid_path_reaches_the_finite_difference_optimum(needle, truth, small_problem):
+    """Adaptive steps + frozen-grid Jacobian and fixed steps + lmfit's finite differences find the same
+    optimum (well within the standard errors), intervals and RMSE."""
+    kw = dict(start=dict(stiffness_Ks_N_m2=1.0e5, damping_Cs_Ns_m2=2.0e4),
+              bounds=dict(stiffness_Ks_N_m2=(3e4, 6e5), damping_Cs_Ns_m2=(1e3, 1e5)), n_starts=1)
+    fits = {}
+    for path, opt in (("fd", dict(stepping="model", jacobian="finite-difference")), ("grid", {})):
+        model = TissueModel(needle, truth, settings=SimulationSettings(n_modes=4))
+        fits[path] = fit_tissue(DeflectionProblem(model, small_problem), **kw, **opt)
+    fd, gr = fits["fd"], fits["grid"]
+    assert gr.numerics["stepping"] == "adaptive" and gr.numerics["jacobian"] == "grid"
+    assert fd.numerics["stepping"] == "fixed" and gr.starts["grid_rounds"].iloc[0] >= 2
+    for n in fd.names:
+        assert abs(gr.values[n] - fd.values[n]) < 0.2 * fd.stderr[n]      # measured: 0.05 and 0.003
+        assert gr.stderr[n] == pytest.approx(fd.stderr[n], rel=0.05)
+        for a, b in zip(gr.intervals[n], fd.intervals[n]):
+            assert abs(a - b) < 0.05 * (fd.intervals[n][1] - fd.intervals[n][0])
+    assert gr.rmse_m == pytest.approx(fd.rmse_m, rel=0.02)
+    assert gr.guard["converged"] and fd.guard["converged"]
+
+
+def test_extra_starts_skipped_only_when_the_scan_brackets_the_optimum(needle, truth, small_problem):
+    import pandas as pd
+
+    from needle_id.identify.starts import StartScan
+
+    names = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
+    bounds = dict(stiffness_Ks_N_m2=(3e4, 6e5), damping_Cs_Ns_m2=(1e3, 1e5))
+
+    def scan(lo, hi, edge=()):
+        grid = pd.DataFrame([dict(stage="refine", stiffness_Ks_N_m2=k, damping_Cs_Ns_m2=c, rmse_m=1e-4)
+                             for k in (lo[0], hi[0]) for c in (lo[1], hi[1])])
+        return StartScan(start=dict(stiffness_Ks_N_m2=1.2e5, damping_Cs_Ns_m2=1.2e4), bounds=bounds,
+                         grid=grid, rmse_m=1e-4, edge=edge, n_calls=0)
+
+    model = TissueModel(needle, truth, settings=SimulationSettings(n_modes=4))
+    problem = DeflectionProblem(model, small_problem)
+    inside = fit_tissue(problem, scan=scan((5e4, 3e3), (4e5, 5e4)), start=scan((1, 1), (2, 2)).start,
+                        bounds=bounds, n_starts=3)
+    assert len(inside.starts) == 1 and "extra start(s) skipped" in inside.message
+    # the scan's cell misses the optimum in C_s, or its best lies on the box edge: all starts run
+    outside = fit_tissue(problem, scan=scan((5e4, 3e3), (4e5, 5e3)), start=inside.start, bounds=bounds,
+                         n_starts=2)
+    edge = fit_tissue(problem, scan=scan((5e4, 3e3), (4e5, 5e4), edge=names[:1]), start=inside.start,
+                      bounds=bounds, n_starts=2)
+    assert len(outside.starts) == 2 and len(edge.starts) == 2
+    assert "skipped" not in outside.message
