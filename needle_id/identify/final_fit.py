@@ -40,7 +40,7 @@ import pandas as pd
 from ..errors import ParameterError
 from .chain import Nuisance
 from .problem import FITTABLE_PARAMETERS, DeflectionProblem, TissueModel
-from .problem_grid import GridObjective, fit_from_start, log_parameters
+from .problem_grid import PROFILE_FIT_TOLERANCES, GridObjective, fit_from_start, log_parameters
 from .starts import StartScan, on_bound, scan_start
 from .uncertainty import finite_jacobian, propagate, t_interval, trial_sandwich
 
@@ -435,6 +435,8 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
+                if objective is not None:
+                    mini.kws.update(PROFILE_FIT_TOLERANCES)
                 ci = lmfit.conf_interval(mini, res, sigmas=[0.95])
             for i, n in enumerate(names):
                 lo_hi = [v for p, v in ci[f"p{i}"] if p == 0.95]

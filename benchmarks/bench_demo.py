@@ -1,0 +1,128 @@
+"""Benchmark of the whole cold ``needle-id fit datasets/demo-gelatin`` and its cached rerun (issue 12).
+
+Runs the command line in a subprocess (``python -m needle_id.cli fit ...`` from
+the repository root, so this checkout's code) into a temporary output folder,
+twice: cold, then again on the cached stages.  Prints the wall time of each,
+the stage functions' own times (tracking sum, final fit, validation), and the
+peak memory:
+
+* ``tree peak RSS``: the largest sum of the resident set sizes of the CLI
+  process and all its descendants (Dask workers included when ``--workers`` is
+  given), sampled every 0.1 s with psutil (a short spike between samples can be
+  missed);
+* ``largest single process``: ``getrusage(RUSAGE_CHILDREN).ru_maxrss``, the
+  peak of the biggest waited-for descendant (exact, from the kernel).
+
+Targets: cold <= 40 s, rerun <= 5 s on this 2-core machine.  Times are
+wall-clock on a possibly shared machine: say how loaded it was.  Last line:
+``demo_cold_s=<number> demo_rerun_s=<number> demo_peak_rss_mb=<number>``.
+
+Run: ``nice -n 10 python benchmarks/bench_demo.py [--workers N] [--keep DIR]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "datasets" / "demo-gelatin"
+
+
+class TreeRSS:
+    """Peak summed RSS of a process and its descendants, sampled in a thread."""
+
+    def __init__(self, pid: int, interval_s: float = 0.1) -> None:
+        self.proc, self.interval = psutil.Process(pid), interval_s
+        self.peak_bytes, self.peak_processes = 0, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                procs = [self.proc] + self.proc.children(recursive=True)
+            except psutil.Error:
+                break
+            total = 0
+            for p in procs:
+                try:
+                    total += p.memory_info().rss
+                except psutil.Error:
+                    pass
+            if total > self.peak_bytes:
+                self.peak_bytes, self.peak_processes = total, len(procs)
+            self._stop.wait(self.interval)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def run_cli(out: Path, workers: int | None) -> tuple[float, TreeRSS, str]:
+    cmd = [sys.executable, "-m", "needle_id.cli", "fit", str(DEMO), "--out", str(out), "--quiet"]
+    if workers:
+        cmd += ["--workers", str(workers)]
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    mon = TreeRSS(p.pid)
+    text, _ = p.communicate()
+    wall = time.perf_counter() - t0
+    mon.stop()
+    if p.returncode != 0:
+        raise SystemExit(f"needle-id fit failed ({p.returncode}):\n{text[-3000:]}")
+    return wall, mon, text
+
+
+def stage_seconds(out: Path) -> dict[str, float]:
+    """Own time of every stage of the run in ``out`` (from its stage.json)."""
+    secs = {}
+    for f in out.rglob("stages/*/stage.json"):
+        try:
+            secs[f.parent.name] = float(json.loads(f.read_text())["seconds"])
+        except (KeyError, ValueError, json.JSONDecodeError):
+            pass
+    return secs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workers", type=int, default=None, help="pass --workers N to needle-id fit")
+    ap.add_argument("--keep", type=Path, default=None, help="output folder to keep (default: a temporary one)")
+    args = ap.parse_args()
+    if args.keep is not None and args.keep.exists() and any(args.keep.iterdir()):
+        raise SystemExit(f"--keep {args.keep}: the folder must be new or empty (a cold run)")
+    print(f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = args.keep or Path(tmp) / "demo"
+        cold, mon, _ = run_cli(out, args.workers)
+        secs = stage_seconds(out)
+        rerun, mon2, text = run_cli(out, args.workers)
+    track = sum(v for k, v in secs.items() if k.startswith("track"))
+    child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    tree_mb = mon.peak_bytes / 2**20
+    print(f"cold needle-id fit datasets/demo-gelatin: {cold:.1f} s wall "
+          f"(workers: {args.workers or 'default'}); cached rerun {rerun:.1f} s")
+    print(f"stage own times: tracking {track:.1f} s over {sum(k.startswith('track') for k in secs)} stages, "
+          f"final fit {secs.get('final-fit', float('nan')):.1f} s, validation {secs.get('validation', float('nan')):.1f} s, "
+          f"all stages {sum(secs.values()):.1f} s")
+    print(f"peak RSS cold: process tree {tree_mb:.0f} MB ({mon.peak_processes} processes at the peak, "
+          f"sampled), largest single process {child_mb:.0f} MB; rerun tree {mon2.peak_bytes / 2**20:.0f} MB")
+    print(f"load average after: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print(f"demo_cold_s={cold:.2f} demo_rerun_s={rerun:.2f} demo_peak_rss_mb={tree_mb:.0f}")
+
+
+if __name__ == "__main__":
+    main()
