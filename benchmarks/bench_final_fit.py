@@ -60,7 +60,9 @@ def main() -> None:
 
     def capture(*a: Any, **k: Any) -> Any:
         captured.update(args=a, kwargs=k)
-        return original(*a, **k)
+        res = original(*a, **k)
+        captured["fit"] = res[0]
+        return res
 
     final_stage.run_final_fit = capture          # the stage imports it at call time
     ds, cfg = open_dataset(DEMO), load_pipeline()
@@ -82,15 +84,14 @@ def main() -> None:
         raise SystemExit(f"final fit failed: {out.message}")
     if out.status == "cached":
         raise SystemExit(f"the final fit was cached in {root}: remove its stages/final-fit folder to time it")
-    fit = out.result["fit"]
+    fit = captured["fit"]
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     print(f"upstream stages (friction, relaxation, cutting, camera, {len(upstream) - 4} tracking): {t_up:.1f} s")
-    print(f"final fit: {wall:.2f} s wall ({fit['fit_time_s']:.2f} s in the optimiser), "
-          f"{fit['n_calls']} simulator calls, n = {cfg.n_modes} modes, {cfg.n_starts} starts, "
+    print(f"final fit: {wall:.2f} s wall ({fit.fit_time_s:.2f} s in fit_tissue), "
+          f"{fit.n_calls} simulator calls, n = {cfg.n_modes} modes, {cfg.n_starts} starts, "
           f"profile intervals {'on' if cfg.profile_intervals else 'off'}")
-    print(f"K_s = {out.result['values']['stiffness_Ks_N_m2']:.6g} N/m^2, "
-          f"C_s = {out.result['values']['damping_Cs_Ns_m2']:.6g} N s/m^2, RMSE {1e3 * fit['rmse_m']:.5f} mm")
+    print("\n".join(describe(fit)))
     print(f"peak RSS of this process: {rss:.0f} MB ({rss0:.0f} MB before the final fit)")
     if args.compare and captured:
         kw = dict(captured["kwargs"])

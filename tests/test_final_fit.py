@@ -209,3 +209,32 @@ def test_extra_starts_skipped_only_when_the_scan_brackets_the_optimum(needle, tr
                       bounds=bounds, n_starts=2)
     assert len(outside.starts) == 2 and len(edge.starts) == 2
     assert "skipped" not in outside.message
+
+
+def test_grid_profile_intervals_match_lmfit_conf_interval(needle, truth, small_problem):
+    """The warm-started profile likelihood gives lmfit's F-test intervals on the same frozen grids
+    (to well within lmfit's own root tolerance) from far fewer simulator runs."""
+    import lmfit
+
+    from needle_id.identify.problem_grid import fit_from_start
+    from needle_id.identify.problem_profile import profile_intervals
+
+    names = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
+    bounds = dict(stiffness_Ks_N_m2=(3e4, 6e5), damping_Cs_Ns_m2=(1e3, 1e5))
+    model = TissueModel(needle, truth, settings=SimulationSettings(n_modes=4, stepping="adaptive"))
+    out = fit_from_start(DeflectionProblem(model, small_problem), names,
+                         dict(stiffness_Ks_N_m2=1.0e5, damping_Cs_Ns_m2=2.0e4), bounds)
+    best = [out.result.params[f"p{i}"].value for i in range(2)]
+    c0 = model.n_calls
+    ref = lmfit.conf_interval(out.minimizer, out.result, sigmas=[0.95])
+    c1 = model.n_calls
+    got, _ = profile_intervals(out.objective, best, [tuple(np.log(bounds[n])) for n in names])
+    c2 = model.n_calls
+    for i in range(2):
+        want = [v for p, v in ref[f"p{i}"] if p == 0.95]
+        assert want[0] < best[i] < want[1]
+        np.testing.assert_allclose(got[i], want, rtol=0, atol=3e-4)      # log units: 0.03 %
+    assert c2 - c1 < (c1 - c0) / 2
+    # a bound inside the interval leaves it open
+    tight = [tuple(np.log(bounds[names[0]])), (best[1] - 1e-3, np.log(1e5))]
+    assert profile_intervals(out.objective, best, tight)[0][1] is None

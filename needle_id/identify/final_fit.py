@@ -20,7 +20,8 @@ Numerics (issue 12): by default the fit simulates with adaptive stepping at the
 model's accuracy level (``step_m``, modes and model options unchanged) on time
 grids frozen per start and re-frozen at each optimum, with a difference-quotient
 Jacobian on those grids (:mod:`needle_id.identify.problem_grid`) given to the
-optimiser, to the profile likelihood and to the sandwich. ``stepping="model"``,
+optimiser, to the profile likelihood (warm-started along the ridge,
+:mod:`needle_id.identify.problem_profile`) and to the sandwich. ``stepping="model"``,
 ``jacobian="finite-difference"`` is the older path (the model's own stepping,
 lmfit's finite differences across separate runs), kept for comparison.
 """
@@ -40,7 +41,8 @@ import pandas as pd
 from ..errors import ParameterError
 from .chain import Nuisance
 from .problem import FITTABLE_PARAMETERS, DeflectionProblem, TissueModel
-from .problem_grid import PROFILE_FIT_TOLERANCES, GridObjective, fit_from_start, log_parameters
+from .problem_grid import GridObjective, fit_from_start, log_parameters
+from .problem_profile import profile_intervals as grid_profile
 from .starts import StartScan, on_bound, scan_start
 from .uncertainty import finite_jacobian, propagate, t_interval, trial_sandwich
 
@@ -271,7 +273,9 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
     seed : int
         Seed of the multi-start draw.
     profile_intervals : bool
-        Also compute profile-likelihood intervals (lmfit ``conf_interval``), which
+        Also compute profile-likelihood intervals (lmfit's F test; on the grid path
+        by :func:`~needle_id.identify.problem_profile.profile_intervals`, on the
+        finite-difference path by lmfit ``conf_interval``), which
         treat every depth point as independent; stored for comparison only.
     guard_tolerance_m : float
         Largest accepted change of a final deflection when the step is halved.
@@ -431,12 +435,13 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
         messages.append("single repeats: no repeat scatter, intervals from independent-point residuals "
                         "(too narrow when residuals are correlated)")
     prof: dict[str, tuple[float, float] | None] = {n: None for n in names}
-    if profile_intervals and res.covar is not None:
+    if profile_intervals and objective is not None:
+        ends, _ = grid_profile(objective, logv, [tuple(math.log(b) for b in bounds[n]) for n in names])
+        prof = {n: (math.exp(e[0]), math.exp(e[1])) if e else None for n, e in zip(names, ends)}
+    elif profile_intervals and res.covar is not None:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                if objective is not None:
-                    mini.kws.update(PROFILE_FIT_TOLERANCES)
                 ci = lmfit.conf_interval(mini, res, sigmas=[0.95])
             for i, n in enumerate(names):
                 lo_hi = [v for p, v in ci[f"p{i}"] if p == 0.95]

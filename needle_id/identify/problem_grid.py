@@ -31,16 +31,12 @@ from ..errors import ParameterError
 from .problem import DeflectionProblem, TissueModel
 
 __all__ = ["GridObjective", "StartOutcome", "fit_from_start", "log_parameters",
-           "OPTIMISER_LOG_STEP", "INTERVAL_LOG_STEP", "PROFILE_FIT_TOLERANCES"]
+           "OPTIMISER_LOG_STEP", "INTERVAL_LOG_STEP"]
 
 #: Forward-difference step in log parameters of the optimiser's Jacobian.
 OPTIMISER_LOG_STEP = 1e-5
 #: Central-difference step in log parameters of the interval (sandwich) Jacobian.
 INTERVAL_LOG_STEP = 1e-4
-#: Tolerances of the inner fits of the profile likelihood (MINPACK ``leastsq``): chi-square to
-#: ~1e-7 relative, far below the rise of about 1 % that defines its 95 % point (lmfit's default
-#: 1.5e-8 only costs iterations).
-PROFILE_FIT_TOLERANCES = dict(xtol=1e-6, ftol=1e-7)
 
 
 def log_parameters(names: Sequence[str], start: dict[str, float],
