@@ -116,7 +116,8 @@ def main() -> None:
     print(f"cold needle-id fit datasets/demo-gelatin: {cold:.1f} s wall "
           f"(workers: {args.workers or 'default'}); cached rerun {rerun:.1f} s")
     print(f"stage own times: tracking {track:.1f} s over {sum(k.startswith('track') for k in secs)} stages, "
-          f"final fit {secs.get('final-fit', float('nan')):.1f} s, validation {secs.get('validation', float('nan')):.1f} s, "
+          f"final fit {secs.get('final-fit', float('nan')):.1f} s, "
+          f"validation {secs.get('validation', float('nan')):.1f} s, "
           f"all stages {sum(secs.values()):.1f} s")
     print(f"peak RSS cold: process tree {tree_mb:.0f} MB ({mon.peak_processes} processes at the peak, "
           f"sampled), largest single process {child_mb:.0f} MB; rerun tree {mon2.peak_bytes / 2**20:.0f} MB")
