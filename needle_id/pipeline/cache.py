@@ -58,7 +58,15 @@ def _module_level(tree: ast.AST):
 
 def _imports(path: Path, module: str, module_level_only: bool = False) -> set[str]:
     """Every ``needle_id`` module imported in ``path``: anywhere (also inside functions),
-    or only what runs at import time (``module_level_only``)."""
+    or only what runs at import time (``module_level_only``).  Parsed once per file version
+    and process (every stage's code fingerprint walks the same files)."""
+    st = path.stat()
+    return set(_parsed_imports(path, module, module_level_only, st.st_mtime_ns, st.st_size))
+
+
+@lru_cache(maxsize=None)
+def _parsed_imports(path: Path, module: str, module_level_only: bool, _mtime_ns: int,
+                    _size: int) -> frozenset[str]:
     tree = ast.parse(path.read_bytes(), filename=str(path))
     is_pkg = path.name == "__init__.py"
     here = module.split(".") if is_pkg else module.split(".")[:-1]
@@ -78,7 +86,7 @@ def _imports(path: Path, module: str, module_level_only: bool = False) -> set[st
             for a in node.names:        # ``from . import x`` may name a submodule
                 if _module_file(f"{mod}.{a.name}") is not None:
                     found.add(f"{mod}.{a.name}")
-    return found
+    return frozenset(found)
 
 
 @lru_cache(maxsize=None)
