@@ -436,8 +436,11 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
                         "(too narrow when residuals are correlated)")
     prof: dict[str, tuple[float, float] | None] = {n: None for n in names}
     if profile_intervals and objective is not None:
-        ends, _ = grid_profile(objective, logv, [tuple(math.log(b) for b in bounds[n]) for n in names])
-        prof = {n: (math.exp(e[0]), math.exp(e[1])) if e else None for n, e in zip(names, ends)}
+        try:
+            ends, _ = grid_profile(objective, logv, [tuple(math.log(b) for b in bounds[n]) for n in names])
+            prof = {n: (math.exp(e[0]), math.exp(e[1])) if e else None for n, e in zip(names, ends)}
+        except Exception as exc:  # noqa: BLE001 - the simulator refuses a profile point
+            messages.append(f"profile-likelihood intervals failed: {type(exc).__name__}: {exc}")
     elif profile_intervals and res.covar is not None:
         try:
             with warnings.catch_warnings():
