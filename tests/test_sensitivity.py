@@ -59,3 +59,22 @@ def test_frozen_grid_derivative_does_not_depend_on_the_step(needle, gelatin):
     n = [simulate(needle, dataclasses.replace(gelatin, stiffness_Ks_N_m2=p * f), prof).info["n_steps"]
          for f in (0.99, 1.01)]
     assert n[0] != n[1]
+
+
+def test_grid_derivatives_forward_central_and_other_fields(needle, gelatin):
+    """On one frozen grid: forward differences (from the given base run) agree with central ones,
+    and any positive tissue field can be differentiated (K_I0 here)."""
+    from needle_id.model.sensitivity import grid_derivatives
+
+    prof = InsertionProfile.constant_velocity(V5, 0.08)
+    base = simulate(needle, gelatin, prof)
+    names = ("stiffness_Ks_N_m2", "K_I0_Pa_sqrt_m")
+    cen = grid_derivatives(needle, gelatin, prof, names, base.time_s)
+    fwd = grid_derivatives(needle, gelatin, prof, names, base.time_s, central=False, rel_step=1e-5, base=base)
+    for c, f, n in zip(cen, fwd, names):
+        scale = np.abs(c).max() * getattr(gelatin, n)
+        assert scale > 1e-5                                   # a 100 % change moves the tip > 0.01 mm
+        assert np.abs(f - c).max() * getattr(gelatin, n) < 1e-3 * scale
+    with pytest.raises(ParameterError, match="positive"):
+        grid_derivatives(needle, dataclasses.replace(gelatin, damping_Cs_Ns_m2=0.0), prof,
+                         ("damping_Cs_Ns_m2",), base.time_s)
