@@ -345,7 +345,8 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
     rows, best, messages = [], None, []
     for k, s in enumerate(starts):
         if jacobian == "grid":
-            out = fit_from_start(problem, names, s, bounds, max_nfev=max_nfev)
+            out = fit_from_start(problem, names, s, bounds, max_nfev=max_nfev,
+                                 grids_from=best[3].objective if best is not None else None)
             mini, res = out.minimizer, out.result
         else:
             out = None

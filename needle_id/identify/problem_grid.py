@@ -82,6 +82,12 @@ class GridObjective:
         self.frozen_at = tuple(float(v) for v in values)
         self._cache = (self.frozen_at, curves)
 
+    def copy(self) -> "GridObjective":
+        """A new objective on the same frozen grids (its own cache)."""
+        new = GridObjective(self.problem)
+        new.grids, new.frozen_at = self.grids, self.frozen_at
+        return new
+
     @property
     def n_steps(self) -> list[int]:
         """Steps of every frozen grid."""
@@ -170,26 +176,29 @@ class StartOutcome:
 
 def fit_from_start(problem: DeflectionProblem, names: Sequence[str], start: dict[str, float],
                    bounds: dict[str, tuple[float, float]], *, max_nfev: int = 200, max_rounds: int = 3,
-                   tol_log: float = 1e-3) -> StartOutcome:
+                   tol_log: float = 1e-3, grids_from: GridObjective | None = None) -> StartOutcome:
     """Least squares with the frozen-grid Jacobian from ``start``, re-freezing at each optimum.
 
     Round k freezes the grids at the current point and minimises on them; it
     stops when an optimum moves less than ``tol_log`` (in log parameters, i.e.
     0.1 %: far below any standard error) from the point its grids were frozen
-    at, or after ``max_rounds``.
+    at, or after ``max_rounds``.  With ``grids_from`` (e.g. the objective of an
+    earlier start, frozen at its optimum) the first round uses those grids: a
+    start that reaches the same optimum needs no second round.
     """
-    obj = GridObjective(problem)
+    obj = GridObjective(problem) if grids_from is None else grids_from.copy()
     x = {n: float(start[n]) for n in names}
     mini = res = None
     shift, nfev, k = math.inf, 0, 0
     for k in range(1, max_rounds + 1):
-        obj.freeze([x[n] for n in names])
+        if k > 1 or grids_from is None:
+            obj.freeze([x[n] for n in names])
+        ref = dict(zip(names, obj.frozen_at))
         mini = lmfit.Minimizer(obj.lmfit_residual, log_parameters(names, x, bounds), Dfun=obj.lmfit_jacobian)
         res = mini.minimize(method="least_squares", max_nfev=max_nfev)
         nfev += int(res.nfev)
-        new = {n: math.exp(res.params[f"p{i}"].value) for i, n in enumerate(names)}
-        shift = max(abs(math.log(new[n] / x[n])) for n in names)
-        x = new
+        x = {n: math.exp(res.params[f"p{i}"].value) for i, n in enumerate(names)}
+        shift = max(abs(math.log(x[n] / ref[n])) for n in names)
         if shift < tol_log:
             break
     return StartOutcome(objective=obj, minimizer=mini, result=res, rounds=k, last_shift_log=shift, nfev=nfev)
