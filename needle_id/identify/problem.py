@@ -11,6 +11,7 @@ The optimiser lives elsewhere (:mod:`needle_id.identify.final_fit`).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -22,7 +23,7 @@ from ..model import InsertionProfile, RotationSchedule, SimulationResult, Simula
 from ..params import CarrierParams, NeedleParams, TemplateParams, TissueParams
 
 __all__ = ["InsertionCondition", "DeflectionMeasurement", "TissueModel", "DeflectionProblem",
-           "FITTABLE_PARAMETERS"]
+           "FITTABLE_PARAMETERS", "stage_acceleration_m_s2", "trapezoid_profile"]
 
 #: Tissue fields that may be free in a fit, with their short names and units.
 FITTABLE_PARAMETERS: dict[str, tuple[str, str]] = {
@@ -30,6 +31,81 @@ FITTABLE_PARAMETERS: dict[str, tuple[str, str]] = {
     "damping_Cs_Ns_m2": ("C_s", "N s/m^2"),
     "K_I0_Pa_sqrt_m": ("K_I0", "Pa sqrt(m)"),
 }
+
+
+def trapezoid_profile(velocity_m_s: float, depth_m: float, acceleration_m_s2: float, *,
+                      knot_dt_s: float = 1e-3) -> InsertionProfile:
+    """From rest at the surface to rest at ``depth_m``: trapezoidal velocity (triangular if short).
+
+    The parabolic ramps are sampled every ``knot_dt_s`` (at least 4 knots each);
+    the profile is piecewise linear between the knots, as a robot log is.
+    """
+    v, d, a = float(velocity_m_s), float(depth_m), float(acceleration_m_s2)
+    if not (v > 0 and d > 0 and a > 0 and math.isfinite(v * d * a)):
+        raise ParameterError(f"trapezoid profile: need velocity, depth, acceleration > 0, got {v!r}, {d!r}, {a!r}")
+    ta = v / a
+    if a * ta * ta > d:                      # triangular: never reaches v
+        ta = math.sqrt(d / a)
+        v = a * ta
+    tc = (d - a * ta * ta) / v
+    tr = np.linspace(0.0, ta, max(4, int(math.ceil(ta / knot_dt_s))) + 1)
+    x_up = 0.5 * a * tr**2
+    t = np.concatenate([tr, ta + tc + tr[1:]])
+    x = np.concatenate([x_up, x_up[-1] + v * tc + v * tr[1:] - 0.5 * a * tr[1:] ** 2])
+    keep = np.concatenate([[True], np.diff(t) > 1e-12])
+    t, x = t[keep], np.minimum(x[keep], d)
+    x[-1] = d
+    return InsertionProfile(t, x, label=f"{1e3 * velocity_m_s:g} mm/s to {1e3 * d:g} mm, {a:g} m/s^2 ramps")
+
+
+def stage_acceleration_m_s2(time_s: ArrayLike, position_m: ArrayLike) -> float:
+    """Acceleration of a trapezoidal move from rest, fitted to a robot log [m/s^2].
+
+    The start of the log (rest, ramp, cruise up to half the travel) is fitted by
+    least squares with ``x = x_0`` before ``t_0``, ``x_0 + a (t - t_0)^2 / 2`` on the
+    ramp and ``x_0 + V (t - t_0) - V^2 / (2 a)`` at the cruise velocity ``V`` (the
+    slope of the cruise part). Returns ``inf`` when the ramp is not resolved
+    (it lasts less than one sample): the ideal constant-velocity start is then
+    as good a model.
+
+    Raises
+    ------
+    ParameterError
+        Mismatched or too short series, or no motion.
+    """
+    from scipy.optimize import least_squares
+
+    t, x = np.asarray(time_s, float), np.asarray(position_m, float)
+    if t.ndim != 1 or t.size != x.size or t.size < 20 or not np.all(np.isfinite(t) & np.isfinite(x)):
+        raise ParameterError("stage_acceleration_m_s2: need finite time and position series of equal length (>= 20)")
+    x0 = float(np.median(x[: max(3, t.size // 100)]))
+    travel = float(x.max()) - x0
+    if not travel > 0:
+        raise ParameterError("stage_acceleration_m_s2: the stage does not move")
+    i_top = int(np.argmax(x >= x0 + 0.5 * travel))
+    cr = (x > x0 + 0.2 * travel) & (np.arange(t.size) <= i_top)
+    if cr.sum() < 5:
+        return math.inf
+    v, c = np.polyfit(t[cr], x[cr], 1)
+    if not v > 0:
+        raise ParameterError("stage_acceleration_m_s2: the stage does not advance")
+    t_line = (x0 - c) / v                    # the cruise line reaches x0 here
+    dt = float(np.median(np.diff(t)))
+    rest = np.flatnonzero(x[: i_top] <= x0 + 0.02 * travel)
+    t_rest = float(t[rest[-1]]) if rest.size else float(t[0])
+    lag0 = max(t_line - min(t_rest, t_line), dt)
+    w = t <= t[i_top]
+
+    def model(p: np.ndarray) -> np.ndarray:
+        t0, a = p[0], math.exp(p[1])
+        tau = np.clip(t[w] - t0, 0.0, None)
+        ta = v / a
+        return x0 + np.where(tau < ta, 0.5 * a * tau**2, v * tau - 0.5 * v * ta)
+
+    p0 = np.array([t_line - lag0, math.log(v / (2 * lag0))])
+    r = least_squares(lambda p: model(p) - x[w], p0, x_scale=np.array([dt, 1.0]))
+    a = math.exp(float(r.x[1]))
+    return math.inf if v / a < dt else a
 
 
 @dataclass(frozen=True)
@@ -46,6 +122,14 @@ class InsertionCondition:
         Depths of the 180-degree rotations.
     template : bool
         Whether the grid template was used.
+    acceleration_m_s2 : float
+        Acceleration of the insertion stage (trapezoidal velocity: from rest at
+        the surface up to ``velocity_m_s``, and down to rest at ``depth_m``);
+        ``inf`` (default) is the ideal constant-velocity start. The entry
+        transient is frozen into the cut path, so a real stage's finite
+        acceleration changes the whole deflection curve (0.08-0.55 mm RMS at
+        10-50 mm/s on a weakly damped phantom with 1 m/s^2): estimate it from
+        the robot log (:func:`stage_acceleration_m_s2`).
     """
 
     name: str
@@ -53,10 +137,19 @@ class InsertionCondition:
     depth_m: float
     rotation_depths_m: tuple[float, ...] = ()
     template: bool = False
+    acceleration_m_s2: float = math.inf
+
+    def __post_init__(self) -> None:
+        a = self.acceleration_m_s2
+        if isinstance(a, bool) or not (a > 0):
+            raise ParameterError(f"condition {self.name!r}: acceleration_m_s2 = {a!r} must be > 0 (inf: "
+                                 "constant velocity from the surface)")
 
     def profile(self) -> InsertionProfile:
-        """The constant-velocity insertion profile."""
-        return InsertionProfile.constant_velocity(self.velocity_m_s, self.depth_m)
+        """The insertion profile: constant velocity, or trapezoidal with the stage's acceleration."""
+        if not math.isfinite(self.acceleration_m_s2):
+            return InsertionProfile.constant_velocity(self.velocity_m_s, self.depth_m)
+        return trapezoid_profile(self.velocity_m_s, self.depth_m, self.acceleration_m_s2)
 
     def rotations(self) -> RotationSchedule:
         """The rotation schedule."""

@@ -31,13 +31,17 @@ from ..data import open_dataset
 from ..data.rig import synthesize_from_truth
 from ..data.rig.truth import truth_from_dict
 from ..data.rig.protocol import experiment_specs
+from ..data.rig.sensors import encoder_columns
 from ..data.rig.synth import experiment_rng, simulate_experiment, trial_tissue
 from ..model import SimulationSettings
 from ..params import CarrierParams, TissueParams
 from .checks import pooled_spread_mm
 from .final_stage import run_final_fit
-from .problem import DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel
-from .runners import relaxation_long_time_modulus, run_cutting, run_friction, run_relaxation
+from .problem import (DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel,
+                      stage_acceleration_m_s2)
+from .cutting import friction_between_trials, friction_interval_sd
+from .runners import (relaxation_long_time_modulus, relaxation_modulus_rel_sd, run_cutting, run_friction,
+                      run_relaxation)
 
 __all__ = ["recover_phantom", "TRACKING_NOISE_M"]
 
@@ -54,19 +58,25 @@ def _condition(s: dict[str, Any]) -> InsertionCondition:
 
 
 def _insertion_measurements(truth, seed: int, min_depth_m: float = 3e-3) -> list[DeflectionMeasurement]:
-    groups: dict[str, tuple[InsertionCondition, list]] = {}
+    """Tip curves per condition; the stage acceleration is fitted to each insertion's robot log."""
+    groups: dict[str, tuple[InsertionCondition, list, list]] = {}
     step = truth.camera.min_tip_step_mm * 1e-3
     for spec in experiment_specs(truth):
         if spec.kind != "insertion":
             continue
         tissue = trial_tissue(truth, seed, spec.id)
-        _, _, res, _ = simulate_experiment(truth, spec, tissue)
+        plan, _, res, rot_t = simulate_experiment(truth, spec, tissue)
+        log = encoder_columns(experiment_rng(seed, "encoder/" + spec.id), plan, rot_t, truth.encoder)
         c = _condition(spec.settings)
         d = np.arange(0.0, c.depth_m + 1e-12, step)
         w = res.tip_deflection_at_depth(d)
         w = w + experiment_rng(seed, "tracking/" + spec.id).normal(0.0, TRACKING_NOISE_M, d.size)
-        groups.setdefault(c.name, (c, []))[1].append((d, w))
-    return [DeflectionMeasurement.from_repeats(c, reps, min_depth_m=min_depth_m) for c, reps in groups.values()]
+        g = groups.setdefault(c.name, (c, [], []))
+        g[1].append((d, w))
+        g[2].append(stage_acceleration_m_s2(log["time_s"], 1e-3 * log["position_mm"]))
+    return [DeflectionMeasurement.from_repeats(
+        dataclasses.replace(c, acceleration_m_s2=float(f"{float(np.median(acc)):.3g}")), reps,
+        min_depth_m=min_depth_m) for c, reps, acc in groups.values()]
 
 
 def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str | Path | None = None,
@@ -97,7 +107,10 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
             fr = run_friction(ds, root / "friction")
             rel = run_relaxation(ds, root / "relaxation")
             e_lt = relaxation_long_time_modulus(ds, rel)
-            cut = run_cutting(ds, root / "cutting", friction=fr.lugre_params(), youngs_modulus_Pa=e_lt)
+            e_sd = relaxation_modulus_rel_sd(ds, rel)
+            cut = run_cutting(ds, root / "cutting", friction=fr.lugre_params(), youngs_modulus_Pa=e_lt,
+                              youngs_modulus_rel_sd=e_sd)
+            fr_scatter = friction_between_trials(cut.data, fr.lugre_params())
         meas = _insertion_measurements(truth, seed)
         t_data = time.perf_counter() - t0
         bf = cut.best_fit
@@ -144,12 +157,18 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
         out.append(rec(short, getattr(tp, key), p.value, p.ci95 if p.ci95 and None not in p.ci95 else
                        ((p.value - 2 * p.stderr, p.value + 2 * p.stderr) if p.value is not None and p.stderr else None),
                        p.identifiable))
-    out.append(rec("E", tp.youngs_modulus_Pa, e_used, None, True))
+    e_ci = (e_used * math.exp(-1.96 * e_sd), e_used * math.exp(1.96 * e_sd)) if e_lt and e_sd else None
+    out.append(rec("E", tp.youngs_modulus_Pa, e_used, e_ci, True))
+    # friction: the fit's noise standard error plus the trial-to-trial scatter seen in the
+    # cutting trials (one friction trial cannot show how far its own level is from the mean)
     for key, short in (("coulomb_N_m", "Coulomb"), ("viscous_Ns_m2", "viscous")):
         p = fp[key]
-        ci = (p.value - 1.96 * p.stderr, p.value + 1.96 * p.stderr) if p.stderr else None
+        sd = friction_interval_sd(p.value, p.stderr, fr_scatter, key)
+        ci = (p.value - 1.96 * sd, p.value + 1.96 * sd) if sd else None
         out.append(rec(short, getattr(tp.friction, key), p.value, ci, p.identifiable))
     return dict(name=d.get("name", "?"), parameters=out, conditions=rows, notes=dict(fit.notes),
+                friction_between_trials=fr_scatter, E_rel_sd=e_sd,
+                acceleration_m_s2={m.condition.name: m.condition.acceleration_m_s2 for m in meas},
                 warnings=extra["final_fit_warnings"], design_advice=extra["design_advice"],
                 uncertainty=fit.uncertainty, seconds=time.perf_counter() - t0, synth_seconds=t_synth,
                 data_seconds=t_data, fit_seconds=fit.fit_time_s, n_calls=fit.n_calls)

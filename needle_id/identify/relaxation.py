@@ -135,7 +135,7 @@ def _estimates(r: lmfit.minimizer.MinimizerResult, units: dict[str, str]) -> tup
 
 def fit_relaxation(time_s: ArrayLike, indenter_position_m: ArrayLike, force_N: ArrayLike, *,
                    indenter_radius_m: float | None = None, poisson_ratio: float = 0.49,
-                   n_terms: int = 1, velocity_window_s: float = 0.02) -> RelaxationFit:
+                   n_terms: int | str = 1, velocity_window_s: float = 0.02) -> RelaxationFit:
     """Fit Kelvin-Voigt and a standard linear solid (Prony, ``n_terms`` arms) to ramp + hold.
 
     Parameters
@@ -146,8 +146,13 @@ def fit_relaxation(time_s: ArrayLike, indenter_position_m: ArrayLike, force_N: A
         Radius of a flat cylindrical indenter: converts stiffnesses to moduli (Sneddon).
     poisson_ratio : float
         nu for the Sneddon conversion (0.49, the project's assumption).
-    n_terms : int
-        Maxwell arms of the SLS/Prony model (1 = standard linear solid, 2 = 2-term Prony).
+    n_terms : int or "auto"
+        Maxwell arms of the SLS/Prony model (1 = standard linear solid, 2-3 = Prony).
+        ``"auto"``: 1, 2 and 3 arms are fitted and the one with the smallest BIC
+        whose ``k_inf`` has a standard error is kept. A hold that is short
+        against the slowest relaxation biases ``k_inf`` of too few arms upwards
+        (a 30 s hold of the virtual rig's 0.8/6/30 s Prony tissue: +8 % with 1
+        arm, ~+1 % with 3), so the long-time modulus needs ``"auto"``.
     velocity_window_s : float
         Savitzky-Golay window of the indenter velocity.
 
@@ -165,8 +170,8 @@ def fit_relaxation(time_s: ArrayLike, indenter_position_m: ArrayLike, force_N: A
                             force_N=force_N)
     if indenter_radius_m is not None and not indenter_radius_m > 0:
         raise ParameterError(f"{what}: indenter_radius_m = {indenter_radius_m!r} must be > 0")
-    if not 0 <= poisson_ratio < 0.5 or n_terms not in (1, 2, 3):
-        raise ParameterError(f"{what}: poisson_ratio in [0, 0.5) and n_terms in 1..3 required")
+    if not 0 <= poisson_ratio < 0.5 or n_terms not in (1, 2, 3, "auto"):
+        raise ParameterError(f"{what}: poisson_ratio in [0, 0.5) and n_terms in 1..3 or 'auto' required")
     dt = _uniform_dt(what, t)
     xc = np.clip(x, 0.0, None)
     depth = float(xc.max())
@@ -193,26 +198,39 @@ def fit_relaxation(time_s: ArrayLike, indenter_position_m: ArrayLike, force_N: A
 
     # (b) SLS / Prony
     dx = np.diff(xc, prepend=xc[0])
-    ps = lmfit.Parameters()
-    ps.add("offset_N", value=f0)
-    ps.add("k_inf_N_m", value=max((f_end - f0) / depth, 1e-9), min=0.0)
     t_ramp = max(float(t[i_peak] - t[np.argmax(xc > 0)]), dt)
     t_hold = float(t[-1] - t[i_peak])
-    for i in range(n_terms):
-        ps.add(f"k{i + 1}_N_m", value=max((f_peak - f_end) / depth, 1e-9) / n_terms, min=0.0)
-        tau0 = math.sqrt(t_ramp * t_hold) * 10.0 ** (i - (n_terms - 1) / 2)
-        ps.add(f"tau{i + 1}_s", value=tau0, min=dt / 2, max=50 * (t[-1] - t[0]))
 
-    def sls(p: lmfit.Parameters) -> NDArray:
-        f = p["offset_N"].value + p["k_inf_N_m"].value * xc
-        for i in range(1, n_terms + 1):
-            tau = p[f"tau{i}_s"].value
-            a = math.exp(-dt / tau)
-            h = lfilter([tau * (1 - a) / dt], [1.0, -a], dx)
-            f = f + p[f"k{i}_N_m"].value * h
-        return f
+    def fit_sls(n: int):
+        ps = lmfit.Parameters()
+        ps.add("offset_N", value=f0)
+        ps.add("k_inf_N_m", value=max((f_end - f0) / depth, 1e-9), min=0.0)
+        for i in range(n):
+            ps.add(f"k{i + 1}_N_m", value=max((f_peak - f_end) / depth, 1e-9) / n, min=0.0)
+            tau0 = math.sqrt(t_ramp * t_hold) * 10.0 ** (i - (n - 1) / 2)
+            ps.add(f"tau{i + 1}_s", value=tau0, min=dt / 2, max=50 * (t[-1] - t[0]))
 
-    rs = lmfit.minimize(lambda p: sls(p) - F, ps, method="leastsq")
+        def sls(p: lmfit.Parameters) -> NDArray:
+            f = p["offset_N"].value + p["k_inf_N_m"].value * xc
+            for i in range(1, n + 1):
+                tau = p[f"tau{i}_s"].value
+                a = math.exp(-dt / tau)
+                h = lfilter([tau * (1 - a) / dt], [1.0, -a], dx)
+                f = f + p[f"k{i}_N_m"].value * h
+            return f
+
+        return lmfit.minimize(lambda p: sls(p) - F, ps, method="leastsq"), sls
+
+    if n_terms == "auto":
+        cands = []
+        for n in (1, 2, 3):
+            r_n, f_n = fit_sls(n)
+            se = r_n.params["k_inf_N_m"].stderr
+            if n == 1 or (se is not None and np.isfinite(se)):
+                cands.append((float(r_n.bic), n, r_n, f_n))
+        _, n_terms, rs, sls = min(cands, key=lambda c: c[0])
+    else:
+        rs, sls = fit_sls(int(n_terms))
     rmse_k = float(np.sqrt(np.mean(rk.residual**2)))
     rmse_s = float(np.sqrt(np.mean(rs.residual**2)))
     k, c = rk.params["stiffness_N_m"].value, rk.params["damping_Ns_m"].value

@@ -10,6 +10,7 @@ a :class:`~needle_id.errors.StageError` naming the stage and the input.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -33,7 +34,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..data import Dataset, Experiment
 
 __all__ = ["run_cutting", "run_friction", "run_relaxation", "relaxation_long_time_modulus",
-           "relaxation_start_values"]
+           "relaxation_modulus_rel_sd", "relaxation_start_values"]
 
 
 def _experiments(dataset: Dataset, kind: str, stage: str) -> list[Experiment]:
@@ -123,12 +124,16 @@ def run_friction(dataset: Dataset, out_dir: str | os.PathLike | None = None) -> 
 
 def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,
                 friction: LuGreParams | FrictionFit | None = None,
-                youngs_modulus_Pa: float | None = None) -> CuttingFit:
+                youngs_modulus_Pa: float | None = None,
+                youngs_modulus_rel_sd: float | None = None) -> CuttingFit:
     """Cutting force per velocity and the fracture-model fit of the ``cutting`` experiments.
 
     E comes from the manifest's ``[phantom] youngs_modulus_Pa``; when the manifest
     has none, ``youngs_modulus_Pa`` (e.g. from the relaxation fits) is used.  E
     only scales the reported K_I0: the cutting force depends on K_I0^2 / E'.
+    ``youngs_modulus_rel_sd`` (with the relaxation E; see
+    :func:`relaxation_modulus_rel_sd`) widens K_I0's standard error and interval
+    by E's uncertainty; it does not touch the fitted force.
     """
     stage = "cutting identification"
     exps = _experiments(dataset, "cutting", stage)
@@ -139,6 +144,7 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,
         if youngs_modulus_Pa is None:
             raise StageError(f"{stage}: dataset '{dataset.name}' gives no phantom youngs_modulus_Pa")
         ph["youngs_modulus_Pa"], e_source = float(youngs_modulus_Pa), "relaxation fits"
+    e_rel_sd = float(youngs_modulus_rel_sd or 0.0) if e_source == "relaxation fits" else 0.0
     fr = friction.lugre_params() if isinstance(friction, FrictionFit) else friction
     trials = []
     for e in exps:
@@ -149,7 +155,8 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,
     try:
         data = cutting_force_from_trials(trials, fr, bevel_length_m=needle.bevel_length_m)
         fit = fit_cutting(data, float(ph["youngs_modulus_Pa"]), float(ph.get("poisson_ratio") or 0.49),
-                          needle.effective_cutting_width_m, needle.bevel_angle_deg)
+                          needle.effective_cutting_width_m, needle.bevel_angle_deg,
+                          youngs_modulus_rel_sd=e_rel_sd)
     except NeedleIdError as exc:
         raise StageError(f"{stage}: dataset '{dataset.name}': {exc}") from exc
     if data.velocity_m_s.size < 2:
@@ -180,7 +187,8 @@ def run_relaxation(dataset: Dataset, out_dir: str | os.PathLike | None = None) -
             fits[e.id] = fit_relaxation(d["time_s"].to_numpy(float),
                                         1e-3 * d["indenter_position_mm"].to_numpy(float),
                                         d["force_N"].to_numpy(float), indenter_radius_m=radius,
-                                        poisson_ratio=float(dataset.phantom.get("poisson_ratio") or 0.49))
+                                        poisson_ratio=float(dataset.phantom.get("poisson_ratio") or 0.49),
+                                        n_terms="auto")
         except NeedleIdError as exc:
             raise StageError(f"{stage}: experiment '{e.id}' of '{dataset.name}': {exc}") from exc
     inputs = _inputs(exps, ("force",))
@@ -212,17 +220,45 @@ def relaxation_start_values(dataset: Dataset, fits: list[RelaxationFit]) -> dict
         raise StageError(f"relaxation identification: dataset '{dataset.name}': {exc}") from exc
 
 
-def relaxation_long_time_modulus(dataset: Dataset, fits: list[RelaxationFit]) -> float | None:
-    """Mean long-time Young's modulus [Pa] of the SLS fits (Sneddon, flat indenter).
-
-    Used as E of the cutting model when the manifest gives none, as the paper
-    takes E from indentation.  ``None`` when no indenter diameter is known.
-    """
+def _long_time_moduli(dataset: Dataset, fits: list[RelaxationFit]) -> list[tuple[float, float | None]]:
+    """(E_inf, stderr) [Pa] per relaxation fit with a known flat indenter (Sneddon)."""
     nu = float(dataset.phantom.get("poisson_ratio") or 0.49)
     vals = []
     for exp, f in zip(dataset.experiments(kind="relaxation"), fits):
         dia = exp.settings.get("indenter_diameter_mm")
-        k_inf = next((p.value for p in f.sls.parameters if p.name == "k_inf_N_m"), None)
-        if dia and k_inf:
-            vals.append(k_inf * (1 - nu**2) / (2 * 0.5e-3 * float(dia)))
-    return float(np.mean(vals)) if vals else None
+        k = next((p for p in f.sls.parameters if p.name == "k_inf_N_m"), None)
+        if dia and k is not None and k.value:
+            conv = (1 - nu**2) / (2 * 0.5e-3 * float(dia))
+            vals.append((k.value * conv, None if k.stderr is None else k.stderr * conv))
+    return vals
+
+
+def relaxation_long_time_modulus(dataset: Dataset, fits: list[RelaxationFit]) -> float | None:
+    """Mean long-time Young's modulus [Pa] of the SLS/Prony fits (Sneddon, flat indenter).
+
+    Used as E of the cutting model when the manifest gives none, as the paper
+    takes E from indentation.  ``None`` when no indenter diameter is known.
+    The fits of :func:`run_relaxation` choose their number of Prony arms (BIC):
+    a single arm overestimates E when the hold is short against the slowest
+    relaxation.
+    """
+    vals = _long_time_moduli(dataset, fits)
+    return float(np.mean([v for v, _ in vals])) if vals else None
+
+
+def relaxation_modulus_rel_sd(dataset: Dataset, fits: list[RelaxationFit]) -> float | None:
+    """Relative standard deviation of :func:`relaxation_long_time_modulus`.
+
+    ``sqrt(sum se_i^2 / n^2 + s^2 / n)``: the fits' own standard errors of the mean
+    plus the scatter between the tests (``s``, sample sd over the depths, when
+    there are two or more), so a depth-dependent bias of the model shows up as
+    uncertainty.  ``None`` when no modulus or standard error is available.
+    """
+    vals = _long_time_moduli(dataset, fits)
+    if not vals or any(se is None or not np.isfinite(se) for _, se in vals):
+        return None
+    e = np.array([v for v, _ in vals])
+    se = np.array([s for _, s in vals], float)
+    n = e.size
+    var = float(np.sum(se**2)) / n**2 + (float(np.var(e, ddof=1)) / n if n > 1 else 0.0)
+    return math.sqrt(var) / float(np.mean(e))

@@ -3,6 +3,7 @@ curves, the measurement per condition (with failed repeats dropped) and the mode
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -16,7 +17,7 @@ from ..params import TissueParams
 from .config import PipelineConfig
 
 __all__ = ["condition_of", "insertion_curve", "Measurements", "measurements", "is_calibration",
-           "build_model"]
+           "build_model", "stage_acceleration_of"]
 
 
 def condition_of(exp: Experiment):
@@ -29,6 +30,28 @@ def condition_of(exp: Experiment):
     name = f"v{v:02g}" + ("-rot" + "-".join(f"{1e3 * d:g}" for d in rot) if rot else "") \
         + ("-tpl" if s.get("template") else "")
     return InsertionCondition(name, 1e-3 * v, 1e-3 * float(s["depth_mm"]), rot, bool(s.get("template")))
+
+
+def stage_acceleration_of(exps: list[Experiment]) -> float:
+    """Median stage acceleration [m/s^2] of insertions from their robot logs (``inf``: a step start).
+
+    See :func:`needle_id.identify.problem.stage_acceleration_m_s2`; rounded to 3 digits so
+    that a condition's repeats share one value. An experiment without a usable robot log
+    is skipped; none at all gives ``inf`` (constant velocity from the surface).
+    """
+    from ..identify.problem import stage_acceleration_m_s2
+
+    vals = []
+    for exp in exps:
+        try:
+            r = exp.load_robot()
+            vals.append(stage_acceleration_m_s2(r["time_s"].to_numpy(float), 1e-3 * r["position_mm"].to_numpy(float)))
+        except (OSError, KeyError, ValueError):     # no usable log (ParameterError is a ValueError)
+            continue
+    if not vals:
+        return float("inf")
+    a = float(np.median(vals))
+    return a if not np.isfinite(a) else float(f"{a:.3g}")
 
 
 def insertion_curve(tip_track_csv: Path, min_depth_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -91,9 +114,11 @@ def measurements(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
     if empty:
         why = "; ".join(f"{n}: " + ", ".join(f"{e} ({dropped.get(e, '?')})" for e in members[n]) for n in empty)
         raise StageError(f"condition(s) with no usable repeat: {why}")
-    items = [DeflectionMeasurement.from_repeats(c, reps, grid_step_m=1e-3 * cfg.grid_step_mm,
-                                                min_depth_m=1e-3 * cfg.min_depth_mm)
-             for c, reps in groups.values()]
+    # the stage's finite acceleration shapes the entry transient, which the cut path keeps
+    items = [DeflectionMeasurement.from_repeats(
+        dataclasses.replace(c, acceleration_m_s2=stage_acceleration_of(exps[n])), reps,
+        grid_step_m=1e-3 * cfg.grid_step_mm, min_depth_m=1e-3 * cfg.min_depth_mm)
+        for n, (c, reps) in groups.items()]
     return Measurements(items, dropped, exps)
 
 

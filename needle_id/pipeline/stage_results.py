@@ -62,6 +62,8 @@ class RelaxationResult(_Plain):
     E_long_time_Pa: float | None
     kv_rmse_N: list[float]
     sls_rmse_N: list[float]
+    #: issue 9: relative sd of E_long_time_Pa (fit errors plus scatter between the tests)
+    E_long_time_rel_sd: float | None = None
 
 
 @register_result("cutting", 1)

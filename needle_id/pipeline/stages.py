@@ -74,11 +74,13 @@ def _friction(ds: Dataset):
 def _relaxation(ds: Dataset):
     def run(ctx: StageContext) -> RelaxationResult:
         from ..identify import run_relaxation
-        from ..identify.runners import relaxation_long_time_modulus, relaxation_start_values
+        from ..identify.runners import (relaxation_long_time_modulus, relaxation_modulus_rel_sd,
+                                        relaxation_start_values)
 
         fits = run_relaxation(ds, ctx.out_dir / "report")
         return RelaxationResult(relaxation_start_values(ds, fits), relaxation_long_time_modulus(ds, fits),
-                                [f.rmse for f in fits], [f.sls.rmse for f in fits])
+                                [f.rmse for f in fits], [f.sls.rmse for f in fits],
+                                E_long_time_rel_sd=relaxation_modulus_rel_sd(ds, fits))
     return run
 
 
@@ -88,13 +90,14 @@ def _cutting(ds: Dataset):
 
         fr = ctx.upstream["friction"].lugre
         e_fb = ctx.upstream["relaxation"].E_long_time_Pa
-        fit = run_cutting(ds, ctx.out_dir / "report", friction=fr, youngs_modulus_Pa=e_fb)
+        fit = run_cutting(ds, ctx.out_dir / "report", friction=fr, youngs_modulus_Pa=e_fb,
+                          youngs_modulus_rel_sd=getattr(ctx.upstream["relaxation"], "E_long_time_rel_sd", None))
         e_used = float(ds.phantom.get("youngs_modulus_Pa") or e_fb)
         est = {p.name: dict(value=p.value, stderr=p.stderr, identifiable=p.identifiable, note=p.note)
                for p in fit.parameters}
         cov = fit.covariance_internal
         return CuttingResult(dict(fit.best_fit), est, fit.rmse, e_used,
-                             "manifest" if ds.phantom.get("youngs_modulus_Pa") else "relaxation (SLS long-time)",
+                             "manifest" if ds.phantom.get("youngs_modulus_Pa") else "relaxation (SLS/Prony long-time)",
                              covariance_internal=None if cov is None else np.asarray(cov).tolist(),
                              vmax_m_s=fit.vmax_m_s, velocities_m_s=fit.data.velocity_m_s.tolist(),
                              mean_N=fit.data.mean_N.tolist(),
