@@ -1,6 +1,7 @@
 """Recovery benchmark over a seeded family of virtual-rig phantoms (issue 9).
 
-    nice -n 10 python benchmarks/recovery.py [--n 12] [--seed 2026] [--json out.json]
+    nice -n 10 python benchmarks/recovery.py [--n 12] [--seed 2026] [--only 1,6] [--no-reference]
+                                             [--json out.json]
 
 Each phantom (``needle_id.data.rig.family``: K_s 0.3-5x, C_s 0.2-10x, E 0.3-4x the
 demo, V_l 0.08-0.5 m/s, m 0.6-1.6, K_I0 and friction over similar spreads) is
@@ -11,7 +12,11 @@ distribution over the phantoms where it is reported identifiable, how many
 phantoms report it not identifiable, and how often the 95 % interval covers
 the truth (over every phantom that gives an interval); per phantom the held-out
 RMSE against the repeat spread (pooled over conditions, see
-``needle_id.identify.checks.pooled_spread_mm``).
+``needle_id.identify.checks.pooled_spread_mm``), and (unless ``--no-reference``)
+the K_s, C_s error of the *reference fit*: the same calibration curves fitted
+with every upstream parameter at the truth and the rig's own number of modes,
+i.e. the sampling error of the trials themselves (each trial has its own K_s,
+C_s, K_I0 and friction), which no identification chain can remove.
 """
 
 from __future__ import annotations
@@ -48,17 +53,35 @@ def summarize(results: list[dict]) -> str:
         lines.append(f"| {n} | {len(errs)}/{len(recs)} | "
                      + (f"{100 * float(np.median(errs)):.1f} % | {100 * max(errs):.1f} %" if errs else "- | -")
                      + f" | {sum(not p['identifiable'] for p in recs)} | {cov}/{len(cis)} |")
-    lines += ["", "| phantom | K_s err | C_s err | C_s identifiable | worst held-out RMSE / spread | "
-              "conditions over 1.5x | time [s] |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "| phantom | K_s err | K_s 95 % interval / truth | K_s err of reference fit | C_s err | "
+              "C_s 95 % interval / truth | C_s err of reference fit | C_s identifiable | "
+              "worst held-out RMSE / spread | conditions over 1.5x | time [s] |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:+.1f} %"
+
+    def ci(q: dict) -> str:
+        return "-" if not q["ci95"] else f"{q['ci95'][0] / q['truth']:.2f}-{q['ci95'][1] / q['truth']:.2f}"
     for r in results:
         p = {q["parameter"]: q for q in r["parameters"]}
         val = [c for c in r["conditions"] if c["role"] == "validation" and c["spread_mm"] and c["spread_mm"] > 0]
         ratios = [c["rmse_mm"] / c["spread_mm"] for c in val]
         over = [c["condition"] for c, q in zip(val, ratios) if q > 1.5]
-        lines.append(f"| {r['name']} | {100 * (p['K_s']['value'] / p['K_s']['truth'] - 1):+.1f} % | "
-                     f"{100 * (p['C_s']['value'] / p['C_s']['truth'] - 1):+.1f} % | "
+        ref = r.get("reference") or {}
+        lines.append(f"| {r['name']} | {pct(p['K_s']['value'] / p['K_s']['truth'] - 1)} | {ci(p['K_s'])} | "
+                     f"{pct(ref['K_s'] / p['K_s']['truth'] - 1) if ref else '-'} | "
+                     f"{pct(p['C_s']['value'] / p['C_s']['truth'] - 1)} | {ci(p['C_s'])} | "
+                     f"{pct(ref['C_s'] / p['C_s']['truth'] - 1) if ref else '-'} | "
                      f"{'yes' if p['C_s']['identifiable'] else 'no (flagged)'} | "
                      f"{max(ratios):.2f} | {', '.join(over) or '-'} | {r['seconds']:.0f} |")
+    refs = [r for r in results if r.get("reference")]
+    if refs:
+        for n in ("K_s", "C_s"):
+            d = [abs(next(q for q in r["parameters"] if q["parameter"] == n)["value"] / r["reference"][n] - 1)
+                 for r in refs]
+            lines.append(f"\n{n}: pipeline vs reference fit: median {100 * float(np.median(d)):.1f} %, "
+                         f"max {100 * max(d):.1f} % (what the identification chain adds to the sampling error)")
     return "\n".join(lines)
 
 
@@ -69,14 +92,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-seed", type=int, default=1,
                     help="base seed of the synthetic records (phantom k uses 1000 x base + k: independent "
                          "per-trial scatter in every phantom)")
+    ap.add_argument("--only", default=None, help="comma-separated phantom numbers (1-based) to run, e.g. 1,6")
+    ap.add_argument("--no-reference", action="store_true",
+                    help="skip the reference fit (upstream at truth, the rig's modes; ~20 s per phantom)")
     ap.add_argument("--json", default=None, help="write every result here")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     fam = phantom_family(args.n, seed=args.seed)
+    pick = [int(x) - 1 for x in args.only.split(",")] if args.only else list(range(len(fam)))
     results = []
     t0 = time.perf_counter()
-    for k, truth in enumerate(fam):
-        r = recover_phantom(truth, seed=1000 * args.data_seed + k)
+    for k in pick:
+        truth = fam[k]
+        r = recover_phantom(truth, seed=1000 * args.data_seed + k, reference=not args.no_reference)
         results.append(r)
         p = {q["parameter"]: q for q in r["parameters"]}
         print(f"[{k + 1}/{len(fam)}] {r['name']}: K_s {100 * (p['K_s']['value'] / p['K_s']['truth'] - 1):+.1f} %, "
@@ -84,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=1, default=float))
     print()
-    print(f"recovery benchmark: {len(fam)} phantoms (family seed {args.seed}, data seed {args.data_seed}), "
+    print(f"recovery benchmark: {len(pick)} phantoms (family seed {args.seed}, data seed {args.data_seed}), "
           f"{time.perf_counter() - t0:.0f} s")
     print(summarize(results))
     return 0

@@ -132,3 +132,59 @@ def test_uncertainty_covers_truth_in_most_seeds():
             covered[name] += fit[name].covers(truth)
     print(f"cutting 2-sigma coverage over 10 seeds: {covered}")
     assert all(c >= 7 for c in covered.values()), covered
+
+
+def test_youngs_modulus_uncertainty_widens_k_i0_only():
+    data = cutting_force_from_trials(trials(0), FRICTION)
+    a, b = fit_cutting(data, *GEOM), fit_cutting(data, *GEOM, youngs_modulus_rel_sd=0.10)
+    ka, kb = a["K_I0_Pa_sqrt_m"], b["K_I0_Pa_sqrt_m"]
+    assert kb.value == ka.value
+    assert kb.stderr == pytest.approx(math.hypot(ka.stderr, 0.05 * ka.value), rel=1e-9)
+    assert kb.ci95[0] < ka.ci95[0] and kb.ci95[1] > ka.ci95[1]
+    assert math.log(kb.ci95[1] / kb.value) >= 1.96 * 0.05 - 1e-12
+    np.testing.assert_allclose(b.covariance_internal, a.covariance_internal)   # the force is unchanged
+    assert b["limiting_crack_speed_m_s"].ci95 == a["limiting_crack_speed_m_s"].ci95
+
+
+def test_friction_between_trials_sees_the_trial_scatter_and_the_steady_law():
+    from needle_id.identify.cutting import friction_between_trials, friction_interval_sd
+
+    rng = np.random.default_rng(3)
+    rel = 0.05
+    trs = []
+    for i, v in enumerate(np.linspace(10e-3, 40e-3, 6)):
+        for k in range(4):
+            f = 1.0 + rel * rng.standard_normal()
+            trs.append(trial_with_friction(v, 100 * i + k, f))
+    data = cutting_force_from_trials(trs, FRICTION)
+    s = friction_between_trials(data, FRICTION)
+    assert s is not None and s["n"] == 24
+    assert s["mean_ratio"] == pytest.approx(1.0, abs=0.04)
+    assert 0.5 * rel < s["rel_sd"] < 1.6 * rel
+    assert s["viscous_Ns_m2"] == pytest.approx(30.0, abs=3 * s["viscous_se_Ns_m2"] + 1.0)
+    assert s["coulomb_N_m"] == pytest.approx(1.5, abs=3 * s["coulomb_se_N_m"] + 0.05)
+    # interval sd: noise se, then the between-trial scatter, then an unexplained disagreement
+    assert friction_interval_sd(1.5, 0.01, None, "coulomb_N_m") == pytest.approx(0.01)
+    sd = friction_interval_sd(1.5, 0.01, s, "coulomb_N_m")
+    assert sd >= math.hypot(0.01, s["rel_sd"] * 1.5) - 1e-12
+    far = friction_interval_sd(3.0, 0.01, s, "coulomb_N_m")
+    assert far > 0.9 * abs(3.0 - s["coulomb_N_m"])
+    assert friction_between_trials(cutting_force_from_trials(trs[:2], FRICTION), FRICTION) is None
+
+
+def trial_with_friction(v: float, seed: int, level: float) -> CuttingTrial:
+    """:func:`trial` with the friction of this trial scaled by ``level``."""
+    import dataclasses
+
+    fr = dataclasses.replace(FRICTION, coulomb_N_m=level * FRICTION.coulomb_N_m,
+                             static_N_m=level * FRICTION.static_N_m, viscous_Ns_m2=level * FRICTION.viscous_Ns_m2)
+    rng = np.random.default_rng(seed)
+    ta, depth, fs = 0.05, 0.04, 500.0
+    t = np.arange(0.0, 0.3 + depth / v + ta + 0.3, 1.0 / fs)
+    tt = t - 0.3
+    x = np.minimum(np.where(tt < 0, 0.0, np.where(tt < ta, 0.5 * v / ta * tt**2,
+                                                    0.5 * v * ta + v * (tt - ta))), depth)
+    q = lugre_response(t, t, np.diff(x) / np.diff(t), fr)
+    f_ax = cutting_components_N(cutting_force_N(v, TISSUE, NEEDLE), NEEDLE)[0]
+    force = 0.03 + x * q + f_ax * entry_factor(x, NEEDLE.bevel_length_m, "ramped") + rng.normal(0.0, 0.01, t.size)
+    return CuttingTrial(t, np.round(x / 1e-6) * 1e-6, force, v, label=f"v{1e3 * v:g}-s{seed}")

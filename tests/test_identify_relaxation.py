@@ -123,3 +123,32 @@ def test_kv_uncertainty_covers_truth_in_most_seeds():
                   for s in range(10))
     print(f"Kelvin-Voigt stiffness 2-sigma coverage over 10 seeds: {covered}", file=sys.stderr)
     assert covered >= 7
+
+
+def prony3_record(seed: int, hold: float = 30.0, k_inf: float = 400.0):
+    """Three relaxation times (0.8, 6, 30 s, as the virtual rig) and a hold no longer than the slowest."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 1.0 + hold, 1e-3)
+    x = ramp(t)
+    f = 0.02 + k_inf * x
+    for g, tau in ((0.9, 0.8), (0.5, 6.0), (0.25, 30.0)):
+        a = np.exp(-1e-3 / tau)
+        f = f + g * k_inf * lfilter([tau * (1 - a) / 1e-3], [1.0, -a], np.diff(x, prepend=0.0))
+    return t, np.round(x / 1e-6) * 1e-6, f + rng.normal(0.0, 0.01, t.size)
+
+
+def test_auto_prony_removes_the_short_hold_bias_of_one_arm():
+    one = fit_relaxation(*prony3_record(4))
+    auto = fit_relaxation(*prony3_record(4), n_terms="auto")
+    k1 = one.sls["k_inf_N_m"].value
+    ka, se = auto.sls["k_inf_N_m"].value, auto.sls["k_inf_N_m"].stderr
+    assert k1 > 1.04 * 400.0                       # one arm cannot relax the 30 s term: biased high
+    assert auto.sls.model in ("2-term Prony", "3-term Prony")
+    assert ka == pytest.approx(400.0, rel=0.03)
+    assert se is not None and abs(ka - 400.0) < 4 * se + 0.005 * 400.0
+    assert auto.sls.rmse <= one.sls.rmse
+    # on single-arm data "auto" keeps (or matches) the standard linear solid
+    sls = fit_relaxation(*sls_record(2), n_terms="auto")
+    assert sls.sls["k_inf_N_m"].value == pytest.approx(400.0, rel=0.02)
+    with pytest.raises(ParameterError, match="auto"):
+        fit_relaxation(*sls_record(2), n_terms=4)

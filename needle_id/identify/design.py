@@ -127,6 +127,9 @@ def design_advice_lines(d: dict[str, Any]) -> list[str]:
         if a:
             lines.append(f"Adding cutting trials at {a['velocity_mm_s']:.3g} mm/s ({a['trials']} trials) would give "
                          f"V_l {100 * a['rel_sd_V_l']:.2g} %, m {100 * a['rel_sd_m']:.2g} %, F_c at the fastest "
-                         f"insertion {100 * a['rel_sd_F_at_fastest']:.2g} %: add it to [protocol.cutting] "
-                         "velocities_mm_s (virtual rig) or record it on the rig.")
+                         f"insertion {100 * a['rel_sd_F_at_fastest']:.2g} %: on the virtual rig add "
+                         f"{a['velocity_mm_s']:.3g} to `velocities_mm_s` of `[protocol.cutting]` in the truth "
+                         "file (`needle-id dataset synth --truth`); on a real rig record the trials and list "
+                         "them in the manifest as `kind = \"cutting\"` experiments with `velocity_mm_s` (every "
+                         "cutting experiment of the dataset is fitted).")
     return lines

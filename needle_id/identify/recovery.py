@@ -36,6 +36,7 @@ from ..data.rig.synth import experiment_rng, simulate_experiment, trial_tissue
 from ..model import SimulationSettings
 from ..params import CarrierParams, TissueParams
 from .checks import pooled_spread_mm
+from .final_fit import fit_tissue
 from .final_stage import run_final_fit
 from .problem import (DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel,
                       stage_acceleration_m_s2)
@@ -81,15 +82,22 @@ def _insertion_measurements(truth, seed: int, min_depth_m: float = 3e-3) -> list
 
 def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str | Path | None = None,
                     calibration_velocities_mm_s: tuple[float, ...] = (10.0, 20.0, 50.0),
-                    n_modes: int = 7, step_m: float = 2e-4) -> dict[str, Any]:
+                    n_modes: int = 7, step_m: float = 2e-4, reference: bool = False) -> dict[str, Any]:
     """Synthesize one phantom (no camera), identify it, and compare with its truth.
+
+    ``reference=True`` also fits K_s, C_s to the same calibration curves with every
+    upstream parameter (K_I0, V_l, m, E, friction) at the truth and the rig's own
+    number of modes: the ideal pipeline on these trials. Its error is the sampling
+    error of the trials (each has its own K_s, C_s, K_I0, friction); the pipeline's
+    distance from it is the error the identification chain adds.
 
     Returns
     -------
     dict
         ``truth``, ``estimate``, ``ci95``, ``identifiable`` per parameter (K_s, C_s,
         K_I0, V_l, m, E, Coulomb, viscous), per-condition ``rmse_mm`` / ``spread_mm``
-        / ``role``, ``seconds`` and the final fit's notes.
+        / ``role``, ``seconds``, the final fit's notes, and ``reference`` (K_s, C_s
+        of the reference fit) when asked for.
     """
     t0 = time.perf_counter()
     d = dict(truth_dict)
@@ -139,6 +147,16 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
             rows.append(dict(condition=m.condition.name, role="calibration" if m in cal else "validation",
                              rmse_mm=float(1e3 * np.sqrt(np.mean((sim - m.deflection_m) ** 2))),
                              spread_mm=spread[m.condition.name]))
+        ref = None
+        if reference:
+            rmod = TissueModel(truth.needle_params(), dataclasses.replace(tp, stiffness_Ks_N_m2=1e5,
+                                                                          damping_Cs_Ns_m2=1e4),
+                               template=truth.template_params(),
+                               settings=SimulationSettings(n_modes=truth.simulation.n_modes, step_m=step_m))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                rf = fit_tissue(DeflectionProblem(rmod, cal), n_starts=1)
+            ref = {"K_s": rf.values["stiffness_Ks_N_m2"], "C_s": rf.values["damping_Cs_Ns_m2"]}
     finally:
         tmp.cleanup()
     est = {p.name: p for p in cut.parameters}
@@ -167,7 +185,7 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
         ci = (p.value - 1.96 * sd, p.value + 1.96 * sd) if sd else None
         out.append(rec(short, getattr(tp.friction, key), p.value, ci, p.identifiable))
     return dict(name=d.get("name", "?"), parameters=out, conditions=rows, notes=dict(fit.notes),
-                friction_between_trials=fr_scatter, E_rel_sd=e_sd,
+                friction_between_trials=fr_scatter, E_rel_sd=e_sd, reference=ref,
                 acceleration_m_s2={m.condition.name: m.condition.acceleration_m_s2 for m in meas},
                 warnings=extra["final_fit_warnings"], design_advice=extra["design_advice"],
                 uncertainty=fit.uncertainty, seconds=time.perf_counter() - t0, synth_seconds=t_synth,
