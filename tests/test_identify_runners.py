@@ -17,10 +17,11 @@ Protocol and tolerances (the small protocol, checked on seeds 1..6 of this truth
   that protocol allows.  With 0.5 % scatter seeds 1..6 gave K_I0 within 1.2 %, V_l within 8 %
   (stderr 3..6 %), m within 6 %.  Tolerances: K_I0 5 % (at the manifest E, set to the truth
   E), V_l 10 %, m 10 %, and the truth V_l inside the reported 95 % interval.
-- relaxation: one 5 mm flat-punch indentation held 20 s.  The SLS long-time modulus cannot
-  reach E within 20 s (truth E(t) = E (1 + sum g_i exp(-t/tau_i)), tau up to 30 s), so it
-  must lie between E and 1.1 E(t_hold); the truth K_s and C_s must lie inside the bounds of
-  the start file.
+- relaxation: one 5 mm flat-punch indentation held 20 s (truth E(t) = E (1 + sum g_i
+  exp(-t/tau_i)), tau up to 30 s).  One SLS arm stays near E(t_hold) (+18 %); the runner's
+  BIC-chosen Prony fit (3 arms here) must give E within 2.5 of its standard errors (wide
+  here: the hold is shorter than the slowest relaxation); the truth K_s and C_s must lie
+  inside the bounds of the start file.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from needle_id.data import open_dataset
 from needle_id.data.rig import synthesize_dataset
 from needle_id.errors import StageError
 from needle_id.identify import run_cutting, run_friction, run_relaxation
+from needle_id.identify.runners import relaxation_long_time_modulus, relaxation_modulus_rel_sd
 
 SEED = 4
 PROTOCOL = """
@@ -220,9 +222,17 @@ def test_relaxation_long_time_modulus(rig: dict) -> None:
     t_hold = 20.0
     E_hold = E * (1 + sum(g * math.exp(-t_hold / tau) for g, tau in zip(rel["prony_ratios"], rel["prony_tau_s"])))
     (fit,) = rig["relaxation"]
-    k_inf = next(p.value for p in fit.sls.parameters if p.name == "k_inf_N_m")
-    E_inf = k_inf * (1 - nu**2) / (2 * 0.5e-3 * rel["indenter_diameter_mm"])      # Sneddon flat punch
-    assert E < E_inf < 1.1 * E_hold
+    k = next(p for p in fit.sls.parameters if p.name == "k_inf_N_m")
+    conv = (1 - nu**2) / (2 * 0.5e-3 * rel["indenter_diameter_mm"])      # Sneddon flat punch
+    E_inf, se = k.value * conv, k.stderr * conv
+    # the runner chooses the Prony order (BIC): a single arm would sit near E(t_hold), far above
+    # E; with 3 arms the 20 s hold extrapolates to E within its (here wide) standard error
+    assert fit.sls.model != "standard linear solid"
+    assert abs(E_inf - E) < 2.5 * se
+    assert E_hold > 1.1 * E                            # what one arm would have been near
+    ds = open_dataset(rig["root"])
+    assert relaxation_long_time_modulus(ds, [fit]) == pytest.approx(E_inf)
+    assert relaxation_modulus_rel_sd(ds, [fit]) == pytest.approx(se / E_inf)
     assert fit.sls.rmse < fit.rmse                     # SLS fits a relaxing record better than KV
 
 

@@ -12,7 +12,9 @@ curves are the rig's simulated tip (per-trial K_s, C_s, K_I0 and friction
 scatter, the rig's trapezoidal motion, 8 modes, 0.05 mm step) sampled every
 0.6 mm of tip travel (the rig's frame rule) with 0.03 mm white tracking noise
 (about 0.2 px, the tracking benchmark's sub-pixel accuracy). Tracking errors
-beyond white noise are therefore not in this benchmark.
+beyond white noise are therefore not in this benchmark. The stage acceleration
+of each condition is fitted to the insertions' encoder logs (the rig's robot
+log, with its quantisation and servo jitter), as ``needle-id fit`` does.
 """
 
 from __future__ import annotations
