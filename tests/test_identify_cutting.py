@@ -147,7 +147,7 @@ def test_youngs_modulus_uncertainty_widens_k_i0_only():
 
 
 def test_friction_between_trials_sees_the_trial_scatter_and_the_steady_law():
-    from needle_id.identify.cutting import friction_between_trials, friction_interval_sd
+    from needle_id.identify.trial_friction import friction_between_trials, friction_interval_sd
 
     rng = np.random.default_rng(3)
     rel = 0.05

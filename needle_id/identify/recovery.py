@@ -36,13 +36,12 @@ from ..data.rig.protocol import experiment_specs
 from ..data.rig.sensors import encoder_columns
 from ..data.rig.synth import experiment_rng, simulate_experiment, trial_tissue
 from ..model import SimulationSettings
-from ..params import CarrierParams, TissueParams
 from .checks import pooled_spread_mm
 from .final_fit import fit_tissue
 from .final_stage import run_final_fit
 from .problem import (DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel,
                       stage_acceleration_m_s2)
-from .cutting import friction_between_trials, friction_interval_sd
+from .trial_friction import friction_between_trials, friction_interval_sd
 from .runners import (relaxation_long_time_modulus, relaxation_modulus_rel_sd, run_cutting, run_friction,
                       run_relaxation)
 
