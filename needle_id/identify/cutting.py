@@ -179,14 +179,24 @@ def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m:
     w = slice(i0, i1)
     L = np.clip(np.minimum(x[w], tr.needle_length_m), 0.0, None)
     fw = F[w] - offset
+    # friction slope of this trial: force against inserted length (its own friction level)
+    A = np.column_stack([np.ones_like(L), L])
+    coef, *_ = np.linalg.lstsq(A, fw, rcond=None)
+    r_ls = fw - A @ coef
+    dof = max(L.size - 2, 1)
+    sxx = float(np.sum((L - L.mean()) ** 2))
+    slope_se = float(np.sqrt(np.sum(r_ls**2) / dof / sxx)) if sxx > 0 else math.inf
     if friction is not None:
-        fc = fw - L * lugre_steady_N_m(v[w], friction)
+        q_model = lugre_steady_N_m(v[w], friction)
+        fc = fw - L * q_model
         force, spread = float(np.mean(fc)), float(np.std(fc))
+        q_ref = float(np.mean(q_model))
     else:
-        A = np.column_stack([np.ones_like(L), L])
-        coef, *_ = np.linalg.lstsq(A, fw, rcond=None)
-        force, spread = float(coef[0]), float(np.std(fw - A @ coef))
+        force, spread = float(coef[0]), float(np.std(r_ls))
+        q_ref = math.nan
     return {"label": tr.label, "velocity_setting_m_s": float(tr.velocity_m_s),
+            "friction_slope_N_m": float(coef[1]), "friction_slope_se_N_m": slope_se,
+            "friction_model_N_m": q_ref,
                 "plateau_velocity_m_s": plateau, "cutting_force_N": force, "window_std_N": spread,
                 "window_start_s": float(t[i0]), "window_end_s": float(t[i1 - 1]), "n_samples": int(i1 - i0),
                 "offset_N": offset, "offset_from_pre_contact": bool(pre.size >= 20)}
@@ -248,11 +258,17 @@ _UNITS = {"K_I0_Pa_sqrt_m": "Pa sqrt(m)", "limiting_crack_speed_m_s": "m/s", "cr
 
 
 def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: float,
-                cutting_width_m: float, bevel_angle_deg: float) -> CuttingFit:
+                cutting_width_m: float, bevel_angle_deg: float, *,
+                youngs_modulus_rel_sd: float = 0.0) -> CuttingFit:
     """Fit K_I0, V_l and m of (20)-(22) to the mean axial cutting force per velocity.
 
     Unweighted least squares on the per-velocity means (the paper's RMSE);
     standard errors from the scaled covariance, intervals by profile likelihood.
+    ``youngs_modulus_rel_sd``: relative sd of E (e.g. from the relaxation fits).
+    The force depends on K_I0^2 / E only, so E's uncertainty adds
+    ``K_I0 sd_E / 2`` to K_I0's standard error and widens its interval
+    (in log space, in quadrature); ``covariance_internal`` (what the final fit
+    propagates) stays that of the force, which E does not change.
 
     Returns
     -------
@@ -374,6 +390,19 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
             name, float(val) if ok else None, se if ok else None, _UNITS[name],
             ci95=(lo, hi), identifiable=ok,
             note="" if ok else "not identifiable from the tested velocity range: " + "; ".join(reasons)))
+    if youngs_modulus_rel_sd > 0:
+        k = params[0]
+        if k.identifiable and k.value:
+            h = 0.5 * float(youngs_modulus_rel_sd)
+            se = math.hypot(k.stderr or 0.0, h * k.value)
+            lo, hi = k.ci95 if k.ci95 and None not in k.ci95 else (k.value - 1.96 * (k.stderr or 0.0),
+                                                                   k.value + 1.96 * (k.stderr or 0.0))
+            wl = math.hypot(math.log(k.value / lo) if lo and lo > 0 else 0.0, 1.96 * h)
+            wh = math.hypot(math.log(hi / k.value) if hi and hi > 0 else 0.0, 1.96 * h)
+            params[0] = ParameterEstimate(k.name, k.value, se, k.unit, ci95=(k.value * math.exp(-wl),
+                                                                              k.value * math.exp(wh)),
+                                          identifiable=True, note=k.note)
+        notes.append(f"K_I0 includes E's relative sd {100 * youngs_modulus_rel_sd:.2g} % (K_I0 ~ sqrt(E))")
     bad = [p.name for p in params if not p.identifiable]
     if bad:
         notes.append(f"not identifiable from {1e3 * V.min():.3g}..{1e3 * vmax:.3g} mm/s: {', '.join(bad)}")
