@@ -79,10 +79,15 @@ class PipelineConfig:
         return dict(entry=self.entry, **dict(self.model))
 
     def simulation_settings(self):
-        """The :class:`SimulationSettings` of the final fit and validation."""
+        """The :class:`SimulationSettings` of the final fit, validation and diagnosis.
+
+        Adaptive steps at the accuracy level of ``fit.step_mm`` (the final fit
+        steps adaptively too, so validation predicts with the numerics it was fitted with).
+        """
         from ..model import SimulationSettings
 
-        return SimulationSettings(n_modes=self.n_modes, step_m=1e-3 * self.step_mm, **self.model_options)
+        return SimulationSettings(n_modes=self.n_modes, step_m=1e-3 * self.step_mm, stepping="adaptive",
+                                  **self.model_options)
 
 
 #: Python type asked for by :func:`_get` -> schema type of :class:`~needle_id.io.toml_check.TomlChecker`.
