@@ -118,3 +118,16 @@ def test_residual_table_rejects_bad_input():
         make_residual_table({**good, "role": "train"})
     with pytest.raises(ParameterError, match="non-finite"):
         make_residual_table({**good, "measured_m": [np.nan]})
+
+
+def test_summary_without_repeat_spread_says_so_instead_of_dividing_by_zero():
+    # single repeats: sigma(l) = 0 everywhere; the summary must still be written
+    def r(d, v, rot, rng):
+        after = np.zeros_like(d, dtype=bool)
+        for z in rot:
+            after |= d > z
+        return np.where(after, 6e-4, 0.0) + 1e-5 * rng.standard_normal(d.size)
+
+    t = _table(r, sigma=0.0)
+    txt = plain_summary(t, noise_floor_gap(t), residual_structure(t), pd.DataFrame(), pd.DataFrame(), None)
+    assert "no repeat spread there to judge it by" in txt

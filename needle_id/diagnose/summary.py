@@ -30,7 +30,10 @@ def _where(table: pd.DataFrame) -> list[str]:
         ga = df[a]
         b, fl = float(ga["residual_m"].mean()), rms(ga["sigma_m"])
         b0 = float(df[~a]["residual_m"].mean())
-        if abs(b - b0) > 0.5 * fl:
+        if not (fl > 0):             # single repeats (or none after rotations): no noise floor to compare with
+            out.append(f"after rotations the residual bias is {_mm(b)} against {_mm(b0)} elsewhere "
+                       "(no repeat spread there to judge it by)")
+        elif abs(b - b0) > 0.5 * fl:
             word = "exceeds" if b - b0 > 0 else "falls short of"
             out.append(f"after rotations the measured deflection {word} the model by {_mm(abs(b - b0))} more than "
                        f"elsewhere ({abs(b - b0) / fl:.1f}x the repeat spread there)")
