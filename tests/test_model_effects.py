@@ -369,6 +369,12 @@ def test_sls_options_are_checked(setup):
     from needle_id.errors import ProfileError
     with pytest.raises(ProfileError, match="never retracts"):
         simulate(needle, tis, back, options=ModelOptions(sls_tau_s=1.0, sls_ratio=0.3))
+    # a sampled profile whose hold carries round-off (-1.4e-14 m/s) is no retraction
+    t = np.array([0.0, 1.0, 3.0])
+    x = np.array([0.0, 0.01, 0.01 - 2.8e-14])
+    hold = InsertionProfile.from_samples(t, x)
+    assert hold.segment_velocity_m_s.min() < 0
+    simulate(needle, tis, hold, options=ModelOptions(sls_tau_s=1.0, sls_ratio=0.3))
 
 
 def test_sls_converges_under_step_refinement(setup):

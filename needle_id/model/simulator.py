@@ -33,6 +33,9 @@ from .tables import galerkin_tables, mass_stiffness
 
 __all__ = ["simulate", "simulate_constant_velocity"]
 
+#: segment velocities above minus this [m/s] count as "not retracting" (round-off of sampled profiles)
+RETRACTION_ROUNDOFF_M_S = 1e-9
+
 
 @lru_cache(maxsize=8)
 def _gauss(points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -247,7 +250,7 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     rotations = rotations or RotationSchedule()
     carrier = carrier or CarrierParams()
     _check_geometry(needle, profile, template)
-    if opts.sls_ratio != 0.0 and np.any(profile.segment_velocity_m_s < 0.0):
+    if opts.sls_ratio != 0.0 and np.any(profile.segment_velocity_m_s < -RETRACTION_ROUNDOFF_M_S):
         raise ProfileError("the SLS path springs (sls_ratio > 0) need a profile that never retracts the "
                            "tip (the Maxwell state of withdrawn tissue is not tracked)")
     n, l = sol.n_modes, needle.length_m
