@@ -61,7 +61,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from needle_id.data.rig.family import DEMO, phantom_family, small_protocol  # noqa: E402
-from needle_id.data.rig.synth import experiment_rng, motion_plan, trial_tissue  # noqa: E402
+from needle_id.data.rig.synth import experiment_rng, motion_plan, plan_profile, trial_tissue  # noqa: E402
 from needle_id.data.rig.truth import Truth, truth_from_dict  # noqa: E402
 from needle_id.data.rig.protocol import ExperimentSpec  # noqa: E402
 from needle_id.diagnose import implemented_effects, run_diagnosis  # noqa: E402
@@ -227,13 +227,7 @@ def upstream_tissue(truth: Truth, seed: int, mode: str, workdir: Path):
 
 def _profile(truth: Truth, run: Run) -> InsertionProfile:
     spec = ExperimentSpec("x", "insertion", {}, dict(depth_mm=DEPTH_MM, velocity_mm_s=float(run.velocity_mm_s)))
-    plan = motion_plan(truth, spec)
-    acc = plan.acceleration_m_s2 != 0.0
-    keep = acc.copy()
-    keep[1:] |= acc[:-1]
-    keep[:-1] |= acc[1:]
-    keep[0] = keep[-1] = True
-    return InsertionProfile.from_samples(plan.time_s[keep], plan.position_m[keep])
+    return plan_profile(motion_plan(truth, spec))
 
 
 def _insertion(truth: Truth, case: Case, run: Run, k: int) -> tuple[np.ndarray, np.ndarray]:

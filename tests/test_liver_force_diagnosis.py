@@ -1,14 +1,13 @@
 """Force-side diagnosis of the liver recordings (needle_id.identify.liver.force_diagnosis).
 
 A synthetic trial with known extensions always runs; the real-data test reads
-``../shared/real/liver-axial-force`` (or ``$NEEDLE_ID_LIVER_ROOT``) and is skipped
-when it is absent.
+``liver-axial-force`` of the real recordings (found by ``tests/_real.py``) and is
+skipped when it is absent.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -23,12 +22,7 @@ from needle_id.identify.liver.trial import _fit_hold
 from _real import REAL
 
 
-def _real_root() -> Path | None:
-    cands = [os.environ.get("NEEDLE_ID_LIVER_ROOT"), str(REAL / "liver-axial-force")]
-    for c in cands:
-        if c and (Path(c) / "Data0").is_dir():
-            return Path(c)
-    return None
+LIVER = REAL / "liver-axial-force"
 
 
 def _synthetic(k: float, f0: float, tau: float, seed: int = 0) -> dict:
@@ -68,9 +62,9 @@ def test_synthetic_trial_recovers_the_extensions_it_was_made_with():
 
 @pytest.mark.realdata
 def test_real_liver_force_diagnosis():
-    root = _real_root()
-    if root is None:
-        pytest.skip("real liver dataset not found (../shared/real/liver-axial-force or $NEEDLE_ID_LIVER_ROOT)")
+    root = LIVER
+    if not (root / "Data0").is_dir():
+        pytest.skip(f"real liver dataset not found at {root} (see ../shared/real/README.md)")
     from needle_id.data.adapters.liver import open_liver_dataset
     from needle_id.identify.liver.trial import analyse_liver_trial
 

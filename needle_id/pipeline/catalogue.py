@@ -91,6 +91,15 @@ def _connect(path: Path) -> sqlite3.Connection:
     return con
 
 
+def _open(path: Path) -> sqlite3.Connection:
+    """A connection to the catalogue at ``path``, its folder and table created if missing."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    con = _connect(path)
+    con.execute("PRAGMA journal_mode = WAL")
+    con.execute(_SCHEMA)
+    return con
+
+
 def create_catalogue(path: str | Path) -> Path:
     """Create the catalogue's (empty) table at ``path`` unless it exists; returns the path.
 
@@ -98,10 +107,8 @@ def create_catalogue(path: str | Path) -> Path:
     of the run finished (an empty table, not a missing file).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with closing(_connect(path)) as con:
-        con.execute("PRAGMA journal_mode = WAL")
-        con.execute(_SCHEMA)
+    with closing(_open(path)):
+        pass
     return path
 
 
@@ -121,14 +128,11 @@ def write_records(path: str | Path, rows: Sequence[Mapping[str, Any]],
     Returns the number of rows written.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     bad = [k for r in rows for k in r if k not in COLUMNS]
     if bad:
         raise NeedleIdError(f"{path}: unknown catalogue column(s) {sorted(set(bad))}")
     pairs = set(replace) if replace is not None else {(r["dataset"], r["pipeline"]) for r in rows}
-    with closing(_connect(path)) as con:
-        con.execute("PRAGMA journal_mode = WAL")
-        con.execute(_SCHEMA)
+    with closing(_open(path)) as con:
         con.execute("BEGIN IMMEDIATE")
         try:
             con.executemany("DELETE FROM parameters WHERE dataset = ? AND pipeline = ?", sorted(pairs))

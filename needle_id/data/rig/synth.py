@@ -47,6 +47,7 @@ __all__ = [
     "experiment_rng",
     "manifest_dict",
     "motion_plan",
+    "plan_profile",
     "simulate_experiment",
     "synthesize_dataset",
     "synthesize_from_truth",
@@ -107,7 +108,7 @@ def motion_plan(truth: Truth, spec: ExperimentSpec) -> MotionPlan:
                       np.concatenate([pre.acceleration_m_s2, ac, np.zeros(npost)]))
 
 
-def _profile(plan: MotionPlan) -> InsertionProfile:
+def plan_profile(plan: MotionPlan) -> InsertionProfile:
     """Simulator profile through the plan's samples (knots only where the velocity changes)."""
     acc = plan.acceleration_m_s2 != 0.0
     keep = acc.copy()
@@ -135,7 +136,7 @@ def simulate_experiment(truth: Truth, spec: ExperimentSpec, tissue: TissueParams
         Times of the 180-degree rotations.
     """
     plan = motion_plan(truth, spec)
-    prof = _profile(plan)
+    prof = plan_profile(plan)
     s = spec.settings
     needle = truth.needle_params(s.get("needle_length_mm") if spec.kind == "cutting" else None)
     rot = RotationSchedule.at_depths_mm(*s.get("rotations_mm", []))
