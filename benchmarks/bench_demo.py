@@ -3,7 +3,8 @@
 Runs the command line in a subprocess (``python -m needle_id.cli fit ...`` from
 the repository root, so this checkout's code) into a temporary output folder,
 twice: cold, then again on the cached stages.  Prints the wall time of each,
-the stage functions' own times (tracking sum, final fit, validation), and the
+the stage functions' own times (tracking sum, final fit, validation), the cold
+run's timeline (when each stage ran: what lies on the critical path), and the
 peak memory:
 
 * ``tree peak RSS``: the largest sum of the resident set sizes of the CLI
@@ -97,6 +98,39 @@ def stage_seconds(out: Path) -> dict[str, float]:
     return secs
 
 
+def timeline(out: Path, t_start: float) -> list[tuple[float, float, str]]:
+    """``(start, end, stage)`` of every stage of the run in ``out``, seconds after ``t_start``.
+
+    The end is the modification time of the stage's ``stage.json`` (written when the
+    stage function returned), the start that minus the stage's own time.
+    """
+    rows = []
+    for f in out.rglob("stages/*/stage.json"):
+        try:
+            secs = float(json.loads(f.read_text())["seconds"])
+        except (KeyError, ValueError, json.JSONDecodeError):
+            continue
+        end = f.stat().st_mtime - t_start
+        rows.append((end - secs, end, f.parent.name))
+    return sorted(rows)
+
+
+def print_timeline(rows: list[tuple[float, float, str]], wall: float) -> None:
+    """Where the cold run's wall time went: before the first stage, the phases, after the last."""
+    if not rows:
+        return
+    track = [r for r in rows if r[2].startswith("track-")]
+    other = [r for r in rows if not r[2].startswith("track-")]
+    for a, b, n in other:
+        print(f"  {n:<14s} {a:6.1f} -> {b:6.1f} s ({b - a:5.1f} s)")
+    if track:
+        print(f"  {'tracking':<14s} {min(r[0] for r in track):6.1f} -> {max(r[1] for r in track):6.1f} s "
+              f"({len(track)} stages, {sum(r[1] - r[0] for r in track):.1f} s of stage time)")
+    first = min(r[0] for r in rows if r[2] != "dataset-check") if len(rows) > 1 else rows[0][0]
+    print(f"  before the first pipeline stage: {first:.1f} s (CLI start, dataset check, workers); "
+          f"after the last: {wall - max(r[1] for r in rows):.1f} s (report)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=None, help="pass --workers N to needle-id fit")
@@ -107,8 +141,10 @@ def main() -> None:
     print(f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory() as tmp:
         out = args.keep or Path(tmp) / "demo"
+        t_start = time.time()
         cold, mon, _ = run_cli(out, args.workers)
         secs = stage_seconds(out)
+        rows = timeline(out, t_start)
         rerun, mon2, text = run_cli(out, args.workers)
     track = sum(v for k, v in secs.items() if k.startswith("track"))
     child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
@@ -119,6 +155,8 @@ def main() -> None:
           f"final fit {secs.get('final-fit', float('nan')):.1f} s, "
           f"validation {secs.get('validation', float('nan')):.1f} s, "
           f"all stages {sum(secs.values()):.1f} s")
+    print("cold run timeline (seconds after the CLI started):")
+    print_timeline(rows, cold)
     print(f"peak RSS cold: process tree {tree_mb:.0f} MB ({mon.peak_processes} processes at the peak, "
           f"sampled), largest single process {child_mb:.0f} MB; rerun tree {mon2.peak_bytes / 2**20:.0f} MB")
     print(f"load average after: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")

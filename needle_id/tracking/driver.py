@@ -42,11 +42,23 @@ class TrackingWarning(UserWarning):
 def track_frames(source: Any, settings: TrackerSettings, n_sheet: int = 18
                  ) -> tuple[list[FrameTip], dict[int, np.ndarray], tuple[int, int], TipTracker | None]:
     """Run the tracker over a frame source; returns tips, sheet frames, frame shape, tracker."""
+    tips, sheet, shape, tracker, _ = _track_frames(source, settings, n_sheet)
+    return tips, sheet, shape, tracker
+
+
+def _track_frames(source: Any, settings: TrackerSettings, n_sheet: int = 18, give_up_below: float | None = None
+                  ) -> tuple[list[FrameTip], dict[int, np.ndarray], tuple[int, int], TipTracker | None, int | None]:
+    """:func:`track_frames`, stopping early once fewer than ``give_up_below`` frames can still be found.
+
+    The last item is ``None`` for a complete run, else the largest number of found
+    frames the complete run could have had (found so far plus the frames not tracked).
+    """
     n = max(1, len(source))
     pick = set(np.linspace(0, n - 1, min(n, n_sheet)).round().astype(int).tolist())
     tracker: TipTracker | None = None
     tips, sheet = [], {}
     shape: tuple[int, int] = (0, 0)
+    found = 0
     for i, gray in source:
         if tracker is None:
             shape = gray.shape[:2]
@@ -55,11 +67,14 @@ def track_frames(source: Any, settings: TrackerSettings, n_sheet: int = 18
             raise DatasetError(f"frame {i} is {gray.shape[1]}x{gray.shape[0]}, frame 0 {shape[1]}x{shape[0]}",
                                path=getattr(source, "path", None))
         tips.append(tracker.process(i, gray))
+        found += tips[-1].found
         if i in pick:
             sheet[i] = gray
+        if give_up_below is not None and found + (len(source) - len(tips)) < give_up_below:
+            return tips, sheet, shape, tracker, found + len(source) - len(tips)
     if tracker is None:
         raise DatasetError("no frames", path=getattr(source, "path", None))
-    return tips, sheet, shape, tracker
+    return tips, sheet, shape, tracker, None
 
 
 def _depth_px(tips: Sequence[FrameTip], axis: str, shape: tuple[int, int]) -> np.ndarray:
@@ -220,12 +235,14 @@ def track(input: Any, out_dir: str | os.PathLike, calibration: Calibration | str
         calibration = Calibration.load(cal_path)
     notes: list[str] = []
 
-    def run(s: TrackerSettings) -> tuple[Any, ...]:
+    def run(s: TrackerSettings, give_up_below: float | None = None) -> tuple[Any, ...]:
+        """Tips, sheet, shape, tracker, axis evidence and ``None`` (or, when the run gave up
+        early, the largest number of found frames the complete run could have had)."""
         if parse_axis(s.axis) != "auto":
-            tips, sheet, shape, tracker = track_frames(reopen(), s)
-            return tips, sheet, shape, tracker, None
+            tips, sheet, shape, tracker, bound = _track_frames(reopen(), s, give_up_below=give_up_below)
+            return tips, sheet, shape, tracker, None, bound
         a, ev, tips, sheet, shape, tracker = decide_axis(reopen, s)
-        return tips, sheet, shape, tracker, ev
+        return tips, sheet, shape, tracker, ev, None
 
     axis_source = "given" if parse_axis(st.axis) != "auto" else "evidence"
     if parse_axis(st.axis) == "auto" and isinstance(calibration, Calibration) and direction is not None \
@@ -234,14 +251,20 @@ def track(input: Any, out_dir: str | os.PathLike, calibration: Calibration | str
         known = axis_from_direction(calibration, direction, tuple(source.shape))
         if known is not None:
             st, axis_source = dataclasses.replace(st, axis=known), "insertion_direction"
-    tips, sheet, shape, tracker, evidence = run(st)
-    if auto and background == "leading" and sum(t.found for t in tips) < 0.5 * len(tips):
+    retry = auto and background == "leading"
+    # a leading-background run that can no longer find half of the frames is retried below
+    # anyway: stop it there (it is rerun in full only if the retry might not beat it)
+    tips, sheet, shape, tracker, evidence, bound = run(st, 0.5 * len(source) if retry else None)
+    if retry and (bound is not None or sum(t.found for t in tips) < 0.5 * len(tips)):
         # the needle is already in view in the leading frames (e.g. a template in front
         # of the phantom): those frames are no background, so model each frame on its own
         st2 = dataclasses.replace(st, background="none")
         again = run(st2)
-        if sum(t.found for t in again[0]) > sum(t.found for t in tips):
-            (tips, sheet, shape, tracker, evidence), st = again, st2
+        n_again = sum(t.found for t in again[0])
+        if bound is not None and n_again <= bound:
+            tips, sheet, shape, tracker, evidence, bound = run(st)   # the stopped run, in full
+        if n_again > sum(t.found for t in tips):
+            (tips, sheet, shape, tracker, evidence, _), st = again, st2
     assert tracker is not None
     if evidence is not None:
         best, second = evidence[0], evidence[1]
@@ -286,15 +309,10 @@ def track(input: Any, out_dir: str | os.PathLike, calibration: Calibration | str
 
 def _write(res: TrackResult, out_dir: str | os.PathLike, calibration: Calibration | None,
            sheet: dict[int, np.ndarray], name: str) -> None:
-    import pandas as pd
-
     tips = res.tips
     with atomic_output_dir(out_dir) as tmp:
         res.to_pandas().to_csv(tmp / "tip_track.csv", index=False, float_format="%.6g")
-        rows = [(t.frame, k, *res.shapes_mm[j][k], *t.shape_xy[k]) for j, t in enumerate(tips)
-                for k in range(len(res.shapes_mm[j]))]
-        pd.DataFrame(rows, columns=["frame", "sample", "depth_mm", "deflection_mm", "x_px", "y_px"]).to_csv(
-            tmp / "shapes.csv", index=False, float_format="%.6g")
+        _write_shapes(tmp / "shapes.csv", res)
         if calibration is not None:
             calibration.save(tmp / "calibration.json")
         found = res.found
@@ -306,3 +324,23 @@ def _write(res: TrackResult, out_dir: str | os.PathLike, calibration: Calibratio
             clock_sync=None if res.sync is None else dataclasses.asdict(res.sync)))
         contact_sheet(sheet, res, tmp / "contact_sheet.png")
         deflection_plot(res, tmp / "deflection.png", title=Path(name).name)
+
+
+def _g6(v: float) -> str:
+    return "" if v != v else "%.6g" % v  # NaN as an empty field (pandas' na_rep)
+
+
+def _write_shapes(path: Path, res: TrackResult) -> None:
+    """``shapes.csv``: one row per shape sample, ``frame, sample, depth_mm, deflection_mm, x_px, y_px``.
+
+    The bytes of ``pandas.DataFrame.to_csv(index=False, float_format="%.6g")`` of those
+    rows, formatted directly (pandas' per-value formatter cost ~0.1 s per insertion).
+    """
+    lines = ["frame,sample,depth_mm,deflection_mm,x_px,y_px"]
+    for j, t in enumerate(res.tips):
+        mm = np.asarray(res.shapes_mm[j], float).reshape(-1, 2).tolist()
+        px = np.asarray(t.shape_xy, float).reshape(-1, 2).tolist()
+        lines.extend(f"{t.frame},{k},{_g6(a)},{_g6(b)},{_g6(x)},{_g6(y)}"
+                     for k, ((a, b), (x, y)) in enumerate(zip(mm, px)))
+    with open(path, "w", newline="") as f:
+        f.write("\n".join(lines) + "\n")
