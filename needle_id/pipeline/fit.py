@@ -106,6 +106,18 @@ def check_stage(ds: Dataset) -> Stage:
                  code=("needle_id.data", "needle_id.pipeline.fit:_check"))
 
 
+def _check_while_workers_start(ds: Dataset, out_dir: Path, force: bool, ex: Any) -> StageOutcome:
+    """The dataset check; with an executor that can start early, its workers start meanwhile."""
+    if ex is None or not hasattr(ex, "start"):
+        return run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1, thread_name_prefix="needle-id-dataset-check") as pool:
+        check = pool.submit(run_stages, [check_stage(ds)], out_dir, force=force)
+        ex.start()
+        return check.result()["dataset-check"]
+
+
 def _excluded(ds: Dataset, errors: list[dict]) -> tuple[dict[str, str], list[str]]:
     """Insertions with validation errors (id -> message) and the errors that stop the run."""
     kinds = {e.id: e.kind for e in ds.experiments()}
@@ -173,10 +185,23 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
     cfg = load_pipeline(pipeline)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    chk = run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"]
+    from .executor import default_workers, make_executor
+
+    own = executor is None
+    if own and workers is None and scheduler is None:
+        workers = default_workers()               # one per idle core (docs/scaling.md)
+    # a cold run starts its workers now: they boot and import the stage code during the check
+    cold = force or not (out_dir / "stages" / "dataset-check" / "stage.json").exists()
+    early = make_executor(workers, scheduler) if own and cold else None
+    try:
+        chk = _check_while_workers_start(ds, out_dir, force, early)
+        if chk.status not in ("done", "cached"):
+            raise StageError(chk.message.splitlines()[0])
+    except BaseException:
+        if early is not None:
+            early.close()
+        raise
     warnings: list[str] = []
-    if chk.status not in ("done", "cached"):
-        raise StageError(chk.message.splitlines()[0])
     drop, fatal = _excluded(ds, chk.result["errors"])
     stages = build_stages(ds, cfg, out_dir)
     if fatal:
@@ -197,12 +222,7 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
             bar.set_postfix_str(f"{name}: {status}")
             bar.update(1)
 
-    from .executor import default_workers, make_executor
-
-    own = executor is None
-    if own and workers is None and scheduler is None:
-        workers = default_workers()               # one per idle core (docs/scaling.md)
-    ex = make_executor(workers, scheduler) if own else executor
+    ex = (early or make_executor(workers, scheduler)) if own else executor
     try:
         outcomes = run_stages(stages, out_dir, force=force, progress=tick, executor=ex)
     finally:
