@@ -43,7 +43,12 @@ def test_scan_finds_a_start_near_the_truth_of_a_non_gelatin_phantom(stiff):
     assert scan.bounds["stiffness_Ks_N_m2"] == SCAN_RANGES["stiffness_Ks_N_m2"]
     assert 0.5 < scan.start["stiffness_Ks_N_m2"] / TRUE_KS < 2.0
     assert scan.edge == ()
-    assert len(scan.grid) == 7 * 7 + 3 * 3 and scan.n_calls == 2 * len(scan.grid)
+    assert len(scan.grid) == 7 * 7 + 3 * 3
+    # 2 conditions per point; refined points that coincide with coarse ones are not simulated again
+    pts = scan.grid[["stiffness_Ks_N_m2", "damping_Cs_Ns_m2"]].drop_duplicates()
+    assert scan.n_calls == 2 * len(pts) < 2 * len(scan.grid)
+    again = scan.grid[scan.grid.duplicated(["stiffness_Ks_N_m2", "damping_Cs_Ns_m2"], keep=False)]
+    assert (again.groupby(["stiffness_Ks_N_m2", "damping_Cs_Ns_m2"])["rmse_m"].nunique() == 1).all()
     # the scanned box holds every phantom of the documented family with a factor 10 to spare
     from needle_id.data.rig.family import RANGES
     for n in ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2"):

@@ -57,7 +57,8 @@ class StartScan:
     edge : tuple of str
         Parameters whose best grid value lies on the edge of the scanned box.
     n_calls : int
-        Cheap simulator runs.
+        Cheap simulator runs (a point of the refined pass that coincides with a coarse
+        one is not simulated again).
     """
 
     start: dict[str, float]
@@ -121,6 +122,7 @@ def scan_start(problem: DeflectionProblem, *, n_grid: int = 9, n_refine: int = 5
     scanned = [n for n in names if n in ranges]
     logs = {n: np.linspace(math.log(ranges[n][0]), math.log(ranges[n][1]), n_grid) for n in scanned}
     rows: list[dict] = []
+    seen: dict[tuple[float, ...], float] = {}   # the refined pass repeats up to 9 coarse points exactly
 
     def run(grid_logs: dict[str, np.ndarray], stage: str) -> None:
         mesh = np.meshgrid(*[grid_logs[n] for n in scanned], indexing="ij") if scanned else []
@@ -128,7 +130,10 @@ def scan_start(problem: DeflectionProblem, *, n_grid: int = 9, n_refine: int = 5
             pt = dict(base)
             for k, n in enumerate(scanned):
                 pt[n] = math.exp(float(mesh[k][idx]))
-            rows.append(dict(stage=stage, **pt, rmse_m=_rmse(problem, cheap, [pt[n] for n in names])))
+            key = tuple(pt[n] for n in names)
+            if key not in seen:
+                seen[key] = _rmse(problem, cheap, list(key))
+            rows.append(dict(stage=stage, **pt, rmse_m=seen[key]))
 
     run(logs, "coarse")
     best = min(rows, key=lambda r: r["rmse_m"])
