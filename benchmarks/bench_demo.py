@@ -18,7 +18,13 @@ Targets: cold <= 40 s, rerun <= 5 s on this 2-core machine.  Times are
 wall-clock on a possibly shared machine: say how loaded it was.  Last line:
 ``demo_cold_s=<number> demo_rerun_s=<number> demo_peak_rss_mb=<number>``.
 
+``--baseline REF [--repeats N]`` instead times the package of git ``REF`` (exported
+with ``git archive``, this checkout's numba cache reused) and this checkout
+alternately, cold and rerun each, and prints the medians and the cold ratio: a
+before/after of one run on a noisy machine.
+
 Run: ``nice -n 10 python benchmarks/bench_demo.py [--workers N] [--keep DIR]``
+or ``... --workers 2 --baseline main [--repeats 3]``
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ import argparse
 import json
 import os
 import resource
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -71,13 +79,14 @@ class TreeRSS:
         self._thread.join()
 
 
-def run_cli(out: Path, workers: int | None) -> tuple[float, TreeRSS, str]:
+def run_cli(out: Path, workers: int | None, root: Path = ROOT) -> tuple[float, TreeRSS, str]:
+    """``needle-id fit`` of the demo with the code of the checkout ``root``: wall, memory, output."""
     cmd = [sys.executable, "-m", "needle_id.cli", "fit", str(DEMO), "--out", str(out), "--quiet"]
     if workers:
         cmd += ["--workers", str(workers)]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    p = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     mon = TreeRSS(p.pid)
     text, _ = p.communicate()
     wall = time.perf_counter() - t0
@@ -131,11 +140,55 @@ def print_timeline(rows: list[tuple[float, float, str]], wall: float) -> None:
           f"after the last: {wall - max(r[1] for r in rows):.1f} s (report)")
 
 
+def export_baseline(ref: str, dest: Path) -> Path:
+    """The package of git ``ref`` in ``dest`` (``git archive``), with this checkout's numba cache
+    for every kernel module whose source is the same (so the baseline compiles nothing)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    tar = subprocess.run(["git", "archive", ref, "needle_id"], cwd=ROOT, check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
+    for cached in (ROOT / "needle_id").rglob("__pycache__/*.nb[ic]"):
+        module = cached.name.split(".")[0] + ".py"
+        src, old = cached.parent.parent / module, dest / cached.parent.parent.relative_to(ROOT) / module
+        if src.is_file() and old.is_file() and src.read_bytes() == old.read_bytes():
+            (old.parent / "__pycache__").mkdir(exist_ok=True)
+            shutil.copy2(cached, old.parent / "__pycache__" / cached.name)
+            st = src.stat()
+            os.utime(old, ns=(st.st_atime_ns, st.st_mtime_ns))  # numba keys its cache on the source stamp
+    return dest
+
+
+def compare(ref: str, workers: int | None, repeats: int) -> None:
+    """Cold run and rerun of ``ref`` and of this checkout, alternated ``repeats`` times: medians."""
+    with tempfile.TemporaryDirectory() as tmp:
+        roots = {ref: export_baseline(ref, Path(tmp) / "baseline"), "this checkout": ROOT}
+        times: dict[str, list[tuple[float, float]]] = {k: [] for k in roots}
+        for i in range(repeats):
+            for label, root in roots.items():
+                out = Path(tmp) / f"out-{i}-{len(times[label])}-{abs(hash(label))}"
+                cold, _, _ = run_cli(out, workers, root)
+                rerun, _, _ = run_cli(out, workers, root)
+                times[label].append((cold, rerun))
+                print(f"  run {i + 1}, {label}: cold {cold:.1f} s, rerun {rerun:.1f} s "
+                      f"(load {os.getloadavg()[0]:.1f})", flush=True)
+    med = {k: (statistics.median(c for c, _ in v), statistics.median(r for _, r in v)) for k, v in times.items()}
+    (b_cold, b_re), (n_cold, n_re) = med[ref], med["this checkout"]
+    print(f"medians of {repeats} alternated run(s): {ref} cold {b_cold:.1f} s / rerun {b_re:.1f} s; "
+          f"this checkout cold {n_cold:.1f} s / rerun {n_re:.1f} s; cold ratio {n_cold / b_cold:.2f}")
+    print(f"demo_cold_s={n_cold:.2f} demo_cold_baseline_s={b_cold:.2f} demo_cold_ratio={n_cold / b_cold:.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=None, help="pass --workers N to needle-id fit")
     ap.add_argument("--keep", type=Path, default=None, help="output folder to keep (default: a temporary one)")
+    ap.add_argument("--baseline", default=None, metavar="REF",
+                    help="also time git REF (e.g. main): old and new alternated, medians and their ratio")
+    ap.add_argument("--repeats", type=int, default=1, help="alternated runs of each with --baseline")
     args = ap.parse_args()
+    if args.baseline:
+        print(f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
+        compare(args.baseline, args.workers, args.repeats)
+        return
     if args.keep is not None and args.keep.exists() and any(args.keep.iterdir()):
         raise SystemExit(f"--keep {args.keep}: the folder must be new or empty (a cold run)")
     print(f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
