@@ -120,7 +120,7 @@ def _row_median(a: np.ndarray) -> np.ndarray:
 
 
 def _band(image: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, ns: np.ndarray,
-          nc: np.ndarray, offs: np.ndarray) -> np.ndarray:
+          nc: np.ndarray, offs: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
     S = s[:, None] + ns[:, None] * offs[None, :]
     C = c[:, None] + nc[:, None] * offs[None, :]
     X, Y = to_image(S, C)
@@ -131,6 +131,11 @@ def _band(image: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, n
     y0 = int(np.clip(np.floor(np.min(Y)) - 2, 0, h - 1))
     y1 = int(np.clip(np.ceil(np.max(Y)) + 3, y0 + 1, h))
     crop = np.asarray(image[y0:y1, x0:x1], np.float32)
+    if reference is not None:
+        # the frame relative to the needle-free scene (a ratio: the scene's texture cancels under
+        # a lighting change too), times the scene's mean so grey levels keep their scale
+        ref = reference[y0:y1, x0:x1]
+        crop = crop * (np.float32(ref.mean()) / np.maximum(ref, np.float32(1.0)))
     return cv2.remap(crop, np.asarray(X - x0, np.float32), np.asarray(Y - y0, np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
 
@@ -168,10 +173,10 @@ def _edges(dark_l: np.ndarray, dark_r: np.ndarray, offs: np.ndarray, core: slice
 
 def _stations(img: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, ns: np.ndarray,
               nc: np.ndarray, half: float, width_px: float, n_back: int, step: float,
-              s_min: float | None, lstep: float = 0.5):
+              s_min: float | None, lstep: float = 0.5, reference: np.ndarray | None = None):
     """Cross profiles of every band row: edges, centre, depth; median width behind the tip."""
     offs = np.arange(-half, half + 1e-9, lstep)
-    band = _band(img, to_image, s, c, ns, nc, offs)
+    band = _band(img, to_image, s, c, ns, nc, offs, reference)
     n_out = max(2, int(round(1.5 / lstep)))
     bg_l = _row_median(band[:, :n_out])
     bg_r = _row_median(band[:, -n_out:])
@@ -207,7 +212,7 @@ def _robust_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, deg: int, n_ite
 def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
                line_s: Callable[[np.ndarray], np.ndarray], slope_s: Callable[[np.ndarray], np.ndarray],
                s_tip: float, width_px: float, back_px: float = 30.0, ahead_px: float = 12.0,
-               s_min: float | None = None) -> TipEstimate:
+               s_min: float | None = None, reference: np.ndarray | None = None) -> TipEstimate:
     """Refine the tip near ``s_tip`` on the full-resolution gray ``image``.
 
     Parameters
@@ -226,6 +231,9 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
         Band length behind and ahead of the coarse tip [px of arc].
     s_min : float, optional
         First row where the needle is visible (stations stay behind it).
+    reference : ndarray, optional
+        Needle-free frame of the same scene (full resolution, float32): subtracted from the
+        band, so static scenery behind a faint tip (a dark target, an old track) cancels.
     """
     img = np.asarray(image)
     step = 0.5
@@ -242,7 +250,7 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     # a needle wider than announced (edges reaching the band border) gets a wider band
     half = float(np.ceil(width_px + 3.0))
     for _ in range(2):
-        st_ = _stations(img, to_image, s, c, ns, nc, half, width_px, n_back, step, s_min)
+        st_ = _stations(img, to_image, s, c, ns, nc, half, width_px, n_back, step, s_min, reference=reference)
         w_meas = st_[-1]
         if 0.5 * w_meas + 5.0 <= half or not np.isfinite(w_meas):
             break

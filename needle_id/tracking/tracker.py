@@ -73,6 +73,9 @@ class TrackerSettings:
         Frames without the needle before the track is dropped.
     n_shape : int
         Shape samples per frame.
+    reference : bool
+        In ``leading`` mode, read the sub-pixel tip on the frame minus the full-resolution
+        reference of the needle-free leading frames (static scenery behind the tip cancels).
     """
 
     axis: str = "auto"
@@ -88,6 +91,7 @@ class TrackerSettings:
     min_darkness: float = 0.1
     lost_frames: int = 5
     n_shape: int = 20
+    reference: bool = True
 
 
 #: the states a frame can be in (``FrameTip.state``)
@@ -158,6 +162,12 @@ class TipTracker:
         self.width_w = self.settings.needle_width_px / self.f
         self.sigma = max(0.8, 0.35 * self.width_w)
         self.bg = BackgroundModel(scale_px=max(20.0, 8 * self.width_w))
+        #: full-resolution gray reference of the needle-free leading frames (``leading`` mode):
+        #: the sub-pixel tip is read on the frame minus this, so static scenery (a dark target,
+        #: an old track, box edges) behind a faint tip vanishes and a glint stands out as brighter
+        self.ref_gray: np.ndarray | None = None
+        self._ref_stack: list[np.ndarray] = []
+        self._first_tip_s: float | None = None
         self.mode: str | None = None if self.settings.background == "auto" else self.settings.background
         self.track: _Track | None = None
         self.ever_found = False
@@ -288,6 +298,29 @@ class TipTracker:
         vals = R[np.broadcast_to(ss[:, None], cols.shape)[inside], cols[inside]]
         return float(np.percentile(vals, 90.0)) + 1e-6 if vals.size >= 20 else np.inf
 
+    def _update_reference(self, gray: np.ndarray) -> None:
+        """Add a needle-free frame to the full-resolution reference (median of 5, then exponential)."""
+        if not self.settings.reference:
+            return
+        g = np.asarray(gray)
+        if len(self._ref_stack) < 5:
+            self._ref_stack.append(g.copy())
+            self.ref_gray = np.median(np.stack(self._ref_stack), axis=0).astype(np.float32)
+        else:
+            assert self.ref_gray is not None
+            cv2.accumulateWeighted(g.astype(np.float32, copy=False), self.ref_gray, self.bg.alpha)
+
+    def _reference(self, gray: np.ndarray, s_band: float) -> np.ndarray | None:
+        """The needle-free reference for a band starting at canonical row ``s_band``, if any."""
+        ref = self.ref_gray
+        if ref is None or ref.shape != gray.shape[:2]:
+            return None
+        if self.mode == "none":
+            # the first needle frame is needle-free only beyond its own tip (plus a margin)
+            if self._first_tip_s is None or s_band < self._first_tip_s + 2.0 * self.settings.needle_width_px:
+                return None
+        return ref
+
     def process(self, index: int, gray: np.ndarray) -> FrameTip:
         """Track one gray frame (frames must come in time order)."""
         st = self.settings
@@ -309,6 +342,7 @@ class TipTracker:
         norm, resp, diff = self._response(gray, box)
         if self.mode == "leading" and not self.bg.ready:
             self.bg.update(norm)
+            self._update_reference(gray)
             return FrameTip(index, np.nan, np.nan, 0.0, "leading frame taken as background", state="no needle yet")
         if tr is None:
             self.noise = noise_level(resp)
@@ -321,6 +355,7 @@ class TipTracker:
             if best is None:
                 if self.mode == "leading" and not self.ever_found:
                     self.bg.update(norm)
+                    self._update_reference(gray)
                 if self.ever_found:
                     return FrameTip(index, np.nan, np.nan, 0.0, "track dropped; no needle found from the entry side",
                                     state="lost")
@@ -369,23 +404,29 @@ class TipTracker:
         # sub-pixel refinement on the full-resolution frame
         f, o = self.f, 0.5 * (self.f - 1)
         back = max(40.0, 8 * st.needle_width_px)
+        ref = self._reference(gray, float(self._full(line.s1)) - back - 2 * st.needle_width_px)
         est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
                          lambda q: line.slope((q - o) / f), float(self._full(line.s1)), st.needle_width_px,
                          back_px=back, ahead_px=max(36.0, 3 * st.needle_width_px),
-                         s_min=float(self._full(line.s0)))
+                         s_min=float(self._full(line.s0)), reference=ref)
         s_tip, c_tip = est.s, est.c
         overrun = est.overrun
         if overrun and np.isfinite(s_tip) and s_tip < float(self._full(line.s1)) - back / 3:
             # the coarse tip ran on over clutter ahead of the needle: refine again around the end
             est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
                              lambda q: line.slope((q - o) / f), s_tip, st.needle_width_px, back_px=back,
-                             ahead_px=max(36.0, 3 * st.needle_width_px), s_min=float(self._full(line.s0)))
+                             ahead_px=max(36.0, 3 * st.needle_width_px), s_min=float(self._full(line.s0)),
+                             reference=ref)
             s_tip, c_tip = est.s, est.c
         d_tip = s_tip - float(self._full(line.s1))
         lim = 3 * f + 2 * st.needle_width_px + est.taper  # a fading tip ends beyond the coarse one
         if not np.isfinite(s_tip) or d_tip > lim or d_tip < (-back + 2 * st.needle_width_px if overrun or np.isfinite(est.sd) else -lim):
             s_tip, c_tip = float(self._full(line.s1)), float(f * line(line.s1) + o)
         self.ever_found = True
+        if self.mode == "none" and st.reference and self._first_tip_s is None:
+            # the first frame with the needle: needle-free beyond its tip, a reference there later
+            self._first_tip_s = float(s_tip)
+            self.ref_gray = np.asarray(gray, np.float32).copy()
         if self.entry_row is None:
             self.entry_row = line.s0
         self.track = _Track(line, level, (tips + [self._work(s_tip).item()])[-8:])
