@@ -34,7 +34,8 @@ import numpy as np
 
 from .tipmodel import cross_blur, fit_end_local
 
-__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX"]
+__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX",
+           "POINT_HALF_PX"]
 
 #: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
 BRIGHT_LIMIT = 0.15
@@ -50,8 +51,11 @@ FADE_FRACTION = 0.15
 #: ``FRACTION_SD * L`` beside the fit's statistical error (which alone covered 25-31 % of the
 #: labels at 1.96 sd; with this term 84 % of the tuned-on and 92 % of the held-out ones)
 FRACTION_SD = 0.11
-#: the along-needle profile is the darkness within this distance of the local axis [px]
+#: the along-needle profile is the mean darkness of a strip this far either side of its centre [px]
 CENTRE_HALF_PX = 1.0
+#: ... and its centre may move up to this far off the axis, row by row, to the darkest strip of that
+#: width (a bevel's point lies at one edge of the shaft, or a glint covers the axis; 0: on the axis)
+POINT_HALF_PX = 1.5
 
 
 @dataclass(frozen=True)
@@ -313,8 +317,16 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     rows = np.nonzero(ok[: max(4, int(t) - int(2 * w_meas / step))])[0]
     sigma = cross_blur(offs - _med(centre[rows]), np.median(dark[rows], axis=0),
                        w_meas) if rows.size >= 4 else 1.0
-    on_axis = np.abs(offs[None, :] - lat[:, None]) <= CENTRE_HALF_PX
-    prof_c = np.where(on_axis, dark, 0.0).sum(axis=1) / np.maximum(on_axis.sum(axis=1), 1)
+    if POINT_HALF_PX > 0:
+        # the darkest strip (2 CENTRE_HALF_PX wide) within POINT_HALF_PX of the axis, row by row: a
+        # bevel's point may lie at one edge of the shaft, off the extrapolated axis
+        k = max(1, int(round(CENTRE_HALF_PX / lstep)))
+        strip = cv2.blur(dark.astype(np.float32, copy=False), (2 * k + 1, 1), borderType=cv2.BORDER_REPLICATE)
+        near = np.abs(offs[None, :] - lat[:, None]) <= POINT_HALF_PX
+        prof_c = np.where(near, strip, -np.inf).max(axis=1)
+    else:
+        on_axis = np.abs(offs[None, :] - lat[:, None]) <= CENTRE_HALF_PX
+        prof_c = np.where(on_axis, dark, 0.0).sum(axis=1) / np.maximum(on_axis.sum(axis=1), 1)
     c_start = search_from
     lev_c = _med(prof_c[:c_start])
     kc = _half_crossing(prof_c, 0.5 * lev_c, c_start, step)
