@@ -56,6 +56,9 @@ CENTRE_HALF_PX = 1.0
 #: ... and its centre may move up to this far off the axis, row by row, to the darkest strip of that
 #: width (a bevel's point lies at one edge of the shaft, or a glint covers the axis; 0: on the axis)
 POINT_HALF_PX = 1.5
+#: ... where it is darker than the on-axis strip by more than this many pixel noise levels (1-3 gave
+#: the same label errors within 0.03 px; the larger keeps the maximum of noisy strips off clean ends)
+POINT_NOISE_K = 3.0
 
 
 @dataclass(frozen=True)
@@ -275,7 +278,8 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     outer = np.zeros(m, bool)
     outer[:n_out], outer[-n_out:] = True, True
     resid = band[:, outer] - np.where(offs[outer] < 0, bg_l[:, None], bg_r[:, None])
-    noise = 1.4826 * _med(np.abs(resid)) * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
+    pix_noise = 1.4826 * _med(np.abs(resid))
+    noise = pix_noise * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
     # the level ahead of the needle (compression and blur leave a small offset)
     start = shaft.stop
     k_t = _half_crossing(profile, 0.5 * level, start, step)
@@ -323,10 +327,13 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
         k = max(1, int(round(CENTRE_HALF_PX / lstep)))
         strip = cv2.blur(dark.astype(np.float32, copy=False), (2 * k + 1, 1), borderType=cv2.BORDER_REPLICATE)
         near = np.abs(offs[None, :] - lat[:, None]) <= POINT_HALF_PX
-        prof_c = np.where(near, strip, -np.inf).max(axis=1)
-    else:
-        on_axis = np.abs(offs[None, :] - lat[:, None]) <= CENTRE_HALF_PX
-        prof_c = np.where(on_axis, dark, 0.0).sum(axis=1) / np.maximum(on_axis.sum(axis=1), 1)
+        best = np.where(near, strip, -np.inf).max(axis=1)
+    on_axis = np.abs(offs[None, :] - lat[:, None]) <= CENTRE_HALF_PX
+    prof_c = np.where(on_axis, dark, 0.0).sum(axis=1) / np.maximum(on_axis.sum(axis=1), 1)
+    if POINT_HALF_PX > 0:
+        # ... taken only where it is darker than the axis beyond the noise (the maximum of noisy
+        # strips would otherwise lengthen every end a little)
+        prof_c = np.where(best - prof_c > POINT_NOISE_K * pix_noise, best, prof_c)
     c_start = search_from
     lev_c = _med(prof_c[:c_start])
     kc = _half_crossing(prof_c, 0.5 * lev_c, c_start, step)
