@@ -48,7 +48,7 @@ def _errors(res, labels: pd.DataFrame) -> pd.DataFrame:
         t = res.tips[r.frame]
         if r.state != "found":
             rows.append(dict(frame=r.frame, state=r.state, found=t.found, along=np.nan, across=np.nan,
-                             direction="", sigma=np.nan))
+                             direction="", sigma=np.nan, note=r.note))
             continue
         along = across = np.nan
         if t.found:
@@ -58,7 +58,7 @@ def _errors(res, labels: pd.DataFrame) -> pd.DataFrame:
             e = np.array([t.x - r.x_px, t.y - r.y_px])
             along, across = float(e @ d), float(e @ np.array([-d[1], d[0]]))
         rows.append(dict(frame=r.frame, state=r.state, found=t.found, along=along, across=across,
-                         direction=r.direction, sigma=t.sigma_px))
+                         direction=r.direction, sigma=t.sigma_px, note=r.note))
     return pd.DataFrame(rows)
 
 
@@ -97,8 +97,9 @@ def test_video_no_needle_yet_before_entry(tracked):
 def test_along_needle_error_against_labels(errors):
     """Median / 90th percentile of the along-needle error over all labelled needle frames.
 
-    Measured (docs/tracking.md): median 1.05 px, 90th percentile 3.6 px (the issue's target:
-    1 px / 3 px; before the on-axis end model 2.3 / 7.0 px).  The bounds guard what is reached.
+    Measured (docs/tracking.md): median 0.79 px, 90th percentile 2.95 px (the issue's target:
+    1 px / 3 px; 1.05 / 3.6 px on the axis of the raw frame, 2.3 / 7.0 px before the on-axis end
+    model).  The bounds guard what is reached.
     """
     for seq, e in errors.items():
         a = np.abs(e.along.dropna().to_numpy())
@@ -107,8 +108,8 @@ def test_along_needle_error_against_labels(errors):
     a = np.abs(pd.concat(errors.values()).along.dropna().to_numpy())
     med, p90 = float(np.median(a)), float(np.percentile(a, 90))
     print(f"along-needle |error|: median {med:.2f} px, p90 {p90:.2f} px over {a.size} frames")
-    assert med <= 1.3
-    assert p90 <= 4.5
+    assert med <= 1.0
+    assert p90 <= 3.2
 
 
 #: the labelled sequences the end model's one constant (FADE_FRACTION) was chosen on; the others
@@ -126,15 +127,15 @@ def test_held_out_labels(errors):
     print(f"held-out along |error|: median {np.median(a):.2f} px, p90 {np.percentile(a, 90):.2f} px "
           f"over {a.size} frames")
     assert a.size >= 20
-    assert np.median(a) <= 1.3
-    assert np.percentile(a, 90) <= 4.0
+    assert np.median(a) <= 1.0  # measured 0.75
+    assert np.percentile(a, 90) <= 3.2  # measured 2.79
 
 
 def test_tip_sigma_covers_the_labels(errors):
     """``tip_sigma_px`` (fit error + where along a fade the end is seen) is an honest uncertainty.
 
-    Measured: 1.96 sigma covers 84 % of the tuned-on and 92 % of the held-out labels; the misses
-    are mostly sharp-looking ends cut at a glint in the video (sigma = the fit error only there).
+    Measured: 1.96 sigma covers 91 % of the labels (88 % before the needle-free reference); the
+    misses are mostly sharp-looking ends (sigma = the fit error only there).
     """
     e = pd.concat(errors.values())
     e = e[np.isfinite(e.along) & np.isfinite(e.sigma)]
@@ -150,6 +151,10 @@ def test_video_error_in_both_directions(errors, direction):
     a = np.abs(e[e.direction == direction].along.dropna().to_numpy())
     print(f"video {direction}: along |error| median {np.median(a):.2f} px, p90 {np.percentile(a, 90):.2f} px")
     assert a.size >= 8
-    assert np.median(a) <= 2.0  # measured 1.3 (advance) and 1.7 px (retraction)
+    assert np.median(a) <= 1.2  # measured 0.78 (advance) and 0.73 px (retraction)
+    # every frame within 3 px but the one labelled "low confidence" (retraction frame 282, where
+    # the eye follows a faint point past a glint over the target disc; the tracker is 13 px short)
+    sure = e[(e.direction == direction) & ~e.note.fillna("").str.contains("low confidence")]
+    assert np.abs(sure.along.dropna()).max() <= 3.5, sure  # measured max 3.3 (advance), 2.1 px (retraction)
     across = np.abs(e[e.direction == direction].across.dropna().to_numpy())
     assert np.median(across) <= 1.5
