@@ -6,6 +6,11 @@ columns every 0.5 px across.  Each row's local background is taken from the
 band's outer columns on *either side separately* (a lateral brightness gradient
 does not shift the needle), so no full-resolution background image is needed.
 
+Where a needle-free view of the same scene exists (``reference``: the leading frames of a
+video, or the first needle frame beyond its tip for an image sequence), the band is read on
+the frame relative to it, so static scenery behind a faint tip (a dark target, grid lines, an
+old track) cancels and a glint stands out as brighter than the background.
+
 Across the needle, every row behind the tip is a *station*: its two needle edges
 are located where the darkness crosses half of the row's depth (each side
 against its own background), and the station centre is their midpoint.  A
@@ -15,7 +20,9 @@ rests on tens of stations instead of the few rows nearest the (blurred) end.
 
 Along the needle, the darkness integrated across the measured width gives the shaft
 contrast, the noise (quality) and the half-level point; the end itself is read on the
-*local axis* (the station line, +-``CENTRE_HALF_PX``): its darkness profile is fitted near
+*local axis* (a strip of +-``CENTRE_HALF_PX`` on the station line, moved row by row up to
+``POINT_HALF_PX`` off it where clearly darker: a bevel's point lies at one edge of the shaft):
+its darkness profile is fitted near
 the fall by a blurred, possibly fading end with the shaft level held
 (:func:`~needle_id.tracking.tipmodel.fit_end_local`), and the tip reported where
 ``FADE_FRACTION`` of the shaft's darkness is left (the visible end of a fading bevel tip;
@@ -49,7 +56,7 @@ FADE_FRACTION = 0.15
 #: scatter (standard deviation) of the fraction of the shaft's darkness left where the end of a fade
 #: is seen: 0.11 on the labels FADE_FRACTION was chosen on; enters ``TipEstimate.sd`` as
 #: ``FRACTION_SD * L`` beside the fit's statistical error (which alone covered 25-31 % of the
-#: labels at 1.96 sd; with this term 84 % of the tuned-on and 92 % of the held-out ones)
+#: labels at 1.96 sd; with this term 84 % of the tuned-on and 100 % of the held-out ones, 91 % of all)
 FRACTION_SD = 0.11
 #: the along-needle profile is the mean darkness of a strip this far either side of its centre [px]
 CENTRE_HALF_PX = 1.0
