@@ -74,8 +74,9 @@ class TrackerSettings:
     n_shape : int
         Shape samples per frame.
     reference : bool
-        In ``leading`` mode, read the sub-pixel tip on the frame minus the full-resolution
-        reference of the needle-free leading frames (static scenery behind the tip cancels).
+        Read the sub-pixel tip on the frame relative to a needle-free full-resolution reference
+        (static scenery behind the tip cancels): in ``leading`` mode the leading frames, in
+        ``none`` mode the first needle frame, for bands beyond its tip.
     """
 
     axis: str = "auto"
@@ -162,9 +163,10 @@ class TipTracker:
         self.width_w = self.settings.needle_width_px / self.f
         self.sigma = max(0.8, 0.35 * self.width_w)
         self.bg = BackgroundModel(scale_px=max(20.0, 8 * self.width_w))
-        #: full-resolution gray reference of the needle-free leading frames (``leading`` mode):
-        #: the sub-pixel tip is read on the frame minus this, so static scenery (a dark target,
-        #: an old track, box edges) behind a faint tip vanishes and a glint stands out as brighter
+        #: full-resolution gray reference: the needle-free leading frames (``leading`` mode) or the
+        #: first needle frame (``none`` mode, valid beyond its tip); the sub-pixel tip is read on the
+        #: frame relative to it, so static scenery (a dark target, an old track, grid lines) behind a
+        #: faint tip vanishes and a glint stands out as brighter
         self.ref_gray: np.ndarray | None = None
         self._ref_stack: list[np.ndarray] = []
         self._first_tip_s: float | None = None
@@ -416,7 +418,7 @@ class TipTracker:
             est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
                              lambda q: line.slope((q - o) / f), s_tip, st.needle_width_px, back_px=back,
                              ahead_px=max(36.0, 3 * st.needle_width_px), s_min=float(self._full(line.s0)),
-                             reference=ref)
+                             reference=self._reference(gray, s_tip - back - 2 * st.needle_width_px))
             s_tip, c_tip = est.s, est.c
         d_tip = s_tip - float(self._full(line.s1))
         lim = 3 * f + 2 * st.needle_width_px + est.taper  # a fading tip ends beyond the coarse one
