@@ -6,6 +6,11 @@ columns every 0.5 px across.  Each row's local background is taken from the
 band's outer columns on *either side separately* (a lateral brightness gradient
 does not shift the needle), so no full-resolution background image is needed.
 
+Where a needle-free view of the same scene exists (``reference``: the leading frames of a
+video, or the first needle frame beyond its tip for an image sequence), the band is read on
+the frame relative to it, so static scenery behind a faint tip (a dark target, grid lines, an
+old track) cancels and a glint stands out as brighter than the background.
+
 Across the needle, every row behind the tip is a *station*: its two needle edges
 are located where the darkness crosses half of the row's depth (each side
 against its own background), and the station centre is their midpoint.  A
@@ -15,7 +20,9 @@ rests on tens of stations instead of the few rows nearest the (blurred) end.
 
 Along the needle, the darkness integrated across the measured width gives the shaft
 contrast, the noise (quality) and the half-level point; the end itself is read on the
-*local axis* (the station line, +-``CENTRE_HALF_PX``): its darkness profile is fitted near
+*local axis* (a strip of +-``CENTRE_HALF_PX`` on the station line, moved row by row up to
+``POINT_HALF_PX`` off it where clearly darker: a bevel's point lies at one edge of the shaft):
+its darkness profile is fitted near
 the fall by a blurred, possibly fading end with the shaft level held
 (:func:`~needle_id.tracking.tipmodel.fit_end_local`), and the tip reported where
 ``FADE_FRACTION`` of the shaft's darkness is left (the visible end of a fading bevel tip;
@@ -34,7 +41,8 @@ import numpy as np
 
 from .tipmodel import cross_blur, fit_end_local
 
-__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX"]
+__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX",
+           "POINT_HALF_PX"]
 
 #: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
 BRIGHT_LIMIT = 0.15
@@ -48,10 +56,16 @@ FADE_FRACTION = 0.15
 #: scatter (standard deviation) of the fraction of the shaft's darkness left where the end of a fade
 #: is seen: 0.11 on the labels FADE_FRACTION was chosen on; enters ``TipEstimate.sd`` as
 #: ``FRACTION_SD * L`` beside the fit's statistical error (which alone covered 25-31 % of the
-#: labels at 1.96 sd; with this term 84 % of the tuned-on and 92 % of the held-out ones)
+#: labels at 1.96 sd; with this term 84 % of the tuned-on and 100 % of the held-out ones, 91 % of all)
 FRACTION_SD = 0.11
-#: the along-needle profile is the darkness within this distance of the local axis [px]
+#: the along-needle profile is the mean darkness of a strip this far either side of its centre [px]
 CENTRE_HALF_PX = 1.0
+#: ... and its centre may move up to this far off the axis, row by row, to the darkest strip of that
+#: width (a bevel's point lies at one edge of the shaft, or a glint covers the axis; 0: on the axis)
+POINT_HALF_PX = 1.5
+#: ... where it is darker than the on-axis strip by more than this many pixel noise levels (1-3 gave
+#: the same label errors within 0.03 px; the larger keeps the maximum of noisy strips off clean ends)
+POINT_NOISE_K = 3.0
 
 
 @dataclass(frozen=True)
@@ -120,7 +134,7 @@ def _row_median(a: np.ndarray) -> np.ndarray:
 
 
 def _band(image: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, ns: np.ndarray,
-          nc: np.ndarray, offs: np.ndarray) -> np.ndarray:
+          nc: np.ndarray, offs: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
     S = s[:, None] + ns[:, None] * offs[None, :]
     C = c[:, None] + nc[:, None] * offs[None, :]
     X, Y = to_image(S, C)
@@ -131,6 +145,11 @@ def _band(image: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, n
     y0 = int(np.clip(np.floor(np.min(Y)) - 2, 0, h - 1))
     y1 = int(np.clip(np.ceil(np.max(Y)) + 3, y0 + 1, h))
     crop = np.asarray(image[y0:y1, x0:x1], np.float32)
+    if reference is not None:
+        # the frame relative to the needle-free scene (a ratio: the scene's texture cancels under
+        # a lighting change too), times the scene's mean so grey levels keep their scale
+        ref = reference[y0:y1, x0:x1]
+        crop = crop * (np.float32(ref.mean()) / np.maximum(ref, np.float32(1.0)))
     return cv2.remap(crop, np.asarray(X - x0, np.float32), np.asarray(Y - y0, np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
 
@@ -168,10 +187,10 @@ def _edges(dark_l: np.ndarray, dark_r: np.ndarray, offs: np.ndarray, core: slice
 
 def _stations(img: np.ndarray, to_image: Callable, s: np.ndarray, c: np.ndarray, ns: np.ndarray,
               nc: np.ndarray, half: float, width_px: float, n_back: int, step: float,
-              s_min: float | None, lstep: float = 0.5):
+              s_min: float | None, lstep: float = 0.5, reference: np.ndarray | None = None):
     """Cross profiles of every band row: edges, centre, depth; median width behind the tip."""
     offs = np.arange(-half, half + 1e-9, lstep)
-    band = _band(img, to_image, s, c, ns, nc, offs)
+    band = _band(img, to_image, s, c, ns, nc, offs, reference)
     n_out = max(2, int(round(1.5 / lstep)))
     bg_l = _row_median(band[:, :n_out])
     bg_r = _row_median(band[:, -n_out:])
@@ -207,7 +226,7 @@ def _robust_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, deg: int, n_ite
 def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
                line_s: Callable[[np.ndarray], np.ndarray], slope_s: Callable[[np.ndarray], np.ndarray],
                s_tip: float, width_px: float, back_px: float = 30.0, ahead_px: float = 12.0,
-               s_min: float | None = None) -> TipEstimate:
+               s_min: float | None = None, reference: np.ndarray | None = None) -> TipEstimate:
     """Refine the tip near ``s_tip`` on the full-resolution gray ``image``.
 
     Parameters
@@ -226,6 +245,9 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
         Band length behind and ahead of the coarse tip [px of arc].
     s_min : float, optional
         First row where the needle is visible (stations stay behind it).
+    reference : ndarray, optional
+        Needle-free frame of the same scene (full resolution, float32): subtracted from the
+        band, so static scenery behind a faint tip (a dark target, an old track) cancels.
     """
     img = np.asarray(image)
     step = 0.5
@@ -242,7 +264,7 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     # a needle wider than announced (edges reaching the band border) gets a wider band
     half = float(np.ceil(width_px + 3.0))
     for _ in range(2):
-        st_ = _stations(img, to_image, s, c, ns, nc, half, width_px, n_back, step, s_min)
+        st_ = _stations(img, to_image, s, c, ns, nc, half, width_px, n_back, step, s_min, reference=reference)
         w_meas = st_[-1]
         if 0.5 * w_meas + 5.0 <= half or not np.isfinite(w_meas):
             break
@@ -263,7 +285,8 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     outer = np.zeros(m, bool)
     outer[:n_out], outer[-n_out:] = True, True
     resid = band[:, outer] - np.where(offs[outer] < 0, bg_l[:, None], bg_r[:, None])
-    noise = 1.4826 * _med(np.abs(resid)) * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
+    pix_noise = 1.4826 * _med(np.abs(resid))
+    noise = pix_noise * np.sqrt(w_meas + 4.0) * np.sqrt(lstep) + 1e-6
     # the level ahead of the needle (compression and blur leave a small offset)
     start = shaft.stop
     k_t = _half_crossing(profile, 0.5 * level, start, step)
@@ -305,8 +328,19 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     rows = np.nonzero(ok[: max(4, int(t) - int(2 * w_meas / step))])[0]
     sigma = cross_blur(offs - _med(centre[rows]), np.median(dark[rows], axis=0),
                        w_meas) if rows.size >= 4 else 1.0
+    if POINT_HALF_PX > 0:
+        # the darkest strip (2 CENTRE_HALF_PX wide) within POINT_HALF_PX of the axis, row by row: a
+        # bevel's point may lie at one edge of the shaft, off the extrapolated axis
+        k = max(1, int(round(CENTRE_HALF_PX / lstep)))
+        strip = cv2.blur(dark.astype(np.float32, copy=False), (2 * k + 1, 1), borderType=cv2.BORDER_REPLICATE)
+        near = np.abs(offs[None, :] - lat[:, None]) <= POINT_HALF_PX
+        best = np.where(near, strip, -np.inf).max(axis=1)
     on_axis = np.abs(offs[None, :] - lat[:, None]) <= CENTRE_HALF_PX
     prof_c = np.where(on_axis, dark, 0.0).sum(axis=1) / np.maximum(on_axis.sum(axis=1), 1)
+    if POINT_HALF_PX > 0:
+        # ... taken only where it is darker than the axis beyond the noise (the maximum of noisy
+        # strips would otherwise lengthen every end a little)
+        prof_c = np.where(best - prof_c > POINT_NOISE_K * pix_noise, best, prof_c)
     c_start = search_from
     lev_c = _med(prof_c[:c_start])
     kc = _half_crossing(prof_c, 0.5 * lev_c, c_start, step)
