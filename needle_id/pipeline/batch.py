@@ -32,7 +32,7 @@ from .catalogue import catalogue_records, create_catalogue, write_records
 from .executor import DaskExecutor, Executor, GraphJob, make_executor, run_jobs, stage_kind
 from .runner import StageOutcome
 
-__all__ = ["DatasetResult", "BatchRun", "run_batch", "read_dataset_list", "inner_executor"]
+__all__ = ["DatasetResult", "BatchRun", "run_batch", "read_dataset_list", "inner_executor", "INNER_PRIORITY"]
 
 
 @dataclass(frozen=True)
@@ -94,15 +94,22 @@ def _git_commit() -> str | None:
     return gc()
 
 
+#: Dask priority of inner tasks: above every stage task (see ``executor.stage_priorities``), since
+#: the task that sent them waits for them (seceded from its worker's thread).
+INNER_PRIORITY = 10 ** 6
+
+
 @contextlib.contextmanager
 def inner_executor() -> Iterator[Any]:
-    """Where a task sends its inner parallel work (e.g. the diagnosis candidates).
+    """Where a task sends its inner parallel work (e.g. the diagnosis candidates, the final fit's starts).
 
     On a Dask worker: a ``concurrent.futures`` executor on the same cluster; the
     task secedes from its worker's thread pool while it waits
     (``distributed.worker_client``), so the inner tasks can run on every worker,
-    this one included, without a deadlock.  Elsewhere (the in-process executor):
-    ``1``, i.e. one after the other in this process.
+    this one included, without a deadlock.  They get :data:`INNER_PRIORITY`: a
+    worker that frees up runs them before the next stage, so the waiting task
+    resumes soon.  Elsewhere (the in-process executor): ``1``, i.e. one after the
+    other in this process.
     """
     try:
         from distributed import get_worker, worker_client
@@ -111,8 +118,13 @@ def inner_executor() -> Iterator[Any]:
     except (ImportError, ValueError):
         yield 1
         return
+    from distributed.cfexecutor import ClientExecutor
+
+    class _Inner(ClientExecutor):
+        _allowed_kwargs = ClientExecutor._allowed_kwargs | {"priority"}
+
     with worker_client() as client:
-        yield client.get_executor(pure=False)
+        yield _Inner(client, pure=False, priority=INNER_PRIORITY)
 
 
 def _finish(ds: Any, cfg: Any, out_dir: Path, input_hash: str, git_commit: str | None,
@@ -229,28 +241,31 @@ def run_batch(datasets: Sequence[str | Path], pipeline: str | Path | None = None
     progress : bool
         Progress bars on stderr and the dashboard address.
     """
-    from ..data import open_dataset
-    from .config import load_pipeline
-    from .stages import build_stages
-
     if not datasets:
         raise NeedleIdError("batch: no dataset given")
     t0 = time.perf_counter()
-    cfg = load_pipeline(pipeline)
-    out_root = Path(out).resolve()
-    cat = Path(catalogue).resolve() if catalogue is not None else out_root / "catalogue.sqlite"
-    create_catalogue(cat)
-    commit = _git_commit()
+    own = executor is None
+    ex = make_executor(workers, scheduler) if own else executor
+    if isinstance(ex, DaskExecutor):
+        # first of all (in the background), so the workers spawn and import the stage code while
+        # this process imports it too and hashes the inputs
+        ex.start()
     jobs: list[GraphJob] = []
     early: dict[str, DatasetResult] = {}
     order: list[str] = []
     meta: dict[str, tuple[str, Path]] = {}
-    extra = dict(diagnose=True, diagnose_pipeline=None if pipeline is None else str(pipeline)) if diagnose else {}
-    own = executor is None
-    ex = make_executor(workers, scheduler) if own else executor
     try:
-        if isinstance(ex, DaskExecutor):
-            ex.start()          # now, so the workers import the stage code while this process hashes the inputs
+        from ..data import open_dataset
+        from .config import load_pipeline
+        from .stages import build_stages
+
+        cfg = load_pipeline(pipeline)
+        out_root = Path(out).resolve()
+        cat = Path(catalogue).resolve() if catalogue is not None else out_root / "catalogue.sqlite"
+        create_catalogue(cat)
+        commit = _git_commit()
+        extra = dict(diagnose=True, diagnose_pipeline=None if pipeline is None else str(pipeline)) \
+            if diagnose else {}
         for d in datasets:
             try:
                 ds = open_dataset(d)

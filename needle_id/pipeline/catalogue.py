@@ -20,11 +20,12 @@ import sqlite3
 from contextlib import closing
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
-
-import pandas as pd
+from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
 
 from ..errors import NeedleIdError
+
+if TYPE_CHECKING:  # pandas is imported where it is used: importing the batch code stays cheap
+    import pandas as pd
 
 __all__ = ["COLUMNS", "catalogue_records", "create_catalogue", "write_records", "read_catalogue", "parse_where",
            "table1_entries"]
@@ -175,6 +176,8 @@ def read_catalogue(path: str | Path, where: Mapping[str, str] | None = None) -> 
         sql += " WHERE " + " AND ".join(f"CAST({k} AS TEXT) = ?" if k not in ("value", "stderr")
                                         else f"{k} = ?" for k in where)
     sql += " ORDER BY dataset, pipeline, kind, parameter"
+    import pandas as pd
+
     try:
         with closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=60.0)) as con:
             return pd.read_sql(sql, con, params=list(where.values()))
@@ -188,6 +191,8 @@ def table1_entries(df: pd.DataFrame) -> list[dict]:
              "crack_exponent_m": "m", "youngs_modulus_Pa": "E_Pa", "stiffness_Ks_N_m2": "K_s_N_m2",
              "damping_Cs_Ns_m2": "C_s_Ns_m2", "cutting_rmse_N": "cutting_rmse_N",
              "deflection_rmse_m": "deflection_rmse_m"}
+    import pandas as pd
+
     entries = []
     for (ds, _pipe), g in df.groupby(["dataset", "pipeline"], sort=True):
         e: dict[str, Any] = {"tissue": ds}

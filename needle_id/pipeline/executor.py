@@ -24,6 +24,7 @@ workers is reported ``"failed"`` with the Dask error.
 from __future__ import annotations
 
 import os
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +34,7 @@ from .runner import (Stage, StageOutcome, _order, blocking_upstream, cached_outc
                      skipped_outcome, stage_key_of)
 
 __all__ = ["Executor", "DaskExecutor", "SyncExecutor", "make_executor", "GraphJob", "JobResult",
-           "run_jobs", "stage_kind", "default_workers"]
+           "run_jobs", "stage_kind", "stage_priorities", "STAGE_COST_S", "default_workers"]
 
 Progress = Callable[[str, str, str], None]
 
@@ -105,6 +106,22 @@ class SyncExecutor(Executor):
         return "Dask synchronous scheduler (in-process)"
 
 
+class _Starter(threading.Thread):
+    """Runs ``connect()`` in a thread; ``result`` is its value or exception after ``join()``."""
+
+    def __init__(self, connect: Callable[[], Any]) -> None:
+        super().__init__(name="needle-id-cluster-start", daemon=True)
+        self._connect = connect
+        self.result: Any = None
+        self.start()
+
+    def run(self) -> None:
+        try:
+            self.result = self._connect()
+        except BaseException as exc:  # re-raised in the thread that uses the client
+            self.result = exc
+
+
 class DaskExecutor(Executor):
     """A ``dask.distributed`` client on a local cluster or an existing scheduler.
 
@@ -144,48 +161,67 @@ class DaskExecutor(Executor):
         self._cluster: Any = None
         self._client: Any = None
         self._warm: list[Any] = []
+        self._starting: _Starter | None = None
+
+    def _connect(self) -> Any:
+        from distributed import Client, LocalCluster
+
+        import dask
+
+        from .worker import WORKER_ENV, WorkerSetup, _warm_up
+
+        if self.scheduler is not None:
+            client = Client(self.scheduler, timeout="30s")
+        else:
+            # The nanny's default environment sets MALLOC_TRIM_THRESHOLD_, which costs
+            # stage code 20-40 % more CPU in page faults (docs/scaling.md): ours has
+            # only the one-thread limits.
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV)}):
+                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
+                                             processes=self.processes, host=self.host,
+                                             dashboard_address=":8787" if self.dashboard else None)
+            client = Client(self._cluster)
+            # all workers up before the first tasks, or they queue on the first one
+            client.wait_for_workers(self.workers, timeout=120)
+        client.register_plugin(WorkerSetup(), name=WorkerSetup.name)
+        if self.warm_up:
+            # imports in every worker while the client still hashes inputs (futures kept
+            # until the first compute, so they are not cancelled)
+            self._warm = [client.submit(_warm_up, workers=[w], allow_other_workers=False,
+                                        pure=False, key=f"needle-id-warm-up-{w}")
+                          for w in client.scheduler_info()["workers"]]
+        return client
 
     @property
     def client(self) -> Any:
-        """The ``distributed.Client`` (started on first use)."""
+        """The ``distributed.Client`` (started on first use; waits for a :meth:`start` under way)."""
         if self._client is None:
-            from distributed import Client, LocalCluster
-
-            import dask
-
-            from .worker import WORKER_ENV, WorkerSetup, _warm_up
-
-            if self.scheduler is not None:
-                self._client = Client(self.scheduler, timeout="30s")
+            if self._starting is None:
+                self._client = self._connect()
             else:
-                # The nanny's default environment sets MALLOC_TRIM_THRESHOLD_, which costs
-                # stage code 20-40 % more CPU in page faults (docs/scaling.md): ours has
-                # only the one-thread limits.
-                with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV)}):
-                    self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
-                                                 processes=self.processes, host=self.host,
-                                                 dashboard_address=":8787" if self.dashboard else None)
-                self._client = Client(self._cluster)
-                # all workers up before the first tasks, or they queue on the first one
-                self._client.wait_for_workers(self.workers, timeout=120)
-            self._client.register_plugin(WorkerSetup(), name=WorkerSetup.name)
-            if self.warm_up:
-                # imports in every worker while the client still hashes inputs (futures kept
-                # until the first compute, so they are not cancelled)
-                self._warm = [self._client.submit(_warm_up, workers=[w], allow_other_workers=False,
-                                                  pure=False, key=f"needle-id-warm-up-{w}")
-                              for w in self._client.scheduler_info()["workers"]]
+                th, self._starting = self._starting, None
+                th.join()
+                if isinstance(th.result, BaseException):
+                    self.close()
+                    raise th.result
+                self._client = th.result
         return self._client
 
     def start(self) -> "DaskExecutor":
-        """Start (or connect to) the cluster now, e.g. so workers warm up while the client works."""
-        self.client
+        """Start (or connect to) the cluster in the background and return at once.
+
+        The workers spawn and import the stage code while this process goes on
+        (``needle-id batch`` hashes the inputs meanwhile); the first use of
+        :attr:`client` waits for them.
+        """
+        if self._client is None and self._starting is None:
+            self._starting = _Starter(self._connect)
         return self
 
     @property
     def started(self) -> bool:
-        """True once the client is connected."""
-        return self._client is not None
+        """True once the client is connected or connecting."""
+        return self._client is not None or self._starting is not None
 
     def compute(self, tasks: Mapping[str, Any],
                 on_done: Callable[[str, Any], None] | None = None) -> dict[str, Any]:
@@ -222,6 +258,11 @@ class DaskExecutor(Executor):
             f"Dask LocalCluster, {self.workers} worker thread(s)"
 
     def close(self) -> None:
+        if self._starting is not None:          # a start under way: let it finish, then close it all
+            th, self._starting = self._starting, None
+            th.join()
+            if not isinstance(th.result, BaseException):
+                self._client = th.result
         self._warm = []
         if self._client is not None:
             self._client.close(timeout=20)
@@ -260,6 +301,38 @@ def make_executor(workers: int | None = None, scheduler: str | None = None, *,
     if workers == 1:
         return SyncExecutor()
     return DaskExecutor(workers, dashboard=dashboard)
+
+
+#: Rough cost of a stage of each kind (s of one core, demo-sized dataset, quiet machine; only their
+#: ratios matter): the weights of the critical-path priorities of :func:`stage_priorities`.
+STAGE_COST_S: dict[str, float] = {"friction": 1.5, "relaxation": 1.0, "cutting": 1.1, "camera": 0.7,
+                                  "track": 3.0, "final-fit": 4.0, "validation": 6.0}
+#: Cost of a job's finish (report) task, and of a stage of any other kind.
+FINISH_COST_S, OTHER_COST_S = 1.0, 1.0
+#: Priority given up per job of a batch (s of estimated path): neighbouring datasets interleave,
+#: datasets far apart in the list run in list order (their reports and catalogue rows come in turn).
+JOB_PRIORITY_STEP_S = 1.0
+
+
+def stage_priorities(stages: Sequence[Stage], finish: bool = True, job_index: int = 0) -> dict[str, int]:
+    """Dask priority of each stage: the estimated length of the longest path from it to the job's end.
+
+    A stage that many others wait for, through long stages, starts first (the camera
+    and the force fits before the tracking, the tracking before a final fit), so the
+    last dataset of a batch does not end in a chain of single stages while other
+    workers idle.  Lengths are :data:`STAGE_COST_S` (tenths of a second);
+    ``job_index`` lowers them by :data:`JOB_PRIORITY_STEP_S` per job.  Priorities only
+    order tasks that are ready at the same time; results do not depend on them.
+    """
+    down: dict[str, list[str]] = {s.name: [] for s in stages}
+    for s in stages:
+        for d in s.depends_on:
+            down.setdefault(d, []).append(s.name)
+    path: dict[str, float] = {}
+    for s in reversed(_order(stages)):
+        after = max((path[d] for d in down[s.name]), default=FINISH_COST_S if finish else 0.0)
+        path[s.name] = STAGE_COST_S.get(stage_kind(s.name), OTHER_COST_S) + after
+    return {n: int(round(10 * (v - JOB_PRIORITY_STEP_S * job_index))) for n, v in path.items()}
 
 
 def stage_kind(name: str) -> str:
@@ -397,7 +470,8 @@ def run_jobs(jobs: Sequence[GraphJob], executor: Executor | None = None, *,
         if progress is not None:
             progress(label, name, status)
 
-    for job in jobs:
+    for index, job in enumerate(jobs):
+        prio = stage_priorities(job.stages, job.finish is not None, index)
         root = Path(job.out_dir).resolve() / "stages"
         root.mkdir(parents=True, exist_ok=True)
         kn: dict[str, StageOutcome] = {}
@@ -432,8 +506,9 @@ def run_jobs(jobs: Sequence[GraphJob], executor: Executor | None = None, *,
             while task_key in tasks:                  # the same content in two output folders
                 task_key, n = f"{st.name}-{key}-{n}", n + 1
             spec = _StageTask(st, key, folder, {d: kn[d] for d in st.depends_on if d in kn}, deps)
-            d = dask.delayed(_run_stage_task, pure=False)(spec, *[delayed_of[x] for x in deps],
-                                                          dask_key_name=task_key)
+            with dask.annotate(priority=prio[st.name]):
+                d = dask.delayed(_run_stage_task, pure=False)(spec, *[delayed_of[x] for x in deps],
+                                                              dask_key_name=task_key)
             delayed_of[st.name] = d
             tasks[task_key] = d
             owner[task_key] = (job.label, st.name)
@@ -442,9 +517,10 @@ def run_jobs(jobs: Sequence[GraphJob], executor: Executor | None = None, *,
         if job.finish is not None:
             names = tuple(pend)
             fkey = f"finish-{job.label}-{dask.base.tokenize(tuple(pend.values()), str(job.out_dir))}"
-            tasks[fkey] = dask.delayed(_run_finish_task, pure=False)(
-                _FinishTask(job.finish, dict(kn), names), *[delayed_of[x] for x in names],
-                dask_key_name=fkey)
+            with dask.annotate(priority=int(round(10 * (FINISH_COST_S - JOB_PRIORITY_STEP_S * index)))):
+                tasks[fkey] = dask.delayed(_run_finish_task, pure=False)(
+                    _FinishTask(job.finish, dict(kn), names), *[delayed_of[x] for x in names],
+                    dask_key_name=fkey)
             owner[fkey] = (job.label, "")
             finish_keys[job.label] = fkey
 

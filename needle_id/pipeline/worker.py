@@ -25,7 +25,12 @@ __all__ = ["WORKER_ENV", "WorkerSetup", "worker_setup"]
 #: fault in one by one: measured here, 93,000-194,000 minor faults and +20-40 % CPU per
 #: stage (tracking, relaxation) against under 4,000 faults in a plain process.
 WORKER_ENV: dict[str, str] = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-                              "NUMBA_NUM_THREADS": "1"}
+                              "NUMBA_NUM_THREADS": "1", "NEEDLE_ID_LOCAL_WORKER": "1"}
+
+#: Set in the worker processes of our own LocalCluster (``WORKER_ENV``): they may skip the
+#: interpreter's teardown when they close (see :func:`_exit_fast`).
+LOCAL_WORKER_MARK = "NEEDLE_ID_LOCAL_WORKER"
+_CLOSING = False
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3     # glibc mallopt parameters (malloc.h)
 _SETUP_DONE: dict[str, Any] | None = None
@@ -94,9 +99,43 @@ class WorkerSetup(WorkerPlugin):
     def setup(self, worker: Any) -> None:
         """Called by distributed when the plugin is registered or a worker starts."""
         worker_setup(on_worker=True)
+        if os.environ.get(LOCAL_WORKER_MARK) == "1":
+            import atexit
+
+            atexit.register(_exit_fast)
 
     def teardown(self, worker: Any) -> None:
-        """Nothing to release."""
+        """The worker closes: a worker of our own LocalCluster may then exit without teardown."""
+        global _CLOSING
+        from distributed.core import Status
+
+        # (also called when the plugin is only replaced: then the worker is not closing)
+        if getattr(worker, "status", None) in (Status.closing, Status.closing_gracefully, Status.closed):
+            _CLOSING = True
+
+
+def _exit_fast() -> None:
+    """Last ``atexit`` step of a local worker that closed normally: ``os._exit(0)``.
+
+    A closing worker holds nothing of value (every stage is committed to disk by its
+    task; results went to the client), yet the interpreter's teardown of a worker
+    that ran stages (freeing its heap, numba and LLVM, hundreds of modules) kept its
+    nanny waiting: measured here 2.4-3.9 s under load after the last ``atexit``
+    handler, hitting the nanny's 4 s kill timeout; a fixed cost at the end of every
+    batch.  Logs and standard streams are flushed first.  A worker that dies or
+    exits any other way is left alone.
+    """
+    if not _CLOSING:
+        return
+    import logging
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+    os._exit(0)
 
 
 def _warm_up() -> float:
