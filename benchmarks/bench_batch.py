@@ -11,13 +11,16 @@ Usage (from the repository root; ~10-20 min on a shared 2-core machine)::
 2. Fits them all, cold, three ways, each in a fresh process (which pays its own
    imports and cluster start): ``plain`` -- a sequential loop calling the runner's
    stage functions one after the other, no Dask, with a worker's thread limits;
-   ``w1`` -- ``run_batch`` on a 1-worker LocalCluster; ``w2`` -- on 2 workers.
+   ``w1`` -- ``run_batch`` on a 1-worker LocalCluster; ``w1t`` -- the same with the
+   worker a thread of the client process (``processes=False``); ``w2`` -- on 2 workers.
    The three are interleaved ``--repeats`` times (round r runs them in a rotated
    order) so that a change of load hits all of them; medians are printed, and the
    ratios within each round (paired) as well.
 3. For every run: wall time, the CPU time of the whole process tree (client,
    scheduler, workers; from ``RUSAGE_CHILDREN``), the load average before and
-   after, and per stage the wall and the CPU time of the thread that ran it.
+   after, per stage the wall and the CPU time of the thread that ran it, and where
+   the wall time goes (before the first stage starts, the stages, after the last
+   one, closing the cluster).
    CPU times hardly depend on the load; with them, the per-stage table says
    whether a stage costs the same inside a worker as in the plain loop, and the
    concurrency (sum of stage walls / batch wall) whether 2 workers overlap.
@@ -123,7 +126,7 @@ def make_datasets(work: Path, n: int) -> list[Path]:
 def plain_loop(datasets: list[Path], pipeline: Path, out: Path) -> list[tuple[str, float, float]]:
     """Every stage of every dataset, one after the other, no Dask (the pre-Dask runner).
 
-    Returns (stage, wall s, thread CPU s) of every stage.
+    Returns (stage, wall s, thread CPU s, start Unix time) of every stage.
     """
     from needle_id.data import open_dataset
     from needle_id.pipeline.batch import _finish, _input_hash
@@ -142,31 +145,34 @@ def plain_loop(datasets: list[Path], pipeline: Path, out: Path) -> list[tuple[st
         keys, outcomes = {}, {}
         for st in _order(stages):
             keys[st.name] = stage_key_of(st, keys)[0]
-            w, c = time.perf_counter(), time.thread_time()
+            t, w, c = time.time(), time.perf_counter(), time.thread_time()
             outcomes[st.name] = execute_stage(st, keys[st.name], o / "stages" / st.name, outcomes)
-            times.append((st.name, time.perf_counter() - w, time.thread_time() - c))
+            times.append((st.name, time.perf_counter() - w, time.thread_time() - c, t))
             assert outcomes[st.name].status == "done", outcomes[st.name].message
         res = _finish(ds, cfg, o, _input_hash(ds, stages), None, outcomes)
         write_records(out / "catalogue.sqlite", res["rows"])
     return times
 
 
-def batch(datasets: list[Path], pipeline: Path, out: Path, workers: int) -> dict:
-    """``run_batch`` on a ``workers``-worker LocalCluster: stage times and the task stream."""
+def batch(datasets: list[Path], pipeline: Path, out: Path, workers: int,
+          processes: bool = True) -> tuple[list, float]:
+    """``run_batch`` on a ``workers``-worker LocalCluster: stage times, and when ``run_batch`` returned.
+
+    ``processes=False``: the workers are threads of this process (``w1t``).
+
+    The executor is started by ``run_batch`` itself (in the background, first thing), as
+    ``needle-id batch`` does; nothing here waits for the cluster before that.
+    """
     from needle_id.pipeline import executor
     from needle_id.pipeline.batch import run_batch
     from needle_id.pipeline.executor import DaskExecutor
 
-    from distributed import get_task_stream
-
-    with DaskExecutor(workers=workers, dashboard=False) as ex:
-        with get_task_stream(ex.client) as ts:
-            run = run_batch(datasets, pipeline, out, executor=ex, progress=False)
+    with DaskExecutor(workers=workers, processes=processes, dashboard=False) as ex:
+        run = run_batch(datasets, pipeline, out, executor=ex, progress=False)
+        end = time.time()
         times = [t for v in ex.client.run(lambda: executor.TASK_TIMES).values() for t in v]
-    stream = [(ss["start"], ss["stop"]) for s in ts.data if not str(s.get("key", "")).startswith("needle-id-warm")
-              for ss in s.get("startstops", ()) if ss.get("action") == "compute"]
     assert run.ok, [d.errors for d in run.datasets]
-    return dict(times=times, stream=stream)
+    return times, end
 
 
 def demo_part(work: Path) -> dict:
@@ -233,25 +239,29 @@ def run_part(mode: str, args: argparse.Namespace, out: Path) -> dict:
 
 
 def part_main(args: argparse.Namespace) -> None:
+    t0 = time.time()
     datasets = make_datasets(args.work, args.n)
     pipe = args.work / "bench-pipeline.toml"
     if args.part == "plain":
         import cv2
 
         cv2.setNumThreads(1)                     # as in a Dask worker (needle_id.pipeline.worker)
-        print(json.dumps(dict(times=plain_loop(datasets, pipe, args.out), stream=[])))
+        times = plain_loop(datasets, pipe, args.out)
+        end = time.time()
     else:
-        print(json.dumps(batch(datasets, pipe, args.out, int(args.part[1:]))))
+        times, end = batch(datasets, pipe, args.out, int(args.part[1:2]), processes=not args.part.endswith("t"))
+    print(json.dumps(dict(times=times, t0=t0, end=end, exit=time.time())))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "needle-id-bench-batch")
     ap.add_argument("--n", type=int, default=4, help="number of datasets (>= 4)")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of plain, w1, w2")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of plain, w1, w1t, w2")
     ap.add_argument("--demo", action="store_true", help="also the demo fit on 2 workers (slow)")
+    ap.add_argument("--summary-from", type=Path, default=None, help="print the figures of a saved run")
     ap.add_argument("--demo-part", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--part", choices=("plain", "w1", "w2"), default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--part", choices=("plain", "w1", "w1t", "w2"), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -271,12 +281,16 @@ def main() -> None:
               + (": this run shares the CPU equally with every other busy session" if auto else ""))
     except OSError:
         pass
-    make_datasets(args.work, args.n)
-    (args.work / "bench-pipeline.toml").write_text(PIPELINE)
-    modes = ["plain", "w1", "w2"]
+    modes = ["plain", "w1", "w1t", "w2"]
     runs: dict[str, list[dict]] = {m: [] for m in modes}
-    for r in range(args.repeats):
-        for m in modes[r % 3:] + modes[:r % 3]:
+    if args.summary_from is not None:        # print the figures of an earlier run again
+        runs = json.loads(args.summary_from.read_text())
+        args.repeats = len(runs["plain"])
+    else:
+        make_datasets(args.work, args.n)
+        (args.work / "bench-pipeline.toml").write_text(PIPELINE)
+    for r in range(args.repeats if args.summary_from is None else 0):
+        for m in modes[r % len(modes):] + modes[:r % len(modes)]:
             d = run_part(m, args, args.work / f"{m}-r{r}")
             runs[m].append(d)
             st = d["times"]
@@ -284,13 +298,18 @@ def main() -> None:
                   f"({d['cpu'] / d['wall']:.2f} cores obtained), "
                   f"stages wall {sum(t[1] for t in st):6.1f} s / thread CPU {sum(t[2] for t in st):6.1f} s; "
                   f"load {d['load'][0]:.1f} -> {d['load'][1]:.1f}", flush=True)
+    if args.summary_from is None:
+        (args.work / "last-runs.json").write_text(json.dumps(runs))
+        print(f"  (runs saved in {args.work / 'last-runs.json'}; --summary-from prints them again)")
     wall = {m: median([d["wall"] for d in runs[m]]) for m in modes}
     cpu = {m: median([d["cpu"] for d in runs[m]]) for m in modes}
     paired_over = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["w1"], runs["plain"])]
     paired_speed = [a["wall"] / b["wall"] for a, b in zip(runs["w1"], runs["w2"])]
+    paired_over_t = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["w1t"], runs["plain"])]
     print(f"\nmedians over {args.repeats} rounds ({args.n} datasets, cold):")
     print(f"  plain sequential loop, no Dask:   wall {wall['plain']:7.1f} s   CPU {cpu['plain']:7.1f} s")
     print(f"  run_batch, LocalCluster 1 worker: wall {wall['w1']:7.1f} s   CPU {cpu['w1']:7.1f} s")
+    print(f"  run_batch, 1 worker thread (processes=False): wall {wall['w1t']:7.1f} s   CPU {cpu['w1t']:7.1f} s")
     print(f"  run_batch, LocalCluster 2 workers: wall {wall['w2']:6.1f} s   CPU {cpu['w2']:7.1f} s")
     print("  cores obtained (CPU / wall, median): " + ", ".join(
         f"{m} {median([d['cpu'] / d['wall'] for d in runs[m]]):.2f}" for m in modes))
@@ -299,18 +318,27 @@ def main() -> None:
     print(f"  Dask overhead, 1 worker vs plain loop (target <= 10 %): {100 * (wall['w1'] / wall['plain'] - 1):+.1f} % "
           f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_over)} %); "
           f"in CPU time {100 * (cpu['w1'] / cpu['plain'] - 1):+.1f} %")
-    for m in ("w2",):
+    print(f"  the same with the worker a thread of the client process: {100 * (wall['w1t'] / wall['plain'] - 1):+.1f} % "
+          f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_over_t)} %); "
+          f"in CPU time {100 * (cpu['w1t'] / cpu['plain'] - 1):+.1f} %")
+    print("  where the wall time goes (median s; from the start of the run's Python code, after the interpreter's"
+          " start-up): before the first stage | first stage start to last stage end | after it, to the result"
+          " (reports, catalogue) | cluster close and exit")
+    for m in modes:
+        ph = [(min(t[3] for t in d["times"]) - d["t0"], max(t[3] + t[1] for t in d["times"]) - min(t[3] for t in d["times"]),
+               d["end"] - max(t[3] + t[1] for t in d["times"]), d["exit"] - d["end"]) for d in runs[m]]
+        print(f"    {m:>5}: " + " | ".join(f"{median([p[i] for p in ph]):6.2f}" for i in range(4)))
+    for m in ("w1", "w1t", "w2"):
         conc = []
         for d in runs[m]:
-            if d["stream"]:
-                span = max(s for _, s in d["stream"]) - min(s for s, _ in d["stream"])
-                conc.append(sum(s - a for a, s in d["stream"]) / span)
-        if conc:
-            print(f"  2 workers, tasks running at once (task stream: sum of task times / span): "
-                  f"{', '.join(f'{c:.2f}' for c in conc)}")
+            st = d["times"]
+            span = max(t[3] + t[1] for t in st) - min(t[3] for t in st)
+            conc.append(sum(t[1] for t in st) / span)
+        print(f"  {m}: stages running at once (sum of stage walls / first start to last end): "
+              f"{', '.join(f'{c:.2f}' for c in conc)}")
     print(f"  load average now {os.getloadavg()[0]:.1f}")
     print("\nper stage kind, median over datasets, insertions and rounds: wall s | thread CPU s")
-    print(f"  {'stage':>11}  {'plain':>13}  {'1 worker':>13}  {'2 workers':>13}  CPU w1/plain")
+    print(f"  {'stage':>11}  {'plain':>13}  {'1 worker':>13}  {'1 w. thread':>13}  {'2 workers':>13}  CPU w1/plain")
     kinds = sorted({kind(t[0]) for t in runs["plain"][0]["times"]})
     for k in kinds:
         cells, c = [], {}
@@ -318,7 +346,7 @@ def main() -> None:
             ts = [t for d in runs[m] for t in d["times"] if kind(t[0]) == k]
             c[m] = median([t[2] for t in ts])
             cells.append(f"{median([t[1] for t in ts]):5.2f} | {c[m]:5.2f}")
-        print(f"  {k:>11}  {cells[0]:>13}  {cells[1]:>13}  {cells[2]:>13}  {c['w1'] / c['plain']:.2f}")
+        print(f"  {k:>11}  " + "  ".join(f"{x:>13}" for x in cells) + f"  {c['w1'] / c['plain']:.2f}")
     if args.demo:
         res = subprocess.run([sys.executable, __file__, "--demo-part", "--work", str(args.work)], cwd=ROOT,
                              capture_output=True, text=True, check=True)

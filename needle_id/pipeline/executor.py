@@ -177,9 +177,11 @@ class DaskExecutor(Executor):
             # stage code 20-40 % more CPU in page faults (docs/scaling.md): ours has
             # only the one-thread limits.
             with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV)}):
+                # (thread workers talk to the scheduler in memory: no host to listen on)
+                where = dict(host=self.host) if self.processes else {}
                 self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
-                                             processes=self.processes, host=self.host,
-                                             dashboard_address=":8787" if self.dashboard else None)
+                                             processes=self.processes,
+                                             dashboard_address=":8787" if self.dashboard else None, **where)
             client = Client(self._cluster)
             # all workers up before the first tasks, or they queue on the first one
             client.wait_for_workers(self.workers, timeout=120)
@@ -386,9 +388,9 @@ class _StageTask:
         self.stage, self.key, self.folder, self.known, self.deps = stage, key, folder, known, deps
 
 
-#: (stage name, wall s, CPU s of the task's thread) of every stage this process ran as a
-#: task; read by ``benchmarks/bench_batch.py`` (``client.run``) to compare stage CPU times.
-TASK_TIMES: list[tuple[str, float, float]] = []
+#: (stage name, wall s, CPU s of the task's thread, start as Unix time) of every stage this process
+#: ran as a task; read by ``benchmarks/bench_batch.py`` (``client.run``) to compare stage CPU times.
+TASK_TIMES: list[tuple[str, float, float, float]] = []
 
 
 def _run_stage_task(task: _StageTask, *pending: StageOutcome) -> StageOutcome:
@@ -403,9 +405,9 @@ def _run_stage_task(task: _StageTask, *pending: StageOutcome) -> StageOutcome:
         return hit
     upstream = dict(task.known)
     upstream.update(zip(task.deps, pending))
-    w, c = time.perf_counter(), time.thread_time()
+    t, w, c = time.time(), time.perf_counter(), time.thread_time()
     out = execute_stage(task.stage, task.key, task.folder, upstream)
-    TASK_TIMES.append((task.stage.name, time.perf_counter() - w, time.thread_time() - c))
+    TASK_TIMES.append((task.stage.name, time.perf_counter() - w, time.thread_time() - c, t))
     return out
 
 
