@@ -96,3 +96,18 @@ def test_a_local_worker_exits_fast_only_when_it_is_closing(monkeypatch, status, 
     monkeypatch.setattr("logging.shutdown", lambda: None)
     worker._exit_fast()
     assert exits == ([0] if closing else [])
+
+
+def _runtime_config() -> dict:
+    import dask
+
+    from needle_id.pipeline.worker import QUIET_RUNTIME
+
+    return {k: dask.config.get(k) for k in QUIET_RUNTIME}
+
+
+def test_the_local_cluster_runs_with_the_quiet_runtime(cluster):
+    from needle_id.pipeline.worker import QUIET_RUNTIME
+
+    # Dask's default background work (profiler, 20 ms tick, monitors) cost 4.2 % of a core, these 1.0 %
+    assert list(cluster.client.run(_runtime_config).values()) == [QUIET_RUNTIME, QUIET_RUNTIME]

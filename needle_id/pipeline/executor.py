@@ -168,21 +168,22 @@ class DaskExecutor(Executor):
 
         import dask
 
-        from .worker import WORKER_ENV, WorkerSetup, _warm_up
+        from .worker import QUIET_RUNTIME, WORKER_ENV, WorkerSetup, _warm_up
 
         if self.scheduler is not None:
             client = Client(self.scheduler, timeout="30s")
         else:
             # The nanny's default environment sets MALLOC_TRIM_THRESHOLD_, which costs
-            # stage code 20-40 % more CPU in page faults (docs/scaling.md): ours has
-            # only the one-thread limits.
-            with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV)}):
+            # stage code 20-40 % more CPU in page faults (docs/scaling.md): ours has only the
+            # one-thread limits; and Dask's background work is slowed to what seconds-long
+            # tasks need (QUIET_RUNTIME; scheduler, nannies and workers read it as they start).
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV), **QUIET_RUNTIME}):
                 # (thread workers talk to the scheduler in memory: no host to listen on)
                 where = dict(host=self.host) if self.processes else {}
                 self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
                                              processes=self.processes,
                                              dashboard_address=":8787" if self.dashboard else None, **where)
-            client = Client(self._cluster)
+                client = Client(self._cluster)
             # all workers up before the first tasks, or they queue on the first one
             client.wait_for_workers(self.workers, timeout=120)
         client.register_plugin(WorkerSetup(), name=WorkerSetup.name)

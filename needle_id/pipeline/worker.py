@@ -16,7 +16,7 @@ from typing import Any
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-__all__ = ["WORKER_ENV", "WorkerSetup", "worker_setup"]
+__all__ = ["WORKER_ENV", "QUIET_RUNTIME", "WorkerSetup", "worker_setup"]
 
 #: Environment of the local cluster's worker processes (set before they start): one
 #: thread for the BLAS libraries and numba, as distributed's default, but not its
@@ -26,6 +26,18 @@ __all__ = ["WORKER_ENV", "WorkerSetup", "worker_setup"]
 #: stage (tracking, relaxation) against under 4,000 faults in a plain process.
 WORKER_ENV: dict[str, str] = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                               "NUMBA_NUM_THREADS": "1", "NEEDLE_ID_LOCAL_WORKER": "1"}
+
+#: Dask configuration of our own LocalCluster (scheduler, nannies and workers take it when they
+#: start): its background work slowed to what seconds-long stage tasks need.  Measured here
+#: (a 15 s busy task on a 1-worker cluster, loaded machine): distributed's defaults cost 4.2 %
+#: of a core beside the task (client process 2.1 s, worker 2.0 s per 100 s), these 1.0 %.
+#: The statistical profiler (a stack sample every 10 ms) feeds only the dashboard's profile
+#: page; the event-loop tick, system and memory monitors poll 25, 4 and 10 times less often
+#: (the memory limits still act within a second).
+QUIET_RUNTIME: dict[str, object] = {"distributed.worker.profile.enabled": False,
+                                    "distributed.admin.tick.interval": "500ms",
+                                    "distributed.admin.system-monitor.interval": "2s",
+                                    "distributed.worker.memory.monitor-interval": "1s"}
 
 #: Set in the worker processes of our own LocalCluster (``WORKER_ENV``): they may skip the
 #: interpreter's teardown when they close (see :func:`_exit_fast`).
