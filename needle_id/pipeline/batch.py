@@ -101,7 +101,7 @@ INNER_PRIORITY = 10 ** 6
 
 @contextlib.contextmanager
 def inner_executor() -> Iterator[Any]:
-    """Where a task sends its inner parallel work (e.g. the diagnosis candidates, the final fit's starts).
+    """Where a task sends its inner parallel work (e.g. the diagnosis candidates).
 
     On a Dask worker: a ``concurrent.futures`` executor on the same cluster; the
     task secedes from its worker's thread pool while it waits
