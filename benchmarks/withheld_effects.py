@@ -65,6 +65,7 @@ from needle_id.data.rig.synth import experiment_rng, motion_plan, plan_profile, 
 from needle_id.data.rig.truth import Truth, truth_from_dict  # noqa: E402
 from needle_id.data.rig.protocol import ExperimentSpec  # noqa: E402
 from needle_id.diagnose import implemented_effects, run_diagnosis  # noqa: E402
+from needle_id.diagnose.evidence import FORCE_STREAMS, StreamSeries, pooled_floor  # noqa: E402
 from needle_id.diagnose.model_adapter import ModelSpec, refit  # noqa: E402
 from needle_id.identify.problem import DeflectionMeasurement, InsertionCondition  # noqa: E402
 from needle_id.model import InsertionProfile, RotationSchedule, SimulationSettings, simulate  # noqa: E402
@@ -230,8 +231,15 @@ def _profile(truth: Truth, run: Run) -> InsertionProfile:
     return plan_profile(motion_plan(truth, spec))
 
 
-def _insertion(truth: Truth, case: Case, run: Run, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """One tracked insertion (depth, deflection) [m] with the case's withheld effect."""
+def _insertion(truth: Truth, case: Case, run: Run, k: int, noise: bool = True) -> dict[str, np.ndarray]:
+    """One insertion with the case's withheld effect: every stream the recording has.
+
+    Returns ``d``, ``w`` (tracked depth and deflection [m]), ``depth_error_m`` (the camera's
+    tip depth minus the robot's depth at the frame's time stamp, at ``d``), and against
+    ``robot_m`` (the robot's depth on the frame grid) the base force/torque ``Fx_N``,
+    ``Fy_N``, ``Mz_Nm`` with the sensor's noise.  ``noise=False``: no tracking/sensor noise
+    (the per-trial tissue scatter stays), for the detectability check.
+    """
     eid = f"{run.condition.name}-r{k}"
     rng = experiment_rng(case.seed, "withheld/" + eid)
     tissue = trial_tissue(truth, case.seed, eid)
@@ -257,37 +265,98 @@ def _insertion(truth: Truth, case: Case, run: Run, k: int) -> tuple[np.ndarray, 
     d_true = np.arange(0.0, 1e-3 * DEPTH_MM + 1e-12, FRAME_STEP_M)           # a frame per 0.6 mm of tip travel
     t = np.interp(d_true, x[keep], res.time_s[keep])
     w = np.interp(d_true, x[keep], res.tip_deflection_m[keep]) - res.tip_deflection_m[0]   # from the entry point
-    d = np.interp(t + case.clock_s, res.time_s, x) if case.clock_s else d_true
+    robot = np.interp(t + case.clock_s, res.time_s, x) if case.clock_s else d_true   # robot depth at the stamp
+    cam_d, w_cam = d_true, w
     if case.rotation_rad:
         c, s = math.cos(case.rotation_rad), math.sin(case.rotation_rad)
-        d, w = c * d - s * w, s * d + c * w
-    d, w = (1 + case.scale_xy[0]) * d, (1 + case.scale_xy[1]) * w
-    return d, w + rng.normal(0.0, TRACKING_NOISE_M, w.size)
+        cam_d, w_cam = c * d_true - s * w, s * d_true + c * w
+    cam_d, w_cam = (1 + case.scale_xy[0]) * cam_d, (1 + case.scale_xy[1]) * w_cam
+    sd = TRACKING_NOISE_M if noise else 0.0
+    cam_d = cam_d + rng.normal(0.0, sd, cam_d.size)
+    w_cam = w_cam + rng.normal(0.0, sd, w_cam.size)
+    # the deflection is labelled with the camera's depth, or the robot's when the clock case reads it
+    d = robot if case.clock_s else cam_d
+    out = dict(d=d, w=w_cam, depth_error_m=cam_d - robot, robot_m=d_true)
+    # one sensor sample per grid point (no averaging over the 1 kHz samples: conservative)
+    fn, tn = (truth.ft.force_noise_N, truth.ft.torque_noise_Nm) if noise else (0.0, 0.0)
+    for col, sig in (("Fx_N", fn), ("Fy_N", fn), ("Mz_Nm", tn)):
+        out[col] = np.interp(d_true, x[keep], np.asarray(getattr(res, col))[keep]) + rng.normal(0.0, sig, t.size)
+    return out
 
 
 def generate(case: Case, truth: Truth | None = None,
-             runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT)
-             ) -> tuple[list[DeflectionMeasurement], dict[str, str]]:
-    """Measured conditions (mean over repeats on a 1 mm grid from 3 mm) and their roles."""
+             runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), noise: bool = True,
+             with_streams: bool = False):
+    """Measured conditions (mean over repeats on a 1 mm grid from 3 mm) and their roles.
+
+    ``with_streams``: also the other streams (``StreamSeries``: the depth stream on the
+    deflection's grid, the base forces on a 1 mm robot-depth grid 3-97 mm, clear of the
+    robot's acceleration phases) as a third return value.
+    """
     truth = truth or phantom_truth(case.phantom)
-    meas, roles = [], {}
+    meas, roles, streams = [], {}, []
+    force_grid = np.arange(3e-3, 1e-3 * DEPTH_MM - 3e-3 + 1e-12, 1e-3)
     for role, group in zip(("calibration", "validation"), runs):
         for run in group:
-            reps = [_insertion(truth, case, run, k) for k in range(1, run.repeats + 1)]
-            meas.append(DeflectionMeasurement.from_repeats(run.condition, reps, 1e-3, 3e-3))
+            reps = [_insertion(truth, case, run, k, noise) for k in range(1, run.repeats + 1)]
+            m = DeflectionMeasurement.from_repeats(run.condition, [(r["d"], r["w"]) for r in reps], 1e-3, 3e-3)
+            meas.append(m)
             roles[run.condition.name] = role
-    return meas, roles
+            streams.append(StreamSeries.from_repeats("depth_error_m", run.condition,
+                                                     [(r["d"], r["depth_error_m"]) for r in reps], m.depth_m))
+            for col in FORCE_STREAMS:
+                streams.append(StreamSeries.from_repeats(col, run.condition, [(r["robot_m"], r[col]) for r in reps],
+                                                         force_grid))
+    return (meas, roles, streams) if with_streams else (meas, roles)
+
+
+def _null_case(case: Case) -> Case:
+    """The same dataset (phantom, seed, per-trial scatter) with the withheld effect switched off."""
+    return dataclasses.replace(case, options={}, per_trial={}, torsion_time_s=None, friction_scale=1.0, slip_mm=None,
+                               scale_xy=(0.0, 0.0), rotation_rad=0.0, clock_s=0.0)
+
+
+def detectability(case: Case, truth: Truth, runs, floors: dict[str, float]) -> dict[str, float]:
+    """Per stream: RMS of (effect-on minus effect-off truth, noise-free means) over its pooled repeat spread.
+
+    The same insertions (phantom, seed, per-trial tissue scatter) are simulated with and
+    without the withheld effect, without tracking or sensor noise; a ratio above 1 means the
+    effect moves that stream by more than its repeat spread at this protocol (for the
+    deflection before any refit: a K_s/C_s refit may still absorb it).
+    """
+    if case.truth == "none":
+        return {}
+    on_m, _, on_s = generate(case, truth, runs, noise=False, with_streams=True)
+    off_m, _, off_s = generate(_null_case(case), truth, runs, noise=False, with_streams=True)
+    out: dict[str, float] = {}
+    d = [np.interp(a.depth_m, b.depth_m, b.deflection_m) - a.deflection_m for a, b in zip(on_m, off_m)]
+    out["deflection"] = float(np.sqrt(np.mean(np.concatenate(d) ** 2))) / floors["deflection"]
+    for name in ("depth_error_m", *FORCE_STREAMS):
+        a_ = [x for x in on_s if x.stream == name]
+        b_ = [x for x in off_s if x.stream == name]
+        d = [np.interp(a.grid_m, b.grid_m, b.mean) - a.mean for a, b in zip(a_, b_)]
+        out[name] = float(np.sqrt(np.mean(np.concatenate(d) ** 2))) / floors[name] if floors.get(name) else math.nan
+    return out
 
 
 # ---- fit and blind diagnosis ------------------------------------------------------------------
 
 def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: int = 2, effects=None,
-             runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), n_second: int = 1
-             ) -> dict[str, Any]:
-    """Generate the case, fit K_s and C_s blind, run the diagnosis; the verdict against ``case.expect``."""
+             runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), n_second: int = 1,
+             streams: bool = True, detect: bool = True) -> dict[str, Any]:
+    """Generate the case, fit K_s and C_s blind, run the diagnosis; the verdict against ``case.expect``.
+
+    ``streams``: score the candidates jointly on the depth stream and the base forces as
+    well as the deflection (default); ``detect``: also simulate the same insertions
+    without the effect and report, per stream, whether the effect is detectable in
+    principle (:func:`detectability`).
+    """
     t0 = time.perf_counter()
     truth = truth or phantom_truth(case.phantom)
-    meas, roles = generate(case, truth, runs)
+    meas, roles, series = generate(case, truth, runs, with_streams=True)
+    floors = {"deflection": float(np.sqrt(np.mean(np.concatenate([m.std_m for m in meas]) ** 2)))}
+    floors.update({n: pooled_floor([x for x in series if x.stream == n]) for n in ("depth_error_m", *FORCE_STREAMS)})
+    det = detectability(case, truth, runs, floors) if detect else {}
     t_data = time.perf_counter() - t0
     spec = ModelSpec(truth.needle_params(), base_tissue, FREE,
                      SimulationSettings(n_modes=FIT_MODES, step_m=2e-4, stepping="fixed"), truth.template_params())
@@ -301,26 +370,40 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: in
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         d = run_diagnosis(spec, values, bounds, meas, roles, effects or implemented_effects(), workers=workers,
-                          name=case.name, n_second=n_second)
+                          name=case.name, n_second=n_second, streams=series if streams else ())
     a = d.attribution
     ranked = [c.name for c in a.singles if c.status == "ok"]
+    # some stream's held-out base RMSE beyond its pooled repeat spread (the diagnosis' "gap" in its own words)
+    excess = {"deflection": a.base.heldout_rmse_m / a.noise_floor_m}
+    for sname in a.streams:
+        fl = {x.condition.name: x.grid_m.size for x in series if x.stream == sname
+              and roles[x.condition.name] == "validation"}
+        num = sum(n * a.base.stream_rmse[sname][k] ** 2 for k, n in fl.items())
+        excess[sname] = math.sqrt(num / sum(fl.values())) / a.stream_floors[sname]
     if a.best_single:
         verdict = a.best_single
     else:
-        # the diagnosis' own words: inside the noise floor pooled over the held-out conditions, or a gap left
-        verdict = NOGAP if not a.base.heldout_rmse_m > a.noise_floor_m else UNEXPLAINED
+        verdict = NOGAP if not max(excess.values()) > 1.0 else UNEXPLAINED
     if case.expect == ():
         right = a.best_single is None
     elif case.expect == ("not explained",):
         right = verdict == UNEXPLAINED
     else:
         right = verdict in case.expect
+    # detectable in principle: the effect moves some stream by more than its repeat spread (effect on vs off)
+    detectable = (max(det.values()) > 1.0) if det else None
+    # counted on detectability: an effect no stream can see is rightly answered by claiming nothing
+    right_detectable = (a.best_single is None) if detectable is False and case.expect not in ((), ("not explained",)) \
+        else right
     closed = {n: 100 * a.stats[n]["gap_closed"] for n in case.expect if n in a.stats}
     dw = d.slices["depth_window"]
     dw = dw[dw["role"] == "validation"].sort_values("rmse_m", ascending=False)
     worst_window = str(dw["slice"].iloc[0]) if len(dw) else ""
-    visible = bool(a.base.heldout_rmse_m > a.noise_floor_m or a.best_single)
-    return dict(case=case.name, truth=case.truth, visible=visible, expect=list(case.expect), form=case.form, differs=case.differs,
+    visible = bool(max(excess.values()) > 1.0 or a.best_single)
+    return dict(case=case.name, truth=case.truth, visible=visible, detectable=detectable, detect=det,
+                right_detectable=bool(right_detectable),
+                excess=excess, stream_gaps=dict(a.stream_gaps),
+                expect=list(case.expect), form=case.form, differs=case.differs,
                 verdict=verdict, right=bool(right), ranked=ranked[:4], first=ranked[0] if ranked else None,
                 best_pair=a.best_pair, gap_mm=1e3 * a.heldout_gap_m, floor_mm=1e3 * a.noise_floor_m,
                 closed_pct=max(closed.values()) if closed else None,
@@ -356,22 +439,45 @@ def scores(results: list[dict[str, Any]]) -> dict[str, Any]:
     ooc = [r for r in results if r["truth"].startswith("ooc")]
     closed = [r["closed_pct"] if r["closed_pct"] is not None else 0.0 for r in eff if r["right"]]
     vis = [r for r in eff if r["visible"]]
+    det = [r for r in eff if r.get("detectable")]
+    und = [r for r in eff if r.get("detectable") is False]
     return dict(effect_right=f"{sum(r['right'] for r in eff)}/{len(eff)}",
                 effect_right_where_visible=f"{sum(r['right'] for r in vis)}/{len(vis)}",
+                effect_right_where_detectable=f"{sum(r['right'] for r in det)}/{len(det)}",
+                not_detectable=[(r["case"], r["verdict"]) for r in und],
+                right_counting_not_detectable_as_nothing=f"{sum(r.get('right_detectable', r['right']) for r in eff)}"
+                                                         f"/{len(eff)}",
                 invisible=[r["case"] for r in eff if not r["visible"]],
                 none_right=f"{sum(r['right'] for r in none)}/{len(none)}",
                 mean_closed_pct=float(np.mean(closed)) if closed else float("nan"),
                 ooc=[(r["case"], r["verdict"], r["worst_window"]) for r in ooc])
 
 
+def detect_table(results: list[dict[str, Any]]) -> str:
+    """Per effect dataset and stream: effect-on minus effect-off truth over the repeat spread."""
+    names = ("deflection", "depth_error_m", *FORCE_STREAMS)
+    out = ["| dataset | " + " | ".join(names) + " | detectable in principle | answer |",
+           "|---" * (len(names) + 3) + "|"]
+    for r in results:
+        if not r.get("detect"):
+            continue
+        cells = [f"{r['detect'].get(n, float('nan')):.2g}" for n in names]
+        out.append(f"| {r['case']} | " + " | ".join(cells) + f" | {'yes' if r['detectable'] else 'no'} | "
+                   f"{r['verdict']} |")
+    return "\n".join(out)
+
+
 def table(results: list[dict[str, Any]]) -> str:
     """Per dataset: answer, first-ranked candidate, gap and gap closed."""
-    out = ["| dataset | form differs | visible | answer | right | first ranked | held-out gap beyond noise [mm] | "
-           "closed by the right effect | worst held-out depth window | s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| dataset | form differs | visible | answer | right | first ranked | held-out deflection gap beyond "
+           "noise [mm] | joint gap per stream [noise units] | closed by the right effect | worst held-out depth "
+           "window | s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         cp = f"{r['closed_pct']:.0f} %" if r["closed_pct"] is not None else "-"
         out.append(f"| {r['case']} | {'yes' if r['differs'] else ''} | {'yes' if r['visible'] else 'no'} | {r['verdict']} | {'yes' if r['right'] else 'NO'}"
-                   f" | {r['first']} | {r['gap_mm']:.3f} (floor {r['floor_mm']:.3f}) | {cp} | {r['worst_window']} | "
+                   f" | {r['first']} | {r['gap_mm']:.3f} (floor {r['floor_mm']:.3f}) | "
+                   f"{', '.join(f'{k[:5]} {v:.2g}' for k, v in r.get('stream_gaps', {}).items() if v > 0) or '-'} | "
+                   f"{cp} | {r['worst_window']} | "
                    f"{r['seconds']:.0f} |")
     return "\n".join(out)
 
@@ -384,6 +490,8 @@ def main(argv: list[str] | None = None) -> int:
                          "nominal upstream")
     ap.add_argument("--upstream", choices=("identified", "nominal"), default=None)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--deflection-only", action="store_true",
+                    help="score candidates on the tip deflection only (the method before the joint streams)")
     ap.add_argument("--json", default=None, help="write every result here (after each dataset)")
     ap.add_argument("--workdir", default=None, help="folder for the upstream raw records (default: a temp dir)")
     args = ap.parse_args(argv)
@@ -410,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
                 tu = time.perf_counter()
                 ups[case.phantom] = upstream_tissue(truth, 100 + case.phantom, mode, Path(tmp.name))
                 print(f"upstream of phantom {case.phantom} ({mode}): {time.perf_counter() - tu:.0f} s", flush=True)
-            r = run_case(case, ups[case.phantom], truth, workers=args.workers)
+            r = run_case(case, ups[case.phantom], truth, workers=args.workers, streams=not args.deflection_only)
             results.append(r)
             print(f"[{i + 1}/{len(cases)}] {case.name}: {r['verdict']} ({'right' if r['right'] else 'WRONG'}; "
                   f"first {r['first']}, gap {r['gap_mm']:.3f} mm, closed {r['closed_pct']}) {r['seconds']:.0f} s, "
@@ -424,6 +532,9 @@ def main(argv: list[str] | None = None) -> int:
     print(confusion(results))
     print()
     print(table(results))
+    print()
+    print("detectability (RMS of effect-on minus effect-off truth / pooled repeat spread, per stream):")
+    print(detect_table(results))
     print()
     print("targets:", json.dumps(scores(results), default=float))
     return 0

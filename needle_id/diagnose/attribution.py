@@ -30,7 +30,7 @@ from .localise import rms
 from .model_adapter import ModelSpec, refit
 
 __all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "held_at_bounds",
-           "IDENTIFY_HINTS"]
+           "joint_gap", "joint_score", "IDENTIFY_HINTS"]
 
 #: the experiment that would identify an effect the insertions cannot pin down
 IDENTIFY_HINTS = {
@@ -73,6 +73,11 @@ class CandidateResult:
         condition -> predicted deflection [m] on the measurement grid.
     n_calls : int
     seconds : float
+    stream_rss, stream_n : dict
+        Other streams (:mod:`~needle_id.diagnose.evidence`): calibration residual sum of squares
+        (SI unit squared) and points, per stream.
+    stream_rmse : dict
+        stream -> condition -> RMSE of that stream (every condition).
     """
 
     name: str
@@ -94,6 +99,10 @@ class CandidateResult:
     identifiability: dict[str, str] = field(default_factory=dict)
     n_calls: int = 0
     seconds: float = 0.0
+    stream_rss: dict[str, float] = field(default_factory=dict)
+    stream_n: dict[str, int] = field(default_factory=dict)
+    stream_rmse: dict[str, dict[str, float]] = field(default_factory=dict)
+    stream_residuals: dict[tuple[str, str], np.ndarray] = field(default_factory=dict, repr=False)
 
 
 def _choices(effects: Sequence[Effect]) -> list[dict[str, float]]:
@@ -105,19 +114,26 @@ def _choices(effects: Sequence[Effect]) -> list[dict[str, float]]:
 
 def fit_candidate(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence[DeflectionMeasurement],
                   roles: Mapping[str, str], start: Mapping[str, float],
-                  bounds: Mapping[str, tuple[float, float]], max_nfev: int = 60) -> CandidateResult:
+                  bounds: Mapping[str, tuple[float, float]], max_nfev: int = 60, streams: Sequence[Any] = (),
+                  weights: Mapping[str, float] | None = None) -> CandidateResult:
     """Refit one candidate on the calibration conditions and predict every condition.
 
-    Never raises: a failing fit returns ``status="failed"`` with the reason.
+    ``streams`` (StreamSeries of every condition) are fitted jointly on the calibration
+    conditions with ``weights`` (see :func:`~needle_id.diagnose.model_adapter.refit`) and
+    predicted on all.  Never raises: a failing fit returns ``status="failed"`` with the reason.
     """
     t0 = time.perf_counter()
     name = "+".join(e.name for e in effects) or "base"
     names = tuple(e.name for e in effects)
     try:
         cal = [m for m in measurements if roles[m.condition.name] == "calibration"]
+        weights = dict(weights or {})
+        streams = [x for x in streams if weights.get(x.stream, 0.0) > 0]
+        cal_s = [x for x in streams if roles.get(x.condition.name) == "calibration"]
         best = None
         for fixed in _choices(effects):
-            jf, model = refit(spec, effects, cal, start, bounds, fixed=fixed, max_nfev=max_nfev)
+            jf, model = refit(spec, effects, cal, start, bounds, fixed=fixed, max_nfev=max_nfev, streams=cal_s,
+                              weights=weights)
             if best is None or jf.rss_m2 < best[0].rss_m2:
                 best = (jf, model)
         jf, model = best
@@ -131,6 +147,13 @@ def fit_candidate(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequ
         val = [m for m in measurements if roles[m.condition.name] == "validation"]
         hr = rms(np.concatenate([m.deflection_m - preds[m.condition.name] for m in val])) if val else float("nan")
         hf = rms(np.array([per[m.condition.name]["final_error_m"] for m in val])) if val else float("nan")
+        srmse: dict[str, dict[str, float]] = {}
+        sres: dict[tuple[str, str], np.ndarray] = {}
+        for x in streams:
+            r_ = x.mean - model.predict_stream(vals, jf.values, x.condition, x.stream, x.grid_m)
+            srmse.setdefault(x.stream, {})[x.condition.name] = rms(r_)
+            if roles.get(x.condition.name) == "calibration":
+                sres[(x.stream, x.condition.name)] = r_
         k = len(spec.free) + sum(len(e.parameters) for e in effects)
         msg = jf.message if not jf.success else ""
         if jf.at_bounds:
@@ -139,7 +162,9 @@ def fit_candidate(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequ
                                stderr=jf.stderr, at_bounds=jf.at_bounds, k=k, n_points=jf.n_points,
                                rss_m2=jf.rss_m2, rmse_cal_m=math.sqrt(jf.rss_m2 / jf.n_points),
                                per_condition=per, heldout_rmse_m=hr, heldout_final_m=hf, predictions=preds,
-                               n_calls=model.n_calls, seconds=time.perf_counter() - t0)
+                               n_calls=model.n_calls, seconds=time.perf_counter() - t0,
+                               stream_rss=dict(jf.stream_rss), stream_n=dict(jf.stream_n), stream_rmse=srmse,
+                               stream_residuals=sres)
     except Exception as exc:  # a failing candidate must not stop the others
         return CandidateResult(name=name, effects=names, status="failed",
                                message=f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=2)}",
@@ -166,8 +191,14 @@ class Attribution:
         Effective number of independent calibration residuals.
     noise_floor_m, heldout_gap_m : float
         Held-out RMS repeat spread (pooled) and the base's held-out gap beyond the
-        noise, condition by condition (:func:`heldout_gap`).
+        noise, condition by condition (:func:`heldout_gap`), of the tip deflection.
     messages : list of str
+    streams : tuple of str
+        Other streams scored jointly (empty: deflection only).
+    stream_floors, stream_gaps, stream_neff : dict
+        Per stream (``"deflection"`` included when streams are used): pooled held-out
+        repeat spread (SI), the base's held-out gap beyond the noise in units of that
+        spread, and the effective number of independent calibration residuals.
     """
 
     base: CandidateResult
@@ -180,6 +211,10 @@ class Attribution:
     noise_floor_m: float
     heldout_gap_m: float
     messages: list[str]
+    streams: tuple[str, ...] = ()
+    stream_floors: dict[str, float] = field(default_factory=dict)
+    stream_gaps: dict[str, float] = field(default_factory=dict)
+    stream_neff: dict[str, float] = field(default_factory=dict)
 
     def get(self, name: str | None) -> CandidateResult | None:
         """The candidate called ``name``."""
@@ -224,17 +259,86 @@ def held_at_bounds(c: CandidateResult, effects: Mapping[str, Effect]) -> tuple[s
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class _Joint:
+    """The other streams' noise model: held-out floors per condition, pooled floors, n_eff."""
+
+    floors: dict[str, dict[str, tuple[float, int]]]     # stream -> held-out condition -> (floor, points)
+    phi: dict[str, float]                               # stream -> pooled held-out floor (deflection included)
+    neff: dict[str, float]                              # stream -> effective calibration residuals
+
+    @property
+    def streams(self) -> tuple[str, ...]:
+        return tuple(self.floors)
+
+
+def _stream_gap(c: CandidateResult, stream: str, floors: Mapping[str, tuple[float, int]]) -> float:
+    r = c.stream_rmse.get(stream, {})
+    num = sum(n * max(r[k] ** 2 - f * f, 0.0) for k, (f, n) in floors.items() if k in r)
+    den = sum(n for k, (_, n) in floors.items() if k in r)
+    return math.sqrt(num / den) if den else 0.0
+
+
+def _stream_rmse(c: CandidateResult, stream: str, floors: Mapping[str, tuple[float, int]]) -> float:
+    r = c.stream_rmse.get(stream, {})
+    num = sum(n * r[k] ** 2 for k, (_, n) in floors.items() if k in r)
+    den = sum(n for k, (_, n) in floors.items() if k in r)
+    return math.sqrt(num / den) if den else 0.0
+
+
+def joint_gap(c: CandidateResult, floors: Mapping[str, tuple[float, int]], joint: _Joint | None) -> float:
+    """Held-out gap beyond the noise: of the deflection [m], or over all streams in noise units.
+
+    With other streams, ``Z = sqrt(sum_s (G_s / phi_s)^2)``: each stream's condition-by-condition
+    gap (:func:`heldout_gap`) in units of its own pooled held-out repeat spread ``phi_s``.
+    """
+    g = heldout_gap(c, floors)
+    if not joint or not joint.floors:
+        return g
+    z2 = (g / joint.phi["deflection"]) ** 2
+    for s_ in joint.streams:
+        z2 += (_stream_gap(c, s_, joint.floors[s_]) / joint.phi[s_]) ** 2
+    return math.sqrt(z2)
+
+
+def joint_score(c: CandidateResult, floors: Mapping[str, tuple[float, int]], joint: _Joint | None) -> float:
+    """Ranking score: held-out RMSE of the deflection [m], or over all streams in noise units."""
+    if not joint or not joint.floors:
+        return c.heldout_rmse_m
+    z2 = (c.heldout_rmse_m / joint.phi["deflection"]) ** 2
+    for s_ in joint.streams:
+        z2 += (_stream_rmse(c, s_, joint.floors[s_]) / joint.phi[s_]) ** 2
+    return math.sqrt(z2)
+
+
+def _joint_loglik(c: CandidateResult, n_eff: float, joint: _Joint | None) -> float:
+    ll = _loglik(c.rss_m2, c.n_points, n_eff)
+    for s_ in (joint.streams if joint else ()):
+        if c.stream_n.get(s_):
+            ll += _loglik(max(c.stream_rss[s_], 1e-300), c.stream_n[s_], joint.neff[s_])
+    return ll
+
+
 def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapping[str, tuple[float, int]],
-             min_gap_fraction: float, alpha: float, held: tuple[str, ...] | None = None) -> dict:
-    ll, ll0 = _loglik(c.rss_m2, c.n_points, n_eff), _loglik(ref.rss_m2, ref.n_points, n_eff)
-    aic, bic = 2 * c.k - 2 * ll, c.k * math.log(n_eff) - 2 * ll
-    aic0, bic0 = 2 * ref.k - 2 * ll0, ref.k * math.log(n_eff) - 2 * ll0
+             min_gap_fraction: float, alpha: float, held: tuple[str, ...] | None = None,
+             joint: _Joint | None = None) -> dict:
+    ll, ll0 = _joint_loglik(c, n_eff, joint), _joint_loglik(ref, n_eff, joint)
+    n_tot = n_eff + (sum(joint.neff.values()) if joint else 0.0)
+    aic, bic = 2 * c.k - 2 * ll, c.k * math.log(n_tot) - 2 * ll
+    aic0, bic0 = 2 * ref.k - 2 * ll0, ref.k * math.log(n_tot) - 2 * ll0
     df = max(c.k - ref.k, 1)
     lr = max(2 * (ll - ll0), 0.0)
     p = float(stats.chi2.sf(lr, df))
     red = ref.heldout_rmse_m - c.heldout_rmse_m
-    gap_ref, gap_c = heldout_gap(ref, floors), heldout_gap(c, floors)
+    gap_ref, gap_c = joint_gap(ref, floors, joint), joint_gap(c, floors, joint)
     closed = (gap_ref - gap_c) / gap_ref if gap_ref > 0 else 0.0
+    per_stream = {}
+    if joint and joint.floors:
+        g0, g1 = heldout_gap(ref, floors), heldout_gap(c, floors)
+        per_stream["deflection"] = (g0 / joint.phi["deflection"], g1 / joint.phi["deflection"])
+        for s_ in joint.streams:
+            per_stream[s_] = (_stream_gap(ref, s_, joint.floors[s_]) / joint.phi[s_],
+                              _stream_gap(c, s_, joint.floors[s_]) / joint.phi[s_])
     reasons = []
     if gap_ref <= 0:
         reasons.append("no held-out gap beyond the noise floor to explain")
@@ -249,7 +353,9 @@ def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Map
         reasons.append(f"{', '.join(held)} at a bound")
     return dict(reference=ref.name, aic=aic, bic=bic, delta_aic=aic - aic0, delta_bic=bic - bic0, lr_stat=lr,
                 lr_df=df, lr_p=p, heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
-                reason="; ".join(reasons) if reasons else "significant")
+                reason="; ".join(reasons) if reasons else "significant", gap_ref=gap_ref, gap=gap_c,
+                score_reduction=joint_score(ref, floors, joint) - joint_score(c, floors, joint),
+                stream_gaps=per_stream)
 
 
 def _intervals(c: CandidateResult, effects: Mapping[str, Effect], inflate: float) -> CandidateResult:
@@ -275,7 +381,7 @@ def _intervals(c: CandidateResult, effects: Mapping[str, Effect], inflate: float
 def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence[DeflectionMeasurement],
               roles: Mapping[str, str], start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
               *, workers: int | cf.Executor = 2, alpha: float = 0.01, min_gap_fraction: float = 0.2, n_second: int = 3,
-              max_nfev: int = 60, equivalent_gap: float = 0.1,
+              max_nfev: int = 60, equivalent_gap: float = 0.1, streams: Sequence[Any] = (),
               progress: Callable[[str], None] | None = None) -> Attribution:
     """Refit the base and every candidate, rank them, then forward-select a second effect.
 
@@ -297,15 +403,35 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     equivalent_gap : float
         Significant candidates closing at least the first-ranked one's fraction of the held-out gap minus
         this are held-out equivalent to it; among them the best BIC (calibration evidence) is the best single.
+    streams : sequence of StreamSeries, optional
+        Other evidence of the same conditions (:mod:`~needle_id.diagnose.evidence`: the depth stream,
+        base forces).  Then every candidate is refitted on all streams jointly (each weighted by its
+        own pooled repeat spread), the likelihood is the sum of the streams' likelihoods, and the
+        held-out gap and the ranking are taken over all streams in units of their own noise floors
+        (docs/diagnosis.md, section 3).  A stream without a repeat spread is left out.
     """
     msgs: list[str] = []
     by_name = {e.name: e for e in effects}
     val = [m for m in measurements if roles[m.condition.name] == "validation"]
     floor = rms(np.concatenate([m.std_m for m in val])) if val else float("nan")
     floors = {m.condition.name: (rms(m.std_m), int(m.depth_m.size)) for m in val}
+    from .evidence import by_stream, pooled_floor
+
+    cal_names = {n for n, r in roles.items() if r == "calibration"}
+    val_names = {n for n, r in roles.items() if r == "validation"}
+    sig_w = rms(np.concatenate([m.std_m for m in measurements if m.condition.name in cal_names]))
+    weights: dict[str, float] = {}
+    grouped = by_stream([x for x in streams if x.condition.name in roles])
+    for sname, xs in grouped.items():
+        sc, sv = pooled_floor(xs, cal_names), pooled_floor(xs, val_names)
+        if sc > 0 and sv > 0 and sig_w > 0:
+            weights[sname] = sig_w / sc
+        else:
+            msgs.append(f"stream {sname!r} left out of the joint score: no repeat spread to weigh it by")
+    use = [x for x in streams if x.stream in weights and x.condition.name in roles]
 
     def run_all(groups: list[tuple[Effect, ...]]) -> list[CandidateResult]:
-        args = [(spec, g, measurements, roles, start, bounds, max_nfev) for g in groups]
+        args = [(spec, g, measurements, roles, start, bounds, max_nfev, use, weights) for g in groups]
         if not isinstance(workers, cf.Executor) and workers <= 1:
             out = []
             for a in args:
@@ -334,12 +460,23 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         raise RuntimeError(f"the base model refit failed: {base.message}")
     n_eff = _neff_of(base, measurements, roles)
     inflate = math.sqrt(base.n_points / n_eff)
+    joint = None
+    if weights:
+        from .structure import effective_sample_size
+
+        jf = {s_: {x.condition.name: (rms(x.std), int(x.grid_m.size)) for x in grouped[s_]
+                   if x.condition.name in val_names} for s_ in weights}
+        phi = {s_: pooled_floor(grouped[s_], val_names) for s_ in weights}
+        phi["deflection"] = floor
+        ne = {s_: max(sum(effective_sample_size(r_) for (st, _), r_ in base.stream_residuals.items() if st == s_),
+                      3.0) for s_ in weights}
+        joint = _Joint(jf, phi, ne)
     stats_: dict[str, dict] = {}
     for c in singles:
         if c.status != "ok":
             msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
             continue
-        stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name))
+        stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name), joint)
         if c.at_bounds:
             pars = {p.name: p for p in by_name[c.name].parameters} if c.name in by_name else {}
             at_null = [n for n in c.at_bounds if n in pars
@@ -353,7 +490,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                             f"({', '.join(f'{n} = {c.values[n]:.4g}' for n in held)}): the refit is held there, so "
                             f"the data do not support the effect within its bounds, or it stands in for another effect")
     singles = [_intervals(c, by_name, inflate) if c.status == "ok" else c for c in singles]
-    ranked = sorted(singles, key=lambda c: (c.status != "ok", -(base.heldout_rmse_m - c.heldout_rmse_m)
+    s0 = joint_score(base, floors, joint)
+    ranked = sorted(singles, key=lambda c: (c.status != "ok", -(s0 - joint_score(c, floors, joint))
                                             if c.status == "ok" else 0))
     sig = [c for c in ranked if c.status == "ok" and stats_[c.name]["significant"]]
     if sig:
@@ -380,14 +518,21 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             if c.status != "ok":
                 msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
                 continue
-            stats_[c.name] = _compare(c, b, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name))
-        pairs.sort(key=lambda c: (c.status != "ok", c.heldout_rmse_m if c.status == "ok" else 0))
+            stats_[c.name] = _compare(c, b, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name),
+                                      joint)
+        pairs.sort(key=lambda c: (c.status != "ok", joint_score(c, floors, joint) if c.status == "ok" else 0))
         ok = [c for c in pairs if c.status == "ok" and stats_[c.name]["significant"]]
         best_pair = ok[0].name if ok else None
     gap = heldout_gap(base, floors) if val else float("nan")
+    sg: dict[str, float] = {}
+    if joint:
+        sg["deflection"] = gap / floor if floor > 0 else float("nan")
+        sg.update({s_: _stream_gap(base, s_, joint.floors[s_]) / joint.phi[s_] for s_ in joint.streams})
     return Attribution(base=base, singles=tuple(ranked), pairs=tuple(pairs), stats=stats_,
                        best_single=best_single, best_pair=best_pair, n_eff=n_eff, noise_floor_m=floor,
-                       heldout_gap_m=gap, messages=msgs)
+                       heldout_gap_m=gap, messages=msgs, streams=joint.streams if joint else (),
+                       stream_floors=dict(joint.phi) if joint else {}, stream_gaps=sg,
+                       stream_neff=dict(joint.neff) if joint else {})
 
 
 def _neff_of(base: CandidateResult, measurements: Sequence[DeflectionMeasurement],

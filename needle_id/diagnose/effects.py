@@ -7,7 +7,10 @@ effect acts through up to three hooks, each the identity at the null value:
 ``settings``  -- numerical or modelling choices of :class:`SimulationSettings`;
 ``tissue``    -- a change of :class:`TissueParams` (e.g. friction during insertion);
 ``observe``   -- a map from the simulated tip path ``(depth, deflection)`` to what
-                 the camera reports (measurement effects).
+                 the camera reports (measurement effects);
+``depth_error`` -- what the effect does to the depth stream: the camera's tracked
+                 tip depth minus the robot's logged depth at the frame time, per
+                 point of the true tip path (zero for the base model).
 
 Effects that need new physics in the simulator kernel are listed with
 ``status="pending"`` and their planned form, so asking for them gives a clear
@@ -90,6 +93,10 @@ def _same_curve(values: Mapping[str, float], velocity_m_s: float, curve: Curve) 
     return curve
 
 
+def _no_depth_error(values: Mapping[str, float], velocity_m_s: float, curve: Curve) -> NDArray:
+    return np.zeros_like(np.asarray(curve[0], float))
+
+
 @dataclass(frozen=True)
 class Effect:
     """A named candidate extension of the base model.
@@ -125,6 +132,8 @@ class Effect:
         default=_same_settings, repr=False)
     tissue: Callable[[Mapping[str, float], TissueParams], TissueParams] = field(default=_same_tissue, repr=False)
     observe: Callable[[Mapping[str, float], float, Curve], Curve] = field(default=_same_curve, repr=False)
+    depth_error: Callable[[Mapping[str, float], float, Curve], NDArray] = field(default=_no_depth_error,
+                                                                                  repr=False)
 
     def __post_init__(self) -> None:
         if not 1 <= len(self.parameters) <= 3:
@@ -164,6 +173,22 @@ def _rotation_observe(values: Mapping[str, float], velocity_m_s: float, curve: C
 
 def _clock_observe(values: Mapping[str, float], velocity_m_s: float, curve: Curve) -> Curve:
     return curve[0] + velocity_m_s * float(values["clock_offset_s"]), curve[1]
+
+
+# depth stream (camera tip depth - robot depth at the frame's time stamp), on the true path (d, w)
+def _scale_depth(values: Mapping[str, float], velocity_m_s: float, curve: Curve) -> NDArray:
+    return float(values["camera_scale_error"]) * np.asarray(curve[0], float)
+
+
+def _rotation_depth(values: Mapping[str, float], velocity_m_s: float, curve: Curve) -> NDArray:
+    th = float(values["camera_rotation_rad"])
+    d, w = np.asarray(curve[0], float), np.asarray(curve[1], float)
+    return (np.cos(th) - 1.0) * d - np.sin(th) * w
+
+
+def _clock_depth(values: Mapping[str, float], velocity_m_s: float, curve: Curve) -> NDArray:
+    # the robot's depth is read tau late: at constant velocity it leads the camera's by V tau
+    return np.full(np.asarray(curve[0]).shape, -velocity_m_s * float(values["clock_offset_s"]))
 
 
 def _modes_settings(values: Mapping[str, float], s: SimulationSettings) -> SimulationSettings:
@@ -247,18 +272,19 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
     Effect("camera_scale", "measurement (camera)",
            "the camera's mm/px is off by a factor (1 + s): tracked depth and deflection are both scaled",
            (EffectParameter("camera_scale_error", "1", (-0.15, 0.15), 0.0, "relative scale error s", 0.03),),
-           f"{_DOC}#camera_scale", observe=_scale_observe),
+           f"{_DOC}#camera_scale", observe=_scale_observe, depth_error=_scale_depth),
     Effect("camera_rotation", "measurement (camera)",
            "the insertion axis assumed by the tracker is rotated by theta in the image plane: "
            "(d, w) -> (d cos theta - w sin theta, d sin theta + w cos theta); also the rigid part of a "
            "base misalignment (needle and robot axis turned together)",
            (EffectParameter("camera_rotation_rad", "rad", (-0.1, 0.1), 0.0, "axis rotation theta", 0.01),),
-           f"{_DOC}#camera_rotation", observe=_rotation_observe),
+           f"{_DOC}#camera_rotation", observe=_rotation_observe,
+           depth_error=_rotation_depth),
     Effect("clock_offset", "measurement (camera-robot clock)",
            "depth assigned from the robot at a camera time off by tau: the tracked path is shifted by "
            "V tau along the depth axis (velocity-dependent)",
            (EffectParameter("clock_offset_s", "s", (-0.5, 0.5), 0.0, "clock offset tau", 0.05),),
-           f"{_DOC}#clock_offset", observe=_clock_observe),
+           f"{_DOC}#clock_offset", observe=_clock_observe, depth_error=_clock_depth),
     # 10. numerical / modelling choices
     Effect("mode_count", "numerical (Galerkin modes)",
            "two more Galerkin modes than the fit used (capped at the kernel's maximum)",

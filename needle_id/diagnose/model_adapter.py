@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -93,6 +93,31 @@ class ExtendedModel:
         ok = np.concatenate([[True], np.diff(d) > 0])
         return np.interp(np.asarray(depth_m, float), d[ok], w[ok])
 
+    def predict_stream(self, values: Sequence[float], eff_values: Mapping[str, float],
+                       condition: InsertionCondition, stream: str, grid_m: NDArray) -> NDArray:
+        """Predicted value of another stream (:mod:`~needle_id.diagnose.evidence`) on ``grid_m``.
+
+        ``depth_error_m``: the effects' depth error on the true tip path, placed at the
+        tracker's depth (the effects' ``observe`` chain); zero for the base model.
+        Forces and torque: the simulation's carrier force against the robot depth
+        (measurement effects do not touch the force sensor).
+        """
+        res = self.simulate(values, eff_values, condition)
+        x = np.maximum.accumulate(res.depth_m)
+        keep = np.concatenate([[True], np.diff(x) > 0])
+        g = np.asarray(grid_m, float)
+        if stream == "depth_error_m":
+            curve = (x[keep], res.tip_deflection_m[keep])
+            err = np.zeros_like(curve[0])
+            for e in self.effects:
+                err = err + e.depth_error(eff_values, condition.velocity_m_s, curve)
+            for e in self.effects:
+                curve = e.observe(eff_values, condition.velocity_m_s, curve)
+            d = np.maximum.accumulate(curve[0])
+            ok = np.concatenate([[True], np.diff(d) > 0])
+            return np.interp(g, d[ok], err[ok])
+        return np.interp(g, x[keep], np.asarray(getattr(res, stream))[keep])
+
 
 @dataclass(frozen=True, eq=False)
 class JointFit:
@@ -126,11 +151,14 @@ class JointFit:
     success: bool
     message: str
     residuals_m: NDArray = field(repr=False, default_factory=lambda: np.empty(0))
+    stream_rss: dict[str, float] = field(default_factory=dict)
+    stream_n: dict[str, int] = field(default_factory=dict)
 
 
 def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[DeflectionMeasurement],
           start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
-          fixed: Mapping[str, float] | None = None, max_nfev: int = 60) -> tuple[JointFit, ExtendedModel]:
+          fixed: Mapping[str, float] | None = None, max_nfev: int = 60, streams: Sequence[Any] = (),
+          weights: Mapping[str, float] | None = None) -> tuple[JointFit, ExtendedModel]:
     """Fit the free tissue fields and the continuous effect parameters on ``calibration``.
 
     Parameters
@@ -147,6 +175,11 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
         Values of the discrete effect parameters (switches), held fixed.
     max_nfev : int
         Function-evaluation budget.
+    streams : sequence of StreamSeries, optional
+        Calibration series of other streams (:mod:`~needle_id.diagnose.evidence`), fitted jointly.
+    weights : mapping, optional
+        stream -> factor turning its residual into deflection-equivalent metres
+        (``sigma_deflection / sigma_stream``, the ratio of the pooled repeat spreads).
     """
     fixed = dict(fixed or {})
     model = ExtendedModel(spec, effects)
@@ -166,22 +199,38 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
         ev.update({p.name: float(x[nt + i]) * p.typical for i, p in enumerate(cont)})
         return [math.exp(v) for v in x[:nt]], ev
 
+    weights = dict(weights or {})
+    n_defl = int(sum(m.depth_m.size for m in calibration))
+
     def resid(x: NDArray) -> NDArray:
         vals, ev = unpack(x)
-        return np.concatenate([model.predict(vals, ev, m.condition, m.depth_m) - m.deflection_m
-                               for m in calibration])
+        parts = [model.predict(vals, ev, m.condition, m.depth_m) - m.deflection_m for m in calibration]
+        parts += [weights.get(s.stream, 0.0) * (model.predict_stream(vals, ev, s.condition, s.stream, s.grid_m)
+                                                - s.mean) for s in streams]
+        return np.concatenate(parts)
 
     res = least_squares(resid, x0, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0,
                         max_nfev=max_nfev, xtol=1e-8, ftol=1e-10)
     vals, ev = unpack(res.x)
     values = dict(zip(spec.free, vals))
     values.update(ev)
-    r = np.asarray(res.fun)
+    r_all = np.asarray(res.fun)
+    srss: dict[str, float] = {}
+    sn: dict[str, int] = {}
+    i0 = n_defl
+    for s_ in streams:
+        m_ = s_.grid_m.size
+        w_ = weights.get(s_.stream, 0.0)
+        if w_ > 0:
+            srss[s_.stream] = srss.get(s_.stream, 0.0) + float(np.sum((r_all[i0:i0 + m_] / w_) ** 2))
+            sn[s_.stream] = sn.get(s_.stream, 0) + m_
+        i0 += m_
+    r = r_all[:n_defl]
     n, k = r.size, res.x.size
     stderr: dict[str, float | None] = {name: None for name in values}
     try:
         jtj_inv = np.linalg.inv(res.jac.T @ res.jac)
-        s2 = float(r @ r) / max(n - k, 1)
+        s2 = float(r_all @ r_all) / max(r_all.size - k, 1)
         sd = np.sqrt(np.clip(np.diag(jtj_inv) * s2, 0, None))
         for i, f in enumerate(spec.free):
             stderr[f] = float(values[f] * sd[i])
@@ -193,5 +242,5 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     at = tuple(n for i, n in enumerate(names) if min(res.x[i] - lo[i], hi[i] - res.x[i]) < 0.01 * (hi[i] - lo[i]))
     return JointFit(values=values, stderr=stderr, rss_m2=float(r @ r), n_points=int(n), at_bounds=at,
                     n_calls=model.n_calls, success=bool(res.success), message=str(res.message),
-                    residuals_m=r), model
+                    residuals_m=r, stream_rss=srss, stream_n=sn), model
 

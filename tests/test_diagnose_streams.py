@@ -1,0 +1,121 @@
+"""Joint scoring over streams: the depth stream and the base forces beside the tip deflection.
+
+The truth is simulated with half the step of the fitted model and another K_s, C_s,
+three noisy repeats per condition.  The withheld effects are chosen so that the tip
+deflection alone cannot attribute them (its noise is large against what they do to
+it), while another stream can: a camera scale error in the depth stream (camera tip
+depth against the robot's depth), a changed insertion friction in the base force Fx.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from needle_id.diagnose import CATALOGUE, run_diagnosis
+from needle_id.diagnose.evidence import FORCE_STREAMS, StreamSeries
+from needle_id.diagnose.model_adapter import ExtendedModel, ModelSpec
+from needle_id.errors import ParameterError
+from needle_id.identify.problem import DeflectionMeasurement, InsertionCondition
+from needle_id.model import SimulationSettings
+from needle_id.params import needle_preset, tissue_preset
+
+FREE = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
+CAL = (InsertionCondition("v10", 0.010, 0.05), InsertionCondition("v30", 0.030, 0.05))
+VAL = (InsertionCondition("v05", 0.005, 0.05), InsertionCondition("v20", 0.020, 0.05))
+NOISE = {"deflection": 2e-4, "depth_error_m": 2e-5, "Fx_N": 5e-3, "Fy_N": 5e-3, "Mz_Nm": 5e-5}
+
+
+def _needle():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return needle_preset("brachytherapy-18G")
+
+
+def synth(truth_effects: dict[str, dict[str, float]], seed: int = 0):
+    needle, tissue = _needle(), tissue_preset("gelatin")
+    true_tissue = dataclasses.replace(tissue, stiffness_Ks_N_m2=1.1 * tissue.stiffness_Ks_N_m2)
+    truth = ModelSpec(needle, true_tissue, FREE, SimulationSettings(n_modes=3, step_m=2.5e-4, stepping="fixed"))
+    fitted = ModelSpec(needle, tissue, FREE, SimulationSettings(n_modes=3, step_m=5e-4, stepping="fixed"))
+    eff = tuple(CATALOGUE[n] for n in truth_effects)
+    ev = {k: v for d in truth_effects.values() for k, v in d.items()}
+    tm = ExtendedModel(truth, eff)
+    vals = [getattr(true_tissue, f) for f in FREE]
+    rng = np.random.default_rng(seed)
+    grid = np.arange(3e-3, 0.049, 1e-3)
+    meas, streams = [], []
+    for c in CAL + VAL:
+        w = tm.predict(vals, ev, c, grid)
+        meas.append(DeflectionMeasurement.from_repeats(
+            c, [(grid, w + NOISE["deflection"] * rng.standard_normal(grid.size)) for _ in range(3)], 1e-3, 3e-3))
+        for s in ("depth_error_m", *FORCE_STREAMS):
+            v = tm.predict_stream(vals, ev, c, s, grid)
+            streams.append(StreamSeries.from_repeats(
+                s, c, [(grid, v + NOISE[s] * rng.standard_normal(grid.size)) for _ in range(3)], grid))
+    roles = {c.name: "calibration" for c in CAL} | {c.name: "validation" for c in VAL}
+    values = {f: getattr(tissue, f) for f in FREE}
+    bounds = {f: (v / 3, v * 3) for f, v in values.items()}
+    return fitted, values, bounds, meas, roles, streams
+
+
+def test_depth_stream_of_the_measurement_effects_has_its_analytic_form():
+    spec = ModelSpec(_needle(), tissue_preset("gelatin"), FREE, SimulationSettings(n_modes=2, step_m=1e-3,
+                                                                                   stepping="fixed"))
+    c = InsertionCondition("v20", 0.02, 0.03)
+    vals = [spec.tissue.stiffness_Ks_N_m2, spec.tissue.damping_Cs_Ns_m2]
+    g = np.arange(3e-3, 0.029, 1e-3)
+    base = ExtendedModel(spec)
+    assert np.all(base.predict_stream(vals, {}, c, "depth_error_m", g) == 0.0)      # the base: camera = robot
+    res = base.simulate(vals, {}, c)
+    assert np.allclose(base.predict_stream(vals, {}, c, "Fx_N", g), np.interp(g, res.depth_m, res.Fx_N))
+    sc = ExtendedModel(spec, (CATALOGUE["camera_scale"],))
+    # tracked depth (1 + s) d against the robot's d, placed at the tracker's depth: s / (1 + s) * depth
+    assert np.allclose(sc.predict_stream(vals, {"camera_scale_error": 0.05}, c, "depth_error_m", g),
+                       0.05 / 1.05 * g, atol=1e-9)
+    ck = ExtendedModel(spec, (CATALOGUE["clock_offset"],))
+    assert np.allclose(ck.predict_stream(vals, {"clock_offset_s": 0.1}, c, "depth_error_m", g), -0.02 * 0.1)
+    # the force sensor does not see the camera
+    assert np.allclose(sc.predict_stream(vals, {"camera_scale_error": 0.05}, c, "Fy_N", g),
+                       base.predict_stream(vals, {}, c, "Fy_N", g))
+    with pytest.raises(ParameterError, match="unknown stream"):
+        StreamSeries("Fz_N", c, g, g, g, 1)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    effects = [CATALOGUE[n] for n in ("camera_scale", "clock_offset", "insertion_friction")]
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name, truth in (("none", {}), ("scale", {"camera_scale": {"camera_scale_error": 0.03}}),
+                            ("friction", {"insertion_friction": {"friction_scale": 2.0}})):
+            spec, values, bounds, meas, roles, streams = synth(truth, seed=len(out))
+            out[name] = {k: run_diagnosis(spec, values, bounds, meas, roles, effects, workers=1, n_second=0,
+                                          streams=s).attribution
+                         for k, s in (("joint", streams), ("deflection", ()))}
+    return out
+
+
+@pytest.mark.slow
+def test_an_effect_seen_only_in_another_stream_is_attributed_jointly(runs):
+    for name, effect in (("scale", "camera_scale"), ("friction", "insertion_friction")):
+        j, d = runs[name]["joint"], runs[name]["deflection"]
+        assert d.best_single is None, (name, d.stats)                  # the deflection alone cannot tell
+        assert j.best_single == effect, (name, j.stats)
+        assert j.singles[0].name == effect
+        assert j.stats[effect]["gap_closed"] > 0.7, j.stats[effect]
+        assert set(j.streams) == {"depth_error_m", *FORCE_STREAMS}
+    v = runs["scale"]["joint"].get("camera_scale").values["camera_scale_error"]
+    assert abs(v - 0.03) < 0.002
+    v = runs["friction"]["joint"].get("insertion_friction").values["friction_scale"]
+    assert abs(v - 2.0) < 0.1
+
+
+@pytest.mark.slow
+def test_no_effect_claims_nothing_on_the_joint_score(runs):
+    j = runs["none"]["joint"]
+    assert j.best_single is None, j.stats
+    assert max(j.stream_gaps.values()) < 1.0, j.stream_gaps
