@@ -93,7 +93,8 @@ def run_diagnosis(spec: ModelSpec, values: Mapping[str, float], bounds: Mapping[
 
 def diagnose(dataset: str | Path, fit: str | Path | None = None, effects: str | Sequence[str] | None = None, *,
              workers: int = 2, pipeline: str | Path | None = None, run_fit: bool = False,
-             progress: Callable[[str], None] | None = None, **attribute_kw: Any) -> Diagnosis:
+             joint_streams: bool = False, progress: Callable[[str], None] | None = None,
+             **attribute_kw: Any) -> Diagnosis:
     """Diagnose the sim-to-real gap of a fitted dataset.
 
     Parameters
@@ -111,6 +112,10 @@ def diagnose(dataset: str | Path, fit: str | Path | None = None, effects: str | 
         The pipeline file the fit was made with (default ``pipelines/paper-protocol.toml``).
     run_fit : bool
         Run ``needle-id fit`` first when ``fit`` holds no finished fit.
+    joint_streams : bool
+        Score the candidates jointly on the depth stream (camera tip depth against the
+        robot's) and the base forces as well as the tip deflection
+        (:func:`~needle_id.diagnose.evidence.recorded_streams`; docs/diagnosis.md, section 3).
 
     Examples
     --------
@@ -136,6 +141,11 @@ def diagnose(dataset: str | Path, fit: str | Path | None = None, effects: str | 
     if effects is not None and not eff and not msgs:
         raise ParameterError("no effect selected")
     fi = load_fit(dataset, fit_dir, pipeline)
+    if joint_streams and "streams" not in attribute_kw:
+        from .evidence import recorded_streams
+
+        attribute_kw["streams"], smsgs = recorded_streams(fi.dataset, fit_dir, fi.measurements)
+        msgs = list(msgs) + smsgs
     return run_diagnosis(fi.spec, fi.values, fi.bounds, fi.measurements, fi.roles, eff, dataset=fi.dataset,
                          stages=fi.stages, workers=workers, name=ds.name, fit_dir=fit_dir, messages=msgs,
                          progress=progress, **attribute_kw)

@@ -151,6 +151,8 @@ def fit_candidate(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequ
         sres: dict[tuple[str, str], np.ndarray] = {}
         for x in streams:
             r_ = x.mean - model.predict_stream(vals, jf.values, x.condition, x.stream, x.grid_m)
+            if x.stream == "depth_error_m":
+                r_ = r_ + jf.depth_offset_m     # the nuisance offset fitted on the calibration insertions
             srmse.setdefault(x.stream, {})[x.condition.name] = rms(r_)
             if roles.get(x.condition.name) == "calibration":
                 sres[(x.stream, x.condition.name)] = r_

@@ -21,15 +21,17 @@ scoring is in :mod:`needle_id.diagnose.attribution` (docs/diagnosis.md, section 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Mapping, Sequence
 
 import numpy as np
+import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import ParameterError
 from ..identify.problem import InsertionCondition
 
-__all__ = ["STREAMS", "FORCE_STREAMS", "StreamSeries", "pooled_floor", "by_stream"]
+__all__ = ["STREAMS", "FORCE_STREAMS", "StreamSeries", "pooled_floor", "by_stream", "recorded_streams"]
 
 #: stream name -> SI unit
 STREAMS: dict[str, str] = {"depth_error_m": "m", "Fx_N": "N", "Fy_N": "N", "Mz_Nm": "N m"}
@@ -100,3 +102,56 @@ def by_stream(series: Sequence[StreamSeries]) -> Mapping[str, list[StreamSeries]
     for x in series:
         out.setdefault(x.stream, []).append(x)
     return out
+
+
+def recorded_streams(dataset: Any, fit_dir: Path, measurements: Sequence[Any]) -> tuple[list[StreamSeries], list[str]]:
+    """The other streams of a recorded dataset: the depth stream and the base forces, per condition.
+
+    * ``depth_error_m``: from each insertion's tracked tip path of ``needle-id fit``
+      (``stages/track-<id>/track/tip_track.csv``): the camera's tip depth minus the robot's
+      position at the frame's robot time, on the condition's deflection grid;
+    * ``Fx_N``, ``Fy_N``, ``Mz_Nm``: the force/torque record against the robot's depth
+      (advancing part) on a 1 mm grid from 3 mm to 3 mm short of the final depth.
+
+    Returns the series and messages for streams that could not be built (the
+    diagnosis then scores without them).
+    """
+    from ..pipeline.insertions import condition_of
+    from ..reports.validation import measured_forces
+
+    by_cond: dict[str, list] = {}
+    for exp in dataset.experiments(kind="insertion"):
+        by_cond.setdefault(condition_of(exp).name, []).append(exp)
+    out: list[StreamSeries] = []
+    msgs: list[str] = []
+    for m in measurements:
+        c, exps = m.condition, by_cond.get(m.condition.name, [])
+        if not exps:
+            continue
+        grid = np.arange(3e-3, c.depth_m - 3e-3 + 1e-12, 1e-3)
+        try:
+            rec = [measured_forces(e, grid) for e in exps]
+            for col in FORCE_STREAMS:
+                out.append(StreamSeries.from_repeats(col, c, [(grid, r[col]) for r in rec], grid))
+        except Exception as exc:  # a missing or bad force file: score without it
+            msgs.append(f"force stream of {c.name!r} left out: {type(exc).__name__}: {exc}")
+        reps = []
+        for e in exps:
+            p = Path(fit_dir) / "stages" / f"track-{e.id}" / "track" / "tip_track.csv"
+            if not p.exists():
+                continue
+            tr = pd.read_csv(p)
+            tr = tr[tr["state"] == "found"] if "state" in tr else tr
+            if "robot_time_s" not in tr or len(tr) < 3:
+                continue
+            rb = e.load_robot()
+            x = 1e-3 * np.interp(tr["robot_time_s"].to_numpy(float), rb["time_s"].to_numpy(float),
+                                 rb["position_mm"].to_numpy(float))
+            d = 1e-3 * tr["tip_depth_mm"].to_numpy(float)
+            reps.append((d, d - x))
+        if len(reps) >= 2:
+            try:
+                out.append(StreamSeries.from_repeats("depth_error_m", c, reps, m.depth_m))
+            except ParameterError as exc:
+                msgs.append(f"depth stream of {c.name!r} left out: {exc}")
+    return out, msgs

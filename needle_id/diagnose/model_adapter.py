@@ -138,6 +138,10 @@ class JointFit:
         their search interval from a bound (log scale for tissue fields).
     n_calls : int
         Simulator runs.
+    stream_rss, stream_n : dict
+        Other streams: calibration residual sum of squares (SI unit squared) and points.
+    depth_offset_m : float
+        The depth stream's nuisance offset (model minus measured, profiled out).
     success : bool
     message : str
     """
@@ -153,6 +157,7 @@ class JointFit:
     residuals_m: NDArray = field(repr=False, default_factory=lambda: np.empty(0))
     stream_rss: dict[str, float] = field(default_factory=dict)
     stream_n: dict[str, int] = field(default_factory=dict)
+    depth_offset_m: float = 0.0
 
 
 def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[DeflectionMeasurement],
@@ -202,16 +207,28 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     weights = dict(weights or {})
     n_defl = int(sum(m.depth_m.size for m in calibration))
 
+    is_depth = [s.stream == "depth_error_m" for s in streams]
+
+    def stream_parts(vals: list[float], ev: Mapping[str, float]) -> tuple[list[NDArray], float]:
+        # the depth stream is taken up to one constant (the tracker's tip-localisation bias along
+        # the needle, a nuisance offset profiled out in closed form: the mean depth residual)
+        parts = [model.predict_stream(vals, ev, s.condition, s.stream, s.grid_m) - s.mean for s in streams]
+        dp = [p_ for p_, d_ in zip(parts, is_depth) if d_]
+        off = float(np.mean(np.concatenate(dp))) if dp else 0.0
+        return [p_ - off if d_ else p_ for p_, d_ in zip(parts, is_depth)], off
+
     def resid(x: NDArray) -> NDArray:
         vals, ev = unpack(x)
         parts = [model.predict(vals, ev, m.condition, m.depth_m) - m.deflection_m for m in calibration]
-        parts += [weights.get(s.stream, 0.0) * (model.predict_stream(vals, ev, s.condition, s.stream, s.grid_m)
-                                                - s.mean) for s in streams]
+        if streams:
+            sp, _ = stream_parts(vals, ev)
+            parts += [weights.get(s.stream, 0.0) * p_ for s, p_ in zip(streams, sp)]
         return np.concatenate(parts)
 
     res = least_squares(resid, x0, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0,
                         max_nfev=max_nfev, xtol=1e-8, ftol=1e-10)
     vals, ev = unpack(res.x)
+    offset = stream_parts(vals, ev)[1] if any(is_depth) else 0.0
     values = dict(zip(spec.free, vals))
     values.update(ev)
     r_all = np.asarray(res.fun)
@@ -242,5 +259,5 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     at = tuple(n for i, n in enumerate(names) if min(res.x[i] - lo[i], hi[i] - res.x[i]) < 0.01 * (hi[i] - lo[i]))
     return JointFit(values=values, stderr=stderr, rss_m2=float(r @ r), n_points=int(n), at_bounds=at,
                     n_calls=model.n_calls, success=bool(res.success), message=str(res.message),
-                    residuals_m=r, stream_rss=srss, stream_n=sn), model
+                    residuals_m=r, stream_rss=srss, stream_n=sn, depth_offset_m=offset), model
 
