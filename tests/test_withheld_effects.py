@@ -43,7 +43,9 @@ def results(harness):
     truth = h.phantom_truth(0)
     base = h.upstream_tissue(truth, 0, "nominal", Path("."))
     cases = {c.name: c for c in h.CASES}
-    return {n: h.run_case(cases[n], base, truth, workers=2, effects=effects, runs=runs, n_second=0)
+    # joint score over every stream (deflection, depth stream, base forces); the per-stream
+    # detectability check (a second, effect-off data set) is left to the benchmark
+    return {n: h.run_case(cases[n], base, truth, workers=2, effects=effects, runs=runs, n_second=0, detect=False)
             for n in ("none-a1", "tissue_layer", "torsion_lag")}
 
 
@@ -51,6 +53,7 @@ def results(harness):
 def test_no_effect_claims_nothing(results):
     r = results["none-a1"]
     assert r["verdict"].startswith("nothing"), r["summary"]
+    assert set(r["excess"]) == {"deflection", "depth_error_m", "Fx_N", "Fy_N", "Mz_Nm"}   # every stream scored
 
 
 @pytest.mark.slow
@@ -87,3 +90,18 @@ def test_a_parameter_resting_at_its_null_bound_does_not_disqualify_the_effect():
     c = CandidateResult("insertion_friction", ("insertion_friction",), "ok",
                         at_bounds=("damping_Cs_Ns_m2", "friction_scale"), values={"friction_scale": 0.2})
     assert held_at_bounds(c, eff) == ("damping_Cs_Ns_m2", "friction_scale")
+
+
+def test_the_effect_off_twin_of_every_case_has_no_withheld_effect(harness):
+    h = harness
+    none = next(c for c in h.CASES if c.truth == "none")
+    for c in h.CASES:
+        off = h._null_case(c)
+        assert (off.phantom, off.seed) == (c.phantom, c.seed)         # the same insertions and scatter
+        for f in ("options", "per_trial", "torsion_time_s", "friction_scale", "slip_mm", "scale_xy",
+                  "rotation_rad", "clock_s"):
+            assert getattr(off, f) == getattr(none, f), (c.name, f)
+    rows = [dict(case="x", detect={"deflection": 0.4, "depth_error_m": 0.0, "Fx_N": 0.1, "Fy_N": 2.6,
+                                   "Mz_Nm": 19.5}, detectable=True, verdict="nothing: no gap")]
+    t = h.detect_table(rows)
+    assert "| x | 0.4 | 0 | 0.1 | 2.6 | 20 | yes | nothing: no gap |" in t
