@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 import pytest
 
-from needle_id.diagnose import CATALOGUE, run_diagnosis
+from needle_id.diagnose import CATALOGUE, run_diagnosis, write_diagnosis
 from needle_id.diagnose.evidence import FORCE_STREAMS, StreamSeries
 from needle_id.diagnose.model_adapter import ExtendedModel, ModelSpec
 from needle_id.errors import ParameterError
@@ -119,3 +119,16 @@ def test_no_effect_claims_nothing_on_the_joint_score(runs):
     j = runs["none"]["joint"]
     assert j.best_single is None, j.stats
     assert max(j.stream_gaps.values()) < 1.0, j.stream_gaps
+
+
+@pytest.mark.slow
+def test_joint_diagnosis_writes_its_streams_to_the_report(runs, tmp_path):
+    import json
+
+    spec, values, bounds, meas, roles, streams = synth({"camera_scale": {"camera_scale_error": 0.03}}, seed=1)
+    d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"]], workers=1, n_second=0,
+                      streams=streams)
+    js = json.loads(write_diagnosis(d, tmp_path / "diag")["json"].read_text())
+    assert js["which"]["best_single"] == "camera_scale"
+    assert set(js["which"]["streams"]) == {"depth_error_m", *FORCE_STREAMS}
+    assert js["which"]["stream_gaps_noise_units"]["depth_error_m"] > 1.0

@@ -163,9 +163,11 @@ class Diagnosis:
                                   heldout_rmse_m=c.heldout_rmse_m, heldout_final_m=c.heldout_final_m,
                                   per_condition=c.per_condition, stats=a.stats.get(c.name),
                                   identifiability=c.identifiability, n_calls=c.n_calls,
-                                  seconds=c.seconds))
+                                  seconds=c.seconds, stream_rmse=c.stream_rmse))
             d["which"] = dict(candidates=cands, best_single=a.best_single, best_pair=a.best_pair, n_eff=a.n_eff,
-                              noise_floor_m=a.noise_floor_m, heldout_gap_m=a.heldout_gap_m)
+                              noise_floor_m=a.noise_floor_m, heldout_gap_m=a.heldout_gap_m,
+                              streams=list(a.streams), stream_floors=a.stream_floors,
+                              stream_gaps_noise_units=a.stream_gaps, stream_neff=a.stream_neff)
         if self.howfar is not None:
             d["how_far"] = dict(table=self.howfar.to_dict(orient="records"), **self.howfar.attrs)
         return d
