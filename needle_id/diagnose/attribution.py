@@ -342,6 +342,17 @@ def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Map
             per_stream[s_] = (_stream_gap(ref, s_, joint.floors[s_]) / joint.phi[s_],
                               _stream_gap(c, s_, joint.floors[s_]) / joint.phi[s_])
     reasons = []
+    joint_closed, where = closed, ""
+    if per_stream:
+        # each stream is its own evidence: an effect explains when it closes enough of the gap in the stream(s)
+        # it acts on without opening one elsewhere (the joint gap must not grow); a base misfit in a stream the
+        # candidate does not touch (e.g. Fx from the friction test) must not dilute a deflection gap it closes
+        fr = {k: (a - b) / a for k, (a, b) in per_stream.items() if a > 0}
+        if fr:
+            where = max(fr, key=fr.get)
+            closed = fr[where]
+        if gap_ref > 0 and gap_c > gap_ref:
+            reasons.append("the joint held-out gap grows")
     if gap_ref <= 0:
         reasons.append("no held-out gap beyond the noise floor to explain")
     if p >= alpha:
@@ -349,13 +360,15 @@ def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Map
     if bic >= bic0:
         reasons.append("BIC does not improve")
     if closed < min_gap_fraction:
-        reasons.append(f"closes {100 * closed:.0f} % of the held-out gap (< {100 * min_gap_fraction:.0f} %)")
+        reasons.append(f"closes {100 * closed:.0f} % of the held-out gap{' in ' + where if where else ''} "
+                       f"(< {100 * min_gap_fraction:.0f} %)")
     held = c.at_bounds if held is None else held
     if held:
         reasons.append(f"{', '.join(held)} at a bound")
     return dict(reference=ref.name, aic=aic, bic=bic, delta_aic=aic - aic0, delta_bic=bic - bic0, lr_stat=lr,
                 lr_df=df, lr_p=p, heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
                 reason="; ".join(reasons) if reasons else "significant", gap_ref=gap_ref, gap=gap_c,
+                joint_gap_closed=joint_closed, closed_stream=where,
                 score_reduction=joint_score(ref, floors, joint) - joint_score(c, floors, joint),
                 stream_gaps=per_stream)
 
