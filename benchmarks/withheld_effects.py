@@ -316,13 +316,27 @@ def _null_case(case: Case) -> Case:
                                scale_xy=(0.0, 0.0), rotation_rad=0.0, clock_s=0.0)
 
 
+def is_detectable(det: dict[str, float], repeats: int) -> bool:
+    """Detectable in principle: in some stream the effect moves the mean curve by more than its
+    standard error, RMS(on - off) > sigma / sqrt(repeats) (``det`` holds RMS(on - off) / sigma)."""
+    return bool(max(det.values()) > 1.0 / math.sqrt(repeats))
+
+
+def counted_right(right: bool, detectable: bool | None, best_single: str | None, expect: tuple[str, ...]) -> bool:
+    """Right when counting detectability: the right effect, or nothing claimed for an effect no stream can see."""
+    if right or detectable is not False or expect in ((), ("not explained",)):
+        return right
+    return best_single is None
+
+
 def detectability(case: Case, truth: Truth, runs, floors: dict[str, float]) -> dict[str, float]:
     """Per stream: RMS of (effect-on minus effect-off truth, noise-free means) over its pooled repeat spread.
 
     The same insertions (phantom, seed, per-trial tissue scatter) are simulated with and
-    without the withheld effect, without tracking or sensor noise; a ratio above 1 means the
-    effect moves that stream by more than its repeat spread at this protocol (for the
-    deflection before any refit: a K_s/C_s refit may still absorb it).
+    without the withheld effect, without tracking or sensor noise; a ratio above
+    ``1 / sqrt(repeats)`` means the effect moves that stream's mean curve by more than its
+    standard error at this protocol (:func:`is_detectable`; for the deflection before any
+    refit: a K_s/C_s refit may still absorb it).
     """
     if case.truth == "none":
         return {}
@@ -390,11 +404,8 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: in
         right = verdict == UNEXPLAINED
     else:
         right = verdict in case.expect
-    # detectable in principle: the effect moves some stream by more than its repeat spread (effect on vs off)
-    detectable = (max(det.values()) > 1.0) if det else None
-    # counted on detectability: an effect no stream can see is rightly answered by claiming nothing
-    right_detectable = (a.best_single is None) if detectable is False and case.expect not in ((), ("not explained",)) \
-        else right
+    detectable = is_detectable(det, min(r.repeats for g in runs for r in g)) if det else None
+    right_detectable = counted_right(right, detectable, a.best_single, case.expect)
     closed = {n: 100 * a.stats[n]["gap_closed"] for n in case.expect if n in a.stats}
     dw = d.slices["depth_window"]
     dw = dw[dw["role"] == "validation"].sort_values("rmse_m", ascending=False)
@@ -495,8 +506,26 @@ def main(argv: list[str] | None = None) -> int:
                     help="score candidates on the tip deflection only (the method before the joint streams)")
     ap.add_argument("--json", default=None, help="write every result here (after each dataset)")
     ap.add_argument("--workdir", default=None, help="folder for the upstream raw records (default: a temp dir)")
+    ap.add_argument("--merge", default=None,
+                    help="comma-separated --json files of earlier runs: print their tables (later files win per "
+                         "case; detectability re-evaluated with this script's rule), run nothing")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
+    if args.merge:
+        merged: dict[str, dict[str, Any]] = {}
+        for f in args.merge.split(","):
+            for r in json.loads(Path(f).read_text()):
+                if r.get("detect"):
+                    r["detectable"] = is_detectable(r["detect"], min(x.repeats for x in CALIBRATION + HELDOUT))
+                r["right_detectable"] = counted_right(r["right"], r.get("detectable"), None if
+                                                      r["verdict"].startswith("nothing") else r["verdict"],
+                                                      tuple(r["expect"]))
+                merged[r["case"]] = r
+        order = [c.name for c in CASES]
+        res = sorted(merged.values(), key=lambda r: order.index(r["case"]) if r["case"] in order else 99)
+        print(confusion(res), "", table(res), "", detect_table(res), "", "targets: " + json.dumps(scores(res),
+              default=float), sep="\n")
+        return 0
     cases = list(CASES)
     if args.quick:
         cases = [c for c in CASES if c.name in ("none-a1", "tissue_layer", "torsion_lag", "camera_scale",
