@@ -268,6 +268,7 @@ class _Joint:
     floors: dict[str, dict[str, tuple[float, int]]]     # stream -> held-out condition -> (floor, points)
     phi: dict[str, float]                               # stream -> pooled held-out floor (deflection included)
     neff: dict[str, float]                              # stream -> effective calibration residuals
+    sigma: dict[str, float]                             # stream -> pooled calibration repeat spread (deflection too)
 
     @property
     def streams(self) -> tuple[str, ...]:
@@ -314,10 +315,21 @@ def joint_score(c: CandidateResult, floors: Mapping[str, tuple[float, int]], joi
 
 
 def _joint_loglik(c: CandidateResult, n_eff: float, joint: _Joint | None) -> float:
-    ll = _loglik(c.rss_m2, c.n_points, n_eff)
-    for s_ in (joint.streams if joint else ()):
+    """Log-likelihood of the calibration residuals.
+
+    Deflection only: Gaussian with the variance profiled out (``_loglik``).  Over streams:
+    Gaussian with each stream's variance *known* from its repeats (the pooled calibration
+    repeat spread ``sigma_s``), each point counted ``n_eff,s / n_s`` times:
+    ``-1/2 sum_s (n_eff,s / n_s) RSS_s / sigma_s^2`` (constants dropped).  Profiling each
+    stream's variance instead would weigh a stream by its own misfit: a large base misfit in
+    Fx would count little against a few per cent more RSS in a stream fitted at its noise.
+    """
+    if not joint or not joint.floors:
+        return _loglik(c.rss_m2, c.n_points, n_eff)
+    ll = -0.5 * n_eff / c.n_points * c.rss_m2 / joint.sigma["deflection"] ** 2
+    for s_ in joint.streams:
         if c.stream_n.get(s_):
-            ll += _loglik(max(c.stream_rss[s_], 1e-300), c.stream_n[s_], joint.neff[s_])
+            ll -= 0.5 * joint.neff[s_] / c.stream_n[s_] * c.stream_rss[s_] / joint.sigma[s_] ** 2
     return ll
 
 
@@ -485,7 +497,9 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         phi["deflection"] = floor
         ne = {s_: max(sum(effective_sample_size(r_) for (st, _), r_ in base.stream_residuals.items() if st == s_),
                       3.0) for s_ in weights}
-        joint = _Joint(jf, phi, ne)
+        sig = {s_: pooled_floor(grouped[s_], cal_names) for s_ in weights}
+        sig["deflection"] = sig_w
+        joint = _Joint(jf, phi, ne, sig)
     stats_: dict[str, dict] = {}
     for c in singles:
         if c.status != "ok":
