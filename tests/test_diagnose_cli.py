@@ -113,3 +113,22 @@ def test_package_is_callable_as_diagnose(tmp_path):
     assert callable(needle_id.diagnose) and hasattr(nd, "effects")
     with pytest.raises(DatasetError, match="no finished 'needle-id fit' output"):
         needle_id.diagnose(DEMO, tmp_path / "none")
+
+
+def test_joint_streams_flag_reaches_the_diagnosis(monkeypatch, capsys):
+    import needle_id.diagnose as dg
+
+    seen = {}
+
+    class _Stop(Exception):
+        pass
+
+    def fake(*args, **kw):
+        seen.update(kw)
+        raise _Stop
+
+    monkeypatch.setattr(dg, "diagnose", fake)
+    for argv, want in ((["--joint-streams"], True), ([], False)):
+        with pytest.raises(_Stop):
+            main(["diagnose", str(DEMO), "--quiet", *argv])
+        assert seen["joint_streams"] is want

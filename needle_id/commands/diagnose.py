@@ -27,7 +27,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 
     try:
         d = diagnose(args.dataset, args.fit, args.effects, workers=args.workers, pipeline=args.pipeline,
-                     run_fit=args.run_fit, progress=tick)
+                     run_fit=args.run_fit, joint_streams=args.joint_streams, progress=tick)
     finally:
         if bar is not None:
             bar.close()
@@ -67,5 +67,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pipeline", metavar="FILE", default=None,
                    help="the pipeline file the fit was made with (default: pipelines/paper-protocol.toml)")
     p.add_argument("--run-fit", action="store_true", help="run 'needle-id fit' first when there is no fit output")
+    p.add_argument("--joint-streams", action="store_true",
+                   help=("score the candidates on every recorded stream (camera tip depth against the robot's, "
+                         "base Fx, Fy, Mz) as well as the tip deflection, each weighted by its repeat spread "
+                         "(docs/diagnosis.md, section 3)"))
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_diagnose)
