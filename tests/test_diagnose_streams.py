@@ -132,3 +132,27 @@ def test_joint_diagnosis_writes_its_streams_to_the_report(runs, tmp_path):
     assert js["which"]["best_single"] == "camera_scale"
     assert set(js["which"]["streams"]) == {"depth_error_m", *FORCE_STREAMS}
     assert js["which"]["stream_gaps_noise_units"]["depth_error_m"] > 1.0
+
+
+def test_sls_refit_leaves_its_flat_null_through_the_second_start():
+    """At relaxing fraction 0 the SLS relaxation time has no gradient: a refit started only
+    at the null stays there; the second start (docs/diagnosis.md) finds the withheld SLS
+    springs (tau 1 s, 30 % of K_s) from the base torque and force streams."""
+    import dataclasses as dc
+
+    from needle_id.diagnose.model_adapter import refit
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        spec, values, bounds, meas, roles, streams = synth({"sls_springs": {"sls_tau_s": 1.0, "sls_ratio": 0.3}},
+                                                           seed=3)
+        cal = [m for m in meas if roles[m.condition.name] == "calibration"]
+        cs = [s for s in streams if roles[s.condition.name] == "calibration"]
+        w = {k: NOISE["deflection"] / v for k, v in NOISE.items() if k != "deflection"}
+        e = CATALOGUE["sls_springs"]
+        assert all(p.second_start is not None for p in e.parameters)
+        null_only = dc.replace(e, parameters=tuple(dc.replace(p, second_start=None) for p in e.parameters))
+        j0, _ = refit(spec, [null_only], cal, values, bounds, streams=cs, weights=w)
+        j2, _ = refit(spec, [e], cal, values, bounds, streams=cs, weights=w)
+    assert j2.stream_rss["Mz_Nm"] < 0.7 * j0.stream_rss["Mz_Nm"]
+    assert abs(j2.values["sls_tau_s"] - 1.0) < 0.3 and abs(j2.values["sls_ratio"] - 0.3) < 0.08, j2.values

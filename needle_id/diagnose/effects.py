@@ -60,6 +60,11 @@ class EffectParameter:
     choices : tuple of float, optional
         For discrete parameters (a modelling switch): the values tried besides
         ``null``; the parameter is then enumerated, not optimised.
+    second_start : float, optional
+        Where the refit also starts (besides ``null``) when the effect's null is a flat
+        point of the misfit: e.g. SLS springs at relaxing fraction 0, where the relaxation
+        time has no gradient and a gradient method started at the null never leaves it.
+        The better of the two refits is kept (:func:`~needle_id.diagnose.model_adapter.refit`).
     """
 
     name: str
@@ -69,11 +74,15 @@ class EffectParameter:
     doc: str
     typical: float = 1.0
     choices: tuple[float, ...] | None = None
+    second_start: float | None = None
 
     def __post_init__(self) -> None:
         lo, hi = self.bounds
         if not (lo <= self.null <= hi):
             raise ParameterError(f"effect parameter {self.name!r}: null {self.null} outside bounds {self.bounds}")
+        if self.second_start is not None and not (lo <= self.second_start <= hi):
+            raise ParameterError(f"effect parameter {self.name!r}: second start {self.second_start} outside "
+                                 f"bounds {self.bounds}")
 
     @property
     def discrete(self) -> bool:
@@ -319,8 +328,9 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
            f"{_DOC}#pending", settings=_gradient_settings),
     Effect("tissue_layer", "depth-varying tissue (layer)",
            "path-spring stiffness K_s (1 + (r - 1) H(d - d_l)): a stiffer or softer layer below depth d_l",
-           (EffectParameter("layer_depth_m", "m", (0.0, 0.1), 0.0, "depth of the layer", 0.02),
-            EffectParameter("layer_ratio", "1", (0.2, 5.0), 1.0, "stiffness ratio below the layer", 0.5)),
+           (EffectParameter("layer_depth_m", "m", (0.0, 0.1), 0.0, "depth of the layer", 0.02, second_start=0.02),
+            EffectParameter("layer_ratio", "1", (0.2, 5.0), 1.0, "stiffness ratio below the layer", 0.5,
+                            second_start=2.0)),
            f"{_DOC}#pending", settings=_layer_settings),
     Effect("strain_stiffening", "nonlinear tissue springs",
            "strain-stiffening path springs: force per length K_s u (1 + b u^2), u the tissue deformation",
@@ -330,8 +340,9 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
            "standard-linear-solid path springs: each spring is an elastic arm (1 - r) K_s in parallel with a "
            "Maxwell arm r K_s of relaxation time tau (a held spring relaxes from K_s to (1 - r) K_s), next to "
            "the Kelvin-Voigt damper C_s; tau is floored at 1 ms (below that the arm is relaxed within a step)",
-           (EffectParameter("sls_tau_s", "s", (0.0, 100.0), 0.0, "relaxation time", 5.0),
-            EffectParameter("sls_ratio", "1", (0.0, 0.9), 0.0, "relaxing fraction of K_s", 0.3)),
+           (EffectParameter("sls_tau_s", "s", (0.0, 100.0), 0.0, "relaxation time", 5.0, second_start=5.0),
+            EffectParameter("sls_ratio", "1", (0.0, 0.9), 0.0, "relaxing fraction of K_s", 0.3,
+                            second_start=0.3)),
            f"{_DOC}#sls_springs", settings=_sls_settings),
     Effect("pre_curvature", "needle pre-curvature / base misalignment",
            "a needle bent at rest (rest shape kappa x^2/2 in the bending energy; the tip path is measured from "

@@ -227,6 +227,14 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
 
     res = least_squares(resid, x0, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0,
                         max_nfev=max_nfev, xtol=1e-8, ftol=1e-10)
+    if any(p.second_start is not None for p in cont):
+        # a null that is a flat point (SLS at ratio 0: tau has no gradient there): also start off it
+        x1 = np.clip(list(res.x[:nt]) + [(p.null if p.second_start is None else p.second_start) / p.typical
+                                         for p in cont], lo, hi)
+        res1 = least_squares(resid, x1, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0,
+                             max_nfev=max_nfev, xtol=1e-8, ftol=1e-10)
+        if res1.cost < res.cost:
+            res = res1
     vals, ev = unpack(res.x)
     offset = stream_parts(vals, ev)[1] if any(is_depth) else 0.0
     values = dict(zip(spec.free, vals))
