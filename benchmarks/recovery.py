@@ -53,9 +53,9 @@ def summarize(results: list[dict]) -> str:
         lines.append(f"| {n} | {len(errs)}/{len(recs)} | "
                      + (f"{100 * float(np.median(errs)):.1f} % | {100 * max(errs):.1f} %" if errs else "- | -")
                      + f" | {sum(not p['identifiable'] for p in recs)} | {cov}/{len(cis)} |")
-    lines += ["", "| phantom | K_s err | K_s 95 % interval / truth | K_s err of reference fit | C_s err | "
-              "C_s 95 % interval / truth | C_s err of reference fit | C_s identifiable | "
-              "worst held-out RMSE / spread | conditions over 1.5x | time [s] |",
+    lines += ["", "| phantom | K_s err | K_s 95 % interval / truth | K_s err of reference fit: law / measured forces | "
+              "C_s err | C_s 95 % interval / truth | C_s err of reference fit: law / measured forces | "
+              "C_s identifiable | worst held-out RMSE / spread | conditions over 1.5x | time [s] |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def pct(x: float | None) -> str:
@@ -63,6 +63,12 @@ def summarize(results: list[dict]) -> str:
 
     def ci(q: dict) -> str:
         return "-" if not q["ci95"] else f"{q['ci95'][0] / q['truth']:.2f}-{q['ci95'][1] / q['truth']:.2f}"
+
+    def refs(ref: dict, n: str, truth: float) -> str:
+        if not ref:
+            return "-"
+        a = pct(ref[n] / truth - 1)
+        return a + (f" / {pct(ref[n + '_forces'] / truth - 1)}" if n + "_forces" in ref else "")
     for r in results:
         p = {q["parameter"]: q for q in r["parameters"]}
         val = [c for c in r["conditions"] if c["role"] == "validation" and c["spread_mm"] and c["spread_mm"] > 0]
@@ -70,18 +76,43 @@ def summarize(results: list[dict]) -> str:
         over = [c["condition"] for c, q in zip(val, ratios) if q > 1.5]
         ref = r.get("reference") or {}
         lines.append(f"| {r['name']} | {pct(p['K_s']['value'] / p['K_s']['truth'] - 1)} | {ci(p['K_s'])} | "
-                     f"{pct(ref['K_s'] / p['K_s']['truth'] - 1) if ref else '-'} | "
+                     f"{refs(ref, 'K_s', p['K_s']['truth'])} | "
                      f"{pct(p['C_s']['value'] / p['C_s']['truth'] - 1)} | {ci(p['C_s'])} | "
-                     f"{pct(ref['C_s'] / p['C_s']['truth'] - 1) if ref else '-'} | "
+                     f"{refs(ref, 'C_s', p['C_s']['truth'])} | "
                      f"{'yes' if p['C_s']['identifiable'] else 'no (flagged)'} | "
                      f"{max(ratios):.2f} | {', '.join(over) or '-'} | {r['seconds']:.0f} |")
-    refs = [r for r in results if r.get("reference")]
-    if refs:
+    lines += ["", "Target: K_s and C_s within 5 % of the truth where the protocol identifies them to 5 % "
+              "(here: reported identifiable with a 95 % interval of half-width <= 5 % of the value, "
+              f"(hi - lo) / 2 <= {TARGET_REL['K_s']:.0%} x estimate):", ""]
+    for n in ("K_s", "C_s"):
+        recs = [next(q for q in r["parameters"] if q["parameter"] == n) for r in results]
+        hit = [abs(q["value"] / q["truth"] - 1) <= TARGET_REL[n] for q in recs]
+        narrow = [bool(q["identifiable"] and q["ci95"] and (q["ci95"][1] - q["ci95"][0]) / 2 <= TARGET_REL[n] * q["value"])
+                  for q in recs]
+        half = [100 * (q["ci95"][1] - q["ci95"][0]) / 2 / q["value"] for q in recs if q["ci95"]]
+        lines.append(f"- {n}: within 5 % in {sum(hit)}/{len(recs)} phantoms overall; the protocol identifies it "
+                     f"to 5 % in {sum(narrow)}/{len(recs)} (interval half-width median "
+                     f"{float(np.median(half)):.1f} %, min {min(half):.1f} %), within 5 % there in "
+                     f"{sum(h for h, w in zip(hit, narrow) if w)}/{sum(narrow)}")
+        rf = [r["reference"] for r in results if r.get("reference") and n + "_forces" in r["reference"]]
+        if rf:
+            tr = [next(q for q in r["parameters"] if q["parameter"] == n)["truth"] for r in results
+                  if r.get("reference") and n + "_forces" in r["reference"]]
+            e_law = [abs(x[n] / t - 1) for x, t in zip(rf, tr)]
+            e_f = [abs(x[n + "_forces"] / t - 1) for x, t in zip(rf, tr)]
+            lines.append(f"  reference fit (upstream at truth, the rig's modes): median abs error "
+                         f"{100 * float(np.median(e_law)):.1f} % with the cutting law, "
+                         f"{100 * float(np.median(e_f)):.1f} % with the measured forces; within 5 % in "
+                         f"{sum(e <= 0.05 for e in e_law)}/{len(rf)} and {sum(e <= 0.05 for e in e_f)}/{len(rf)}")
+    refs_ = [r for r in results if r.get("reference")]
+    if refs_:
         for n in ("K_s", "C_s"):
-            d = [abs(next(q for q in r["parameters"] if q["parameter"] == n)["value"] / r["reference"][n] - 1)
-                 for r in refs]
-            lines.append(f"\n{n}: pipeline vs reference fit: median {100 * float(np.median(d)):.1f} %, "
-                         f"max {100 * max(d):.1f} % (what the identification chain adds to the sampling error)")
+            key = n + "_forces" if all(n + "_forces" in r["reference"] for r in refs_) else n
+            d = [abs(next(q for q in r["parameters"] if q["parameter"] == n)["value"] / r["reference"][key] - 1)
+                 for r in refs_]
+            lines.append(f"\n{n}: pipeline vs reference fit ({'measured forces' if key != n else 'cutting law'}): "
+                         f"median {100 * float(np.median(d)):.1f} %, max {100 * max(d):.1f} % (what the "
+                         "identification chain adds to the sampling error)")
     return "\n".join(lines)
 
 
@@ -96,15 +127,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-reference", action="store_true",
                     help="skip the reference fit (upstream at truth, the rig's modes; ~20 s per phantom)")
     ap.add_argument("--json", default=None, help="write every result here")
+    ap.add_argument("--from-json", default=None, help="only print the tables of a --json file written before")
+    ap.add_argument("--law", action="store_true",
+                    help="use the cutting stage's law for every condition (no per-insertion measured force)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
+    if args.from_json:
+        print(summarize(json.loads(Path(args.from_json).read_text())))
+        return 0
     fam = phantom_family(args.n, seed=args.seed)
     pick = [int(x) - 1 for x in args.only.split(",")] if args.only else list(range(len(fam)))
     results = []
     t0 = time.perf_counter()
     for k in pick:
         truth = fam[k]
-        r = recover_phantom(truth, seed=1000 * args.data_seed + k, reference=not args.no_reference)
+        r = recover_phantom(truth, seed=1000 * args.data_seed + k, reference=not args.no_reference,
+                           insertion_forces=not args.law)
         results.append(r)
         p = {q["parameter"]: q for q in r["parameters"]}
         print(f"[{k + 1}/{len(fam)}] {r['name']}: K_s {100 * (p['K_s']['value'] / p['K_s']['truth'] - 1):+.1f} %, "

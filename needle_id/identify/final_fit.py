@@ -40,7 +40,7 @@ import pandas as pd
 
 from ..errors import ParameterError
 from .chain import Nuisance
-from .problem import FITTABLE_PARAMETERS, DeflectionProblem, TissueModel
+from .problem import FITTABLE_PARAMETERS, DeflectionMeasurement, DeflectionProblem, TissueModel
 from .problem_grid import GridObjective, fit_from_start, log_parameters
 from .problem_profile import profile_intervals as grid_profile
 from .starts import StartScan, on_bound, scan_start
@@ -200,6 +200,26 @@ def _curves_jacobian(problem: DeflectionProblem, names, log_vals: np.ndarray, h:
     J = finite_jacobian(f, log_vals, h)
     cuts = np.cumsum([m.depth_m.size for m in problem.measurements])[:-1]
     return np.split(J, cuts, axis=0)
+
+
+def _trial_deviations(problem: DeflectionProblem, m: DeflectionMeasurement, vals: list[float],
+                      h: float = 0.02) -> np.ndarray:
+    """Each repeat's deviation from the condition mean, less the part its own cutting force explains.
+
+    With measured per-trial forces ``F_j`` (``m.trial_force_N``) the fit simulates the
+    condition at their mean; a repeat's curve differs from the mean partly because its
+    force did: ``(w_j - w_mean) - dw/dlogF (F_j / F_mean - 1)``, ``dw/dlogF`` by central
+    differences of the measured force (2 runs). Without trial forces: ``w_j - w_mean``.
+    """
+    dev = m.repeats_m - m.deflection_m
+    if m.trial_force_N is None or math.isnan(m.condition.cutting_force_N) or m.n_repeats < 2:
+        return dev
+    f = m.condition.cutting_force_N
+    up = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 + h)), m.depth_m)
+    dn = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 - h)), m.depth_m)
+    s = (up - dn) / (2 * h)
+    rel = np.asarray(m.trial_force_N, float) / f - 1.0
+    return dev - rel[:, None] * s[None, :]
 
 
 def _nuisance_propagation(problem: DeflectionProblem, Jc: list[np.ndarray], vals: list[float],
@@ -383,7 +403,7 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
         Jc = _curves_jacobian(problem, names, logv, jacobian_step)
         r_all = problem.residuals(best_vals)
     cuts = np.cumsum([m.depth_m.size for m in meas])[:-1]
-    sw = trial_sandwich(Jc, [m.repeats_m - m.deflection_m for m in meas], np.split(r_all, cuts))
+    sw = trial_sandwich(Jc, [_trial_deviations(problem, m, best_vals) for m in meas], np.split(r_all, cuts))
     V = sw.covariance.copy()
     V_nuis = np.zeros_like(V)
     if nuisance is not None:

@@ -14,6 +14,7 @@ from .chain import cutting_nuisance
 from .checks import pooled_spread_mm
 from .design import cutting_design, design_advice_lines
 from .final_fit import TissueFit, fit_tissue
+from .insertion_force import InsertionForceRecord, attach_insertion_forces
 from .problem import FITTABLE_PARAMETERS, DeflectionMeasurement, DeflectionProblem
 from .starts import scan_start
 
@@ -23,7 +24,9 @@ __all__ = ["run_final_fit"]
 def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                   preset_start: Mapping[str, float], preset_bounds: Mapping[str, tuple[float, float]], *,
                   all_measurements: Sequence[DeflectionMeasurement] = (), n_starts: int = 1, seed: int = 0,
-                  profile_intervals: bool = False) -> tuple[TissueFit, dict[str, Any]]:
+                  profile_intervals: bool = False,
+                  insertion_forces: Mapping[str, Sequence[InsertionForceRecord]] | None = None,
+                  ) -> tuple[TissueFit, dict[str, Any]]:
     """Scan for a start, fit, propagate the cutting covariance; return the fit and report extras.
 
     Parameters
@@ -37,8 +40,17 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         The relaxation-rule start and bounds (kept in the report for comparison only).
     all_measurements : sequence of DeflectionMeasurement
         Every condition (calibration and held-out): their repeat spread is reported.
+    insertion_forces : mapping, optional
+        Robot/F-T records of each calibration condition's repeats (by condition name, in
+        the order of the repeats): each condition is then simulated with the cutting force
+        its own insertions measured (:func:`~needle_id.identify.insertion_force.attach_insertion_forces`,
+        slope correction at the start scan's best point) instead of the cutting law's.
     """
     scan = scan_start(problem)
+    force_rows: list[dict[str, Any]] = []
+    if insertion_forces:
+        problem, force_rows = attach_insertion_forces(problem, insertion_forces,
+                                                      [scan.start[n] for n in problem.model.free])
     cut = upstream.get("cutting") or {}
     nuis = None
     notes = []
@@ -85,5 +97,9 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                  final_fit_warnings=loud, uncertainty_notes=notes + ([fit.message] if fit.message else []),
                  design=design, design_advice=advice,
                  repeat_spread_mm={k: (None if not math.isfinite(v) else v) for k, v in spread.items()},
-                 identifiable=dict(fit.identifiable), notes=dict(fit.notes))
+                 identifiable=dict(fit.identifiable), notes=dict(fit.notes),
+                 insertion_cutting_forces=force_rows,
+                 calibration_cutting_force_N={m.condition.name: m.condition.cutting_force_N
+                                              for m in problem.measurements
+                                              if not math.isnan(m.condition.cutting_force_N)})
     return fit, extra

@@ -130,6 +130,12 @@ class InsertionCondition:
         acceleration changes the whole deflection curve (0.08-0.55 mm RMS at
         10-50 mm/s on a weakly damped phantom with 1 m/s^2): estimate it from
         the robot log (:func:`stage_acceleration_m_s2`).
+    cutting_force_N : float
+        Cutting-force magnitude at ``velocity_m_s`` measured during these insertions
+        (mean over the repeats, :mod:`needle_id.identify.insertion_force`); the
+        simulation scales K_I0 so that the tissue's cutting law gives it at this
+        velocity (the law's velocity shape still acts in the stage's ramp). ``nan``
+        (default): the tissue's cutting law as it is.
     """
 
     name: str
@@ -138,12 +144,27 @@ class InsertionCondition:
     rotation_depths_m: tuple[float, ...] = ()
     template: bool = False
     acceleration_m_s2: float = math.inf
+    cutting_force_N: float = math.nan
 
     def __post_init__(self) -> None:
         a = self.acceleration_m_s2
         if isinstance(a, bool) or not (a > 0):
             raise ParameterError(f"condition {self.name!r}: acceleration_m_s2 = {a!r} must be > 0 (inf: "
                                  "constant velocity from the surface)")
+        f = self.cutting_force_N
+        if isinstance(f, bool) or not (math.isnan(f) or (math.isfinite(f) and f > 0)):
+            raise ParameterError(f"condition {self.name!r}: cutting_force_N = {f!r} must be > 0 (nan: the "
+                                 "tissue's cutting law)")
+
+    def tissue_for(self, tissue: TissueParams, needle: NeedleParams) -> TissueParams:
+        """``tissue`` with K_I0 scaled to this condition's measured cutting force (if any)."""
+        if math.isnan(self.cutting_force_N):
+            return tissue
+        from ..model.forces import cutting_force_N
+
+        law = float(cutting_force_N(self.velocity_m_s, tissue, needle))
+        return dataclasses.replace(tissue, K_I0_Pa_sqrt_m=tissue.K_I0_Pa_sqrt_m
+                                   * math.sqrt(self.cutting_force_N / law))
 
     def profile(self) -> InsertionProfile:
         """The insertion profile: constant velocity, or trapezoidal with the stage's acceleration."""
@@ -177,6 +198,10 @@ class DeflectionMeasurement:
     n_repeats : int
     repeats_m : ndarray
         Every repeat on the common grid, shape (n_repeats, n_depths).
+    trial_force_N : ndarray or None
+        Each repeat's own measured cutting force (``condition.cutting_force_N`` is
+        their mean); the final fit's sandwich removes the part of the repeat scatter
+        these explain (:func:`~needle_id.identify.final_fit.fit_tissue`).
     """
 
     condition: InsertionCondition
@@ -185,6 +210,7 @@ class DeflectionMeasurement:
     std_m: NDArray
     n_repeats: int
     repeats_m: NDArray = field(repr=False)
+    trial_force_N: NDArray | None = field(default=None, repr=False)
 
     @classmethod
     def from_repeats(cls, condition: InsertionCondition,
@@ -267,7 +293,8 @@ class TissueModel:
         if condition not in self._motion:
             self._motion[condition] = (condition.profile(), condition.rotations())
         profile, rotations = self._motion[condition]
-        return simulate(self.needle, self.tissue_with(values), profile, rotations=rotations,
+        tissue = condition.tissue_for(self.tissue_with(values), self.needle)
+        return simulate(self.needle, tissue, profile, rotations=rotations,
                         template=self.template if condition.template else None,
                         carrier=self.carrier, settings=settings or self.settings, time_grid=time_grid)
 

@@ -33,12 +33,14 @@ from ..data import open_dataset
 from ..data.rig import synthesize_from_truth
 from ..data.rig.truth import truth_from_dict
 from ..data.rig.protocol import experiment_specs
-from ..data.rig.sensors import encoder_columns
-from ..data.rig.synth import experiment_rng, simulate_experiment, trial_tissue
+from ..data.rig.sensors import encoder_columns, ft_columns
+from ..data.rig.synth import _loads, experiment_rng, simulate_experiment, trial_tissue
 from ..model import SimulationSettings
+from ..model.forces import cutting_force_N
 from .checks import pooled_spread_mm
 from .final_fit import fit_tissue
 from .final_stage import run_final_fit
+from .insertion_force import InsertionForceRecord, attach_insertion_forces
 from .problem import (DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel,
                       stage_acceleration_m_s2)
 from .trial_friction import friction_between_trials, friction_interval_sd
@@ -59,16 +61,22 @@ def _condition(s: dict[str, Any]) -> InsertionCondition:
     return InsertionCondition(name, 1e-3 * v, 1e-3 * float(s["depth_mm"]), rot, bool(s.get("template")))
 
 
-def _insertion_measurements(truth, seed: int, min_depth_m: float = 3e-3) -> list[DeflectionMeasurement]:
-    """Tip curves per condition; the stage acceleration is fitted to each insertion's robot log."""
+def _insertion_measurements(truth, seed: int, min_depth_m: float = 3e-3
+                            ) -> tuple[list[DeflectionMeasurement], dict[str, list[InsertionForceRecord]]]:
+    """Tip curves per condition and each insertion's robot/F-T record (position and base Fx on
+    the robot clock, as :func:`~needle_id.identify.runners._robot_ft` reads a dataset); the stage
+    acceleration is fitted to each insertion's robot log."""
     groups: dict[str, tuple[InsertionCondition, list, list]] = {}
+    records: dict[str, list[InsertionForceRecord]] = {}
     step = truth.camera.min_tip_step_mm * 1e-3
     for spec in experiment_specs(truth):
         if spec.kind != "insertion":
             continue
         tissue = trial_tissue(truth, seed, spec.id)
-        plan, _, res, rot_t = simulate_experiment(truth, spec, tissue)
+        plan, prof, res, rot_t = simulate_experiment(truth, spec, tissue)
         log = encoder_columns(experiment_rng(seed, "encoder/" + spec.id), plan, rot_t, truth.encoder)
+        loads = _loads(plan, prof, res, truth.phantom.carrier_mass_kg, truth.needle_params().mass_per_length_kg_m)
+        ft = ft_columns(experiment_rng(seed, "ft/" + spec.id), plan.time_s, loads, truth.ft)
         c = _condition(spec.settings)
         d = np.arange(0.0, c.depth_m + 1e-12, step)
         w = res.tip_deflection_at_depth(d)
@@ -76,15 +84,24 @@ def _insertion_measurements(truth, seed: int, min_depth_m: float = 3e-3) -> list
         g = groups.setdefault(c.name, (c, [], []))
         g[1].append((d, w))
         g[2].append(stage_acceleration_m_s2(log["time_s"], 1e-3 * log["position_mm"]))
-    return [DeflectionMeasurement.from_repeats(
+        records.setdefault(c.name, []).append(InsertionForceRecord(
+            log["time_s"], 1e-3 * log["position_mm"], np.interp(log["time_s"], ft["time_s"], ft["Fx_N"]),
+            label=spec.id))
+    meas = [DeflectionMeasurement.from_repeats(
         dataclasses.replace(c, acceleration_m_s2=float(f"{float(np.median(acc)):.3g}")), reps,
         min_depth_m=min_depth_m) for c, reps, acc in groups.values()]
+    return meas, records
 
 
 def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str | Path | None = None,
                     calibration_velocities_mm_s: tuple[float, ...] = (10.0, 20.0, 50.0),
-                    n_modes: int = 7, step_m: float = 2e-4, reference: bool = False) -> dict[str, Any]:
+                    n_modes: int = 7, step_m: float = 2e-4, reference: bool = False,
+                    insertion_forces: bool = True) -> dict[str, Any]:
     """Synthesize one phantom (no camera), identify it, and compare with its truth.
+
+    ``insertion_forces=True`` (default): each calibration condition is simulated with the
+    cutting force its own insertions measured (base Fx, :mod:`~needle_id.identify.insertion_force`);
+    ``False``: the cutting stage's law for all (the previous behaviour).
 
     ``reference=True`` also fits K_s, C_s to the same calibration curves with every
     upstream parameter (K_I0, V_l, m, E, friction) at the truth and the rig's own
@@ -120,7 +137,7 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
             cut = run_cutting(ds, root / "cutting", friction=fr.lugre_params(), youngs_modulus_Pa=e_lt,
                               youngs_modulus_rel_sd=e_sd)
             fr_scatter = friction_between_trials(cut.data, fr.lugre_params())
-        meas = _insertion_measurements(truth, seed)
+        meas, records = _insertion_measurements(truth, seed)
         t_data = time.perf_counter() - t0
         bf = cut.best_fit
         tp = truth.tissue_params()
@@ -139,12 +156,18 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
                                     n_trials=cut.data.n_trials.tolist())}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            fit, extra = run_final_fit(DeflectionProblem(model, cal), upstream, {}, {}, all_measurements=meas)
+            fit, extra = run_final_fit(DeflectionProblem(model, cal), upstream, {}, {}, all_measurements=meas,
+                                       insertion_forces=records if insertion_forces else None)
         vals = [fit.values[n] for n in model.free]
         rows = []
         spread = pooled_spread_mm(meas)
+        forced = extra["calibration_cutting_force_N"]
         for m in meas:
-            sim = model.simulate(vals, m.condition, m.depth_m)
+            # calibration conditions as the fit simulated them (their measured force); held-out ones
+            # predicted with the cutting law
+            c = dataclasses.replace(m.condition, cutting_force_N=forced[m.condition.name]) \
+                if m in cal and m.condition.name in forced else m.condition
+            sim = model.simulate(vals, c, m.depth_m)
             rows.append(dict(condition=m.condition.name, role="calibration" if m in cal else "validation",
                              rmse_mm=float(1e3 * np.sqrt(np.mean((sim - m.deflection_m) ** 2))),
                              spread_mm=spread[m.condition.name]))
@@ -156,8 +179,20 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
                                settings=SimulationSettings(n_modes=truth.simulation.n_modes, step_m=step_m))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                rf = fit_tissue(DeflectionProblem(rmod, cal), n_starts=1)
-            ref = {"K_s": rf.values["stiffness_Ks_N_m2"], "C_s": rf.values["damping_Cs_Ns_m2"]}
+                rprob = DeflectionProblem(rmod, cal)
+                rf = fit_tissue(rprob, n_starts=1)
+                ref = {"K_s": rf.values["stiffness_Ks_N_m2"], "C_s": rf.values["damping_Cs_Ns_m2"]}
+                if insertion_forces:
+                    tv = [tp.stiffness_Ks_N_m2, tp.damping_Cs_Ns_m2]
+                    fprob, _ = attach_insertion_forces(rprob, records, tv)
+                    rf2 = fit_tissue(fprob, n_starts=1)
+                    ref.update(K_s_forces=rf2.values["stiffness_Ks_N_m2"], C_s_forces=rf2.values["damping_Cs_Ns_m2"],
+                               forces_true={m.condition.name: float(np.mean([
+                                   cutting_force_N(m.condition.velocity_m_s, trial_tissue(truth, seed, r.label),
+                                                   truth.needle_params()) for r in records[m.condition.name]]))
+                                   for m in cal},
+                               forces_measured={m.condition.name: m.condition.cutting_force_N
+                                                for m in fprob.measurements})
     finally:
         tmp.cleanup()
     est = {p.name: p for p in cut.parameters}
@@ -190,4 +225,5 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
                 acceleration_m_s2={m.condition.name: m.condition.acceleration_m_s2 for m in meas},
                 warnings=extra["final_fit_warnings"], design_advice=extra["design_advice"],
                 uncertainty=fit.uncertainty, seconds=time.perf_counter() - t0, synth_seconds=t_synth,
-                data_seconds=t_data, fit_seconds=fit.fit_time_s, n_calls=fit.n_calls)
+                data_seconds=t_data, fit_seconds=fit.fit_time_s, n_calls=fit.n_calls,
+                insertion_cutting_forces=extra["insertion_cutting_forces"], calibration_cutting_force_N=forced)

@@ -17,7 +17,7 @@ from ..params import TissueParams
 from .config import PipelineConfig
 
 __all__ = ["condition_of", "insertion_curve", "Measurements", "measurements", "is_calibration",
-           "build_model", "stage_acceleration_of"]
+           "build_model", "stage_acceleration_of", "force_records"]
 
 
 def condition_of(exp: Experiment):
@@ -120,6 +120,31 @@ def measurements(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
         grid_step_m=1e-3 * cfg.grid_step_mm, min_depth_m=1e-3 * cfg.min_depth_mm)
         for n, (c, reps) in groups.items()]
     return Measurements(items, dropped, exps)
+
+
+def force_records(found: Measurements, names: Any = None) -> dict[str, list[Any]]:
+    """Robot position and base ``Fx`` of every used insertion, per condition, in repeat order.
+
+    For :func:`needle_id.identify.insertion_force.attach_insertion_forces` (each condition is
+    then simulated with the cutting force its own insertions measured). A condition one of
+    whose insertions has no usable robot or F/T record is left out (it keeps the cutting law).
+    """
+    from ..identify.insertion_force import InsertionForceRecord
+    from ..identify.runners import _robot_ft
+
+    out: dict[str, list[Any]] = {}
+    for name, exps in found.experiments.items():
+        if names is not None and name not in names:
+            continue
+        try:
+            recs = []
+            for exp in exps:
+                t, x, f = _robot_ft(exp)
+                recs.append(InsertionForceRecord(t, x, f, label=exp.id))
+        except (OSError, KeyError, ValueError):      # no usable F/T or robot record (DatasetError is a ValueError)
+            continue
+        out[name] = recs
+    return out
 
 
 def is_calibration(c, cfg: PipelineConfig) -> bool:

@@ -27,6 +27,7 @@ from .config import PipelineConfig
 from .insertions import build_model as _model
 from .insertions import condition_of, insertion_curve
 from .insertions import is_calibration as _is_calibration
+from .insertions import force_records
 from .insertions import measurements as _insertion_measurements
 from .runner import Stage, StageContext
 from .stage_results import (
@@ -56,6 +57,17 @@ STAGE_CODE: dict[str, tuple[str, ...]] = {
     "validation": ("needle_id.pipeline.validation_stage", "needle_id.pipeline.insertions",
                    "needle_id.pipeline.config"),
 }
+
+
+def _optional_files(ds: Dataset, kind: str, key: str) -> tuple[Path, ...]:
+    """``key`` files of every ``kind`` experiment that has one (the final fit reads the insertions' F/T)."""
+    out = []
+    for e in ds.experiments(kind=kind):
+        try:
+            out.append(Path(e.file(key)))
+        except ValueError:                 # DatasetError: no such file or key
+            continue
+    return tuple(out)
 
 
 def _jsonable(obj: Any) -> Any:
@@ -191,7 +203,8 @@ def _final_fit(ds: Dataset, cfg: PipelineConfig):
         model = _model(ds, tissue, cfg)
         fit, extra = run_final_fit(DeflectionProblem(model, cal), {"cutting": ctx.upstream["cutting"].to_dict()},
                                    start, bounds, all_measurements=meas, n_starts=cfg.n_starts, seed=cfg.seed,
-                                   profile_intervals=cfg.profile_intervals)
+                                   profile_intervals=cfg.profile_intervals,
+                                   insertion_forces=force_records(found, {m.condition.name for m in cal}))
         rows = [dict(condition=m.condition.name, depth_mm=1e3 * d, mean_mm=1e3 * w, std_mm=1e3 * s,
                      n_repeats=m.n_repeats)
                 for m in meas for d, w, s in zip(m.depth_m, m.deflection_m, m.std_m)]
@@ -243,7 +256,7 @@ def build_stages(ds: Dataset, cfg: PipelineConfig, out_root: Path | None = None)
     stages.append(Stage("final-fit", _final_fit(ds, cfg),
                         depends_on=("friction", "relaxation", "cutting", *track_names),
                         tolerate=tuple(track_names),
-                        inputs=manifest, settings=fit_settings,
+                        inputs=manifest + _optional_files(ds, "insertion", "ft"), settings=fit_settings,
                         describe="tracked insertions", code=STAGE_CODE["final-fit"]))
     stages.append(Stage("validation", validation_stage(ds, cfg),
                         depends_on=("final-fit", "friction", "relaxation", "cutting", *track_names),
