@@ -33,7 +33,7 @@ from .relaxation import (
 if TYPE_CHECKING:  # pragma: no cover
     from ..data import Dataset, Experiment
 
-__all__ = ["run_cutting", "run_friction", "run_relaxation", "relaxation_long_time_modulus",
+__all__ = ["combine_friction_fits", "run_cutting", "run_friction", "run_relaxation", "relaxation_long_time_modulus",
            "relaxation_modulus_rel_sd", "relaxation_start_values"]
 
 
@@ -94,8 +94,42 @@ def _write(out: Path | None, title: str, fits: dict, payload: dict, inputs: list
     (out / "report.md").write_text(markdown_report(title, fits, extra=extra))
 
 
+def combine_friction_fits(fits: list[FrictionFit]) -> FrictionFit:
+    """One friction result from the fits of several friction trials.
+
+    Each parameter is the mean over the trials where it is identified; its standard error
+    is the larger of the between-trial sd / sqrt(n) and the trials' own standard errors
+    / sqrt(n) (each trial has its own friction level, which one trial's white-noise error
+    cannot show). The map, RMSE and plot are the first trial's; a note names the trials.
+    One fit is returned unchanged.
+    """
+    import dataclasses
+
+    if len(fits) == 1:
+        return fits[0]
+    first = fits[0]
+    params = []
+    for k, p in enumerate(first.parameters):
+        rows = [f.parameters[k] for f in fits if f.parameters[k].value is not None and f.parameters[k].identifiable]
+        if not rows:
+            params.append(p)
+            continue
+        vals = np.array([r.value for r in rows], float)
+        n = vals.size
+        se_own = [r.stderr for r in rows if r.stderr is not None and math.isfinite(r.stderr)]
+        sd_between = float(vals.std(ddof=1)) / math.sqrt(n) if n > 1 else math.inf
+        se_w = math.sqrt(float(np.mean(np.square(se_own))) / n) if se_own else math.inf
+        se = max(sd_between, se_w) if n > 1 or se_own else None
+        se = se if se is not None and math.isfinite(se) else (sd_between if math.isfinite(sd_between) else None)
+        params.append(dataclasses.replace(p, value=float(vals.mean()), stderr=se, ci95=(None, None),
+                                          note=(p.note + "; " if p.note else "") + f"mean of {n} friction trials"))
+    return dataclasses.replace(first, parameters=tuple(params),
+                               notes=tuple(first.notes) + (f"friction: mean of {len(fits)} trials",))
+
+
 def run_friction(dataset: Dataset, out_dir: str | os.PathLike | None = None) -> FrictionFit:
-    """Fit LuGre friction to every ``friction`` experiment; report the first one's plot.
+    """Fit LuGre friction to every ``friction`` experiment and combine them
+    (:func:`combine_friction_fits`); report the first one's plot.
 
     Inserted length is the carrier position (tip depth below the surface).
     """
@@ -112,14 +146,16 @@ def run_friction(dataset: Dataset, out_dir: str | os.PathLike | None = None) -> 
             fits[e.id] = fit_lugre(t, x, f, np.clip(x, 0.0, None))
         except NeedleIdError as exc:
             raise StageError(f"{stage}: experiment '{e.id}' of '{dataset.name}': {exc}") from exc
+    combined = combine_friction_fits(list(fits.values()))
     with _maybe_output(out_dir) as out:
         first = next(iter(fits.values()))
         _write(out, f"Friction identification: {dataset.name}", fits,
                {"stage": "friction", "dataset": dataset.name,
                     "fits": {k: v.to_dict() for k, v in fits.items()},
-                    "lugre": {k: vars(v.lugre_params()) for k, v in fits.items()}},
+                    "lugre": {k: vars(v.lugre_params()) for k, v in fits.items()},
+                    "combined": combined.to_dict(), "lugre_combined": vars(combined.lugre_params())},
                _inputs(exps, ("ft", "robot")), {"friction_velocity_map.png": first})
-    return first
+    return combined
 
 
 def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,

@@ -1,0 +1,103 @@
+"""Each insertion's own cutting force from its base Fx (issue 9, third pass)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from needle_id.errors import ParameterError
+from needle_id.identify.final_fit import _trial_deviations
+from needle_id.identify.insertion_force import (InsertionForceRecord, attach_insertion_forces,
+                                                insertion_cutting_force, tip_slope_from_curve)
+from needle_id.identify.problem import DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel
+from needle_id.model import SimulationSettings
+from needle_id.model.forces import cutting_force_N
+from needle_id.params import tissue_preset
+
+ALPHA = math.radians(20.0)
+
+
+def _ramp(v: float, depth: float, acc: float = 1.0, pre: float = 0.4, dt: float = 1e-3):
+    ta = v / acc
+    t_end = pre + ta + (depth - 0.5 * v * ta) / v
+    t = np.arange(0.0, t_end + 0.3, dt)
+    tau = np.clip(t - pre, 0.0, None)
+    x = np.where(tau < ta, 0.5 * acc * tau**2, 0.5 * v * ta + v * (tau - ta))
+    return t, np.clip(x, 0.0, depth)
+
+
+def test_regression_recovers_force_and_friction_of_an_analytic_record():
+    rng = np.random.default_rng(4)
+    v, depth, F, q, lb = 0.02, 0.1, 0.8, 2.5, 3.5e-3
+    t, x = _ramp(v, depth)
+    psi = 30.0 * x**2                               # tip curve w = 10 x^3
+    entry = np.clip(x / lb, 0.0, 1.0)
+    fx = 0.013 + F * (math.sin(ALPHA) + math.cos(ALPHA) * psi) * entry + q * x + rng.normal(0, 0.01, t.size)
+    d = np.arange(0.003, depth + 1e-12, 6e-4)
+    w = 10.0 * d**3 + rng.normal(0, 3e-5, d.size)
+    gd, sl = tip_slope_from_curve(d, w)
+    assert np.allclose(np.interp([0.03, 0.05, 0.07], gd, sl), [0.027, 0.075, 0.147], atol=0.01)
+    r = insertion_cutting_force(t, x, fx, v, gd, sl, bevel_angle_rad=ALPHA, bevel_length_m=lb)
+    assert r["cutting_force_N"] == pytest.approx(F, rel=0.01)
+    assert r["friction_N_m"] == pytest.approx(q, rel=0.02)
+    assert r["offset_N"] == pytest.approx(0.013, abs=2e-3)
+    assert r["cutting_force_se_N"] < 5e-3
+    # without the slope term a line through the force would be far off (psi is not linear in depth)
+    r0 = insertion_cutting_force(t, x, fx, v, gd, 0 * sl, bevel_angle_rad=ALPHA, bevel_length_m=lb)
+    assert abs(r0["cutting_force_N"] / F - 1) > 0.1
+    with pytest.raises(ParameterError, match="hardly moves"):
+        insertion_cutting_force(t, 0 * x, fx, v, gd, sl, bevel_angle_rad=ALPHA, bevel_length_m=lb)
+
+
+def test_condition_force_sets_the_cutting_force_at_its_velocity(needle):
+    tis = dataclasses.replace(tissue_preset("gelatin"), K_I0_Pa_sqrt_m=6000.0)
+    c = InsertionCondition("v20", 0.02, 0.1, cutting_force_N=0.77)
+    assert float(cutting_force_N(0.02, c.tissue_for(tis, needle), needle)) == pytest.approx(0.77, rel=1e-12)
+    assert InsertionCondition("v20", 0.02, 0.1).tissue_for(tis, needle) is tis
+    for bad in (0.0, -1.0, math.inf, True):
+        with pytest.raises(ParameterError, match="cutting_force_N"):
+            InsertionCondition("v20", 0.02, 0.1, cutting_force_N=bad)
+
+
+def _trial_records(needle, tissue, k_scale, v=0.02, depth=0.06, seed=0):
+    """Simulated repeats whose K_I0 differ (as the rig's trials), with their base Fx records."""
+    rng = np.random.default_rng(seed)
+    rig = TissueModel(needle, tissue, settings=SimulationSettings(n_modes=6, step_m=1e-4))
+    c = InsertionCondition("v20", v, depth, acceleration_m_s2=1.0)
+    reps, recs, true_f = [], [], []
+    for j, s in enumerate(k_scale):
+        tj = dataclasses.replace(tissue, K_I0_Pa_sqrt_m=tissue.K_I0_Pa_sqrt_m * s)
+        res = TissueModel(needle, tj, settings=rig.settings).run([tj.stiffness_Ks_N_m2, tj.damping_Cs_Ns_m2], c)
+        t = np.arange(0.0, res.time_s[-1] + 0.4, 2e-3)         # 0.4 s at rest first: the tare
+        x = np.interp(t - 0.4, res.time_s, res.depth_m, left=0.0)
+        fx = np.interp(t - 0.4, res.time_s, res.Fx_N, left=0.0) + 0.01 + rng.normal(0, 0.01, t.size)
+        d = np.arange(0.0, depth + 1e-12, 6e-4)
+        reps.append((d, res.tip_deflection_at_depth(d) + rng.normal(0, 3e-5, d.size)))
+        recs.append(InsertionForceRecord(t, x, fx, label=f"r{j}"))
+        true_f.append(float(cutting_force_N(v, tj, needle)))
+    return DeflectionMeasurement.from_repeats(c, reps, min_depth_m=3e-3), recs, np.array(true_f)
+
+
+def test_attached_forces_match_each_simulated_trial_and_explain_its_scatter(needle):
+    tis = dataclasses.replace(tissue_preset("gelatin"), K_I0_Pa_sqrt_m=6000.0)
+    m, recs, true_f = _trial_records(needle, tis, (0.96, 1.0, 1.05))
+    model = TissueModel(needle, tis, settings=SimulationSettings(n_modes=6, step_m=2e-4))
+    # slope correction at parameters 30 % off (as a start scan may be)
+    vals = [1.3 * tis.stiffness_Ks_N_m2, 0.7 * tis.damping_Cs_Ns_m2]
+    prob, rows = attach_insertion_forces(DeflectionProblem(model, (m,)), {"v20": recs}, vals)
+    got = prob.measurements[0]
+    assert [r["used"] for r in rows] == [True] * 3
+    assert np.allclose(got.trial_force_N, true_f, rtol=0.025)          # -0.8..-2.0 % here (60 mm)
+    assert got.condition.cutting_force_N == pytest.approx(float(np.mean(got.trial_force_N)))
+    # the sandwich's deviations: the force-explained part of the repeat scatter is removed
+    truth_vals = [tis.stiffness_Ks_N_m2, tis.damping_Cs_Ns_m2]
+    raw = _trial_deviations(DeflectionProblem(model, (m,)), m, truth_vals)
+    corr = _trial_deviations(prob, got, truth_vals)
+    assert np.sqrt(np.mean(corr**2)) < 0.15 * np.sqrt(np.mean(raw**2))
+    # no records, or a count that does not match the repeats: the cutting law stays, with the reason
+    p2, rows2 = attach_insertion_forces(DeflectionProblem(model, (m,)), {"v20": recs[:2]}, vals)
+    assert math.isnan(p2.measurements[0].condition.cutting_force_N) and not rows2[0]["used"]
+    assert "2 force records for 3 repeats" in rows2[0]["reason"]
