@@ -39,12 +39,19 @@ def _check(r):
     ks, cs = p["K_s"], p["C_s"]
     assert ks["identifiable"]
     # the chain (cutting, friction, relaxation upstream; 7 modes) adds little to the sampling error of
-    # the trials, which the reference fit (upstream at truth, the rig's 8 modes) shows
-    assert ks["value"] == pytest.approx(ref["K_s"], rel=0.05)
+    # the trials, which the reference fit (upstream at truth, the rig's 8 modes, the same measured
+    # insertion forces) shows
+    assert ks["value"] == pytest.approx(ref["K_s_forces"], rel=0.05)
     assert ks["value"] == pytest.approx(ks["truth"], rel=0.10)
     if cs["identifiable"]:
-        assert cs["value"] == pytest.approx(ref["C_s"], rel=0.12)
+        assert cs["value"] == pytest.approx(ref["C_s_forces"], rel=0.12)
         assert cs["value"] == pytest.approx(cs["truth"], rel=0.15)
+    # each calibration condition's cutting force, measured from its insertions' base Fx, is within
+    # 2 % of the mean of the rig's per-trial truth (the trials' K_I0 scatter by 2 %, F_c by 4 %)
+    forced = r["calibration_cutting_force_N"]
+    assert set(forced) == set(ref["forces_true"])
+    for name, f_true in ref["forces_true"].items():
+        assert forced[name] == pytest.approx(f_true, rel=0.02), name
     # the stage acceleration was found in the robot logs (the rig's 1 m/s^2)
     fast = [a for n, a in r["acceleration_m_s2"].items() if not n.startswith("v05")]
     assert all(a == pytest.approx(1.0, rel=0.06) for a in fast)
