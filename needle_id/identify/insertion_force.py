@@ -69,7 +69,7 @@ def insertion_cutting_force(time_s: ArrayLike, position_m: ArrayLike, axial_forc
                             velocity_m_s: float, slope_depth_m: ArrayLike, tip_slope: ArrayLike, *,
                             bevel_angle_rad: float, bevel_length_m: float, end_margin_m: float = 2e-3,
                             velocity_tolerance: float = 0.05, min_window_s: float = 0.2,
-                            label: str = "", max_depth_fraction: float = 1.0) -> dict[str, Any]:
+                            label: str = "") -> dict[str, Any]:
     """Cutting-force magnitude ``F_c`` and friction per length of one insertion (module docstring).
 
     Parameters
@@ -108,7 +108,7 @@ def insertion_cutting_force(time_s: ArrayLike, position_m: ArrayLike, axial_forc
         raise ParameterError(f"{name}: the needle hardly moves (set {1e3 * velocity_m_s:g} mm/s)")
     plateau = float(np.median(v[moving]))
     grid, slope = np.asarray(slope_depth_m, float), np.asarray(tip_slope, float)
-    x_hi = min(float(x.max()) - end_margin_m, float(grid[-1]), max_depth_fraction * float(x.max()))
+    x_hi = min(float(x.max()) - end_margin_m, float(grid[-1]))
     ok = (np.abs(v - plateau) <= velocity_tolerance * plateau) & (x >= bevel_length_m + 0.5e-3) \
         & (x >= grid[0]) & (x <= x_hi)
     edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
