@@ -10,6 +10,7 @@ import math
 import warnings
 from typing import Any, Mapping, Sequence
 
+from ..errors import ParameterError
 from .chain import cutting_nuisance
 from .checks import pooled_spread_mm
 from .design import cutting_design, design_advice_lines
@@ -24,6 +25,48 @@ __all__ = ["run_final_fit", "FORCE_ITERATIONS", "FORCE_TOLERANCE"]
 FORCE_ITERATIONS = 3
 #: Largest relative change of a condition's measured force that ends the refits.
 FORCE_TOLERANCE = 2e-3
+
+
+def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit,
+                              records: Mapping[str, Sequence[InsertionForceRecord]], scan: Any, nuis: Any,
+                              seed: int, profile_intervals: bool
+                              ) -> tuple[DeflectionProblem, TissueFit, list[dict[str, Any]], str]:
+    """Refit with each condition's measured cutting force, starting from the cutting-law fit.
+
+    The forces' tip-slope correction is taken at the current optimum (first the law fit's),
+    then refitted, until no condition's force changes by more than :data:`FORCE_TOLERANCE`
+    (at most :data:`FORCE_ITERATIONS` refits). The law fit is a far better point for the
+    correction than the start scan (on family-01 the scan's point left the forces 4-11 %
+    high; on family-11, V_l close to the fastest insertion, the simulator refused it). A
+    refit the simulator refuses keeps the law fit, with the reason in the returned note.
+    """
+    names = law_problem.model.free
+    problem, fit, rows = law_problem, law_fit, []
+    n_refits = 0
+    for _ in range(FORCE_ITERATIONS):
+        vals = [fit.values[n] for n in names]
+        new_problem, new_rows = attach_insertion_forces(law_problem, records, vals)
+        if problem is not law_problem:
+            change = max((abs(b.condition.cutting_force_N / a.condition.cutting_force_N - 1)
+                          for a, b in zip(problem.measurements, new_problem.measurements)
+                          if not math.isnan(a.condition.cutting_force_N)), default=0.0)
+            if change <= FORCE_TOLERANCE:
+                break
+        if all(math.isnan(m.condition.cutting_force_N) for m in new_problem.measurements):
+            return law_problem, law_fit, new_rows, "no measured insertion force usable: the cutting law is used"
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                new_fit = fit_tissue(new_problem, start=dict(fit.values), bounds=dict(scan.bounds), scan=scan,
+                                     n_starts=1, seed=seed, profile_intervals=profile_intervals, nuisance=nuis)
+        except (ParameterError, ValueError, FloatingPointError) as exc:
+            return (law_problem, law_fit, [dict(r, used=False, reason=f"refit failed: {exc}") for r in new_rows],
+                    f"the fit with the measured insertion forces failed ({type(exc).__name__}: {exc}); "
+                    "the cutting law is used")
+        problem, fit, rows = new_problem, new_fit, new_rows
+        n_refits += 1
+    return problem, fit, rows, (f"each calibration condition simulated with its insertions' measured cutting "
+                                f"force ({n_refits} refit(s) from the cutting-law fit)")
 
 
 def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
@@ -48,15 +91,10 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
     insertion_forces : mapping, optional
         Robot/F-T records of each calibration condition's repeats (by condition name, in
         the order of the repeats): each condition is then simulated with the cutting force
-        its own insertions measured (:func:`~needle_id.identify.insertion_force.attach_insertion_forces`,
-        slope correction at the start scan's best point) instead of the cutting law's.
+        its own insertions measured (:func:`~needle_id.identify.insertion_force.attach_insertion_forces`)
+        instead of the cutting law's, refitted from the cutting-law fit (:func:`_fit_with_measured_forces`).
     """
     scan = scan_start(problem)
-    force_rows: list[dict[str, Any]] = []
-    law_problem = problem
-    if insertion_forces:
-        problem, force_rows = attach_insertion_forces(law_problem, insertion_forces,
-                                                      [scan.start[n] for n in problem.model.free])
     cut = upstream.get("cutting") or {}
     nuis = None
     notes = []
@@ -66,32 +104,26 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         nuis = cutting_nuisance(cut)
         if nuis is None:
             notes.append("the cutting stage gave no covariance: its uncertainty is not propagated")
-    fit = fit_tissue(problem, scan=scan, n_starts=n_starts, seed=seed, profile_intervals=profile_intervals,
-                     nuisance=nuis)
-    # the forces' slope correction was taken at the scan's start: redo it at the optimum and refit
-    # from there until the forces settle (on a soft, damped phantom the start-point correction was
-    # 4-11 % off; at the optimum it is within ~1 % of the rig's per-trial truth)
-    for _ in range(FORCE_ITERATIONS if insertion_forces else 0):
-        new_problem, new_rows = attach_insertion_forces(law_problem, insertion_forces,
-                                                        [fit.values[n] for n in problem.model.free])
-        change = max((abs(b.condition.cutting_force_N / a.condition.cutting_force_N - 1)
-                      for a, b in zip(problem.measurements, new_problem.measurements)
-                      if not math.isnan(a.condition.cutting_force_N)), default=0.0)
-        problem, force_rows = new_problem, new_rows
-        if change <= FORCE_TOLERANCE:
-            break
-        fit = fit_tissue(problem, start=dict(fit.values), bounds=dict(scan.bounds), scan=scan, n_starts=1,
-                         seed=seed, profile_intervals=profile_intervals, nuisance=nuis)
-        notes.append(f"measured cutting forces re-corrected at the optimum (changed by up to "
-                     f"{100 * change:.2g} %) and refitted")
-    loud = []
+    with warnings.catch_warnings():
+        if insertion_forces:           # the fit with the measured forces is the one reported
+            warnings.simplefilter("ignore", RuntimeWarning)
+        fit = fit_tissue(problem, scan=scan, n_starts=n_starts, seed=seed, profile_intervals=profile_intervals,
+                         nuisance=nuis)
+    force_rows: list[dict[str, Any]] = []
+    force_failed = None
+    if insertion_forces:
+        problem, fit, force_rows, msg = _fit_with_measured_forces(problem, fit, insertion_forces, scan, nuis,
+                                                                  seed, profile_intervals)
+        notes.append(msg)
+        force_failed = msg if "failed" in msg else None
+    loud = [force_failed] if force_failed else []
     for n in scan.edge:
         loud.append(f"the start scan's best {FITTABLE_PARAMETERS[n][0]} lies on the edge of the scanned "
                     f"range {scan.bounds[n]}: the truth may be outside it")
     for n in fit.names:
         if fit.notes.get(n):
             loud.append(f"{FITTABLE_PARAMETERS[n][0]} = {fit.values[n]:.4g}: {fit.notes[n]}")
-    for msg in loud[: len(scan.edge)]:
+    for msg in loud[: len(scan.edge) + (1 if force_failed else 0)]:
         warnings.warn(f"final fit: {msg}", RuntimeWarning, stacklevel=2)
     design = None
     advice: list[str] = []
