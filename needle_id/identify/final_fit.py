@@ -202,23 +202,36 @@ def _curves_jacobian(problem: DeflectionProblem, names, log_vals: np.ndarray, h:
     return np.split(J, cuts, axis=0)
 
 
+#: Relative sd of a condition's measured cutting force beyond its trials' scatter (the tip-slope
+#: correction; -2.1..+0.6 % on the benchmark's phantoms), propagated into the intervals.
+FORCE_SYSTEMATIC_REL_SD = 0.01
+
+
+def _force_sensitivity(problem: DeflectionProblem, m: DeflectionMeasurement, vals: list[float],
+                       h: float = 0.02) -> np.ndarray | None:
+    """d(simulated curve)/d(log measured force) of a condition with measured forces (2 runs), else None."""
+    if m.trial_force_N is None or math.isnan(m.condition.cutting_force_N):
+        return None
+    f = m.condition.cutting_force_N
+    up = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 + h)), m.depth_m)
+    dn = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 - h)), m.depth_m)
+    return (up - dn) / (2 * h)
+
+
 def _trial_deviations(problem: DeflectionProblem, m: DeflectionMeasurement, vals: list[float],
-                      h: float = 0.02) -> np.ndarray:
+                      sensitivity: np.ndarray | None = None) -> np.ndarray:
     """Each repeat's deviation from the condition mean, less the part its own cutting force explains.
 
     With measured per-trial forces ``F_j`` (``m.trial_force_N``) the fit simulates the
     condition at their mean; a repeat's curve differs from the mean partly because its
-    force did: ``(w_j - w_mean) - dw/dlogF (F_j / F_mean - 1)``, ``dw/dlogF`` by central
-    differences of the measured force (2 runs). Without trial forces: ``w_j - w_mean``.
+    force did: ``(w_j - w_mean) - dw/dlogF (F_j / F_mean - 1)`` (``dw/dlogF`` from
+    :func:`_force_sensitivity` unless given). Without trial forces: ``w_j - w_mean``.
     """
     dev = m.repeats_m - m.deflection_m
     if m.trial_force_N is None or math.isnan(m.condition.cutting_force_N) or m.n_repeats < 2:
         return dev
-    f = m.condition.cutting_force_N
-    up = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 + h)), m.depth_m)
-    dn = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 - h)), m.depth_m)
-    s = (up - dn) / (2 * h)
-    rel = np.asarray(m.trial_force_N, float) / f - 1.0
+    s = sensitivity if sensitivity is not None else _force_sensitivity(problem, m, vals)
+    rel = np.asarray(m.trial_force_N, float) / m.condition.cutting_force_N - 1.0
     return dev - rel[:, None] * s[None, :]
 
 
@@ -403,8 +416,18 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
         Jc = _curves_jacobian(problem, names, logv, jacobian_step)
         r_all = problem.residuals(best_vals)
     cuts = np.cumsum([m.depth_m.size for m in meas])[:-1]
-    sw = trial_sandwich(Jc, [_trial_deviations(problem, m, best_vals) for m in meas], np.split(r_all, cuts))
+    sens = [_force_sensitivity(problem, m, best_vals) for m in meas]
+    sw = trial_sandwich(Jc, [_trial_deviations(problem, m, best_vals, s) for m, s in zip(meas, sens)],
+                        np.split(r_all, cuts))
     V = sw.covariance.copy()
+    if any(s is not None for s in sens):       # the measured forces' own error, independent per condition
+        cols = []
+        for k, s in enumerate(sens):
+            if s is not None:
+                col = [np.zeros(mm.depth_m.size) for mm in meas]
+                col[k] = FORCE_SYSTEMATIC_REL_SD * s
+                cols.append(np.concatenate(col))
+        V = V + propagate(Jc, np.split(np.column_stack(cols), cuts, axis=0), np.eye(len(cols)))
     V_nuis = np.zeros_like(V)
     if nuisance is not None:
         try:
