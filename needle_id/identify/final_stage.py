@@ -10,20 +10,71 @@ import math
 import warnings
 from typing import Any, Mapping, Sequence
 
+from ..errors import ParameterError
 from .chain import cutting_nuisance
 from .checks import pooled_spread_mm
 from .design import cutting_design, design_advice_lines
 from .final_fit import TissueFit, fit_tissue
+from .insertion_force import InsertionForceRecord, attach_insertion_forces
 from .problem import FITTABLE_PARAMETERS, DeflectionMeasurement, DeflectionProblem
 from .starts import scan_start
 
-__all__ = ["run_final_fit"]
+__all__ = ["run_final_fit", "FORCE_ITERATIONS", "FORCE_TOLERANCE"]
+
+#: Refits after re-correcting the measured forces' tip slope at the optimum (at most).
+FORCE_ITERATIONS = 3
+#: Largest relative change of a condition's measured force that ends the refits.
+FORCE_TOLERANCE = 2e-3
+
+
+def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit,
+                              records: Mapping[str, Sequence[InsertionForceRecord]], scan: Any, nuis: Any,
+                              seed: int, profile_intervals: bool
+                              ) -> tuple[DeflectionProblem, TissueFit, list[dict[str, Any]], str]:
+    """Refit with each condition's measured cutting force, starting from the cutting-law fit.
+
+    The forces' tip-slope correction is taken at the current optimum (first the law fit's),
+    then refitted, until no condition's force changes by more than :data:`FORCE_TOLERANCE`
+    (at most :data:`FORCE_ITERATIONS` refits). The law fit is a far better point for the
+    correction than the start scan (on family-01 the scan's point left the forces 4-11 %
+    high; on family-11, V_l close to the fastest insertion, the simulator refused it). A
+    refit the simulator refuses keeps the law fit, with the reason in the returned note.
+    """
+    names = law_problem.model.free
+    problem, fit, rows = law_problem, law_fit, []
+    n_refits = 0
+    for _ in range(FORCE_ITERATIONS):
+        vals = [fit.values[n] for n in names]
+        new_problem, new_rows = attach_insertion_forces(law_problem, records, vals)
+        if problem is not law_problem:
+            change = max((abs(b.condition.cutting_force_N / a.condition.cutting_force_N - 1)
+                          for a, b in zip(problem.measurements, new_problem.measurements)
+                          if not math.isnan(a.condition.cutting_force_N)), default=0.0)
+            if change <= FORCE_TOLERANCE:
+                break
+        if all(math.isnan(m.condition.cutting_force_N) for m in new_problem.measurements):
+            return law_problem, law_fit, new_rows, "no measured insertion force usable: the cutting law is used"
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                new_fit = fit_tissue(new_problem, start=dict(fit.values), bounds=dict(scan.bounds), scan=scan,
+                                     n_starts=1, seed=seed, profile_intervals=profile_intervals, nuisance=nuis)
+        except (ParameterError, ValueError, FloatingPointError) as exc:
+            return (law_problem, law_fit, [dict(r, used=False, reason=f"refit failed: {exc}") for r in new_rows],
+                    f"the fit with the measured insertion forces failed ({type(exc).__name__}: {exc}); "
+                    "the cutting law is used")
+        problem, fit, rows = new_problem, new_fit, new_rows
+        n_refits += 1
+    return problem, fit, rows, (f"each calibration condition simulated with its insertions' measured cutting "
+                                f"force ({n_refits} refit(s) from the cutting-law fit)")
 
 
 def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                   preset_start: Mapping[str, float], preset_bounds: Mapping[str, tuple[float, float]], *,
                   all_measurements: Sequence[DeflectionMeasurement] = (), n_starts: int = 1, seed: int = 0,
-                  profile_intervals: bool = False) -> tuple[TissueFit, dict[str, Any]]:
+                  profile_intervals: bool = False,
+                  insertion_forces: Mapping[str, Sequence[InsertionForceRecord]] | None = None,
+                  ) -> tuple[TissueFit, dict[str, Any]]:
     """Scan for a start, fit, propagate the cutting covariance; return the fit and report extras.
 
     Parameters
@@ -37,6 +88,11 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         The relaxation-rule start and bounds (kept in the report for comparison only).
     all_measurements : sequence of DeflectionMeasurement
         Every condition (calibration and held-out): their repeat spread is reported.
+    insertion_forces : mapping, optional
+        Robot/F-T records of each calibration condition's repeats (by condition name, in
+        the order of the repeats): each condition is then simulated with the cutting force
+        its own insertions measured (:func:`~needle_id.identify.insertion_force.attach_insertion_forces`)
+        instead of the cutting law's, refitted from the cutting-law fit (:func:`_fit_with_measured_forces`).
     """
     scan = scan_start(problem)
     cut = upstream.get("cutting") or {}
@@ -48,16 +104,26 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         nuis = cutting_nuisance(cut)
         if nuis is None:
             notes.append("the cutting stage gave no covariance: its uncertainty is not propagated")
-    fit = fit_tissue(problem, scan=scan, n_starts=n_starts, seed=seed, profile_intervals=profile_intervals,
-                     nuisance=nuis)
-    loud = []
+    with warnings.catch_warnings():
+        if insertion_forces:           # the fit with the measured forces is the one reported
+            warnings.simplefilter("ignore", RuntimeWarning)
+        fit = fit_tissue(problem, scan=scan, n_starts=n_starts, seed=seed, profile_intervals=profile_intervals,
+                         nuisance=nuis)
+    force_rows: list[dict[str, Any]] = []
+    force_failed = None
+    if insertion_forces:
+        problem, fit, force_rows, msg = _fit_with_measured_forces(problem, fit, insertion_forces, scan, nuis,
+                                                                  seed, profile_intervals)
+        notes.append(msg)
+        force_failed = msg if "failed" in msg else None
+    loud = [force_failed] if force_failed else []
     for n in scan.edge:
         loud.append(f"the start scan's best {FITTABLE_PARAMETERS[n][0]} lies on the edge of the scanned "
                     f"range {scan.bounds[n]}: the truth may be outside it")
     for n in fit.names:
         if fit.notes.get(n):
             loud.append(f"{FITTABLE_PARAMETERS[n][0]} = {fit.values[n]:.4g}: {fit.notes[n]}")
-    for msg in loud[: len(scan.edge)]:
+    for msg in loud[: len(scan.edge) + (1 if force_failed else 0)]:
         warnings.warn(f"final fit: {msg}", RuntimeWarning, stacklevel=2)
     design = None
     advice: list[str] = []
@@ -85,5 +151,9 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                  final_fit_warnings=loud, uncertainty_notes=notes + ([fit.message] if fit.message else []),
                  design=design, design_advice=advice,
                  repeat_spread_mm={k: (None if not math.isfinite(v) else v) for k, v in spread.items()},
-                 identifiable=dict(fit.identifiable), notes=dict(fit.notes))
+                 identifiable=dict(fit.identifiable), notes=dict(fit.notes),
+                 insertion_cutting_forces=force_rows,
+                 calibration_cutting_force_N={m.condition.name: m.condition.cutting_force_N
+                                              for m in problem.measurements
+                                              if not math.isnan(m.condition.cutting_force_N)})
     return fit, extra
