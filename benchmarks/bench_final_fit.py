@@ -65,6 +65,16 @@ def main() -> None:
         return res
 
     final_stage.run_final_fit = capture          # the stage imports it at call time
+    import needle_id.identify.problem as problem_mod
+
+    sim = problem_mod.simulate
+    n_stage_calls = [0]
+
+    def counted(*a: Any, **k: Any) -> Any:       # every simulation of the stage: scan, fits, forces, intervals
+        n_stage_calls[0] += 1
+        return sim(*a, **k)
+
+    problem_mod.simulate = counted
     ds, cfg = open_dataset(DEMO), load_pipeline()
     with tempfile.TemporaryDirectory() as tmp:
         root = args.cache or Path(tmp)
@@ -76,10 +86,12 @@ def main() -> None:
         fit_stage = [s for s in stages if s.name == "final-fit"]
         shutil.rmtree(root / "stages" / "final-fit", ignore_errors=True)     # time it, never reuse it
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        n_stage_calls[0] = 0
         t0 = time.perf_counter()
         out = run_stages(upstream + fit_stage, root, force=False)["final-fit"]
         wall = time.perf_counter() - t0
     final_stage.run_final_fit = original
+    problem_mod.simulate = sim
     if out.status not in ("done", "cached"):
         raise SystemExit(f"final fit failed: {out.message}")
     if out.status == "cached":
@@ -89,7 +101,8 @@ def main() -> None:
     print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     print(f"upstream stages (friction, relaxation, cutting, camera, {len(upstream) - 4} tracking): {t_up:.1f} s")
     print(f"final fit: {wall:.2f} s wall ({fit.fit_time_s:.2f} s in fit_tissue), "
-          f"{fit.n_calls} simulator calls, n = {cfg.n_modes} modes, {cfg.n_starts} starts, "
+          f"{n_stage_calls[0]} simulator calls in the stage ({fit.n_calls} in the reported fit), "
+          f"n = {cfg.n_modes} modes, {cfg.n_starts} starts, "
           f"profile intervals {'on' if cfg.profile_intervals else 'off'}")
     print("\n".join(describe(fit)))
     print(f"peak RSS of this process: {rss:.0f} MB ({rss0:.0f} MB before the final fit)")
