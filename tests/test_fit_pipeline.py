@@ -87,6 +87,10 @@ def test_fit_writes_report_and_reuses_stages(tiny, capsys):
     assert prov["package_version"] and len(prov["inputs"]) > 10
     assert "truth.toml" not in " ".join(prov["inputs"])          # no pipeline reads the truth
     assert "<img src=\"data:image/png;base64," in (out / "report.html").read_text()
+    import re
+
+    calls = re.search(r"(\d+) simulator calls in [\d.]+ s \((\d+) in the whole stage", (out / "report.md").read_text())
+    assert calls and int(calls[2]) >= int(calls[1]) > 0       # the stage's count holds the reported fit's
     capsys.readouterr()
     assert main(["fit", str(ds), "--pipeline", str(base / "pipe.toml"), "--out", str(out), "--quiet"]) == 0
     assert "stage(s) reused" in capsys.readouterr().out

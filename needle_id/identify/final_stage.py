@@ -30,7 +30,7 @@ FORCE_TOLERANCE = 2e-3
 def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit,
                               records: Mapping[str, Sequence[InsertionForceRecord]], scan: Any, nuis: Any,
                               seed: int, profile_intervals: bool
-                              ) -> tuple[DeflectionProblem, TissueFit, list[dict[str, Any]], str]:
+                              ) -> tuple[DeflectionProblem, TissueFit, list[dict[str, Any]], str, int]:
     """Refit with each condition's measured cutting force, starting from the cutting-law fit.
 
     The forces' tip-slope correction is taken at the current optimum (first the law fit's),
@@ -39,10 +39,11 @@ def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit
     correction than the start scan (on family-01 the scan's point left the forces 4-11 %
     high; on family-11, V_l close to the fastest insertion, the simulator refused it). A
     refit the simulator refuses keeps the law fit, with the reason in the returned note.
+    The last item returned is the number of simulations the refits made.
     """
     names = law_problem.model.free
     problem, fit, rows = law_problem, law_fit, []
-    n_refits = 0
+    n_refits = n_sims = 0
     for _ in range(FORCE_ITERATIONS):
         vals = [fit.values[n] for n in names]
         new_problem, new_rows = attach_insertion_forces(law_problem, records, vals)
@@ -53,7 +54,8 @@ def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit
             if change <= FORCE_TOLERANCE:
                 break
         if all(math.isnan(m.condition.cutting_force_N) for m in new_problem.measurements):
-            return law_problem, law_fit, new_rows, "no measured insertion force usable: the cutting law is used"
+            return (law_problem, law_fit, new_rows, "no measured insertion force usable: the cutting law is used",
+                    n_sims)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
@@ -62,11 +64,12 @@ def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit
         except (ParameterError, ValueError, FloatingPointError) as exc:
             return (law_problem, law_fit, [dict(r, used=False, reason=f"refit failed: {exc}") for r in new_rows],
                     f"the fit with the measured insertion forces failed ({type(exc).__name__}: {exc}); "
-                    "the cutting law is used")
+                    "the cutting law is used", n_sims)
         problem, fit, rows = new_problem, new_fit, new_rows
         n_refits += 1
+        n_sims += new_fit.n_calls - scan.n_calls        # a fit's count includes the scan it was given
     return problem, fit, rows, (f"each calibration condition simulated with its insertions' measured cutting "
-                                f"force ({n_refits} refit(s) from the cutting-law fit)")
+                                f"force ({n_refits} refit(s) from the cutting-law fit)"), n_sims
 
 
 def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
@@ -111,9 +114,11 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                          nuisance=nuis)
     force_rows: list[dict[str, Any]] = []
     force_failed = None
+    n_stage_sims = fit.n_calls                        # the scan's simulations included
     if insertion_forces:
-        problem, fit, force_rows, msg = _fit_with_measured_forces(problem, fit, insertion_forces, scan, nuis,
-                                                                  seed, profile_intervals)
+        problem, fit, force_rows, msg, n_refit_sims = _fit_with_measured_forces(
+            problem, fit, insertion_forces, scan, nuis, seed, profile_intervals)
+        n_stage_sims += n_refit_sims
         notes.append(msg)
         force_failed = msg if "failed" in msg else None
     loud = [force_failed] if force_failed else []
@@ -152,6 +157,7 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                  design=design, design_advice=advice,
                  repeat_spread_mm={k: (None if not math.isfinite(v) else v) for k, v in spread.items()},
                  identifiable=dict(fit.identifiable), notes=dict(fit.notes),
+                 n_calls_stage=n_stage_sims,
                  insertion_cutting_forces=force_rows,
                  calibration_cutting_force_N={m.condition.name: m.condition.cutting_force_N
                                               for m in problem.measurements

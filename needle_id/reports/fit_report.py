@@ -198,7 +198,9 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
         fit = ff.fit
         md += ["## Final fit", "",
                f"Calibration conditions: {', '.join(ff.calibration_conditions)}. RMSE {1e3 * fit['rmse_m']:.3f} mm "
-               f"over {fit['n_points']} points; {fit['n_calls']} simulator calls in {fit['fit_time_s']:.1f} s; "
+               f"over {fit['n_points']} points; {fit['n_calls']} simulator calls in {fit['fit_time_s']:.1f} s"
+               + (f" ({ff.extra['n_calls_stage']} in the whole stage: start scan, every fit, intervals)"
+                  if (getattr(ff, "extra", None) or {}).get("n_calls_stage") else "") + "; "
                f"convergence guard: max change {1e3 * fit['guard']['max_change_m']:.4f} mm at half step "
                f"({'converged' if fit['guard']['converged'] else 'NOT converged'}).", "",
                to_markdown(pd.DataFrame(fit["parameters"])[[c for c in (
