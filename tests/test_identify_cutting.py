@@ -40,17 +40,21 @@ TRUTH = {"K_I0_Pa_sqrt_m": 6000.0, "limiting_crack_speed_m_s": 0.145, "crack_exp
 
 
 def trial(v: float, seed: int, depth: float = 0.04, fs: float = 500.0, spread: float = 0.005,
-          ) -> CuttingTrial:
-    """Rest, 50 ms acceleration, constant v to ``depth``; ramped bevel entry; LuGre friction."""
+          friction: LuGreParams = FRICTION) -> CuttingTrial:
+    """Rest, 50 ms acceleration, constant v to ``depth``; ramped bevel entry; LuGre friction.
+
+    ``spread`` is the trial-to-trial scatter of the cutting force (0: none, and no draw for it).
+    """
     rng = np.random.default_rng(seed)
     ta = 0.05
     t = np.arange(0.0, 0.3 + depth / v + ta + 0.3, 1.0 / fs)
     tt = t - 0.3
     x = np.minimum(np.where(tt < 0, 0.0, np.where(tt < ta, 0.5 * v / ta * tt**2,
                                                     0.5 * v * ta + v * (tt - ta))), depth)
-    q = lugre_response(t, t, np.diff(x) / np.diff(t), FRICTION)
+    q = lugre_response(t, t, np.diff(x) / np.diff(t), friction)
     f_ax = cutting_components_N(cutting_force_N(v, TISSUE, NEEDLE), NEEDLE)[0]
-    f_ax = f_ax * math.exp(rng.normal(0.0, spread))                   # trial-to-trial scatter
+    if spread:
+        f_ax = f_ax * math.exp(rng.normal(0.0, spread))               # trial-to-trial scatter
     force = (0.03 + x * q + f_ax * entry_factor(x, NEEDLE.bevel_length_m, "ramped")
              + rng.normal(0.0, 0.01, t.size))
     return CuttingTrial(t, np.round(x / 1e-6) * 1e-6, force, v, label=f"v{1e3 * v:g}-s{seed}")
@@ -173,18 +177,9 @@ def test_friction_between_trials_sees_the_trial_scatter_and_the_steady_law():
 
 
 def trial_with_friction(v: float, seed: int, level: float) -> CuttingTrial:
-    """:func:`trial` with the friction of this trial scaled by ``level``."""
+    """:func:`trial` with the friction of this trial scaled by ``level`` and no cutting scatter."""
     import dataclasses
 
     fr = dataclasses.replace(FRICTION, coulomb_N_m=level * FRICTION.coulomb_N_m,
                              static_N_m=level * FRICTION.static_N_m, viscous_Ns_m2=level * FRICTION.viscous_Ns_m2)
-    rng = np.random.default_rng(seed)
-    ta, depth, fs = 0.05, 0.04, 500.0
-    t = np.arange(0.0, 0.3 + depth / v + ta + 0.3, 1.0 / fs)
-    tt = t - 0.3
-    x = np.minimum(np.where(tt < 0, 0.0, np.where(tt < ta, 0.5 * v / ta * tt**2,
-                                                    0.5 * v * ta + v * (tt - ta))), depth)
-    q = lugre_response(t, t, np.diff(x) / np.diff(t), fr)
-    f_ax = cutting_components_N(cutting_force_N(v, TISSUE, NEEDLE), NEEDLE)[0]
-    force = 0.03 + x * q + f_ax * entry_factor(x, NEEDLE.bevel_length_m, "ramped") + rng.normal(0.0, 0.01, t.size)
-    return CuttingTrial(t, np.round(x / 1e-6) * 1e-6, force, v, label=f"v{1e3 * v:g}-s{seed}")
+    return trial(v, seed, spread=0.0, friction=fr)
