@@ -41,13 +41,16 @@ import numpy as np
 
 from .tipmodel import cross_blur, fit_end_local
 
-__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX",
+__all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "RING_SIDE", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX",
            "POINT_HALF_PX"]
 
 #: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
 BRIGHT_LIMIT = 0.15
 #: ... nor darkens again after a dip by more than this fraction (smoothed over 1.5 px)
 RISE_LIMIT = 0.12
+#: ... unless the dip is a glint on the needle and, where the darkness returns, what lies beside the
+#: needle is less than this fraction of the return (:func:`_redarkening_is_needle`)
+RING_SIDE = 0.5
 #: the reported tip of a fading end is where this fraction of the shaft's darkness on the axis is
 #: left, ``e - FADE_FRACTION * L`` of the fitted ramp (the end an observer sees).  Chosen on the
 #: labelled real frames of DC_0 alvo1/alvo3, DC_25, DC_90 and the video's advance; checked on the
@@ -369,12 +372,11 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
         side = np.where(beside, np.maximum(dark, 0.0), 0.0).sum(axis=1) * lstep
         clean = fade.sum() >= 2 and _med(side[fade]) < 0.35 * max(_med(profile[fade]) - zero, 1e-9)
         if clean:
-            # ... and holds no spot brighter than the background (a bubble inside a dark ring)
-            clean = float(np.min(profile[fade])) > zero - BRIGHT_LIMIT * (level - zero)
-        if clean:
-            # ... and does not darken again after it has faded (the far side of such a ring)
-            pf = np.convolve(profile[fade], np.ones(3) / 3.0, mode="valid") if fade.sum() >= 3 else profile[fade]
-            clean = float(np.max(pf - np.minimum.accumulate(pf))) < RISE_LIMIT * (level - zero)
+            # ... and holds no spot brighter than the background (a bubble inside a dark ring) and
+            # does not darken again after it has faded (the far side of such a ring) -- unless the
+            # spot is a glint on the needle's own bevel and the darkness around it stays on the axis
+            clean = _fade_is_needle(profile[fade] - zero, side[fade], dark[fade], offs, lat[fade], w_meas,
+                                    level - zero, lev_c - zero_c)
     if np.isfinite(fit.end) and clean and abs(fit.end - 0.5 * fit.taper - tc * step) <= 2.0 * fit.sigma + 2.0:
         t = float(np.clip(fit.visible / step, 0.0, idx[-1]))
         # the fit's statistical error and the scatter of where along a fade the end is seen
@@ -390,6 +392,43 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     return TipEstimate(s_t + ns_t * lat_tip, c_t + nc_t * lat_tip, level, noise,
                        (s + ns * lat)[keep], (c + nc * lat)[keep], w_meas, overrun,
                        sd_tip, fit.taper if np.isfinite(sd_tip) else 0.0, fit.sigma)
+
+
+def _fade_is_needle(prof: np.ndarray, side: np.ndarray, dark: np.ndarray, offs: np.ndarray,
+                    lat: np.ndarray, width: float, contrast: float, axis_contrast: float) -> bool:
+    """Whether a fade with a bright spot or a renewed darkening is still the needle (not a bubble ring).
+
+    ``prof`` / ``side``: integrated darkness on / beside the needle over the fade rows (relative to
+    the level ahead); ``dark``: the band's darkness there (rows x ``offs``); ``lat``: the local axis
+    per row; ``contrast`` / ``axis_contrast``: the shaft's integrated / on-axis darkness.  A fade
+    whose integrated darkness stays above ``-BRIGHT_LIMIT`` and rises again by less than
+    ``RISE_LIMIT`` of ``contrast`` is needle-like.  Otherwise it is accepted only as a **glint** --
+    a spot on the needle (within half its width of the axis) brighter than the background by more
+    than ``BRIGHT_LIMIT`` of the shaft's darkness on the axis, a specular reflection on the polished
+    bevel face -- with the darkness from the spot on staying within the needle's width (beside it
+    less than ``RING_SIDE`` of the darkness that returns, or of ``BRIGHT_LIMIT`` x ``contrast`` for a
+    spot at the very end): the needle's own point continues past the highlight, whereas a bubble's
+    bright centre is held by a ring whose arc runs on beside the needle.
+    """
+    if prof.size < 3:
+        return True
+    box = np.ones(3) / 3.0
+    pf = np.convolve(prof, box, mode="valid")
+    rise = pf - np.minimum.accumulate(pf)
+    k = int(np.argmax(rise))
+    redark = rise[k] >= RISE_LIMIT * contrast
+    bright = float(np.min(prof)) <= -BRIGHT_LIMIT * contrast
+    if not (redark or bright):
+        return True
+    kb = int(np.argmin(pf))  # the brightest part (smoothed index: rows kb..kb+2)
+    k_end = max(k if redark else 0, kb) + 3
+    near = np.abs(offs[None, :] - lat[:k_end, None]) <= 0.5 * width
+    glint = float(np.max(np.where(near, -dark[:k_end], -np.inf))) > BRIGHT_LIMIT * axis_contrast
+    sf = np.convolve(side, box, mode="valid")
+    ring = float(sf[k]) >= RING_SIDE * float(rise[k]) if redark else False
+    if bright:
+        ring |= float(np.max(sf[kb:])) >= RING_SIDE * max(float(rise[k]), BRIGHT_LIMIT * contrast)
+    return glint and not ring
 
 
 def _half_crossing(profile: np.ndarray, half_level: float, start: int, step: float,
