@@ -12,6 +12,13 @@ Each figure is given twice: wall time, and the CPU time of the tracking thread
 machine; on an idle core the two agree.  The last lines are
 ``track_1080p_fps=<wall>`` and ``track_1080p_fps_cpu=<cpu>``.
 Run: ``python benchmarks/bench_tracking.py``.
+
+``--stage [EXPERIMENT]`` instead times one tracking stage of ``needle-id fit`` on the bundled
+``datasets/demo-gelatin`` (default ``ins-v05-r1``) as the pipeline runs it (``track()`` with the
+calibration and the manifest's entry point and direction): the median over 5 runs of the stage's
+CPU time and per step (tracker core, of which the sub-pixel tip; the files and QA pictures;
+the rest = frame decoding, clock offset, result assembly), last line ``track_stage_cpu_s=``.
+For old against new, run it from both trees in one session (``PYTHONPATH``).
 """
 
 from __future__ import annotations
@@ -109,5 +116,61 @@ def main() -> None:
     print(f"track_1080p_fps_cpu={1.0 / np.median(dc):.1f}")
 
 
+def stage(exp_id: str = "ins-v05-r1", n_runs: int = 5) -> None:
+    """CPU time of one demo tracking stage and of its steps (module docstring)."""
+    import tempfile
+    import warnings
+    from pathlib import Path
+
+    import needle_id.tracking.driver as driver_mod
+    from needle_id.data import open_dataset
+    from needle_id.tracking import track
+    from needle_id.tracking.calibration import calibrate_board
+
+    import needle_id
+
+    root = Path(needle_id.__file__).resolve().parents[1] / "datasets" / "demo-gelatin"  # the tree timed
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(root)
+        cal = ds.calibration()
+        st = cal.settings
+        calib = calibrate_board(cal.images(), tuple(st["inner_corners"]), st["square_mm"], cal.plane_image())
+    cam, exp = ds.manifest.camera, ds.experiment(exp_id)
+
+    def once() -> float:
+        c0 = time.thread_time()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            track(exp, Path(tempfile.mkdtemp()) / "track", calibration=calib, entry_mm=cam.entry_point_mm,
+                  direction=cam.insertion_direction)
+        return time.thread_time() - c0
+
+    once()  # warm-up (imports, caches)
+    _timed(tracker_mod.TipTracker, "process", "tracker core")
+    _timed(tracker_mod, "refine_tip", "  sub-pixel tip")
+    _timed(driver_mod, "_write", "files + QA pictures")
+    total, steps = [], defaultdict(list)
+    for _ in range(n_runs):
+        _CPU.clear()
+        total.append(once())
+        for k, v in _CPU.items():
+            steps[k].append(sum(v))
+    rest = np.array(total) - np.array(steps["tracker core"]) - np.array(steps["files + QA pictures"])
+    n = len(_CPU["tracker core"])
+    print(f"stage {exp_id}: {n} frames, CPU per run " + " ".join(f"{t:.3f}" for t in total) + " s")
+    for k, v in steps.items():
+        print(f"step {k:24s} cpu_median_s={np.median(v):.3f} ({1e3 * np.median(v) / n:.2f} ms per frame)")
+    print(f"step {'rest (decoding, sync)':24s} cpu_median_s={np.median(rest):.3f}")
+    print(f"track_stage_cpu_s={np.median(total):.3f}")
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    cv2.setNumThreads(1)
+    if "--stage" in sys.argv:
+        rest_args = sys.argv[sys.argv.index("--stage") + 1:]
+        stage(*rest_args[:1])
+    else:
+        main()

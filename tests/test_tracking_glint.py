@@ -5,7 +5,7 @@ the bevel face inside the fade; past it the point continues, faint, on the axis.
 had refused such a fade as "darkens again" (the far side of a bubble ring) and reported the
 half-level point before the glint, 8-13 px short.  Rendered frames (supersampled, blurred, noisy;
 not the end model's own profile) with the same fading tip with and without a glint: the glint
-must not move the reported end.  The rule itself (:func:`needle_id.tracking.tip._fade_is_needle`)
+must not move the reported end.  The rule itself (:func:`needle_id.tracking.tipmodel._fade_is_needle`)
 is checked on constructed profiles: a re-darkening with darkness beside the needle stays refused.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from needle_id.tracking import TipTracker, TrackerSettings
-from needle_id.tracking.tip import RISE_LIMIT, _fade_is_needle
+from needle_id.tracking.tipmodel import RISE_LIMIT, _fade_is_needle
 
 H, W = 200, 400
 Y0 = 100.0

@@ -97,7 +97,7 @@ def test_video_no_needle_yet_before_entry(tracked):
 def test_along_needle_error_against_labels(errors):
     """Median / 90th percentile of the along-needle error over all labelled needle frames.
 
-    Measured (docs/tracking.md): median 0.79 px, 90th percentile 2.95 px (the issue's target:
+    Measured (docs/tracking.md): median 0.79 px, 90th percentile 2.96 px (the issue's target:
     1 px / 3 px; 1.05 / 3.6 px on the axis of the raw frame, 2.3 / 7.0 px before the on-axis end
     model).  The bounds guard what is reached.
     """
@@ -128,14 +128,15 @@ def test_held_out_labels(errors):
           f"over {a.size} frames")
     assert a.size >= 20
     assert np.median(a) <= 1.0  # measured 0.75
-    assert np.percentile(a, 90) <= 3.2  # measured 2.79
+    assert np.percentile(a, 90) <= 3.2  # measured 2.81
 
 
 def test_tip_sigma_covers_the_labels(errors):
     """``tip_sigma_px`` (fit error + where along a fade the end is seen) is an honest uncertainty.
 
-    Measured: 1.96 sigma covers 91 % of the labels (88 % before the needle-free reference); the
-    misses are mostly sharp-looking ends (sigma = the fit error only there).
+    Measured: 1.96 sigma covers 89 % of the labels (91 % while the retraction's frame 282 had no
+    end model and so no sigma; 88 % before the needle-free reference); the misses are mostly
+    sharp-looking ends (sigma = the fit error only there) and frame 282.
     """
     e = pd.concat(errors.values())
     e = e[np.isfinite(e.along) & np.isfinite(e.sigma)]
@@ -152,8 +153,13 @@ def test_video_error_in_both_directions(errors, direction):
     print(f"video {direction}: along |error| median {np.median(a):.2f} px, p90 {np.percentile(a, 90):.2f} px")
     assert a.size >= 8
     assert np.median(a) <= 1.2  # measured 0.78 (advance) and 0.73 px (retraction)
-    # every frame within 3 px but the one labelled "low confidence" (retraction frame 282, where
-    # the eye follows a faint point past a glint over the target disc; the tracker is 13 px short)
+    if direction == "retract":
+        # the issue's target holds during the retraction too (measured 2.74 px; 4.35 px while a
+        # glint on the bevel made the end model refuse frames 280-282)
+        assert np.percentile(a, 90) <= 3.0
+    # every frame within 3.5 px but the one labelled "low confidence" (retraction frame 282: a glint
+    # on the bevel over the target disc; 5.3 px short, 13 px before the glint was read as needle;
+    # the label lies 3.8-6.5 px beyond its neighbours' labels moved with the shaft, docs/tracking.md)
     sure = e[(e.direction == direction) & ~e.note.fillna("").str.contains("low confidence")]
     assert np.abs(sure.along.dropna()).max() <= 3.5, sure  # measured max 3.3 (advance), 2.1 px (retraction)
     across = np.abs(e[e.direction == direction].across.dropna().to_numpy())

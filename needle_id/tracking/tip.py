@@ -39,18 +39,12 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .tipmodel import cross_blur, fit_end_local
+from .tipmodel import (BRIGHT_LIMIT, RING_SIDE, RISE_LIMIT, _fade_is_needle, _half_crossing, cross_blur,
+                       fit_end_local)
 
 __all__ = ["TipEstimate", "refine_tip", "BRIGHT_LIMIT", "RISE_LIMIT", "RING_SIDE", "FADE_FRACTION", "FRACTION_SD", "CENTRE_HALF_PX",
            "POINT_HALF_PX"]
 
-#: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
-BRIGHT_LIMIT = 0.15
-#: ... nor darkens again after a dip by more than this fraction (smoothed over 1.5 px)
-RISE_LIMIT = 0.12
-#: ... unless the dip is a glint on the needle and, where the darkness returns, what lies beside the
-#: needle is less than this fraction of the return (:func:`_redarkening_is_needle`)
-RING_SIDE = 0.5
 #: the reported tip of a fading end is where this fraction of the shaft's darkness on the axis is
 #: left, ``e - FADE_FRACTION * L`` of the fitted ramp (the end an observer sees).  Chosen on the
 #: labelled real frames of DC_0 alvo1/alvo3, DC_25, DC_90 and the video's advance; checked on the
@@ -96,6 +90,8 @@ class TipEstimate:
         where the end model was refused.
     taper, blur : float
         Fitted length over which the tip fades and the blur measured across the shaft [px].
+    band_half : float
+        Half width of the cross band the stations were read on [px].
     """
 
     s: float
@@ -109,6 +105,7 @@ class TipEstimate:
     sd: float = float("nan")
     taper: float = 0.0
     blur: float = float("nan")
+    band_half: float = float("nan")
 
     @property
     def snr(self) -> float:
@@ -229,7 +226,8 @@ def _robust_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, deg: int, n_ite
 def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
                line_s: Callable[[np.ndarray], np.ndarray], slope_s: Callable[[np.ndarray], np.ndarray],
                s_tip: float, width_px: float, back_px: float = 30.0, ahead_px: float = 12.0,
-               s_min: float | None = None, reference: np.ndarray | None = None) -> TipEstimate:
+               s_min: float | None = None, reference: np.ndarray | None = None,
+               half_px: float | None = None) -> TipEstimate:
     """Refine the tip near ``s_tip`` on the full-resolution gray ``image``.
 
     Parameters
@@ -251,6 +249,9 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     reference : ndarray, optional
         Needle-free frame of the same scene (full resolution, float32): subtracted from the
         band, so static scenery behind a faint tip (a dark target, an old track) cancels.
+    half_px : float, optional
+        Half width of the cross band to try first (``TipEstimate.band_half`` of the previous
+        frame); by default ``ceil(width_px + 3)``, widened when the needle is wider.
     """
     img = np.asarray(image)
     step = 0.5
@@ -265,13 +266,19 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     n_back = int(round(back_px / step))
     # lateral stations: the band must hold the needle and some background on either side;
     # a needle wider than announced (edges reaching the band border) gets a wider band
-    half = float(np.ceil(width_px + 3.0))
+    # (``half_px``: the previous frame's band half width, tried first -- kept when the rule gives
+    # the same band for the width measured on it, which saves the second pass on every frame)
+    half0 = float(np.ceil(width_px + 3.0))
+    half = half0 if half_px is None else max(half0, float(half_px))
     for _ in range(2):
         st_ = _stations(img, to_image, s, c, ns, nc, half, width_px, n_back, step, s_min, reference=reference)
         w_meas = st_[-1]
-        if 0.5 * w_meas + 5.0 <= half or not np.isfinite(w_meas):
+        if not np.isfinite(w_meas):
             break
-        half = float(np.ceil(0.5 * w_meas + 6.0))
+        want = half0 if 0.5 * w_meas + 5.0 <= half0 else float(np.ceil(0.5 * w_meas + 6.0))
+        if half == want:
+            break
+        half = want
     offs, band, bg_l, bg_r, n_out, centre, wid, depth, ok, w_meas = st_
     m = offs.size
     if not np.isfinite(w_meas):
@@ -391,62 +398,4 @@ def refine_tip(image: np.ndarray, to_image: Callable[[np.ndarray, np.ndarray], t
     keep = idx < t
     return TipEstimate(s_t + ns_t * lat_tip, c_t + nc_t * lat_tip, level, noise,
                        (s + ns * lat)[keep], (c + nc * lat)[keep], w_meas, overrun,
-                       sd_tip, fit.taper if np.isfinite(sd_tip) else 0.0, fit.sigma)
-
-
-def _fade_is_needle(prof: np.ndarray, side: np.ndarray, dark: np.ndarray, offs: np.ndarray,
-                    lat: np.ndarray, width: float, contrast: float, axis_contrast: float) -> bool:
-    """Whether a fade with a bright spot or a renewed darkening is still the needle (not a bubble ring).
-
-    ``prof`` / ``side``: integrated darkness on / beside the needle over the fade rows (relative to
-    the level ahead); ``dark``: the band's darkness there (rows x ``offs``); ``lat``: the local axis
-    per row; ``contrast`` / ``axis_contrast``: the shaft's integrated / on-axis darkness.  A fade
-    whose integrated darkness stays above ``-BRIGHT_LIMIT`` and rises again by less than
-    ``RISE_LIMIT`` of ``contrast`` is needle-like.  Otherwise it is accepted only as a **glint** --
-    a spot on the needle (within half its width of the axis) brighter than the background by more
-    than ``BRIGHT_LIMIT`` of the shaft's darkness on the axis, a specular reflection on the polished
-    bevel face -- with the darkness from the spot on staying within the needle's width (beside it
-    less than ``RING_SIDE`` of the darkness that returns, or of ``BRIGHT_LIMIT`` x ``contrast`` for a
-    spot at the very end): the needle's own point continues past the highlight, whereas a bubble's
-    bright centre is held by a ring whose arc runs on beside the needle.
-    """
-    if prof.size < 3:
-        return True
-    box = np.ones(3) / 3.0
-    pf = np.convolve(prof, box, mode="valid")
-    rise = pf - np.minimum.accumulate(pf)
-    k = int(np.argmax(rise))
-    redark = rise[k] >= RISE_LIMIT * contrast
-    bright = float(np.min(prof)) <= -BRIGHT_LIMIT * contrast
-    if not (redark or bright):
-        return True
-    kb = int(np.argmin(pf))  # the brightest part (smoothed index: rows kb..kb+2)
-    k_end = max(k if redark else 0, kb) + 3
-    near = np.abs(offs[None, :] - lat[:k_end, None]) <= 0.5 * width
-    glint = float(np.max(np.where(near, -dark[:k_end], -np.inf))) > BRIGHT_LIMIT * axis_contrast
-    sf = np.convolve(side, box, mode="valid")
-    ring = float(sf[k]) >= RING_SIDE * float(rise[k]) if redark else False
-    if bright:
-        ring |= float(np.max(sf[kb:])) >= RING_SIDE * max(float(rise[k]), BRIGHT_LIMIT * contrast)
-    return glint and not ring
-
-
-def _half_crossing(profile: np.ndarray, half_level: float, start: int, step: float,
-                   subpixel: bool = False) -> float:
-    """First index after ``start`` from which ``profile`` stays below ``half_level`` for >= 3 px."""
-    below = profile < half_level
-    run = max(2, int(3.0 / step))
-    n = profile.size
-    k_tip = n - 1
-    if n - run + 1 > start:
-        win = np.lib.stride_tricks.sliding_window_view(below, run)[start:]
-        hit = np.nonzero(win.all(axis=1))[0]
-        if hit.size:
-            k_tip = start + int(hit[0])
-    if not subpixel:
-        return float(k_tip)
-    if k_tip > 0:
-        p0, p1 = profile[k_tip - 1], profile[k_tip]
-        frac = (p0 - half_level) / (p0 - p1) if p0 != p1 else 0.0
-        return (k_tip - 1) + float(np.clip(frac, 0.0, 1.0))
-    return float(k_tip)
+                       sd_tip, fit.taper if np.isfinite(sd_tip) else 0.0, fit.sigma, half)

@@ -28,11 +28,19 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-__all__ = ["TAPER_EVIDENCE", "TipEnd", "fit_end_local", "cross_blur", "ramp_profile"]
+__all__ = ["TAPER_EVIDENCE", "BRIGHT_LIMIT", "RISE_LIMIT", "RING_SIDE", "TipEnd", "fit_end_local", "cross_blur",
+           "ramp_profile"]
 
 _SQ2PI = np.sqrt(2.0 * np.pi)
 #: drop of the residual sum of squares (in noise variances) a fading end must bring over a sharp one
 TAPER_EVIDENCE = 30.0
+#: a fading tip holds no spot brighter than the background by more than this fraction of the shaft contrast
+BRIGHT_LIMIT = 0.15
+#: ... nor darkens again after a dip by more than this fraction (smoothed over 1.5 px)
+RISE_LIMIT = 0.12
+#: ... unless the dip is a glint on the needle and, where the darkness returns, what lies beside the
+#: needle is less than this fraction of the return (:func:`_fade_is_needle`)
+RING_SIDE = 0.5
 
 
 @dataclass(frozen=True)
@@ -228,3 +236,62 @@ def cross_blur(offs: np.ndarray, profile: np.ndarray, width_px: float) -> float:
     sse = np.where(A > 0, sse, np.inf)
     i, _ = np.unravel_index(int(np.argmin(sse)), sse.shape)
     return float(sig[i])
+
+
+def _fade_is_needle(prof: np.ndarray, side: np.ndarray, dark: np.ndarray, offs: np.ndarray,
+                    lat: np.ndarray, width: float, contrast: float, axis_contrast: float) -> bool:
+    """Whether a fade with a bright spot or a renewed darkening is still the needle (not a bubble ring).
+
+    ``prof`` / ``side``: integrated darkness on / beside the needle over the fade rows (relative to
+    the level ahead); ``dark``: the band's darkness there (rows x ``offs``); ``lat``: the local axis
+    per row; ``contrast`` / ``axis_contrast``: the shaft's integrated / on-axis darkness.  A fade
+    whose integrated darkness stays above ``-BRIGHT_LIMIT`` and rises again by less than
+    ``RISE_LIMIT`` of ``contrast`` is needle-like.  Otherwise it is accepted only as a **glint** --
+    a spot on the needle (within half its width of the axis) brighter than the background by more
+    than ``BRIGHT_LIMIT`` of the shaft's darkness on the axis, a specular reflection on the polished
+    bevel face -- with the darkness from the spot on staying within the needle's width (beside it
+    less than ``RING_SIDE`` of the darkness that returns, or of ``BRIGHT_LIMIT`` x ``contrast`` for a
+    spot at the very end): the needle's own point continues past the highlight, whereas a bubble's
+    bright centre is held by a ring whose arc runs on beside the needle.
+    """
+    if prof.size < 3:
+        return True
+    box = np.ones(3) / 3.0
+    pf = np.convolve(prof, box, mode="valid")
+    rise = pf - np.minimum.accumulate(pf)
+    k = int(np.argmax(rise))
+    redark = rise[k] >= RISE_LIMIT * contrast
+    bright = float(np.min(prof)) <= -BRIGHT_LIMIT * contrast
+    if not (redark or bright):
+        return True
+    kb = int(np.argmin(pf))  # the brightest part (smoothed index: rows kb..kb+2)
+    k_end = max(k if redark else 0, kb) + 3
+    near = np.abs(offs[None, :] - lat[:k_end, None]) <= 0.5 * width
+    glint = float(np.max(np.where(near, -dark[:k_end], -np.inf))) > BRIGHT_LIMIT * axis_contrast
+    sf = np.convolve(side, box, mode="valid")
+    ring = float(sf[k]) >= RING_SIDE * float(rise[k]) if redark else False
+    if bright:
+        ring |= float(np.max(sf[kb:])) >= RING_SIDE * max(float(rise[k]), BRIGHT_LIMIT * contrast)
+    return glint and not ring
+
+
+def _half_crossing(profile: np.ndarray, half_level: float, start: int, step: float,
+                   subpixel: bool = False) -> float:
+    """First index after ``start`` from which ``profile`` stays below ``half_level`` for >= 3 px."""
+    below = profile < half_level
+    run = max(2, int(3.0 / step))
+    n = profile.size
+    k_tip = n - 1
+    if n - run + 1 > start:
+        # windows of ``run`` samples all below: a running count from a cumulative sum
+        cs = np.concatenate(([0], np.cumsum(below[start:], dtype=np.int64)))
+        hit = np.nonzero(cs[run:] - cs[:-run] == run)[0]
+        if hit.size:
+            k_tip = start + int(hit[0])
+    if not subpixel:
+        return float(k_tip)
+    if k_tip > 0:
+        p0, p1 = profile[k_tip - 1], profile[k_tip]
+        frac = (p0 - half_level) / (p0 - p1) if p0 != p1 else 0.0
+        return (k_tip - 1) + float(np.clip(frac, 0.0, 1.0))
+    return float(k_tip)

@@ -13,127 +13,17 @@ sub-pixel precision on the full-resolution frame (:mod:`.tip`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .centerline import Centerline, detect_initial, fit_centerline, tip_from_profile, trace_band
 from .segmentation import BackgroundModel, darkness, line_filter, noise_level, normalise
-from .tip import refine_tip
+from .states import AXES, STATES, FrameTip, TrackerSettings, parse_axis
+from .tip import _med, refine_tip
 
 __all__ = ["STATES", "TrackerSettings", "FrameTip", "TipTracker", "AXES", "parse_axis"]
-
-#: insertion directions in the image: name -> (unit vector x, y)
-AXES: dict[str, tuple[int, int]] = {"+x": (1, 0), "-x": (-1, 0), "+y": (0, 1), "-y": (0, -1)}
-_ALIASES = {"right": "+x", "left": "-x", "down": "+y", "up": "-y", "x": "+x", "y": "+y"}
-
-
-def parse_axis(axis: str) -> str:
-    """Normalise an axis name (``+x``, ``-x``, ``+y``, ``-y``, ``left`` ... or ``auto``)."""
-    a = _ALIASES.get(axis.strip().lower(), axis.strip().lower())
-    if a != "auto" and a not in AXES:
-        raise ValueError(f"axis must be auto, +x, -x, +y, -y (or right, left, down, up), got {axis!r}")
-    return a
-
-
-@dataclass(frozen=True)
-class TrackerSettings:
-    """Tuning of :class:`TipTracker` (pixel values refer to the full-resolution frame).
-
-    Attributes
-    ----------
-    axis : str
-        Direction the needle advances in the image (``+x``, ``-x``, ``+y``, ``-y``)
-        or ``auto`` (decided on the first detection).
-    downsample : int or None
-        Working-image reduction; ``None`` picks ``ceil(max(h, w) / 720)``.
-    needle_width_px : float
-        Approximate needle width.
-    background : str
-        ``leading`` (needle-free leading frames are the background), ``none``
-        (morphological background of each frame, for sequences whose first frame
-        already shows the needle) or ``auto`` (resolved by the caller:
-        :func:`needle_id.tracking.track` uses ``none`` for image folders and
-        ``leading`` for videos and experiments; the tracker itself treats it as
-        ``leading``).
-    k_noise, level_fraction : float
-        Response threshold: ``max(k_noise * noise, level_fraction * needle level)``.
-    max_gap_px, min_length_px : float
-        Gap along the needle that ends it; minimum traced length.
-    gate_px : float or None
-        Largest tip change per frame beyond the predicted advance (``None``: adaptive).
-    entry_margin : float
-        A first detection must start within this fraction of the image from the
-        entry side (the needle comes in from outside the field of view).
-    min_darkness : float
-        A first detection must be at least this much darker than the background
-        (fraction of the local brightness), and not brighter on either side.
-    lost_frames : int
-        Frames without the needle before the track is dropped.
-    n_shape : int
-        Shape samples per frame.
-    reference : bool
-        Read the sub-pixel tip on the frame relative to a needle-free full-resolution reference
-        (static scenery behind the tip cancels): in ``leading`` mode the leading frames, in
-        ``none`` mode the first needle frame, for bands beyond its tip.
-    """
-
-    axis: str = "auto"
-    downsample: int | None = None
-    needle_width_px: float = 5.0
-    background: str = "auto"
-    k_noise: float = 4.0
-    level_fraction: float = 0.2
-    max_gap_px: float = 16.0
-    min_length_px: float = 12.0
-    gate_px: float | None = None
-    entry_margin: float = 0.05
-    min_darkness: float = 0.1
-    lost_frames: int = 5
-    n_shape: int = 20
-    reference: bool = True
-
-
-#: the states a frame can be in (``FrameTip.state``)
-STATES = ("found", "no needle yet", "occluded", "lost", "implausible")
-
-
-@dataclass(frozen=True)
-class FrameTip:
-    """Tracking result of one frame in image pixels.
-
-    ``state`` is one of :data:`STATES`: ``found`` (a tip), ``no needle yet`` (before the
-    needle was first seen), ``occluded`` (a track exists but the needle is not seen in its
-    band, for up to ``lost_frames`` frames), ``lost`` (the track was dropped and the
-    needle is not re-found) or ``implausible`` (a candidate was seen but rejected: a jump
-    beyond the gate, a tip at noise level, or a track that does not advance along its
-    axis).  ``reason`` says why for every state but ``found``; ``x``/``y`` are NaN then.
-    ``sigma_px`` is the tip's standard error along the needle (the end model's fit and where
-    along a fade the end is seen).
-    """
-
-    frame: int
-    x: float
-    y: float
-    quality: float
-    reason: str
-    shape_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    state: str = ""
-    sigma_px: float = float("nan")
-
-    def __post_init__(self) -> None:
-        if not self.state:
-            st = "found" if np.isfinite(self.x) else (
-                self.reason if self.reason in STATES else "implausible" if self.reason == "ambiguous" else "occluded")
-            object.__setattr__(self, "state", st)
-        if self.state not in STATES:
-            raise ValueError(f"unknown tracking state {self.state!r} (one of {', '.join(STATES)})")
-
-    @property
-    def found(self) -> bool:
-        """True when the frame has a tip (state ``found``)."""
-        return self.state == "found" and bool(np.isfinite(self.x))
 
 
 @dataclass
@@ -176,6 +66,8 @@ class TipTracker:
         self.entry_row: float | None = None
         self._canon_width = 0
         self.noise = 0.0
+        #: half width of the sub-pixel tip's cross band on the previous frame (tried first)
+        self._band_half: float | None = None
 
     # -- orientation -------------------------------------------------------------------------
     def _canon(self, img: np.ndarray, axis: str) -> np.ndarray:
@@ -306,14 +198,25 @@ class TipTracker:
             return
         g = np.asarray(gray)
         if len(self._ref_stack) < 5:
+            # the median is taken when the reference is first needed (or complete): the leading
+            # frames' medians in between were never read
             self._ref_stack.append(g.copy())
-            self.ref_gray = np.median(np.stack(self._ref_stack), axis=0).astype(np.float32)
+            self.ref_gray = None
+            if len(self._ref_stack) == 5:
+                self._ref_median()
         else:
+            if self.ref_gray is None:
+                self._ref_median()
             assert self.ref_gray is not None
             cv2.accumulateWeighted(g.astype(np.float32, copy=False), self.ref_gray, self.bg.alpha)
 
+    def _ref_median(self) -> None:
+        self.ref_gray = np.median(np.stack(self._ref_stack), axis=0).astype(np.float32)
+
     def _reference(self, gray: np.ndarray, s_band: float) -> np.ndarray | None:
         """The needle-free reference for a band starting at canonical row ``s_band``, if any."""
+        if self.ref_gray is None and self._ref_stack and self.mode != "none":
+            self._ref_median()
         ref = self.ref_gray
         if ref is None or ref.shape != gray.shape[:2]:
             return None
@@ -331,7 +234,7 @@ class TipTracker:
         tr = self.track
         box = None
         if tr is not None and self.axis is not None:
-            adv = float(np.median(np.diff(tr.tips[-4:]))) if len(tr.tips) >= 2 else 0.0
+            adv = _med(np.diff(tr.tips[-4:])) if len(tr.tips) >= 2 else 0.0
             gate = st.gate_px / self.f if st.gate_px else (
                 np.inf if len(tr.tips) < 2 else 3.0 * abs(adv) + 4.0 * self.width_w + 4.0)
             hw_w = (self.hc if self.axis in ("+y", "-y") else self.wc) // self.f
@@ -372,7 +275,7 @@ class TipTracker:
             assert self.axis is not None
             R = self._canon(resp, self.axis)
             line, level, tips = tr.line, tr.level, tr.tips
-            adv = float(np.median(np.diff(tips[-4:]))) if len(tips) >= 2 else 0.0
+            adv = _med(np.diff(tips[-4:])) if len(tips) >= 2 else 0.0
             gate = st.gate_px / self.f if st.gate_px else (
                 R.shape[0] if len(tips) < 2 else 3.0 * abs(adv) + 4.0 * self.width_w + 4.0)
             pred = line.s1 + adv
@@ -402,7 +305,7 @@ class TipTracker:
             sel = valid & (s <= s[k])
             line = fit_centerline(s[sel], c[sel], peak[sel])
             valid_frac = float(sel.sum()) / max(1.0, s[k] - s[0] + 1)
-            level = 0.8 * level + 0.2 * float(np.median(peak[sel]))
+            level = 0.8 * level + 0.2 * _med(peak[sel])
         # sub-pixel refinement on the full-resolution frame
         f, o = self.f, 0.5 * (self.f - 1)
         back = max(40.0, 8 * st.needle_width_px)
@@ -410,15 +313,17 @@ class TipTracker:
         est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
                          lambda q: line.slope((q - o) / f), float(self._full(line.s1)), st.needle_width_px,
                          back_px=back, ahead_px=max(36.0, 3 * st.needle_width_px),
-                         s_min=float(self._full(line.s0)), reference=ref)
+                         s_min=float(self._full(line.s0)), reference=ref, half_px=self._band_half)
         s_tip, c_tip = est.s, est.c
         overrun = est.overrun
+        self._band_half = est.band_half if np.isfinite(est.band_half) else None
         if overrun and np.isfinite(s_tip) and s_tip < float(self._full(line.s1)) - back / 3:
             # the coarse tip ran on over clutter ahead of the needle: refine again around the end
             est = refine_tip(gray, self.to_image, lambda q: f * line((q - o) / f) + o,
                              lambda q: line.slope((q - o) / f), s_tip, st.needle_width_px, back_px=back,
                              ahead_px=max(36.0, 3 * st.needle_width_px), s_min=float(self._full(line.s0)),
-                             reference=self._reference(gray, s_tip - back - 2 * st.needle_width_px))
+                             reference=self._reference(gray, s_tip - back - 2 * st.needle_width_px),
+                             half_px=self._band_half)
             s_tip, c_tip = est.s, est.c
         d_tip = s_tip - float(self._full(line.s1))
         lim = 3 * f + 2 * st.needle_width_px + est.taper  # a fading tip ends beyond the coarse one
