@@ -28,7 +28,9 @@ the fall by a blurred, possibly fading end with the shaft level held
 ``FADE_FRACTION`` of the shaft's darkness is left (the visible end of a fading bevel tip;
 the end itself for a sharp one).  A fade that is not needle-like (darkness beside the
 needle, a bright spot, darkening again: a bubble ring touching the tip) is refused and the
-half-level point on the axis is reported, without a standard error.
+half-level point on the axis is reported, without a standard error -- unless the bright spot
+is a glint on the bevel and the darkness around it stays within the needle's width
+(:func:`~needle_id.tracking.tipmodel._fade_is_needle`).
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ FADE_FRACTION = 0.15
 #: scatter (standard deviation) of the fraction of the shaft's darkness left where the end of a fade
 #: is seen: 0.11 on the labels FADE_FRACTION was chosen on; enters ``TipEstimate.sd`` as
 #: ``FRACTION_SD * L`` beside the fit's statistical error (which alone covered 25-31 % of the
-#: labels at 1.96 sd; with this term 84 % of the tuned-on and 100 % of the held-out ones, 91 % of all)
+#: labels at 1.96 sd; with this term 84 % of the tuned-on and 96 % of the held-out ones, 89 % of all)
 FRACTION_SD = 0.11
 #: the along-needle profile is the mean darkness of a strip this far either side of its centre [px]
 CENTRE_HALF_PX = 1.0
