@@ -160,3 +160,48 @@ def test_nice_ticks(lo, hi):
     np.testing.assert_allclose(step, step[0])
     m = step[0] / 10 ** np.floor(np.log10(step[0]))
     assert min(abs(m - v) for v in (1.0, 2.0, 2.5, 5.0, 10.0)) < 1e-9
+
+
+def test_band_half_width_from_the_previous_frame_changes_no_tip(monkeypatch):
+    """The sub-pixel tip's cross band starts at the previous frame's half width.
+
+    A needle wider than announced (drawn 6 px, announced 2.5 px) made every frame widen its band in
+    a second pass of resampling and edge stations; starting at the previous frame's width skips
+    that pass.  The tips must be those of the two-pass rule (within 0.01 px) with about half the
+    station passes.
+    """
+    import needle_id.tracking.tip as tip_mod
+    import needle_id.tracking.tracker as tracker_mod
+    from needle_id.tracking import TipTracker
+
+    from test_tracking_glint import _render
+
+    frames, _ = _render(False, seed=4, n=24)
+    calls = [0]
+    stations = tip_mod._stations
+
+    def counted(*a, **k):
+        calls[0] += 1
+        return stations(*a, **k)
+
+    monkeypatch.setattr(tip_mod, "_stations", counted)
+
+    def run(hint: bool) -> tuple[np.ndarray, int]:
+        calls[0] = 0
+        refine = tip_mod.refine_tip
+        if not hint:
+            monkeypatch.setattr(tracker_mod, "refine_tip", lambda *a, **k: refine(*a, **{**k, "half_px": None}))
+        tr = TipTracker(frames[0].shape, TrackerSettings(axis="+x", background="leading", needle_width_px=2.5))
+        xy = np.array([[t.x, t.y] for t in (tr.process(i, f) for i, f in enumerate(frames))])
+        monkeypatch.setattr(tracker_mod, "refine_tip", refine)
+        return xy, calls[0]
+
+    with_hint, n_hint = run(True)
+    without, n_two = run(False)
+    print(f"station passes {n_hint} with the previous frame's band, {n_two} without; "
+          f"max tip difference {np.nanmax(np.abs(with_hint - without)):.4f} px")
+    assert np.array_equal(np.isnan(with_hint), np.isnan(without))
+    assert np.isfinite(with_hint).sum() >= 20
+    assert np.nanmax(np.abs(with_hint - without)) <= 0.01
+    assert n_two >= 1.8 * np.isfinite(with_hint[:, 0]).sum()  # the two-pass rule: 2 passes per frame
+    assert n_hint <= 0.6 * n_two
