@@ -21,8 +21,9 @@ those differences as velocity dependence, i.e. C_s, which trades off with K_s
 (docs/identification.md, "Third pass"). With each condition's measured force the
 final fit simulates the force that condition really had.
 
-Only for insertions without rotations (a rotation flips the transverse force) and
-without the template.
+The final fit uses insertions without rotations and without the template; the
+held-out check also rotated ones (a rotation flips the transverse force, whose sign the
+slope correction carries) and template ones.
 """
 
 from __future__ import annotations
@@ -39,11 +40,17 @@ from ..errors import ParameterError
 from ._fitresult import _check_series, _savgol, _uniform_dt
 from .problem import DeflectionProblem, InsertionCondition, TissueModel
 
-__all__ = ["InsertionForceRecord", "attach_insertion_forces", "insertion_cutting_force", "slope_correction",
-           "tip_slope_from_curve"]
+__all__ = ["InsertionForceRecord", "SLOPE_WINDOW_M", "attach_insertion_forces", "insertion_cutting_force",
+           "model_slopes", "slope_correction", "tip_slope_from_curve"]
+
+#: Width of the Savitzky-Golay derivative of the tracked (and the simulated) curve. 16 mm: the
+#: tracking noise in the slope regressor biases F_c low (errors in variables: -0.2 % at 8 mm,
+#: -0.03 % at 16 mm on family-06 with 0.03 mm noise); the smoothing's own bias cancels because
+#: the simulated curve is processed on the same depths with the same window (slope_correction).
+SLOPE_WINDOW_M = 16e-3
 
 
-def tip_slope_from_curve(depth_m: ArrayLike, deflection_m: ArrayLike, window_m: float = 8e-3
+def tip_slope_from_curve(depth_m: ArrayLike, deflection_m: ArrayLike, window_m: float = SLOPE_WINDOW_M
                          ) -> tuple[NDArray, NDArray]:
     """Smoothed slope d(deflection)/d(depth) of a tracked curve on a uniform 0.5 mm grid.
 
@@ -144,28 +151,61 @@ class InsertionForceRecord:
     label: str = ""
 
 
-def slope_correction(model: TissueModel, values: Sequence[float], condition: InsertionCondition
+def model_slopes(model: TissueModel, values: Sequence[float], condition: InsertionCondition,
+                 depth_m: ArrayLike | None = None, window_m: float = SLOPE_WINDOW_M
+                 ) -> tuple[NDArray, NDArray, NDArray]:
+    """A simulated insertion's curve slope (processed as the data) and its signed tip slope.
+
+    Returns ``(depth_m, curve_slope, signed_psi)``: ``curve_slope`` is
+    :func:`tip_slope_from_curve` of the simulated tip curve sampled at ``depth_m`` (the
+    tracked curve's depths; the simulation's own nodes if None), ``signed_psi`` the tip
+    slope times the sign of the transverse cutting component (flipped by each rotation,
+    taken from the simulation's cutting components as ``Feta tan(alpha) / Fxi``), i.e.
+    the coefficient of ``F_c cos(alpha)`` in ``Fx``.
+    """
+    res = model.run(values, dataclasses.replace(condition, cutting_force_N=math.nan))
+    first = np.flatnonzero(np.diff(np.r_[-np.inf, np.maximum.accumulate(res.depth_m)]) > 0)   # first reach
+    x = res.depth_m[first]
+    ok = x > 1e-3
+    if depth_m is None:
+        grid, s_curve = tip_slope_from_curve(x[ok], res.tip_deflection_m[first][ok], window_m)
+    else:
+        d = np.asarray(depth_m, float)
+        d = d[(d >= x[ok][0]) & (d <= x[-1])]
+        grid, s_curve = tip_slope_from_curve(d, res.tip_deflection_at_depth(d), window_m)
+    fxi, feta = res.cutting_axial_N[first], res.cutting_transverse_N[first]
+    tan_a = math.tan(model.needle.bevel_angle_rad)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sign = np.where(np.abs(fxi) > 0, np.clip(feta * tan_a / fxi, -1.0, 1.0), 1.0)
+    return grid, s_curve, np.interp(grid, x, sign * res.tip_slope_rad[first])
+
+
+def slope_correction(model: TissueModel, values: Sequence[float], condition: InsertionCondition,
+                     depth_m: ArrayLike | None = None, window_m: float = SLOPE_WINDOW_M
                      ) -> tuple[NDArray, NDArray]:
     """Ratio of the tip slope to d(tip deflection)/d(depth) along one simulated insertion.
 
     The needle's tangent at the tip is not exactly the direction the tip moves in (the
     shaft bends behind it): on the rig's phantoms ``psi`` is 3-7 % below the slope of
     the tip curve, which would bias ``F_c`` by about -5 %. The ratio from a simulation
-    at nearby parameters corrects it (at K_s x 1.5, C_s x 0.5 off the truth the
-    corrected ``F_c`` is within 1.2 % of the truth; docs/identification.md).
-    Returns ``(depth_m, ratio)``.
+    at nearby parameters corrects it. ``depth_m``: the depths the tracked curve is given
+    on; the simulated curve is then sampled there and differentiated exactly as the data
+    are (:func:`model_slopes`, same ``window_m``), so the derivative's smoothing and end
+    effects cancel in the ratio. Differentiating the simulation on its own finer grid
+    instead left the forces -0.5 % (10, 20 mm/s) and -0.1 % (50 mm/s) low on family-06
+    (a velocity tilt worth about -2 % in K_s); sampled like the data they are within
+    -0.1..+0.3 % (docs/identification.md, "Fourth pass"). For insertions without
+    rotations; a rotated one's curve slope crosses zero where the ratio is undefined
+    (:func:`attach_insertion_forces` corrects those additively). Returns ``(depth_m, ratio)``.
     """
-    res = model.run(values, dataclasses.replace(condition, cutting_force_N=math.nan))
-    ok = res.depth_m > 1e-3
-    grid, s_curve = tip_slope_from_curve(res.depth_m[ok], res.tip_deflection_m[ok])
-    psi = np.interp(grid, res.depth_m, res.tip_slope_rad)
+    grid, s_curve, psi = model_slopes(model, values, condition, depth_m, window_m)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(np.abs(s_curve) > 1e-4, psi / s_curve, 1.0)
     return grid, ratio
 
 
 def attach_insertion_forces(problem: DeflectionProblem, records: Mapping[str, Sequence[InsertionForceRecord]],
-                            values: Sequence[float], *, min_trials: int = 1
+                            values: Sequence[float], *, min_trials: int = 1, rotations_and_template: bool = False
                             ) -> tuple[DeflectionProblem, list[dict[str, Any]]]:
     """The problem with each condition's measured cutting force (and each repeat's).
 
@@ -173,7 +213,11 @@ def attach_insertion_forces(problem: DeflectionProblem, records: Mapping[str, Se
     order of its measurement's ``repeats_m``. Conditions with rotations or the template,
     without records, or whose records do not match the repeats keep the tissue's cutting
     law (a row with ``used = False`` and the reason says so). ``values`` (the free
-    parameters, e.g. the start scan's best point) set the slope correction.
+    parameters, e.g. the fit's optimum) set the slope correction. ``rotations_and_template``:
+    also extract rotated and template insertions (the sign of the transverse cutting
+    component after a rotation comes from the simulation, :func:`model_slopes`, and the
+    tip-slope correction is additive there; the template acts on the shaft, not on
+    ``Fx``); used for the held-out check, whose conditions include both.
 
     Returns the new problem and one row per trial (condition, label, force, se, friction).
     """
@@ -183,17 +227,22 @@ def attach_insertion_forces(problem: DeflectionProblem, records: Mapping[str, Se
     for m in problem.measurements:
         c = m.condition
         recs = list(records.get(c.name, ()))
-        why = ("rotations or template" if (c.rotation_depths_m or c.template) else
+        why = ("rotations or template" if (c.rotation_depths_m or c.template) and not rotations_and_template else
                "no force records" if not recs else
                f"{len(recs)} force records for {m.n_repeats} repeats" if len(recs) != m.n_repeats else "")
         forces = []
         if not why:
             try:
-                grid, ratio = slope_correction(model, values, c)
+                grid, s_model, psi_model = model_slopes(model, values, c, m.depth_m)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.where(np.abs(s_model) > 1e-4, psi_model / s_model, 1.0)
                 for rec, w in zip(recs, m.repeats_m):
                     gd, sl = tip_slope_from_curve(m.depth_m, w)
+                    # multiplicative correction; additive after a rotation (the slope crosses zero there)
+                    psi = (sl + np.interp(gd, grid, psi_model - s_model) if c.rotation_depths_m
+                           else sl * np.interp(gd, grid, ratio))
                     r = insertion_cutting_force(rec.time_s, rec.position_m, rec.axial_force_N, c.velocity_m_s,
-                                                gd, sl * np.interp(gd, grid, ratio),
+                                                gd, psi,
                                                 bevel_angle_rad=needle.bevel_angle_rad,
                                                 bevel_length_m=needle.bevel_length_m, label=rec.label)
                     forces.append(r["cutting_force_N"])
