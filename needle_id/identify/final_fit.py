@@ -40,11 +40,13 @@ import pandas as pd
 
 from ..errors import ParameterError
 from .chain import Nuisance
-from .problem import FITTABLE_PARAMETERS, DeflectionMeasurement, DeflectionProblem, TissueModel
-from .problem_grid import GridObjective, fit_from_start, log_parameters
+from .problem import FITTABLE_PARAMETERS, DeflectionProblem
+from .problem_grid import fit_from_start, log_parameters
 from .problem_profile import profile_intervals as grid_profile
+from .sandwich_terms import FORCE_SYSTEMATIC_REL_SD, curves_jacobian, force_sensitivity, nuisance_propagation
+from .sandwich_terms import trial_deviations as _trial_deviations
 from .starts import StartScan, on_bound, scan_start
-from .uncertainty import finite_jacobian, propagate, t_interval, trial_sandwich
+from .uncertainty import propagate, t_interval, trial_sandwich
 
 __all__ = ["TissueFit", "fit_tissue"]
 
@@ -193,103 +195,12 @@ def _scan_brackets(scan: StartScan | None, names, vals: Mapping[str, float]) -> 
     return bool(len(ref)) and all(n in ref and ref[n].min() < vals[n] < ref[n].max() for n in names)
 
 
-def _curves_jacobian(problem: DeflectionProblem, names, log_vals: np.ndarray, h: float) -> list[np.ndarray]:
-    """Per-condition d(simulated curve)/d(log parameter), central differences."""
-    def f(x: np.ndarray) -> np.ndarray:
-        return problem.residuals(np.exp(x))
-    J = finite_jacobian(f, log_vals, h)
-    cuts = np.cumsum([m.depth_m.size for m in problem.measurements])[:-1]
-    return np.split(J, cuts, axis=0)
-
-
-#: Relative sd of a condition's measured cutting force beyond its trials' scatter (the tip-slope
-#: correction; -2.1..+0.6 % on the benchmark's phantoms), propagated into the intervals.
-FORCE_SYSTEMATIC_REL_SD = 0.01
-
-
-def _force_sensitivity(problem: DeflectionProblem, m: DeflectionMeasurement, vals: list[float],
-                       h: float = 0.02) -> np.ndarray | None:
-    """d(simulated curve)/d(log measured force) of a condition with measured forces (2 runs), else None."""
-    if m.trial_force_N is None or math.isnan(m.condition.cutting_force_N):
-        return None
-    f = m.condition.cutting_force_N
-    up = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 + h)), m.depth_m)
-    dn = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 - h)), m.depth_m)
-    return (up - dn) / (2 * h)
-
-
-def _trial_deviations(problem: DeflectionProblem, m: DeflectionMeasurement, vals: list[float],
-                      sensitivity: np.ndarray | None = None) -> np.ndarray:
-    """Each repeat's deviation from the condition mean, less the part its own cutting force explains.
-
-    With measured per-trial forces ``F_j`` (``m.trial_force_N``) the fit simulates the
-    condition at their mean; a repeat's curve differs from the mean partly because its
-    force did: ``(w_j - w_mean) - dw/dlogF (F_j / F_mean - 1)`` (``dw/dlogF`` from
-    :func:`_force_sensitivity` unless given). Without trial forces: ``w_j - w_mean``.
-    """
-    dev = m.repeats_m - m.deflection_m
-    if m.trial_force_N is None or math.isnan(m.condition.cutting_force_N) or m.n_repeats < 2:
-        return dev
-    s = sensitivity if sensitivity is not None else _force_sensitivity(problem, m, vals)
-    rel = np.asarray(m.trial_force_N, float) / m.condition.cutting_force_N - 1.0
-    return dev - rel[:, None] * s[None, :]
-
-
-def _nuisance_propagation(problem: DeflectionProblem, Jc: list[np.ndarray], vals: list[float],
-                          nuis: Nuisance, objective: GridObjective | None = None) -> np.ndarray:
-    """Covariance added by the upstream parameters (delta method along their covariance's eigen-directions).
-
-    For every eigenvector ``e_k`` (variance ``lambda_k``) of the upstream covariance the
-    calibration curves are re-simulated at ``z -+ h e_k`` with ``h = 0.05 sqrt(lambda_k)``
-    (halved if the simulator refuses a point): a local derivative, consistent with
-    the cutting fit's own linearised covariance. Along the V_l-m ridge F_c(V) over
-    the tested velocities hardly changes, and the directional derivative sees that
-    directly instead of relying on cancelling derivatives along u and m. With an
-    ``objective`` the curves are simulated on its frozen grids (smooth in the
-    cutting parameters as well).
-    """
-    m0 = problem.model
-    lam, vec = np.linalg.eigh(np.asarray(nuis.covariance, float))
-    cuts = np.cumsum([m.depth_m.size for m in problem.measurements])[:-1]
-
-    def curves(z: np.ndarray) -> np.ndarray:
-        mod = TissueModel(m0.needle, nuis.tissue(m0.tissue, z), free=m0.free, template=m0.template,
-                          carrier=m0.carrier, settings=m0.settings)
-        if objective is not None:
-            r = np.concatenate(objective.curves(vals, model=mod))
-        else:
-            r = DeflectionProblem(mod, problem.measurements).residuals(vals)
-        m0.n_calls += mod.n_calls
-        return r
-    cols = []
-    for k in range(lam.size):
-        if not lam[k] > 0:
-            continue
-        h = 0.05 * math.sqrt(lam[k])
-        for _ in range(5):
-            zp, zm = nuis.z + h * vec[:, k], nuis.z - h * vec[:, k]
-            if zp[0] > 0 and zm[0] > 0 and zp[2] > 0 and zm[2] > 0:
-                try:
-                    d = (curves(zp) - curves(zm)) / (2 * h)
-                    break
-                except Exception:  # noqa: BLE001 - e.g. insertion faster than V_l at the perturbed point
-                    pass
-            h /= 2
-        else:
-            raise ParameterError("cutting uncertainty: the simulator refuses every perturbed point")
-        cols.append(d * math.sqrt(lam[k]))        # unit-variance coordinate along e_k
-    if not cols:
-        return np.zeros((len(vals), len(vals)))
-    Jn = np.split(np.column_stack(cols), cuts, axis=0)
-    return propagate(Jc, Jn, np.eye(len(cols)))
-
-
 def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = None,
                bounds: Mapping[str, tuple[float, float]] | None = None, *, n_starts: int = 3,
                seed: int = 0, profile_intervals: bool = False, guard_tolerance_m: float = 5e-5,
                max_nfev: int = 200, nuisance: Nuisance | None = None, jacobian_step: float = 0.02,
                scan: StartScan | None = None, skip_bracketed_starts: bool = True,
-               stepping: str = "adaptive", jacobian: str = "grid") -> TissueFit:
+               stepping: str = "adaptive", jacobian: str = "grid", point_only: bool = False) -> TissueFit:
     """Fit the free tissue parameters of ``problem.model`` to the measurements.
 
     Parameters
@@ -335,6 +246,10 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
         ``"grid"`` (default): frozen-grid residuals with their difference-quotient
         Jacobian (module docstring); ``"finite-difference"``: lmfit's own
         2-point Jacobian across separate runs (only smooth with fixed steps).
+    point_only : bool
+        Only the optimum (RMSE, starts): no intervals, profile or convergence guard
+        (``stderr`` and ``intervals`` None). For an intermediate fit whose optimum only
+        serves as the next start (the cutting-law fit before the measured-force refit).
     """
     t0 = time.perf_counter()
     if stepping not in ("adaptive", "model"):
@@ -407,16 +322,28 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
     best_vals = [vals[n] for n in names]
     logv = np.log(best_vals)
 
-    # ---- trial-clustered sandwich (+ propagated upstream uncertainty) --------------------
     meas = problem.measurements
+    if point_only:
+        r_all = objective.residuals(best_vals) if objective is not None else problem.residuals(best_vals)
+        n_calls = user_problem.model.n_calls - calls0 + (problem.model.n_calls if problem is not user_problem else 0)
+        return TissueFit(names=tuple(names), values=vals, stderr={n: None for n in names},
+                         intervals={n: None for n in names}, correlation=np.full((len(names),) * 2, np.nan),
+                         start=dict(start), bounds={n: tuple(bounds[n]) for n in names},
+                         rmse_m=float(np.sqrt(np.mean(r_all**2))), n_points=int(r_all.size),
+                         n_calls=n_calls + (scan.n_calls if scan is not None else 0),
+                         fit_time_s=time.perf_counter() - t0, starts=pd.DataFrame(rows), guard={},
+                         message="; ".join(messages + ["point estimate only (no intervals)"]), residuals_m=r_all,
+                         identifiable={n: not on_bound(vals[n], bounds[n]) for n in names},
+                         start_rule=rule, minimizer_result=res, interval_method="none (point estimate only)")
+    # ---- trial-clustered sandwich (+ propagated upstream uncertainty) --------------------
     if objective is not None:
         Jc = objective.curve_jacobian(best_vals, central=True)
         r_all = objective.residuals(best_vals)
     else:
-        Jc = _curves_jacobian(problem, names, logv, jacobian_step)
+        Jc = curves_jacobian(problem, names, logv, jacobian_step)
         r_all = problem.residuals(best_vals)
     cuts = np.cumsum([m.depth_m.size for m in meas])[:-1]
-    sens = [_force_sensitivity(problem, m, best_vals) for m in meas]
+    sens = [force_sensitivity(problem, m, best_vals) for m in meas]
     sw = trial_sandwich(Jc, [_trial_deviations(problem, m, best_vals, s) for m, s in zip(meas, sens)],
                         np.split(r_all, cuts))
     V = sw.covariance.copy()
@@ -431,7 +358,7 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
     V_nuis = np.zeros_like(V)
     if nuisance is not None:
         try:
-            V_nuis = _nuisance_propagation(problem, Jc, best_vals, nuisance, objective)
+            V_nuis = nuisance_propagation(problem, Jc, best_vals, nuisance, objective)
         except Exception as exc:  # noqa: BLE001 - the simulator refuses e.g. V >= V_l at a perturbed point
             messages.append(f"cutting uncertainty not propagated ({type(exc).__name__}: {exc}); "
                             "the intervals ignore it")

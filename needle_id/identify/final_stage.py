@@ -37,13 +37,26 @@ def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit
     then refitted, until no condition's force changes by more than :data:`FORCE_TOLERANCE`
     (at most :data:`FORCE_ITERATIONS` refits). The law fit is a far better point for the
     correction than the start scan (on family-01 the scan's point left the forces 4-11 %
-    high; on family-11, V_l close to the fastest insertion, the simulator refused it). A
-    refit the simulator refuses keeps the law fit, with the reason in the returned note.
-    The last item returned is the number of simulations the refits made.
+    high; on family-11, V_l close to the fastest insertion, the simulator refused it).
+    ``law_fit`` may be a point estimate only (``fit_tissue(point_only=True)``: no intervals,
+    profile or guard, which the refit makes); a refit the simulator refuses then keeps
+    the law fit, refitted from its optimum with intervals, with the reason in the
+    returned note. The last item returned is the number of simulations made here.
     """
     names = law_problem.model.free
     problem, fit, rows = law_problem, law_fit, []
     n_refits = n_sims = 0
+    kw = dict(bounds=dict(scan.bounds), scan=scan, n_starts=1, seed=seed, nuisance=nuis)
+
+    def law_fallback(msg: str, new_rows: list[dict[str, Any]]):
+        full = law_fit
+        if law_fit.intervals and all(v is None for v in law_fit.intervals.values()):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                full = fit_tissue(law_problem, start=dict(law_fit.values), profile_intervals=profile_intervals, **kw)
+        return law_problem, full, new_rows, msg, n_sims + (full.n_calls - scan.n_calls if full is not law_fit else 0)
+
+    converged = False
     for _ in range(FORCE_ITERATIONS):
         vals = [fit.values[n] for n in names]
         new_problem, new_rows = attach_insertion_forces(law_problem, records, vals)
@@ -51,25 +64,25 @@ def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit
             change = max((abs(b.condition.cutting_force_N / a.condition.cutting_force_N - 1)
                           for a, b in zip(problem.measurements, new_problem.measurements)
                           if not math.isnan(a.condition.cutting_force_N)), default=0.0)
-            if change <= FORCE_TOLERANCE:
+            converged = change <= FORCE_TOLERANCE
+            if converged:
                 break
         if all(math.isnan(m.condition.cutting_force_N) for m in new_problem.measurements):
-            return (law_problem, law_fit, new_rows, "no measured insertion force usable: the cutting law is used",
-                    n_sims)
+            return law_fallback("no measured insertion force usable: the cutting law is used", new_rows)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                new_fit = fit_tissue(new_problem, start=dict(fit.values), bounds=dict(scan.bounds), scan=scan,
-                                     n_starts=1, seed=seed, profile_intervals=profile_intervals, nuisance=nuis)
+                new_fit = fit_tissue(new_problem, start=dict(fit.values), profile_intervals=profile_intervals, **kw)
         except (ParameterError, ValueError, FloatingPointError) as exc:
-            return (law_problem, law_fit, [dict(r, used=False, reason=f"refit failed: {exc}") for r in new_rows],
-                    f"the fit with the measured insertion forces failed ({type(exc).__name__}: {exc}); "
-                    "the cutting law is used", n_sims)
+            return law_fallback(f"the fit with the measured insertion forces failed ({type(exc).__name__}: {exc}); "
+                                "the cutting law is used",
+                                [dict(r, used=False, reason=f"refit failed: {exc}") for r in new_rows])
         problem, fit, rows = new_problem, new_fit, new_rows
         n_refits += 1
         n_sims += new_fit.n_calls - scan.n_calls        # a fit's count includes the scan it was given
+    state = "converged" if converged else f"not converged to {100 * FORCE_TOLERANCE:g} % after {n_refits} refits"
     return problem, fit, rows, (f"each calibration condition simulated with its insertions' measured cutting "
-                                f"force ({n_refits} refit(s) from the cutting-law fit)"), n_sims
+                                f"force ({n_refits} refit(s) from the cutting-law fit, forces {state})"), n_sims
 
 
 def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
@@ -111,7 +124,7 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         if insertion_forces:           # the fit with the measured forces is the one reported
             warnings.simplefilter("ignore", RuntimeWarning)
         fit = fit_tissue(problem, scan=scan, n_starts=n_starts, seed=seed, profile_intervals=profile_intervals,
-                         nuisance=nuis)
+                         nuisance=nuis, point_only=bool(insertion_forces))     # refitted below
     force_rows: list[dict[str, Any]] = []
     force_failed = None
     n_stage_sims = fit.n_calls                        # the scan's simulations included
