@@ -55,7 +55,8 @@ def summarize(results: list[dict]) -> str:
                      + f" | {sum(not p['identifiable'] for p in recs)} | {cov}/{len(cis)} |")
     lines += ["", "| phantom | K_s err | K_s 95 % interval / truth | K_s err of reference fit: law / measured forces | "
               "C_s err | C_s 95 % interval / truth | C_s err of reference fit: law / measured forces | "
-              "C_s identifiable | worst held-out RMSE / spread | conditions over 1.5x | time [s] |",
+              "C_s identifiable | worst held-out RMSE / spread: cutting law / measured forces | conditions over 1.5x "
+              "(law) | time [s] |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def pct(x: float | None) -> str:
@@ -73,14 +74,16 @@ def summarize(results: list[dict]) -> str:
         p = {q["parameter"]: q for q in r["parameters"]}
         val = [c for c in r["conditions"] if c["role"] == "validation" and c["spread_mm"] and c["spread_mm"] > 0]
         ratios = [c["rmse_mm"] / c["spread_mm"] for c in val]
+        rf = [c["rmse_measured_force_mm"] / c["spread_mm"] for c in val if c.get("rmse_measured_force_mm") is not None]
         over = [c["condition"] for c, q in zip(val, ratios) if q > 1.5]
+        held = f"{max(ratios):.2f} / " + (f"{max(rf):.2f}" if rf else "-")
         ref = r.get("reference") or {}
         lines.append(f"| {r['name']} | {pct(p['K_s']['value'] / p['K_s']['truth'] - 1)} | {ci(p['K_s'])} | "
                      f"{refs(ref, 'K_s', p['K_s']['truth'])} | "
                      f"{pct(p['C_s']['value'] / p['C_s']['truth'] - 1)} | {ci(p['C_s'])} | "
                      f"{refs(ref, 'C_s', p['C_s']['truth'])} | "
                      f"{'yes' if p['C_s']['identifiable'] else 'no (flagged)'} | "
-                     f"{max(ratios):.2f} | {', '.join(over) or '-'} | {r['seconds']:.0f} |")
+                     f"{held} | {', '.join(over) or '-'} | {r['seconds']:.0f} |")
     lines += ["", "Target: K_s and C_s within 5 % of the truth where the protocol identifies them to 5 % "
               "(here: reported identifiable with a 95 % interval of half-width <= 5 % of the value, "
               f"(hi - lo) / 2 <= {TARGET_REL['K_s']:.0%} x estimate):", ""]
@@ -104,6 +107,13 @@ def summarize(results: list[dict]) -> str:
                          f"{100 * float(np.median(e_law)):.1f} % with the cutting law, "
                          f"{100 * float(np.median(e_f)):.1f} % with the measured forces; within 5 % in "
                          f"{sum(e <= 0.05 for e in e_law)}/{len(rf)} and {sum(e <= 0.05 for e in e_f)}/{len(rf)}")
+    for key, label in (("rmse_mm", "cutting law (the prediction)"), ("rmse_measured_force_mm", "measured forces")):
+        worst = [max((c[key] / c["spread_mm"] for c in r["conditions"] if c["role"] == "validation"
+                      and c["spread_mm"] and c.get(key) is not None), default=None) for r in results]
+        worst = [w for w in worst if w is not None]
+        if worst:
+            lines.append(f"- held-out RMSE within 1.5x the repeat spread ({label}): "
+                         f"{sum(w <= 1.5 for w in worst)}/{len(worst)} phantoms (worst ratio {max(worst):.2f})")
     refs_ = [r for r in results if r.get("reference")]
     if refs_:
         for n in ("K_s", "C_s"):

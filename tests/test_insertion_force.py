@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -62,11 +63,11 @@ def test_condition_force_sets_the_cutting_force_at_its_velocity(needle):
             InsertionCondition("v20", 0.02, 0.1, cutting_force_N=bad)
 
 
-def _trial_records(needle, tissue, k_scale, v=0.02, depth=0.06, seed=0):
+def _trial_records(needle, tissue, k_scale, v=0.02, depth=0.06, seed=0, rotations=()):
     """Simulated repeats whose K_I0 differ (as the rig's trials), with their base Fx records."""
     rng = np.random.default_rng(seed)
     rig = TissueModel(needle, tissue, settings=SimulationSettings(n_modes=6, step_m=1e-4))
-    c = InsertionCondition("v20", v, depth, acceleration_m_s2=1.0)
+    c = InsertionCondition("v20", v, depth, rotations, acceleration_m_s2=1.0)
     reps, recs, true_f = [], [], []
     for j, s in enumerate(k_scale):
         tj = dataclasses.replace(tissue, K_I0_Pa_sqrt_m=tissue.K_I0_Pa_sqrt_m * s)
@@ -101,3 +102,60 @@ def test_attached_forces_match_each_simulated_trial_and_explain_its_scatter(need
     p2, rows2 = attach_insertion_forces(DeflectionProblem(model, (m,)), {"v20": recs[:2]}, vals)
     assert math.isnan(p2.measurements[0].condition.cutting_force_N) and not rows2[0]["used"]
     assert "2 force records for 3 repeats" in rows2[0]["reason"]
+
+
+def test_heldout_rows_use_a_rotated_insertions_own_force_and_keep_the_law_prediction(needle):
+    """A rotation flips the transverse cutting force in Fx; the slope correction carries that sign.
+    Trials 8-12 % tougher than the law: the law's prediction misses by the force error, the
+    measured-force simulation only by the numerics and the tracking noise."""
+    from needle_id.identify.heldout_forces import heldout_force_rows
+
+    tis = dataclasses.replace(tissue_preset("gelatin"), K_I0_Pa_sqrt_m=6000.0)
+    m, recs, true_f = _trial_records(needle, tis, (1.08, 1.12), rotations=(0.03,))
+    model = TissueModel(needle, tis, settings=SimulationSettings(n_modes=6, step_m=2e-4))
+    vals = [tis.stiffness_Ks_N_m2, tis.damping_Cs_Ns_m2]
+    # the final fit's default leaves rotated insertions to the law
+    _, rows0 = attach_insertion_forces(DeflectionProblem(model, (m,)), {"v20": recs}, vals)
+    assert not rows0[0]["used"] and "rotations" in rows0[0]["reason"]
+    (row,) = heldout_force_rows(model, vals, (m,), {"v20": recs}, {"v20": 0.05})
+    assert row["n_force_trials"] == 2
+    # -0.5 % here; +1.2 % if the flipped transverse force were ignored after the rotation
+    assert row["cutting_force_measured_N"] == pytest.approx(float(np.mean(true_f)), rel=0.01)
+    assert row["cutting_force_measured_N"] > 1.15 * row["cutting_force_law_N"]
+    assert row["rmse_measured_force_mm"] < 0.3 * row["rmse_law_mm"]
+    assert row["ratio_law"] == pytest.approx(row["rmse_law_mm"] / 0.05)
+    # without records: only the law's RMSE, with the reason
+    (none,) = heldout_force_rows(model, vals, (m,), {}, None)
+    assert none["rmse_measured_force_mm"] is None and none["reason"] == "no force records"
+
+
+def test_final_fit_with_measured_forces_removes_the_trials_toughness_scatter(needle):
+    """Three conditions whose trials cut with +6 %, -4 % and 0 % of the law's force (K_I0 x 1.03,
+    0.98, 1): with each condition's measured force the final fit finds K_s, C_s of the simulated
+    tissue (finer step, tracking noise); the law fit reads the force differences as C_s. The
+    law fit is a point estimate only (its intervals are not made); the reported fit has them."""
+    from needle_id.identify.final_stage import run_final_fit
+
+    tis = dataclasses.replace(tissue_preset("gelatin"), K_I0_Pa_sqrt_m=6000.0)
+    meas, recs = [], {}
+    for k, (v, s) in enumerate(((0.01, 1.03), (0.02, 0.98), (0.04, 1.0))):
+        m, r, _ = _trial_records(needle, tis, (s, s), v=v, seed=k)
+        c = dataclasses.replace(m.condition, name=f"v{round(1e3 * v)}")
+        meas.append(dataclasses.replace(m, condition=c))
+        recs[c.name] = r
+    model = TissueModel(needle, dataclasses.replace(tis, stiffness_Ks_N_m2=1e5, damping_Cs_Ns_m2=1e4),
+                        settings=SimulationSettings(n_modes=6, step_m=2e-4))
+    truth = {"stiffness_Ks_N_m2": tis.stiffness_Ks_N_m2, "damping_Cs_Ns_m2": tis.damping_Cs_Ns_m2}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        law, _ = run_final_fit(DeflectionProblem(model, tuple(meas)), {}, {}, {})
+        fit, extra = run_final_fit(DeflectionProblem(model, tuple(meas)), {}, {}, {}, insertion_forces=recs)
+    err = {n: fit.values[n] / truth[n] - 1 for n in truth}
+    assert abs(err["stiffness_Ks_N_m2"]) < 0.01 and abs(err["damping_Cs_Ns_m2"]) < 0.02, err
+    assert abs(law.values["damping_Cs_Ns_m2"] / truth["damping_Cs_Ns_m2"] - 1) > 3 * abs(err["damping_Cs_Ns_m2"])
+    assert any("forces converged" in n for n in extra["uncertainty_notes"]), extra["uncertainty_notes"]
+    assert set(extra["calibration_cutting_force_N"]) == {"v10", "v20", "v40"}
+    for n in truth:
+        lo, hi = fit.intervals[n]
+        assert lo < fit.values[n] < hi and fit.stderr[n] > 0
+    assert fit.guard["converged"]

@@ -35,11 +35,12 @@ from ..data.rig.truth import truth_from_dict
 from ..data.rig.protocol import experiment_specs
 from ..data.rig.sensors import encoder_columns, ft_columns
 from ..data.rig.synth import _loads, experiment_rng, simulate_experiment, trial_tissue
-from ..model import SimulationSettings
+from ..model import MAX_MODES, SimulationSettings
 from ..model.forces import cutting_force_N
 from .checks import pooled_spread_mm
 from .final_fit import fit_tissue
 from .final_stage import run_final_fit
+from .heldout_forces import heldout_force_rows
 from .insertion_force import InsertionForceRecord, attach_insertion_forces
 from .problem import (DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel,
                       stage_acceleration_m_s2)
@@ -95,7 +96,7 @@ def _insertion_measurements(truth, seed: int, min_depth_m: float = 3e-3
 
 def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str | Path | None = None,
                     calibration_velocities_mm_s: tuple[float, ...] = (10.0, 20.0, 50.0),
-                    n_modes: int = 7, step_m: float = 2e-4, reference: bool = False,
+                    n_modes: int = MAX_MODES, step_m: float = 2e-4, reference: bool = False,
                     insertion_forces: bool = True) -> dict[str, Any]:
     """Synthesize one phantom (no camera), identify it, and compare with its truth.
 
@@ -171,6 +172,16 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
             rows.append(dict(condition=m.condition.name, role="calibration" if m in cal else "validation",
                              rmse_mm=float(1e3 * np.sqrt(np.mean((sim - m.deflection_m) ** 2))),
                              spread_mm=spread[m.condition.name]))
+        # held-out conditions also with each one's own measured cutting force (tests the tissue model,
+        # not the cutting law's scatter); rmse_mm above stays the law's prediction
+        held = {r["condition"]: r for r in heldout_force_rows(model, vals, [m for m in meas if m not in cal],
+                                                                   records, spread)}
+        for r in rows:
+            h = held.get(r["condition"])
+            if h is not None:
+                r.update(rmse_measured_force_mm=h["rmse_measured_force_mm"], force_reason=h["reason"],
+                         cutting_force_measured_N=h["cutting_force_measured_N"],
+                         cutting_force_law_N=h["cutting_force_law_N"])
         ref = None
         if reference:
             rmod = TissueModel(truth.needle_params(), dataclasses.replace(tp, stiffness_Ks_N_m2=1e5,

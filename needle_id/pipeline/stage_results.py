@@ -155,3 +155,5 @@ class ValidationResult(_Plain):
     figures: list[str]
     values: dict[str, float]
     curves: list[dict[str, Any]] = field(default_factory=list)
+    #: Held-out conditions with the cutting law and with their own measured force (issue 9).
+    heldout_measured_force: list[dict[str, Any]] = field(default_factory=list)

@@ -17,6 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
 import pandas as pd
 
 from ..io.atomic import write_json
@@ -214,6 +215,14 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
     if val and val.validation_rmse_mm is not None:
         md += [f"Validation RMSE (RMS over the insertions not used for calibration of each condition's "
                f"RMSE): {val.validation_rmse_mm:.3f} mm. Per-condition RMSEs are in Table III.", ""]
+        hm = [r for r in getattr(val, "heldout_measured_force", []) if r.get("rmse_measured_force_mm") is not None]
+        if hm:      # issue 9: the same held-out conditions with each one's own measured cutting force
+            rms = lambda k: float(np.sqrt(np.mean([r[k] ** 2 for r in hm])))  # noqa: E731
+            md += [f"Held-out RMSE with each condition's own measured cutting force (tests the tissue model "
+                   f"without the cutting law's trial scatter): {rms('rmse_measured_force_mm'):.3f} mm over "
+                   f"{len(hm)} condition(s); with the cutting law (the prediction, Table III) "
+                   f"{rms('rmse_law_mm'):.3f} mm over the same. Per condition: "
+                   "stages/validation/heldout_measured_force.csv.", ""]
     diag = stages.parent / "diagnosis" / "diagnosis.md"
     if diag.exists():
         when = datetime.fromtimestamp(diag.stat().st_mtime, timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
