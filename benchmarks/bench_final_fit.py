@@ -19,6 +19,7 @@ Run: ``nice -n 10 python benchmarks/bench_final_fit.py [--cache DIR] [--compare]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import resource
 import shutil
@@ -54,6 +55,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=None, help="keep the upstream stages here (reused next time)")
     ap.add_argument("--compare", action="store_true",
                     help="also refit with fixed steps and finite differences (the pre-issue-12 numerics)")
+    ap.add_argument("--modes", type=int, default=None, help="override the pipeline's fit.n_modes (e.g. 8)")
     args = ap.parse_args()
     captured: dict[str, Any] = {}
     original = final_stage.run_final_fit
@@ -76,6 +78,8 @@ def main() -> None:
 
     problem_mod.simulate = counted
     ds, cfg = open_dataset(DEMO), load_pipeline()
+    if args.modes is not None:
+        cfg = dataclasses.replace(cfg, n_modes=args.modes)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.cache or Path(tmp)
         stages = build_stages(ds, cfg, root)

@@ -82,7 +82,7 @@ def test_diagnose_end_to_end_on_a_fit_folder(tmp_path, capsys):
     fit = _fake_fit(tmp_path / "fit")
     pipe = Path(__file__).resolve().parents[1] / "pipelines" / "paper-protocol.toml"
     coarse = tmp_path / "coarse.toml"      # coarse numerics keep the test fast
-    coarse.write_text(pipe.read_text().replace("n_modes = 7", "n_modes = 3").replace("step_mm = 0.2", "step_mm = 1.0"))
+    coarse.write_text(pipe.read_text().replace("n_modes = 8", "n_modes = 3").replace("step_mm = 0.2", "step_mm = 1.0"))
     rc = main(["diagnose", str(DEMO), "--fit", str(fit), "--effects", "camera_scale", "--workers", "1",
                "--pipeline", str(coarse), "--quiet"])
     cap = capsys.readouterr()
