@@ -107,6 +107,10 @@ def test_misfit_flags_name_the_conditions():
                          dict(table3=rows), dict(estimates={"crack_exponent_m": dict(identifiable=False)}))
     assert any("K_s on a bound" in x for x in w) and any("crack_exponent_m" in x for x in w)
     assert any("does not explain" in x for x in w)
+    # with the held-out condition's own measured force (validation stage), the message gives it too
+    w2 = collect_warnings(dict(repeat_spread_mm=spread), dict(table3=rows, heldout_measured_force=[
+        dict(condition="a", rmse_measured_force_mm=0.1)]))
+    assert any("a (RMSE 0.5 mm" in x and "0.1 mm = 0.5 x with its own measured cutting force" in x for x in w2)
 
 
 def test_pooled_spread_floors_a_pair_that_agrees_by_chance():

@@ -38,8 +38,8 @@ def _check(r):
         assert q["ci95"][0] <= q["truth"] <= q["ci95"][1], q          # the 95 % interval covers the truth
     ks, cs = p["K_s"], p["C_s"]
     assert ks["identifiable"]
-    # the chain (cutting, friction, relaxation upstream; 7 modes) adds little to the sampling error of
-    # the trials, which the reference fit (upstream at truth, the rig's 8 modes, the same measured
+    # the chain (cutting, friction, relaxation upstream) adds little to the sampling error of the
+    # trials, which the reference fit (upstream at truth, the same 8 modes, the same measured
     # insertion forces) shows
     assert ks["value"] == pytest.approx(ref["K_s_forces"], rel=0.05)
     assert ks["value"] == pytest.approx(ks["truth"], rel=0.10)

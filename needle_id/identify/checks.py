@@ -7,6 +7,11 @@ all conditions in relative terms (:func:`pooled_spread_mm`: 2-3 repeats alone
 can agree by chance). A correct model with well-determined
 parameters stays well inside the spread; a ratio above ``factor`` (1.5) is
 reported loudly, naming the conditions, with a pointer to ``needle-id diagnose``.
+The flag is on the cutting-law prediction (what a user gets for a new insertion);
+where the validation stage also simulated the condition with its own measured
+cutting force (:mod:`~needle_id.identify.heldout_forces`), the message gives that
+RMSE too: a condition explained with its own force but not with the law points at
+the cutting law (or that condition's trials), not at the tissue model.
 """
 
 from __future__ import annotations
@@ -80,8 +85,12 @@ def misfit_message(flags: Sequence[Mapping[str, Any]], factor: float = MISFIT_FA
     """One loud paragraph for the report and the terminal ("" when there is nothing to say)."""
     if not flags:
         return ""
+    def own(f: Mapping[str, Any]) -> str:
+        r = f.get("rmse_measured_force_mm")
+        return "" if r is None else (f"; {r:.3g} mm = {r / f['spread_mm']:.2g} x with its own measured cutting "
+                                     "force")
     items = ", ".join(f"{f['condition']} (RMSE {f['rmse_mm']:.3g} mm = {f['ratio']:.2g} x spread "
-                      f"{f['spread_mm']:.3g} mm)" for f in flags)
+                      f"{f['spread_mm']:.3g} mm{own(f)})" for f in flags)
     return (f"the fitted model does not explain {len(flags)} held-out condition(s): {items}; "
             f"threshold {factor:g} x the repeat spread. The parameters may be biased or the model may miss "
             "physics of this tissue: run `needle-id diagnose DATASET` and inspect "
@@ -113,6 +122,8 @@ def collect_warnings(final_fit: Any, validation: Any, cutting: Any = None) -> li
         out += [f"experiment design: {a}" for a in final_fit.get("design_advice", [])]
     if final_fit and validation and validation.get("table3"):
         flags = misfit_flags(validation["table3"], final_fit.get("repeat_spread_mm") or {})
+        own = {r["condition"]: r.get("rmse_measured_force_mm") for r in validation.get("heldout_measured_force") or []}
+        flags = [dict(f, rmse_measured_force_mm=own.get(f["condition"])) for f in flags]
         msg = misfit_message(flags)
         if msg:
             out.append(msg)
