@@ -6,7 +6,7 @@ What is in the loop: the rig's friction, cutting and relaxation records (F/T and
 encoder CSVs with noise, bias, drift and per-trial scatter, 8 modes and 0.05 mm
 steps) go through the same runners as ``needle-id fit`` (friction, relaxation,
 cutting), then :func:`~needle_id.identify.final_stage.run_final_fit` with the
-paper-protocol settings (7 modes, 0.2 mm step). What is **skipped**, to keep one
+paper-protocol settings (8 modes, 0.2 mm step). What is **skipped**, to keep one
 phantom well under a minute: the camera and tip tracking. The insertion tip
 curves are the rig's simulated tip (per-trial K_s, C_s, K_I0 and friction
 scatter, the rig's trapezoidal motion, 8 modes, 0.05 mm step) sampled every
