@@ -215,7 +215,7 @@ def test_table1_across_datasets(tiny, tmp_path, capsys):
 @pytest.mark.skipif(not (DEMO / "manifest.toml").exists(), reason="demo dataset not present")
 def test_demo_dataset_recovers_truth(tmp_path):
     """The bundled rig dataset (n = 8, 0.05 mm steps, noise, per-trial scatter) through the
-    paper protocol (n = 7): K_s and C_s within 5 % and validation RMSE within the repeat spread."""
+    paper protocol (n = 8): K_s and C_s within 5 % and validation RMSE within the repeat spread."""
     out = tmp_path / "demo"
     assert main(["fit", str(DEMO), "--out", str(out), "--quiet"]) == 0
     truth = tomllib.loads((DEMO / "truth.toml").read_text())["tissue"]
