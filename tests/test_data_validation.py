@@ -25,6 +25,7 @@ from test_data_loaders import (
 
 from needle_id.commands.dataset import add_parsers
 from needle_id.data import ValidationReport, validate_dataset
+from needle_id.data.avi import avi_frame_chunks
 
 
 @pytest.fixture(scope="session")
@@ -192,3 +193,49 @@ def test_truncated_robot_log_against_the_protocol(dataset: Path) -> None:
 def test_missing_folder_is_named_as_such(tmp_path: Path) -> None:
     report = validate_dataset(tmp_path / "nowhere")
     assert not report.ok and "no such file or folder" in report.errors[0].message
+
+
+def test_truncated_avi_found_from_its_chunks(dataset: Path) -> None:
+    """A video cut inside its last frames is an error naming the file and the frame counts,
+    found from the container's chunk headers (issue 12: the check decodes no middle frame)."""
+    video = dataset / "insertion/ins-avi/frames.avi"
+    full = avi_frame_chunks(video)
+    cap = cv2.VideoCapture(str(video))
+    assert full is not None and full.announced == full.complete == int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.release()
+    assert not full.truncated
+    data = video.read_bytes()
+    video.write_bytes(data[: int(0.9 * len(data))])
+    cut = avi_frame_chunks(video)
+    assert cut is not None and cut.truncated and cut.complete < cut.announced
+    report = validate_dataset(dataset)
+    assert _files(report.errors) == ["insertion/ins-avi/frames.avi"]
+    assert f"truncated video: only {cut.complete} of {N_FRAMES} frames readable" in report.errors[0].message
+
+
+def test_avi_chunks_only_for_plain_avi_files(tmp_path: Path) -> None:
+    (tmp_path / "x.avi").write_bytes(b"RIFF\x10\x00\x00\x00WAVEfmt " + b"\x00" * 8)
+    (tmp_path / "y.avi").write_bytes(b"not a video at all")
+    assert avi_frame_chunks(tmp_path / "x.avi") is None and avi_frame_chunks(tmp_path / "y.avi") is None
+
+
+def test_video_check_decodes_only_the_edge_frames(dataset: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The check reads (decodes) the first and last ``edge_frames`` of an AVI, not every frame."""
+    import needle_id.data.validation as validation
+
+    decoded: list[str] = []
+
+    class Counting:
+        def __init__(self, cap) -> None:
+            self.cap = cap
+
+        def __getattr__(self, name: str):
+            if name in ("read", "grab"):
+                decoded.append(name)
+            return getattr(self.cap, name)
+
+    capture = validation.FrameSource.capture
+    monkeypatch.setattr(validation.FrameSource, "capture", lambda self: Counting(capture(self)))
+    report = validation.validate_dataset(dataset, edge_frames=2)
+    assert report.ok, report.format()
+    assert decoded.count("grab") == 0 and decoded.count("read") <= 4 + 1   # (+1: FrameSource's first frame)

@@ -8,6 +8,7 @@ suspicious but usable data gives a :class:`~needle_id.errors.DataWarning`.
 
 from __future__ import annotations
 
+import codecs
 import gzip
 import io
 import math
@@ -50,7 +51,8 @@ def _has_unit(column: str) -> bool:
     return any(column.endswith("_" + u) and len(column) > len(u) + 1 for u in _UNITS)
 
 
-def _read_text(path: Path) -> str:
+def _read_bytes(path: Path) -> tuple[bytes, str]:
+    """The (decompressed) bytes of a CSV file without a UTF-8 byte-order mark, and its text."""
     if not path.exists():
         raise DatasetError("file not found", path=path)
     if path.is_dir():
@@ -62,9 +64,23 @@ def _read_text(path: Path) -> str:
     except (OSError, EOFError, zlib.error) as exc:
         raise DatasetError(f"cannot read or decompress the file: {exc}", path=path) from None
     try:
-        return data.decode("utf-8-sig")
+        text = data.decode("utf-8-sig")
     except UnicodeDecodeError:
         raise DatasetError("not a UTF-8 text (CSV) file", path=path) from None
+    return (data[len(codecs.BOM_UTF8):] if data.startswith(codecs.BOM_UTF8) else data), text
+
+
+def _parse(raw: bytes) -> pd.DataFrame:
+    """The numbers of a CSV file (pandas' C parser; raises ``ValueError``/``ParserError``).
+
+    Without ``skipinitialspace`` (which costs a third of the parse) the parser
+    still reads numbers with spaces around them the same way; only a file it
+    refuses (e.g. a quoted value after a space) is parsed again with it.
+    """
+    try:
+        return pd.read_csv(io.BytesIO(raw), dtype=np.float64)
+    except (ValueError, pd.errors.ParserError):
+        return pd.read_csv(io.BytesIO(raw), dtype=np.float64, skipinitialspace=True)
 
 
 def _where(text: str, row: int) -> str:
@@ -190,14 +206,14 @@ def read_table(path: str | os.PathLike[str], kind: str) -> pd.DataFrame:
     """
     path = Path(path)
     expected = CSV_COLUMNS[kind]
-    text = _read_text(path)
+    raw, text = _read_bytes(path)
     if not text.strip():
         raise DatasetError(f"empty file (expected the header {','.join(expected)} and data rows)", path=path)
-    header = text.splitlines()[0]
+    header = (text.split("\n", 1)[0].splitlines() or [""])[0]    # (the whole text's splitlines is slow)
     columns = [c.strip().strip('"') for c in header.split(",")]
     _check_header(path, columns, expected)
     try:
-        df = pd.read_csv(io.StringIO(text), dtype=np.float64, skipinitialspace=True)
+        df = _parse(raw)
     except (ValueError, pd.errors.ParserError):
         _diagnose(path, text, columns)
     if not isinstance(df.index, pd.RangeIndex) or df.shape[1] != len(columns):

@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import DatasetError, DataWarning
+from .avi import avi_frame_chunks
 from .frames import FrameSource, decode_image, to_gray
 from .loaders import Dataset, Experiment, clipped_fraction
 from .records import CSV_COLUMNS, read_table, truncation_issues
@@ -241,11 +242,17 @@ def scan_images(paths: list[Path], shape_of: Path, edge: int | None) -> tuple[tu
 def scan_frames(source: FrameSource, edge: int = 3) -> tuple[tuple[int, int], int]:
     """Count the frames of ``source`` and decode the first and last ``edge`` of them.
 
-    Returns ``(shape, n_frames)``; raises :class:`DatasetError` for unreadable,
+    An AVI file's frames are counted from its chunk headers (:mod:`needle_id.data.avi`:
+    no frame is decoded beyond the first and last ``edge``; the tracking stage decodes
+    them all and names any frame it cannot); other videos are counted by grabbing every
+    frame.  Returns ``(shape, n_frames)``; raises :class:`DatasetError` for unreadable,
     truncated or differently sized frames.
     """
     if not source.is_video:
         return scan_images(list(source.files), source.path, edge)
+    info = avi_frame_chunks(source.path) if source.path.suffix.lower() == ".avi" else None
+    if info is not None and info.announced == len(source) and info.complete <= len(source):
+        return _scan_indexed_video(source, info.complete, edge)
     cap = source.capture()
     clipped: list[tuple[Path, int, float]] = []
     n = checked = 0
@@ -255,19 +262,47 @@ def scan_frames(source: FrameSource, edge: int = 3) -> tuple[tuple[int, int], in
                 ok, frame = cap.retrieve()
                 if not ok or frame is None:
                     raise DatasetError(f"cannot decode frame {n} (corrupt video?)", path=source.path)
-                image = to_gray(frame)
-                if image.shape[:2] != source.shape:
-                    raise DatasetError(f"frame {n} is {image.shape[1]}x{image.shape[0]} pixels, the first "
-                                       f"{source.shape[1]}x{source.shape[0]} (frames of different sizes)",
-                                       path=source.path)
                 checked += 1
-                _check_image(source.path, image, n, clipped)
+                _check_image(source.path, _checked_frame(source, frame, n), n, clipped)
             n += 1
     finally:
         cap.release()
     if n < len(source):
         raise DatasetError(f"truncated video: only {n} of {len(source)} frames readable", path=source.path)
     _warn_clipped(source.path, clipped, checked)
+    return source.shape, n
+
+
+def _checked_frame(source: FrameSource, frame: np.ndarray, n: int) -> np.ndarray:
+    image = to_gray(frame)
+    if image.shape[:2] != source.shape:
+        raise DatasetError(f"frame {n} is {image.shape[1]}x{image.shape[0]} pixels, the first "
+                           f"{source.shape[1]}x{source.shape[0]} (frames of different sizes)", path=source.path)
+    return image
+
+
+def _scan_indexed_video(source: FrameSource, complete: int, edge: int) -> tuple[tuple[int, int], int]:
+    """:func:`scan_frames` of a video whose complete frames were counted from its container."""
+    if complete < len(source):
+        raise DatasetError(f"truncated video: only {complete} of {len(source)} frames readable",
+                           path=source.path)
+    n = len(source)
+    wanted = sorted(set(range(min(edge, n))) | set(range(max(n - edge, 0), n)))
+    clipped: list[tuple[Path, int, float]] = []
+    cap = source.capture()
+    try:
+        pos = 0
+        for i in wanted:
+            if i != pos:
+                cap.set(1, i)                       # cv2.CAP_PROP_POS_FRAMES
+            ok, frame = cap.read()
+            if not ok or frame is None:
+                raise DatasetError(f"cannot decode frame {i} (corrupt video?)", path=source.path)
+            _check_image(source.path, _checked_frame(source, frame, i), i, clipped)
+            pos = i + 1
+    finally:
+        cap.release()
+    _warn_clipped(source.path, clipped, len(wanted))
     return source.shape, n
 
 
