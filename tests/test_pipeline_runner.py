@@ -236,3 +236,47 @@ def test_every_stage_result_round_trips_through_json():
     assert decode_result({"plain": 1}) == {"plain": 1}                # untyped results pass through
     with pytest.raises(ValueError, match="unknown stage result type"):
         decode_result({"type": "nope", "schema": 1, "data": {}})
+
+
+def test_code_imports_index_is_reused_and_follows_file_contents(tmp_path, monkeypatch):
+    """The import statements found by parsing are kept on disk by content hash (issue 12: a rerun
+    parses nothing); an edited file is parsed again, and a broken index only means parsing."""
+    from needle_id.pipeline import cache
+
+    pkg = tmp_path / "needle_id"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "a.py").write_text("from . import b\n\ndef f():\n    from needle_id import c\n")
+    (pkg / "sub" / "b.py").write_text("x = 1\n")
+    (pkg / "c.py").write_text("y = 1\n")
+    monkeypatch.setattr(cache, "_PKG_ROOT", pkg)
+    monkeypatch.setenv("NEEDLE_ID_CACHE_DIR", str(tmp_path / "index"))
+    monkeypatch.setattr(cache, "_INDEX", cache._ImportIndex())
+    closure = ("needle_id", "needle_id.c", "needle_id.sub", "needle_id.sub.a", "needle_id.sub.b")
+    cache.module_closure.cache_clear()
+    assert cache.module_closure(("needle_id.sub.a",)) == closure
+    cache.code_fingerprint.cache_clear()
+    cache.code_fingerprint(("needle_id.sub.a",))              # writes the index
+    assert (tmp_path / "index" / "code-imports-1.json").is_file()
+
+    def no_parse(*args):
+        raise AssertionError("parsed although the index has this file")
+
+    parse = cache._raw_imports
+    monkeypatch.setattr(cache, "_raw_imports", no_parse)
+    monkeypatch.setattr(cache, "_INDEX", cache._ImportIndex())  # a new process: reads the index
+    cache.module_closure.cache_clear()
+    assert cache.module_closure(("needle_id.sub.a",)) == closure
+    (pkg / "sub" / "a.py").write_text("from . import b\n")    # edited: its old entry does not apply
+    cache.module_closure.cache_clear()
+    with pytest.raises(AssertionError, match="parsed although"):
+        cache.module_closure(("needle_id.sub.a",))
+    monkeypatch.setattr(cache, "_raw_imports", parse)
+    (tmp_path / "index" / "code-imports-1.json").write_text("{not json")
+    monkeypatch.setattr(cache, "_INDEX", cache._ImportIndex())
+    cache.module_closure.cache_clear()
+    assert cache.module_closure(("needle_id.sub.a",)) == (
+        "needle_id", "needle_id.sub", "needle_id.sub.a", "needle_id.sub.b")
+    cache.module_closure.cache_clear()
+    cache.code_fingerprint.cache_clear()

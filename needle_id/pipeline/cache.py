@@ -13,6 +13,7 @@ from __future__ import annotations
 import ast
 import hashlib
 import json
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable
@@ -45,48 +46,125 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
-def _module_level(tree: ast.AST):
-    """Nodes outside function bodies (what runs when the module is imported)."""
-    todo = list(ast.iter_child_nodes(tree))
+_STATEMENT_LISTS = ("body", "orelse", "handlers", "finalbody", "cases")
+
+
+def _statements(tree: ast.AST, module_level_only: bool):
+    """Every statement of ``tree`` (import statements hold no expressions worth walking):
+    also inside functions, or only those that run at import time (``module_level_only``)."""
+    todo = list(getattr(tree, "body", ()))
     while todo:
         node = todo.pop()
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+        if module_level_only and isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
             continue
         yield node
-        todo.extend(ast.iter_child_nodes(node))
+        for name in _STATEMENT_LISTS:
+            todo.extend(getattr(node, name, ()))
+
+
+def _raw_imports(source: bytes, filename: str, module_level_only: bool) -> list[list]:
+    """The import statements of ``source``: ``["import", name]`` or ``["from", level, module, names]``."""
+    tree = ast.parse(source, filename=filename)
+    out: list[list] = []
+    for node in _statements(tree, module_level_only):
+        if isinstance(node, ast.Import):
+            out.extend(["import", a.name] for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            out.append(["from", node.level, node.module or "", [a.name for a in node.names]])
+    return out
+
+
+class _ImportIndex:
+    """Import statements of source files by content hash, kept on disk between processes.
+
+    Parsing the package's modules to find what a stage's code imports cost ~1 s of every
+    run (also a rerun on cached stages); the statements of a file depend only on its
+    bytes, so they are stored under ``<cache dir>/code-imports-1.json`` (``$NEEDLE_ID_CACHE_DIR``,
+    else ``$XDG_CACHE_HOME/needle-id``, else ``~/.cache/needle-id``).  A missing,
+    unreadable or unwritable index only means parsing again.
+    """
+
+    MAX_ENTRIES = 5000
+
+    def __init__(self) -> None:
+        self._entries: dict[str, list] | None = None
+        self._used: set[str] = set()
+        self._dirty = False
+
+    @staticmethod
+    def path() -> Path:
+        base = os.environ.get("NEEDLE_ID_CACHE_DIR")
+        if not base:
+            xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+            base = str(Path(xdg) / "needle-id")
+        return Path(base) / "code-imports-1.json"
+
+    def _load(self) -> dict[str, list]:
+        if self._entries is None:
+            try:
+                data = json.loads(self.path().read_text())
+                self._entries = data if isinstance(data, dict) else {}
+            except (OSError, ValueError):
+                self._entries = {}
+        return self._entries
+
+    def imports(self, source: bytes, filename: str, module_level_only: bool) -> list[list]:
+        key = f"{hashlib.sha256(source).hexdigest()}:{int(module_level_only)}"
+        entries = self._load()
+        self._used.add(key)
+        found = entries.get(key)
+        if not isinstance(found, list):
+            found = entries[key] = _raw_imports(source, filename, module_level_only)
+            self._dirty = True
+        return found
+
+    def save(self) -> None:
+        """Write the index (atomically) when something was parsed; errors are ignored."""
+        if not self._dirty or self._entries is None:
+            return
+        self._dirty = False
+        path = self.path()
+        try:
+            try:
+                old = json.loads(path.read_text())    # what other processes added meanwhile
+            except (OSError, ValueError):
+                old = {}
+            merged = {**(old if isinstance(old, dict) else {}), **self._entries}
+            if len(merged) > self.MAX_ENTRIES:
+                merged = {k: v for k, v in merged.items() if k in self._used}
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(merged, separators=(",", ":")))
+            os.replace(tmp, path)
+        except OSError:
+            pass
+
+
+_INDEX = _ImportIndex()
 
 
 def _imports(path: Path, module: str, module_level_only: bool = False) -> set[str]:
     """Every ``needle_id`` module imported in ``path``: anywhere (also inside functions),
-    or only what runs at import time (``module_level_only``).  Parsed once per file version
-    and process (every stage's code fingerprint walks the same files)."""
-    st = path.stat()
-    return set(_parsed_imports(path, module, module_level_only, st.st_mtime_ns, st.st_size))
-
-
-@lru_cache(maxsize=None)
-def _parsed_imports(path: Path, module: str, module_level_only: bool, _mtime_ns: int,
-                    _size: int) -> frozenset[str]:
-    tree = ast.parse(path.read_bytes(), filename=str(path))
+    or only what runs at import time (``module_level_only``)."""
     is_pkg = path.name == "__init__.py"
     here = module.split(".") if is_pkg else module.split(".")[:-1]
     found: set[str] = set()
-    for node in (_module_level(tree) if module_level_only else ast.walk(tree)):
-        if isinstance(node, ast.Import):
-            found.update(a.name for a in node.names if a.name.split(".")[0] == _PKG)
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = here[: len(here) - node.level + 1]
-                mod = ".".join(base + ([node.module] if node.module else []))
-            else:
-                mod = node.module or ""
-            if mod.split(".")[0] != _PKG:
-                continue
-            found.add(mod)
-            for a in node.names:        # ``from . import x`` may name a submodule
-                if _module_file(f"{mod}.{a.name}") is not None:
-                    found.add(f"{mod}.{a.name}")
-    return frozenset(found)
+    for entry in _INDEX.imports(path.read_bytes(), str(path), module_level_only):
+        if entry[0] == "import":
+            if entry[1].split(".")[0] == _PKG:
+                found.add(entry[1])
+            continue
+        _, level, mod, names = entry
+        if level:
+            base = here[: len(here) - level + 1]
+            mod = ".".join(base + ([mod] if mod else []))
+        if mod.split(".")[0] != _PKG:
+            continue
+        found.add(mod)
+        for name in names:          # ``from . import x`` may name a submodule
+            if _module_file(f"{mod}.{name}") is not None:
+                found.add(f"{mod}.{name}")
+    return found
 
 
 @lru_cache(maxsize=None)
@@ -125,11 +203,20 @@ def _function_source(entry: str) -> bytes:
     f = _module_file(module)
     if f is None:
         raise ValueError(f"stage code {entry!r}: {module!r} is not a needle_id module")
-    text = f.read_text()
+    found = _top_level_sources(f.read_text()).get(func)
+    if found is None:
+        raise ValueError(f"stage code {entry!r}: no function {func!r} in {f}")
+    return found
+
+
+@lru_cache(maxsize=64)
+def _top_level_sources(text: str) -> dict[str, bytes]:
+    """Source of every top-level function and class of a module's text (parsed once per text)."""
+    out: dict[str, bytes] = {}
     for node in ast.parse(text).body:
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and node.name == func:
-            return (ast.get_source_segment(text, node) or "").encode()
-    raise ValueError(f"stage code {entry!r}: no function {func!r} in {f}")
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            out.setdefault(node.name, (ast.get_source_segment(text, node) or "").encode())
+    return out
 
 
 @lru_cache(maxsize=None)
@@ -149,6 +236,7 @@ def code_fingerprint(modules: tuple[str, ...] | None = None) -> str:
     for p in files:
         h.update(str(p.relative_to(_PKG_ROOT)).encode())
         h.update(p.read_bytes())
+    _INDEX.save()
     return h.hexdigest()[:16]
 
 
