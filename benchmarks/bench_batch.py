@@ -155,8 +155,9 @@ def plain_loop(datasets: list[Path], pipeline: Path, out: Path) -> list[tuple[st
 
 
 def batch(datasets: list[Path], pipeline: Path, out: Path, workers: int,
-          processes: bool = True) -> tuple[list, float]:
-    """``run_batch`` on a ``workers``-worker LocalCluster: stage times, and when ``run_batch`` returned.
+          processes: bool = True) -> tuple[list, float, list]:
+    """``run_batch`` on a ``workers``-worker LocalCluster: stage times, when ``run_batch`` returned,
+    and the runtime settings seen inside a task on each worker.
 
     ``processes=False``: the workers are threads of this process (``w1t``).
 
@@ -171,8 +172,22 @@ def batch(datasets: list[Path], pipeline: Path, out: Path, workers: int,
         run = run_batch(datasets, pipeline, out, executor=ex, progress=False)
         end = time.time()
         times = [t for v in ex.client.run(lambda: executor.TASK_TIMES).values() for t in v]
+        settings = _task_settings(ex.client, workers)
     assert run.ok, [d.errors for d in run.datasets]
-    return times, end
+    return times, end, settings
+
+
+def _settings_in_task() -> dict:
+    from needle_id.pipeline.worker import runtime_settings
+
+    return runtime_settings()
+
+
+def _task_settings(client, workers: int) -> list:
+    """:func:`~needle_id.pipeline.worker.runtime_settings` inside a task on every worker."""
+    addrs = list(client.scheduler_info()["workers"])[:workers]
+    futs = [client.submit(_settings_in_task, workers=[a], allow_other_workers=False, pure=False) for a in addrs]
+    return client.gather(futs)
 
 
 def demo_part(work: Path) -> dict:
@@ -220,9 +235,11 @@ def median(v: list[float]) -> float:
 def run_part(mode: str, args: argparse.Namespace, out: Path) -> dict:
     """One cold run of ``mode`` in a fresh process: wall, CPU of the whole process tree, loads, stage times."""
     shutil.rmtree(out, ignore_errors=True)
+    from needle_id.pipeline.worker import WORKER_ENV
+
     env = dict(os.environ)
-    if mode == "plain":   # the thread limits of a Dask worker (needle_id.pipeline.worker.WORKER_ENV)
-        env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    if mode == "plain":   # the environment of a Dask worker of our LocalCluster (thread limits)
+        env.update(WORKER_ENV)
     load0 = os.getloadavg()[0]
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
@@ -243,14 +260,17 @@ def part_main(args: argparse.Namespace) -> None:
     datasets = make_datasets(args.work, args.n)
     pipe = args.work / "bench-pipeline.toml"
     if args.part == "plain":
-        import cv2
+        from needle_id.pipeline.worker import _warm_up, runtime_settings, worker_setup
 
-        cv2.setNumThreads(1)                     # as in a Dask worker (needle_id.pipeline.worker)
+        worker_setup(on_worker=True)             # what every Dask worker does (OpenCV threads, malloc)
+        _warm_up()                               # and its warm-up task: the stage code's imports
+        settings = [runtime_settings()]
         times = plain_loop(datasets, pipe, args.out)
         end = time.time()
     else:
-        times, end = batch(datasets, pipe, args.out, int(args.part[1:2]), processes=not args.part.endswith("t"))
-    print(json.dumps(dict(times=times, t0=t0, end=end, exit=time.time())))
+        times, end, settings = batch(datasets, pipe, args.out, int(args.part[1:2]),
+                                     processes=not args.part.endswith("t"))
+    print(json.dumps(dict(times=times, t0=t0, end=end, exit=time.time(), settings=settings)))
 
 
 def main() -> None:
@@ -301,6 +321,15 @@ def main() -> None:
     if args.summary_from is None:
         (args.work / "last-runs.json").write_text(json.dumps(runs))
         print(f"  (runs saved in {args.work / 'last-runs.json'}; --summary-from prints them again)")
+    print("  runtime settings where the stages ran (needle_id.pipeline.worker.runtime_settings; "
+          "'main_thread' is expected to differ):")
+    ref = (runs["plain"][0].get("settings") or [{}])[0]
+    for m in modes:
+        for i, st in enumerate(runs[m][0].get("settings") or []):
+            diff = {k: v for k, v in st.items() if ref.get(k) != v}
+            print(f"    {m:>5} #{i}: " + (", ".join(f"{k}={v}" for k, v in sorted(st.items())) if m == "plain"
+                                       else ("same as plain" if not diff else
+                                             "differs from plain: " + ", ".join(f"{k}={v}" for k, v in diff.items()))))
     wall = {m: median([d["wall"] for d in runs[m]]) for m in modes}
     cpu = {m: median([d["cpu"] for d in runs[m]]) for m in modes}
     paired_over = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["w1"], runs["plain"])]

@@ -11,17 +11,18 @@ re-track every video.
 from __future__ import annotations
 
 import ast
+import contextlib
 import hashlib
 import json
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 from ..io.atomic import to_jsonable
 from ..io.provenance import file_sha256
 
-__all__ = ["stage_key", "hash_files", "code_fingerprint", "module_closure"]
+__all__ = ["stage_key", "hash_files", "code_fingerprint", "module_closure", "shared_file_hashes"]
 
 _PKG_ROOT = Path(__file__).resolve().parents[1]
 _PKG = "needle_id"
@@ -240,13 +241,48 @@ def code_fingerprint(modules: tuple[str, ...] | None = None) -> str:
     return h.hexdigest()[:16]
 
 
+#: SHA-256 of files hashed inside :func:`shared_file_hashes`, by (path, size, mtime, ctime, inode).
+_FILE_HASHES: dict[tuple[str, int, int, int, int], str] | None = None
+
+
+@contextlib.contextmanager
+def shared_file_hashes() -> Iterator[None]:
+    """Within this block, a file is hashed once: ``needle-id fit``'s dataset check hashes every
+    file of the dataset and the stages' keys hash most of them again, moments later.
+
+    Raw data does not change during a run; outside the block every call reads the bytes again
+    (file times are too coarse to tell a quick rewrite of the same size apart).
+    """
+    global _FILE_HASHES
+    outer = _FILE_HASHES
+    if outer is None:
+        _FILE_HASHES = {}
+    try:
+        yield
+    finally:
+        if outer is None:
+            _FILE_HASHES = None
+
+
+def _file_hash(path: Path) -> str:
+    memo = _FILE_HASHES
+    if memo is None:
+        return file_sha256(path)
+    st = path.stat()
+    stamp = (str(path.absolute()), st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino)
+    found = memo.get(stamp)
+    if found is None:
+        found = memo[stamp] = file_sha256(path)
+    return found
+
+
 def _hash_input(path: Path) -> str:
     if path.is_dir():      # a folder of frames: names relative to it, and contents
         h = hashlib.sha256()
         for f in sorted(p for p in path.rglob("*") if p.is_file()):
-            h.update(str(f.relative_to(path)).encode() + b"\0" + file_sha256(f).encode())
+            h.update(str(f.relative_to(path)).encode() + b"\0" + _file_hash(f).encode())
         return "dir:" + h.hexdigest()
-    return file_sha256(path)
+    return _file_hash(path)
 
 
 def hash_files(paths: Iterable[str | Path]) -> list[str]:

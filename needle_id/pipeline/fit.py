@@ -26,6 +26,7 @@ from ..data import Dataset, open_dataset
 from ..errors import StageError
 from ..io.atomic import atomic_output_dir
 from .config import PipelineConfig, load_pipeline
+from .cache import shared_file_hashes
 from .runner import Stage, StageContext, StageOutcome, run_stages
 from .stages import build_stages
 
@@ -106,16 +107,40 @@ def check_stage(ds: Dataset) -> Stage:
                  code=("needle_id.data", "needle_id.pipeline.fit:_check"))
 
 
-def _check_while_workers_start(ds: Dataset, out_dir: Path, force: bool, ex: Any) -> StageOutcome:
-    """The dataset check; with an executor that can start early, its workers start meanwhile."""
-    if ex is None or not hasattr(ex, "start"):
-        return run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"]
+def _prepare(ds: Dataset, cfg: PipelineConfig, out_dir: Path) -> list[Stage]:
+    """The stage graph, with the stage code imported and every stage's content key computed
+    once (file hashes and code fingerprints are then at hand for :func:`run_stages`)."""
+    from .runner import _order, stage_key_of
+
+    stages = build_stages(ds, cfg, out_dir)
+    keys: dict[str, str] = {}
+    for st in _order(stages):
+        try:
+            keys[st.name] = stage_key_of(st, keys)[0]
+        except OSError:           # an unreadable input: run_stages reports it
+            continue
+    return stages
+
+
+def _check_while_preparing(ds: Dataset, cfg: PipelineConfig, out_dir: Path, force: bool,
+                           ex: Any) -> tuple[StageOutcome, list[Stage] | None]:
+    """The dataset check in a thread; meanwhile the workers start (an executor that can start
+    early) and this thread imports the stage code and hashes the stages' inputs.
+
+    Returns the check's outcome and the stage graph (``None`` when preparing it failed: the
+    caller builds it again and meets the error there).
+    """
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(1, thread_name_prefix="needle-id-dataset-check") as pool:
         check = pool.submit(run_stages, [check_stage(ds)], out_dir, force=force)
-        ex.start()
-        return check.result()["dataset-check"]
+        if ex is not None and hasattr(ex, "start"):
+            ex.start()
+        try:
+            stages: list[Stage] | None = _prepare(ds, cfg, out_dir)
+        except Exception:  # noqa: BLE001  (raised again, in order, after the check)
+            stages = None
+        return check.result()["dataset-check"], stages
 
 
 def _excluded(ds: Dataset, errors: list[dict]) -> tuple[dict[str, str], list[str]]:
@@ -193,17 +218,32 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
     # a cold run starts its workers now: they boot and import the stage code during the check
     cold = force or not (out_dir / "stages" / "dataset-check" / "stage.json").exists()
     early = make_executor(workers, scheduler) if own and cold else None
-    try:
-        chk = _check_while_workers_start(ds, out_dir, force, early)
-        if chk.status not in ("done", "cached"):
-            raise StageError(chk.message.splitlines()[0])
-    except BaseException:
-        if early is not None:
-            early.close()
-        raise
-    warnings: list[str] = []
-    drop, fatal = _excluded(ds, chk.result["errors"])
-    stages = build_stages(ds, cfg, out_dir)
+    with shared_file_hashes():      # the check and the stage keys read the same files
+        try:
+            if cold:
+                chk, prepared = _check_while_preparing(ds, cfg, out_dir, force, early)
+            else:
+                chk, prepared = run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"], None
+            if chk.status not in ("done", "cached"):
+                raise StageError(chk.message.splitlines()[0])
+        except BaseException:
+            if early is not None:
+                early.close()
+            raise
+        warnings: list[str] = []
+        drop, fatal = _excluded(ds, chk.result["errors"])
+        stages = prepared if prepared is not None else build_stages(ds, cfg, out_dir)
+        return _run(ds, cfg, out_dir, chk, stages, drop, fatal, warnings, t0, progress=progress, force=force,
+                    own=own, early=early, workers=workers, scheduler=scheduler, executor=executor)
+
+
+def _run(ds: Dataset, cfg: PipelineConfig, out_dir: Path, chk: StageOutcome, stages: list[Stage],
+         drop: dict[str, str], fatal: list[str], warnings: list[str], t0: float, *, progress: bool,
+         force: bool, own: bool, early: Any, workers: int | None, scheduler: str | None,
+         executor: Any) -> Execution:
+    """:func:`execute` after the dataset check: run the stages and collect the warnings."""
+    from .executor import make_executor
+
     if fatal:
         stages = []
         warnings += [f"dataset validation: {t}" for t in fatal]

@@ -16,7 +16,7 @@ from typing import Any
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-__all__ = ["WORKER_ENV", "QUIET_RUNTIME", "WorkerSetup", "worker_setup"]
+__all__ = ["WORKER_ENV", "QUIET_RUNTIME", "WorkerSetup", "worker_setup", "runtime_settings"]
 
 #: Environment of the local cluster's worker processes (set before they start): one
 #: thread for the BLAS libraries and numba, as distributed's default, but not its
@@ -150,6 +150,41 @@ def _exit_fast() -> None:
     os._exit(0)
 
 
+def runtime_settings() -> dict[str, Any]:
+    """What sets the speed of stage code in this process: thread counts, malloc, GC, niceness.
+
+    For ``benchmarks/bench_batch.py``: a plain loop and a Dask worker compare fairly only
+    when these agree (printed side by side).  Reads settings, changes nothing.
+    """
+    import gc
+    import threading
+
+    out: dict[str, Any] = {k: os.environ.get(k) for k in (*WORKER_ENV, "MALLOC_TRIM_THRESHOLD_",
+                                                           "MALLOC_ARENA_MAX", "PYTHONMALLOC")}
+    out["gc_threshold"] = list(gc.get_threshold())
+    out["gc_enabled"] = gc.isenabled()
+    out["nice"] = os.nice(0)
+    out["main_thread"] = threading.current_thread() is threading.main_thread()
+    try:
+        out["cpus_allowed"] = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        out["cpus_allowed"] = None
+    try:
+        import cv2
+
+        out["cv2_threads"] = cv2.getNumThreads()
+    except ImportError:  # pragma: no cover
+        out["cv2_threads"] = None
+    try:
+        import numba
+
+        out["numba_threads"] = numba.config.NUMBA_NUM_THREADS
+    except ImportError:  # pragma: no cover
+        out["numba_threads"] = None
+    out["switch_interval_s"] = sys.getswitchinterval()
+    return out
+
+
 def _warm_up() -> float:
     """Import the code the stages run (seconds taken); a task sent to each new worker."""
     t = time.perf_counter()
@@ -157,4 +192,8 @@ def _warm_up() -> float:
     import needle_id.pipeline.stages  # noqa: F401  (pulls in identify, tracking, the model)
     import needle_id.pipeline.validation_stage  # noqa: F401
     import needle_id.reports.fit_report  # noqa: F401
+    import matplotlib
+
+    matplotlib.use("Agg")                  # as the validation stage does, at the tail of a run
+    import matplotlib.pyplot  # noqa: F401
     return time.perf_counter() - t
