@@ -137,7 +137,27 @@ def print_timeline(rows: list[tuple[float, float, str]], wall: float) -> None:
               f"({len(track)} stages, {sum(r[1] - r[0] for r in track):.1f} s of stage time)")
     first = min(r[0] for r in rows if r[2] != "dataset-check") if len(rows) > 1 else rows[0][0]
     print(f"  before the first pipeline stage: {first:.1f} s (CLI start, dataset check, workers); "
-          f"after the last: {wall - max(r[1] for r in rows):.1f} s (report)")
+          f"after the last: {wall - max(r[1] for r in rows):.1f} s (report, cluster close)")
+    busy = stages_running(rows)
+    if busy:
+        span = sum(busy.values())
+        print("  from the first pipeline stage to the last: " + ", ".join(
+            f"{n} stage(s) running {t:.1f} s" for n, t in sorted(busy.items())) + f" (of {span:.1f} s)")
+
+
+def stages_running(rows: list[tuple[float, float, str]]) -> dict[int, float]:
+    """Seconds during which 0, 1, 2, ... pipeline stages ran at once (dataset check left out)."""
+    rows = [r for r in rows if r[2] != "dataset-check"]
+    if not rows:
+        return {}
+    events = sorted([(a, 1) for a, _, _ in rows] + [(b, -1) for _, b, _ in rows])
+    out: dict[int, float] = {}
+    n, t_prev = 0, events[0][0]
+    for t, step in events:
+        out[n] = out.get(n, 0.0) + (t - t_prev)
+        n, t_prev = n + step, t
+    out.pop(0, None) if out.get(0, 0.0) < 1e-9 else None
+    return out
 
 
 def export_baseline(ref: str, dest: Path) -> Path:

@@ -98,6 +98,48 @@ def test_fit_writes_report_and_reuses_stages(tiny, capsys):
     assert set(stages.values()) == {"cached"}
 
 
+def test_measurements_are_reused_on_the_same_bytes_only(tiny, tmp_path, monkeypatch, capsys):
+    """The validation stage reuses the final fit's measurements when the track files, robot logs
+    and manifest are byte-identical (issue 12); an edited track file is measured again."""
+    import numpy as np
+
+    from needle_id.data import open_dataset
+    from needle_id.pipeline import insertions
+    from needle_id.pipeline.config import load_pipeline
+    from needle_id.pipeline.results import decode_result
+    import needle_id.pipeline.stage_results  # noqa: F401  (registers the result types)
+
+    base, ds_dir = tiny
+    out = base / "rep"
+    if not (out / "stages" / "final-fit" / "stage.json").exists():
+        assert main(["fit", str(ds_dir), "--pipeline", str(base / "pipe.toml"), "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    stages = tmp_path / "stages"
+    shutil.copytree(out / "stages", stages)
+    up = {p.parent.name: decode_result(json.loads(p.read_text())["result"]) for p in stages.glob("track-*/stage.json")}
+    ds, cfg = open_dataset(ds_dir), load_pipeline(base / "pipe.toml")
+    file_of = lambda stage, rel: stages / stage / rel  # noqa: E731
+    from collections import OrderedDict
+
+    monkeypatch.setattr(insertions, "_MEASURED", OrderedDict())   # (the fit above filled it)
+    calls = []
+    measure = insertions._measure
+    monkeypatch.setattr(insertions, "_measure", lambda *a: calls.append(1) or measure(*a))
+    first = insertions.measurements(ds, up, cfg, file_of)
+    again = insertions.measurements(ds, up, cfg, file_of)
+    assert len(calls) == 1
+    for a, b in zip(first.items, again.items, strict=True):
+        assert a is not b and a.condition == b.condition and np.array_equal(a.deflection_m, b.deflection_m)
+    again.items[0].deflection_m[...] = 0.0                    # a caller's edit does not reach the next one
+    assert np.array_equal(insertions.measurements(ds, up, cfg, file_of).items[0].deflection_m,
+                          first.items[0].deflection_m)
+    track = stages / next(iter(up)) / next(iter(up.values())).tip_track
+    lines = track.read_text().splitlines()
+    track.write_text("\n".join(lines[:-1]) + "\n")             # one frame fewer
+    insertions.measurements(ds, up, cfg, file_of)
+    assert len(calls) == 2
+
+
 def test_unreadable_record_stops_before_tracking_and_keeps_the_good_report(tiny, tmp_path, capsys):
     """Dataset validation runs first: a broken friction record stops the run before any
     video is tracked, names the file, and the previous good report stays in place."""

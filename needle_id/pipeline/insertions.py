@@ -3,7 +3,10 @@ curves, the measurement per condition (with failed repeats dropped) and the mode
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -76,6 +79,31 @@ class Measurements:
     experiments: dict[str, list[Experiment]] = field(default_factory=dict)
 
 
+#: The last few :func:`measurements` of this process, by the bytes they read: the final fit and
+#: the validation stage (run one after the other, usually by the same worker) need the same ones.
+_MEASURED: "OrderedDict[str, Measurements]" = OrderedDict()
+_MEASURED_KEEP = 4
+
+
+def _measurements_key(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
+                      file_of: Callable[[str, str], Path]) -> str | None:
+    """Hash of everything :func:`measurements` reads (None when a file cannot be read)."""
+    from ..io.provenance import file_sha256
+
+    h = hashlib.sha256(f"{ds.root}\0{cfg.grid_step_mm!r}\0{cfg.min_depth_mm!r}".encode())
+    try:
+        h.update(file_sha256(ds.root / "manifest.toml").encode())
+        for exp in ds.experiments(kind="insertion"):
+            tr = upstream.get(f"track-{exp.id}")
+            h.update(f"\0{exp.id}\0".encode())
+            if tr is not None:
+                h.update(file_sha256(file_of(f"track-{exp.id}", tr.tip_track)).encode())
+            h.update(file_sha256(exp.file("robot")).encode())
+    except (OSError, ValueError, AttributeError):
+        return None
+    return h.hexdigest()
+
+
 def measurements(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
                  file_of: Callable[[str, str], Path]) -> Measurements:
     """Measured deflection per condition from the tracking stages' results.
@@ -83,8 +111,28 @@ def measurements(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
     An insertion whose tracking stage failed (absent from ``upstream``) or whose
     track has no usable curve drops out of its condition with a reason; a
     condition with no usable repeat left raises :class:`StageError` naming its
-    insertions.  ``file_of(stage, relative)`` resolves a stage's file.
+    insertions.  ``file_of(stage, relative)`` resolves a stage's file.  A second
+    call on the same bytes (track files, robot logs, manifest) in this process
+    reuses the first one's result (the validation stage after the final fit).
     """
+    key = _measurements_key(ds, upstream, cfg, file_of)
+    if key is not None and key in _MEASURED:
+        return _copy(_MEASURED[key])
+    found = _measure(ds, upstream, cfg, file_of)
+    if key is not None:
+        _MEASURED[key] = _copy(found)
+        while len(_MEASURED) > _MEASURED_KEEP:
+            _MEASURED.popitem(last=False)
+    return found
+
+
+def _copy(m: Measurements) -> Measurements:
+    """A copy whose measurements (and their arrays) are not shared with ``m``."""
+    return Measurements(copy.deepcopy(m.items), dict(m.dropped), {k: list(v) for k, v in m.experiments.items()})
+
+
+def _measure(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
+             file_of: Callable[[str, str], Path]) -> Measurements:
     from ..identify.problem import DeflectionMeasurement
 
     groups: dict[str, tuple[Any, list]] = {}
