@@ -8,12 +8,18 @@ Usage (from the repository root; ~10-20 min on a shared 2-core machine)::
    ``needle-id dataset synth`` from ``datasets/truth/demo-gelatin.toml`` with a
    reduced protocol (4 insertions of 60 mm, 4 cutting runs, 2 relaxations, a 60 s
    friction sweep), seeds 1..n, and a light pipeline (1 start, no profile intervals).
-2. Fits them all, cold, three ways, each in a fresh process (which pays its own
+2. Fits them all, cold, five ways, each in a fresh process (which pays its own
    imports and cluster start): ``plain`` -- a sequential loop calling the runner's
-   stage functions one after the other, no Dask, with a worker's thread limits;
+   stage functions one after the other, no Dask; ``sync`` -- ``run_batch(workers=1)``,
+   what ``needle-id batch --workers 1`` runs (Dask's synchronous scheduler in-process);
    ``w1`` -- ``run_batch`` on a 1-worker LocalCluster; ``w1t`` -- the same with the
    worker a thread of the client process (``processes=False``); ``w2`` -- on 2 workers.
-   The three are interleaved ``--repeats`` times (round r runs them in a rotated
+   Fair settings: wherever stage code runs (the process of plain/sync/w1t, the worker
+   processes) it has a local worker's environment (``WORKER_ENV``: one BLAS/numba
+   thread) and ``worker_setup`` (one OpenCV thread); the settings seen inside a task are
+   printed per mode (``runtime_settings``), and plain/sync import the stage code first
+   as a worker's warm-up does.
+   The modes are interleaved ``--repeats`` times (round r runs them in a rotated
    order) so that a change of load hits all of them; medians are printed, and the
    ratios within each round (paired) as well.
 3. For every run: wall time, the CPU time of the whole process tree (client,
@@ -177,6 +183,22 @@ def batch(datasets: list[Path], pipeline: Path, out: Path, workers: int,
     return times, end, settings
 
 
+def sync_batch(datasets: list[Path], pipeline: Path, out: Path) -> tuple[list, float, list]:
+    """``run_batch(workers=1)``, i.e. ``needle-id batch --workers 1``: Dask's synchronous scheduler
+    in this process, no cluster (with a worker's OpenCV threads, like the plain loop)."""
+    from needle_id.pipeline import executor
+    from needle_id.pipeline.batch import run_batch
+    from needle_id.pipeline.worker import _warm_up, runtime_settings, worker_setup
+
+    worker_setup(on_worker=True)
+    _warm_up()
+    executor.TASK_TIMES.clear()
+    run = run_batch(datasets, pipeline, out, workers=1, progress=False)
+    end = time.time()
+    assert run.ok, [d.errors for d in run.datasets]
+    return list(executor.TASK_TIMES), end, [runtime_settings()]
+
+
 def _settings_in_task() -> dict:
     from needle_id.pipeline.worker import runtime_settings
 
@@ -224,6 +246,26 @@ def demo_part(work: Path) -> dict:
                 stage_s=stage_s)
 
 
+def same_catalogues(work: Path, modes: list[str], repeats: int) -> str:
+    """Whether every run's catalogue holds the same rows (values, standard errors, intervals)."""
+    import sqlite3
+
+    import pandas as pd
+
+    cols = ["dataset", "pipeline", "parameter", "kind", "value", "value_text", "stderr", "ci_low", "ci_high",
+            "unit", "identifiable", "obtained", "input_hash"]
+    frames = {}
+    for m in modes:
+        for r in range(repeats):
+            with sqlite3.connect(work / f"{m}-r{r}" / "catalogue.sqlite") as con:
+                df = pd.read_sql("select * from parameters", con)
+            frames[f"{m}-r{r}"] = df[cols].sort_values(["dataset", "parameter"]).reset_index(drop=True)
+    ref_name, ref = next(iter(frames.items()))
+    bad = [n for n, df in frames.items() if not df.equals(ref)]
+    return (f"the {len(frames)} catalogues hold the same {len(ref)} rows (values, stderr, intervals, input hashes)"
+            if not bad else f"catalogues DIFFER from {ref_name}: {', '.join(bad)}")
+
+
 def kind(name: str) -> str:
     return "track" if name.startswith("track-") else name
 
@@ -238,7 +280,7 @@ def run_part(mode: str, args: argparse.Namespace, out: Path) -> dict:
     from needle_id.pipeline.worker import WORKER_ENV
 
     env = dict(os.environ)
-    if mode == "plain":   # the environment of a Dask worker of our LocalCluster (thread limits)
+    if mode in ("plain", "sync", "w1t"):   # stage code in this process: a local worker's environment
         env.update(WORKER_ENV)
     load0 = os.getloadavg()[0]
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -267,6 +309,8 @@ def part_main(args: argparse.Namespace) -> None:
         settings = [runtime_settings()]
         times = plain_loop(datasets, pipe, args.out)
         end = time.time()
+    elif args.part == "sync":
+        times, end, settings = sync_batch(datasets, pipe, args.out)
     else:
         times, end, settings = batch(datasets, pipe, args.out, int(args.part[1:2]),
                                      processes=not args.part.endswith("t"))
@@ -277,11 +321,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "needle-id-bench-batch")
     ap.add_argument("--n", type=int, default=4, help="number of datasets (>= 4)")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of plain, w1, w1t, w2")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of plain, sync, w1, w1t, w2")
     ap.add_argument("--demo", action="store_true", help="also the demo fit on 2 workers (slow)")
     ap.add_argument("--summary-from", type=Path, default=None, help="print the figures of a saved run")
     ap.add_argument("--demo-part", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--part", choices=("plain", "w1", "w1t", "w2"), default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--part", choices=("plain", "sync", "w1", "w1t", "w2"), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -301,10 +345,12 @@ def main() -> None:
               + (": this run shares the CPU equally with every other busy session" if auto else ""))
     except OSError:
         pass
-    modes = ["plain", "w1", "w1t", "w2"]
+    modes = ["plain", "sync", "w1", "w1t", "w2"]
     runs: dict[str, list[dict]] = {m: [] for m in modes}
     if args.summary_from is not None:        # print the figures of an earlier run again
         runs = json.loads(args.summary_from.read_text())
+        for m in modes:                      # (a file of an older version may lack a mode)
+            runs.setdefault(m, [])
         args.repeats = len(runs["plain"])
     else:
         make_datasets(args.work, args.n)
@@ -325,7 +371,7 @@ def main() -> None:
           "'main_thread' is expected to differ):")
     ref = (runs["plain"][0].get("settings") or [{}])[0]
     for m in modes:
-        for i, st in enumerate(runs[m][0].get("settings") or []):
+        for i, st in enumerate((runs[m][0].get("settings") or []) if runs[m] else []):
             diff = {k: v for k, v in st.items() if ref.get(k) != v}
             print(f"    {m:>5} #{i}: " + (", ".join(f"{k}={v}" for k, v in sorted(st.items())) if m == "plain"
                                        else ("same as plain" if not diff else
@@ -337,6 +383,8 @@ def main() -> None:
     paired_over_t = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["w1t"], runs["plain"])]
     print(f"\nmedians over {args.repeats} rounds ({args.n} datasets, cold):")
     print(f"  plain sequential loop, no Dask:   wall {wall['plain']:7.1f} s   CPU {cpu['plain']:7.1f} s")
+    print(f"  run_batch(workers=1) = needle-id batch --workers 1 (Dask synchronous scheduler, in-process): "
+          f"wall {wall['sync']:7.1f} s   CPU {cpu['sync']:7.1f} s")
     print(f"  run_batch, LocalCluster 1 worker: wall {wall['w1']:7.1f} s   CPU {cpu['w1']:7.1f} s")
     print(f"  run_batch, 1 worker thread (processes=False): wall {wall['w1t']:7.1f} s   CPU {cpu['w1t']:7.1f} s")
     print(f"  run_batch, LocalCluster 2 workers: wall {wall['w2']:6.1f} s   CPU {cpu['w2']:7.1f} s")
@@ -347,6 +395,10 @@ def main() -> None:
     print(f"  Dask overhead, 1 worker vs plain loop (target <= 10 %): {100 * (wall['w1'] / wall['plain'] - 1):+.1f} % "
           f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_over)} %); "
           f"in CPU time {100 * (cpu['w1'] / cpu['plain'] - 1):+.1f} %")
+    paired_sync = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["sync"], runs["plain"])]
+    print(f"  Dask's synchronous scheduler (--workers 1) vs plain loop: {100 * (wall['sync'] / wall['plain'] - 1):+.1f} % "
+          f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_sync)} %); "
+          f"in CPU time {100 * (cpu['sync'] / cpu['plain'] - 1):+.1f} %")
     print(f"  the same with the worker a thread of the client process: {100 * (wall['w1t'] / wall['plain'] - 1):+.1f} % "
           f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_over_t)} %); "
           f"in CPU time {100 * (cpu['w1t'] / cpu['plain'] - 1):+.1f} %")
@@ -365,9 +417,13 @@ def main() -> None:
             conc.append(sum(t[1] for t in st) / span)
         print(f"  {m}: stages running at once (sum of stage walls / first start to last end): "
               f"{', '.join(f'{c:.2f}' for c in conc)}")
+    print("  CPU outside the stage threads (all processes minus the stages' own thread CPU, median): " + ", ".join(
+        f"{m} {median([d['cpu'] - sum(t[2] for t in d['times']) for d in runs[m]]):.1f} s" for m in modes))
+    if args.summary_from is None:
+        print(f"  results: {same_catalogues(args.work, modes, args.repeats)}")
     print(f"  load average now {os.getloadavg()[0]:.1f}")
     print("\nper stage kind, median over datasets, insertions and rounds: wall s | thread CPU s")
-    print(f"  {'stage':>11}  {'plain':>13}  {'1 worker':>13}  {'1 w. thread':>13}  {'2 workers':>13}  CPU w1/plain")
+    print(f"  {'stage':>11}  {'plain':>13}  {'sync':>13}  {'1 worker':>13}  {'1 w. thread':>13}  {'2 workers':>13}  CPU w1/plain")
     kinds = sorted({kind(t[0]) for t in runs["plain"][0]["times"]})
     for k in kinds:
         cells, c = [], {}
