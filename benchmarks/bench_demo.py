@@ -185,11 +185,18 @@ def compare(ref: str, workers: int | None, repeats: int) -> None:
         for i in range(repeats):
             for label, root in roots.items():
                 out = Path(tmp) / f"out-{i}-{len(times[label])}-{abs(hash(label))}"
-                cold, _, _ = run_cli(out, workers, root)
+                t_start = time.time()
+                cold, mon, _ = run_cli(out, workers, root)
+                rows = timeline(out, t_start)
+                secs = stage_seconds(out)
                 rerun, _, _ = run_cli(out, workers, root)
                 times[label].append((cold, rerun))
                 print(f"  run {i + 1}, {label}: cold {cold:.1f} s, rerun {rerun:.1f} s "
-                      f"(load {os.getloadavg()[0]:.1f})", flush=True)
+                      f"(load {os.getloadavg()[0]:.1f}); peak RSS of the tree {mon.peak_bytes / 2**20:.0f} MB; "
+                      f"stage own times: tracking {sum(v for k, v in secs.items() if k.startswith('track')):.1f} s, "
+                      f"final fit {secs.get('final-fit', float('nan')):.1f} s, "
+                      f"validation {secs.get('validation', float('nan')):.1f} s", flush=True)
+                print_timeline(rows, cold)
     med = {k: (statistics.median(c for c, _ in v), statistics.median(r for _, r in v)) for k, v in times.items()}
     (b_cold, b_re), (n_cold, n_re) = med[ref], med["this checkout"]
     print(f"medians of {repeats} alternated run(s): {ref} cold {b_cold:.1f} s / rerun {b_re:.1f} s; "
