@@ -96,7 +96,14 @@ class _ImportIndex:
     def path() -> Path:
         base = os.environ.get("NEEDLE_ID_CACHE_DIR")
         if not base:
-            xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+            xdg = os.environ.get("XDG_CACHE_HOME")
+            if not xdg:
+                try:
+                    xdg = str(Path.home() / ".cache")
+                except RuntimeError:          # no home directory: the temporary folder
+                    import tempfile
+
+                    xdg = tempfile.gettempdir()
             base = str(Path(xdg) / "needle-id")
         return Path(base) / "code-imports-1.json"
 
