@@ -192,8 +192,4 @@ def _warm_up() -> float:
     import needle_id.pipeline.stages  # noqa: F401  (pulls in identify, tracking, the model)
     import needle_id.pipeline.validation_stage  # noqa: F401
     import needle_id.reports.fit_report  # noqa: F401
-    import matplotlib
-
-    matplotlib.use("Agg")                  # as the validation stage does, at the tail of a run
-    import matplotlib.pyplot  # noqa: F401
     return time.perf_counter() - t
