@@ -107,40 +107,21 @@ def check_stage(ds: Dataset) -> Stage:
                  code=("needle_id.data", "needle_id.pipeline.fit:_check"))
 
 
-def _prepare(ds: Dataset, cfg: PipelineConfig, out_dir: Path) -> list[Stage]:
-    """The stage graph, with the stage code imported and every stage's content key computed
-    once (file hashes and code fingerprints are then at hand for :func:`run_stages`)."""
-    from .runner import _order, stage_key_of
+def _check_while_workers_start(ds: Dataset, out_dir: Path, force: bool, ex: Any) -> StageOutcome:
+    """The dataset check; with an executor that can start early, its workers start meanwhile.
 
-    stages = build_stages(ds, cfg, out_dir)
-    keys: dict[str, str] = {}
-    for st in _order(stages):
-        try:
-            keys[st.name] = stage_key_of(st, keys)[0]
-        except OSError:           # an unreadable input: run_stages reports it
-            continue
-    return stages
-
-
-def _check_while_preparing(ds: Dataset, cfg: PipelineConfig, out_dir: Path, force: bool,
-                           ex: Any) -> tuple[StageOutcome, list[Stage] | None]:
-    """The dataset check in a thread; meanwhile the workers start (an executor that can start
-    early) and this thread imports the stage code and hashes the stages' inputs.
-
-    Returns the check's outcome and the stage graph (``None`` when preparing it failed: the
-    caller builds it again and meets the error there).
+    The client imports the stage code only after the check: measured here (issue 12), doing
+    it during the check competed with the starting workers for the two cores and delayed the
+    first stage (16.6 s against 11.7 s); the workers' start is the critical path then.
     """
+    if ex is None or not hasattr(ex, "start"):
+        return run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"]
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(1, thread_name_prefix="needle-id-dataset-check") as pool:
         check = pool.submit(run_stages, [check_stage(ds)], out_dir, force=force)
-        if ex is not None and hasattr(ex, "start"):
-            ex.start()
-        try:
-            stages: list[Stage] | None = _prepare(ds, cfg, out_dir)
-        except Exception:  # noqa: BLE001  (raised again, in order, after the check)
-            stages = None
-        return check.result()["dataset-check"], stages
+        ex.start()
+        return check.result()["dataset-check"]
 
 
 def _excluded(ds: Dataset, errors: list[dict]) -> tuple[dict[str, str], list[str]]:
@@ -220,10 +201,7 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
     early = make_executor(workers, scheduler) if own and cold else None
     with shared_file_hashes():      # the check and the stage keys read the same files
         try:
-            if cold:
-                chk, prepared = _check_while_preparing(ds, cfg, out_dir, force, early)
-            else:
-                chk, prepared = run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"], None
+            chk = _check_while_workers_start(ds, out_dir, force, early)
             if chk.status not in ("done", "cached"):
                 raise StageError(chk.message.splitlines()[0])
         except BaseException:
@@ -232,7 +210,7 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
             raise
         warnings: list[str] = []
         drop, fatal = _excluded(ds, chk.result["errors"])
-        stages = prepared if prepared is not None else build_stages(ds, cfg, out_dir)
+        stages = build_stages(ds, cfg, out_dir)
         return _run(ds, cfg, out_dir, chk, stages, drop, fatal, warnings, t0, progress=progress, force=force,
                     own=own, early=early, workers=workers, scheduler=scheduler, executor=executor)
 
