@@ -137,7 +137,27 @@ def print_timeline(rows: list[tuple[float, float, str]], wall: float) -> None:
               f"({len(track)} stages, {sum(r[1] - r[0] for r in track):.1f} s of stage time)")
     first = min(r[0] for r in rows if r[2] != "dataset-check") if len(rows) > 1 else rows[0][0]
     print(f"  before the first pipeline stage: {first:.1f} s (CLI start, dataset check, workers); "
-          f"after the last: {wall - max(r[1] for r in rows):.1f} s (report)")
+          f"after the last: {wall - max(r[1] for r in rows):.1f} s (report, cluster close)")
+    busy = stages_running(rows)
+    if busy:
+        span = sum(busy.values())
+        print("  from the first pipeline stage to the last: " + ", ".join(
+            f"{n} stage(s) running {t:.1f} s" for n, t in sorted(busy.items())) + f" (of {span:.1f} s)")
+
+
+def stages_running(rows: list[tuple[float, float, str]]) -> dict[int, float]:
+    """Seconds during which 0, 1, 2, ... pipeline stages ran at once (dataset check left out)."""
+    rows = [r for r in rows if r[2] != "dataset-check"]
+    if not rows:
+        return {}
+    events = sorted([(a, 1) for a, _, _ in rows] + [(b, -1) for _, b, _ in rows])
+    out: dict[int, float] = {}
+    n, t_prev = 0, events[0][0]
+    for t, step in events:
+        out[n] = out.get(n, 0.0) + (t - t_prev)
+        n, t_prev = n + step, t
+    out.pop(0, None) if out.get(0, 0.0) < 1e-9 else None
+    return out
 
 
 def export_baseline(ref: str, dest: Path) -> Path:
@@ -165,11 +185,18 @@ def compare(ref: str, workers: int | None, repeats: int) -> None:
         for i in range(repeats):
             for label, root in roots.items():
                 out = Path(tmp) / f"out-{i}-{len(times[label])}-{abs(hash(label))}"
-                cold, _, _ = run_cli(out, workers, root)
+                t_start = time.time()
+                cold, mon, _ = run_cli(out, workers, root)
+                rows = timeline(out, t_start)
+                secs = stage_seconds(out)
                 rerun, _, _ = run_cli(out, workers, root)
                 times[label].append((cold, rerun))
                 print(f"  run {i + 1}, {label}: cold {cold:.1f} s, rerun {rerun:.1f} s "
-                      f"(load {os.getloadavg()[0]:.1f})", flush=True)
+                      f"(load {os.getloadavg()[0]:.1f}); peak RSS of the tree {mon.peak_bytes / 2**20:.0f} MB; "
+                      f"stage own times: tracking {sum(v for k, v in secs.items() if k.startswith('track')):.1f} s, "
+                      f"final fit {secs.get('final-fit', float('nan')):.1f} s, "
+                      f"validation {secs.get('validation', float('nan')):.1f} s", flush=True)
+                print_timeline(rows, cold)
     med = {k: (statistics.median(c for c, _ in v), statistics.median(r for _, r in v)) for k, v in times.items()}
     (b_cold, b_re), (n_cold, n_re) = med[ref], med["this checkout"]
     print(f"medians of {repeats} alternated run(s): {ref} cold {b_cold:.1f} s / rerun {b_re:.1f} s; "

@@ -26,6 +26,7 @@ from ..data import Dataset, open_dataset
 from ..errors import StageError
 from ..io.atomic import atomic_output_dir
 from .config import PipelineConfig, load_pipeline
+from .cache import shared_file_hashes
 from .runner import Stage, StageContext, StageOutcome, run_stages
 from .stages import build_stages
 
@@ -107,7 +108,12 @@ def check_stage(ds: Dataset) -> Stage:
 
 
 def _check_while_workers_start(ds: Dataset, out_dir: Path, force: bool, ex: Any) -> StageOutcome:
-    """The dataset check; with an executor that can start early, its workers start meanwhile."""
+    """The dataset check; with an executor that can start early, its workers start meanwhile.
+
+    The client imports the stage code only after the check: measured here (issue 12), doing
+    it during the check competed with the starting workers for the two cores and delayed the
+    first stage (16.6 s against 11.7 s); the workers' start is the critical path then.
+    """
     if ex is None or not hasattr(ex, "start"):
         return run_stages([check_stage(ds)], out_dir, force=force)["dataset-check"]
     from concurrent.futures import ThreadPoolExecutor
@@ -193,17 +199,29 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
     # a cold run starts its workers now: they boot and import the stage code during the check
     cold = force or not (out_dir / "stages" / "dataset-check" / "stage.json").exists()
     early = make_executor(workers, scheduler) if own and cold else None
-    try:
-        chk = _check_while_workers_start(ds, out_dir, force, early)
-        if chk.status not in ("done", "cached"):
-            raise StageError(chk.message.splitlines()[0])
-    except BaseException:
-        if early is not None:
-            early.close()
-        raise
-    warnings: list[str] = []
-    drop, fatal = _excluded(ds, chk.result["errors"])
-    stages = build_stages(ds, cfg, out_dir)
+    with shared_file_hashes():      # the check and the stage keys read the same files
+        try:
+            chk = _check_while_workers_start(ds, out_dir, force, early)
+            if chk.status not in ("done", "cached"):
+                raise StageError(chk.message.splitlines()[0])
+        except BaseException:
+            if early is not None:
+                early.close()
+            raise
+        warnings: list[str] = []
+        drop, fatal = _excluded(ds, chk.result["errors"])
+        stages = build_stages(ds, cfg, out_dir)
+        return _run(ds, cfg, out_dir, chk, stages, drop, fatal, warnings, t0, progress=progress, force=force,
+                    own=own, early=early, workers=workers, scheduler=scheduler, executor=executor)
+
+
+def _run(ds: Dataset, cfg: PipelineConfig, out_dir: Path, chk: StageOutcome, stages: list[Stage],
+         drop: dict[str, str], fatal: list[str], warnings: list[str], t0: float, *, progress: bool,
+         force: bool, own: bool, early: Any, workers: int | None, scheduler: str | None,
+         executor: Any) -> Execution:
+    """:func:`execute` after the dataset check: run the stages and collect the warnings."""
+    from .executor import make_executor
+
     if fatal:
         stages = []
         warnings += [f"dataset validation: {t}" for t in fatal]
