@@ -81,7 +81,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
     pcap = cap + 2
     pd = np.zeros(pcap)
     pv = np.zeros(pcap)
-    npath = 0
+    npath = np.int64(0)     # not Literal[int](0): one compiled signature of step, not two
     S = np.zeros(ns)
     node = np.zeros(8)
     node2 = np.zeros(8)
