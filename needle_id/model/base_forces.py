@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .kernel_step import herm2, mode_values
+from .kernel_util import herm2, mode_values
 
 __all__ = ["base_forces"]
 

@@ -35,7 +35,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .kernel_step import motion, state_size, step
+from .kernel_motion import motion
+from .kernel_step import state_size, step
 
 __all__ = ["run_kernel", "state_size"]
 
