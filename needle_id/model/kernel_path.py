@@ -23,7 +23,7 @@ from .kernel_util import RADAU_C, interp_path
 __all__ = ["path_stage", "sls_path_moments"]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def path_stage(s, S, t0, h, Xk, Xst, wk, mot, xi, wq, pd, pv, npath, b, ebl, ccoef,
                tis_on, grad, dlay, rlay, segK, seg, segP, segP1, gk, G, mq):
     """Path moments of stage ``s`` (depth ``Xst``) into ``segK``, ``seg``, ``gk``, ``G``.

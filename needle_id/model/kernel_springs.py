@@ -22,7 +22,7 @@ from .kernel_util import herm, herm2, interp_path, mode_values
 __all__ = ["tissue_stiffness", "base_angle_force", "stiffening_nodes", "stiffening_linearise"]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def tissue_stiffness(s, tB, tdB, wstep, Xst, grad, dlay, rlay, tmpm, AK):
     """``int f W_i W_j`` over the inserted part at stage ``s`` into ``AK[s]``."""
     n = AK.shape[1]
@@ -38,7 +38,7 @@ def tissue_stiffness(s, tB, tdB, wstep, Xst, grad, dlay, rlay, tmpm, AK):
                 AK[s, i, j] += eg * (rlay - 1.0) * tmpm[i, j]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def base_angle_force(s, tb0, tdb0, tb1, tdb1, wstep, Xst, length, theta, grad, dlay, rlay, va, vb, gk):
     """Reference moment ``theta int f (l - x) W_i`` of the tilted path added to ``gk[s]``."""
     n = gk.shape[1]
@@ -54,7 +54,7 @@ def base_angle_force(s, tb0, tdb0, tb1, tdb1, wstep, Xst, length, theta, grad, d
             gk[s, i] += theta * eg * (rlay - 1.0) * (length * va[i] - vb[i])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def stiffening_nodes(s, mshape, length, Xst, Ks, bst, theta, tis_on, grad, dlay, rlay, sqx, sqw,
                      pd, pv, npath, va, Ws, wsw, rref, ffr):
     """Gauss nodes of the stiffening springs at stage ``s``: mode values, weights, references.
@@ -85,7 +85,7 @@ def stiffening_nodes(s, mshape, length, Xst, Ks, bst, theta, tis_on, grad, dlay,
             ffr[s, q] = fr
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def stiffening_linearise(reset, Ws, wsw, rref, ffr, Phi, dK, dF):
     """Newton linearisation of ``K_s b u^3`` at the stage estimate ``Phi``, added to ``dK``, ``dF``.
 

@@ -9,8 +9,9 @@ See :mod:`needle_id.model.kernel` for the scheme and the step-size control.
 :mod:`~needle_id.model.kernel_sls`), assembles the coupled 2-stage linear
 system once, iterates it for the tip slope (and the active set / Newton
 linearisation of the nonlinear springs), and writes the new state.  The
-optional branches are separate compiled functions, so the large step body
-stays smaller for the compiler.
+stage-term functions are inlined (``inline="always"``): as separately compiled
+calls the reference case ran ~25 % slower (likely the array reference counting
+at every call) and the cold compile time did not drop.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def state_size(n: int) -> int:
     return 7 * n + 3
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def add_linearised(h, ph, dK, dF, big, rhs):
     """Add the linearised nonlinear-spring terms ``dK``, ``dF`` of both stages to the stage system."""
     A = RADAU_A

@@ -19,7 +19,7 @@ from .kernel_util import herm, mode_values
 __all__ = ["template_span", "template_stiffness", "deadband_nodes", "deadband_linearise"]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def template_span(length, Xst, dist_t, len_t):
     """Needle coordinates (lo, hi) of the template span at tip depth ``Xst``, clipped to [0, l]."""
     lo = min(max(length - Xst - dist_t - len_t, 0.0), length)
@@ -27,7 +27,7 @@ def template_span(length, Xst, dist_t, len_t):
     return lo, hi
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def template_stiffness(s, tA, tdA, tstep, length, Xst, kdist, dist_t, len_t, tmpm, tmp2, Tk):
     """Stiffness ``k_t int_span W_i W_j`` of the (linear) template at stage ``s`` into ``Tk[s]``."""
     lo, hi = template_span(length, Xst, dist_t, len_t)
@@ -39,7 +39,7 @@ def template_stiffness(s, tA, tdA, tstep, length, Xst, kdist, dist_t, len_t, tmp
             Tk[s, i, j] = kdist * (tmpm[i, j] - tmp2[i, j])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def deadband_nodes(s, mshape, length, Xst, kdist, dist_t, len_t, tqx, tqw, va, Wt, wtq):
     """Mode values ``Wt[s, q]`` and weights ``wtq[s, q]`` at the template's Gauss nodes, stage ``s``."""
     lo, hi = template_span(length, Xst, dist_t, len_t)
@@ -49,7 +49,7 @@ def deadband_nodes(s, mshape, length, Xst, kdist, dist_t, len_t, tqx, tqw, va, W
         wtq[s, q] = kdist * (hi - lo) * tqw[q]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def deadband_linearise(Wt, wtq, clr, Phi, chi, dK, dF):
     """Active set and linear law of the dead-band template from the stage estimate ``Phi``.
 
