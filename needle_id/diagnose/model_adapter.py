@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -163,7 +164,7 @@ class JointFit:
 def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[DeflectionMeasurement],
           start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
           fixed: Mapping[str, float] | None = None, max_nfev: int = 60, streams: Sequence[Any] = (),
-          weights: Mapping[str, float] | None = None) -> tuple[JointFit, ExtendedModel]:
+          weights: Mapping[str, float] | None = None, tol: float = 1e-6) -> tuple[JointFit, ExtendedModel]:
     """Fit the free tissue fields and the continuous effect parameters on ``calibration``.
 
     Parameters
@@ -185,6 +186,18 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     weights : mapping, optional
         stream -> factor turning its residual into deflection-equivalent metres
         (``sigma_deflection / sigma_stream``, the ratio of the pooled repeat spreads).
+    tol : float
+        ``xtol`` and ``ftol`` of the least-squares solver.  1e-6 is far below what the
+        statistics resolve (a relative RSS change of 1e-6 moves the likelihood-ratio
+        statistic by about ``n_eff`` x 1e-6, under 1e-3 here); tighter only costs
+        iterations (1e-10 needed 20-30 % more simulations for the same RSS to 7 digits).
+
+    Effect parameters start at their null value unless ``start`` names them (a warm start,
+    used for the forward-selection pairs).  Effects with a ``second_start``
+    (:class:`~needle_id.diagnose.effects.EffectParameter`) have a flat null: when every effect
+    of the refit has one, the null is evaluated once (it is the base model) instead of refitted
+    from, and the refit starts from the second start; otherwise both starts are refitted.  The
+    better is kept.
     """
     fixed = dict(fixed or {})
     model = ExtendedModel(spec, effects)
@@ -194,7 +207,9 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
             if p.discrete:
                 fixed.setdefault(p.name, p.null)
     nt = len(spec.free)
-    x0 = [math.log(start[f]) for f in spec.free] + [p.null / p.typical for p in cont]
+    # effect parameters start at their null value, or where ``start`` names them (a warm start: e.g. a
+    # forward-selection pair from the fitted best single)
+    x0 = [math.log(start[f]) for f in spec.free] + [start.get(p.name, p.null) / p.typical for p in cont]
     lo = [math.log(bounds[f][0]) for f in spec.free] + [p.bounds[0] / p.typical for p in cont]
     hi = [math.log(bounds[f][1]) for f in spec.free] + [p.bounds[1] / p.typical for p in cont]
     x0 = np.clip(x0, lo, hi)
@@ -225,14 +240,30 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
             parts += [weights.get(s.stream, 0.0) * p_ for s, p_ in zip(streams, sp)]
         return np.concatenate(parts)
 
-    res = least_squares(resid, x0, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0,
-                        max_nfev=max_nfev, xtol=1e-8, ftol=1e-10)
-    if any(p.second_start is not None for p in cont):
-        # a null that is a flat point (SLS at ratio 0: tau has no gradient there): also start off it
-        x1 = np.clip(list(res.x[:nt]) + [(p.null if p.second_start is None else p.second_start) / p.typical
-                                         for p in cont], lo, hi)
-        res1 = least_squares(resid, x1, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0,
-                             max_nfev=max_nfev, xtol=1e-8, ftol=1e-10)
+    def solve(x: NDArray) -> Any:
+        return least_squares(resid, x, bounds=(lo, hi), method="trf", diff_step=1e-3, x_scale=1.0,
+                             max_nfev=max_nfev, xtol=tol, ftol=tol)
+
+    cold = [p for p in cont if p.name not in start]
+    need2 = any(p.second_start is not None for p in cold)
+    # effects whose parameters start at the null: each has a flat null when it has a second start
+    cold_eff = [e for e in effects if any(p in cold for p in e.parameters)]
+    flat = need2 and all(any(p.second_start is not None for p in e.parameters if p in cold) for e in cold_eff)
+    if flat:
+        # every effect started at its null has a flat null there (SLS at ratio 0, where tau has no gradient and
+        # the ratio is degenerate with K_s; a layer at ratio 1): a gradient method started there stays there,
+        # so the null start is only evaluated (the base model, or the warm-started effects) and the refit
+        # starts off it
+        f0 = resid(np.asarray(x0, float))
+        res = SimpleNamespace(x=np.asarray(x0, float), fun=f0, cost=0.5 * float(f0 @ f0), jac=None,
+                              success=True, message="the null value (the refit from the second start was worse)")
+    else:
+        res = solve(x0)
+    if need2:
+        x1 = np.clip(list(res.x[:nt]) + [(p.second_start if p.second_start is not None and p in cold
+                                          else res.x[nt + i] * p.typical) / p.typical
+                                         for i, p in enumerate(cont)], lo, hi)
+        res1 = solve(x1)
         if res1.cost < res.cost:
             res = res1
     vals, ev = unpack(res.x)
@@ -254,6 +285,8 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     n, k = r.size, res.x.size
     stderr: dict[str, float | None] = {name: None for name in values}
     try:
+        if res.jac is None:
+            raise np.linalg.LinAlgError("no Jacobian at the null value")
         jtj_inv = np.linalg.inv(res.jac.T @ res.jac)
         s2 = float(r_all @ r_all) / max(r_all.size - k, 1)
         sd = np.sqrt(np.clip(np.diag(jtj_inv) * s2, 0, None))
