@@ -276,8 +276,12 @@ def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Map
         if fr:
             where = max(fr, key=fr.get)
             closed = fr[where]
-        if gap_ref > 0 and gap_c > gap_ref:
-            reasons.append("the joint held-out gap grows")
+        # the held-out misfit over all streams (RMSE in noise units) must not grow: the gap beyond the noise is
+        # thresholded condition by condition (max(RMSE^2 - floor^2, 0)), so at a fraction of a noise unit it
+        # "grows" from 0 by noise alone (withheld SLS springs: Fy gap 0.23 -> 0, deflection 0 -> 0.26, while
+        # the held-out misfit fell most of all candidates)
+        if joint_score(c, floors, joint) > joint_score(ref, floors, joint):
+            reasons.append("the joint held-out misfit grows")
     if gap_ref <= 0:
         reasons.append("no held-out gap beyond the noise floor to explain")
     if p >= alpha:
@@ -370,8 +374,10 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             msgs.append(f"stream {sname!r} left out of the joint score: no repeat spread to weigh it by")
     use = [x for x in streams if x.stream in weights and x.condition.name in roles]
 
-    def run_all(groups: list[tuple[Effect, ...]]) -> list[CandidateResult]:
-        args = [(spec, g, measurements, roles, start, bounds, max_nfev, use, weights) for g in groups]
+    def run_all(groups: list[tuple[Effect, ...]], starts: list[Mapping[str, float]] | None = None
+                ) -> list[CandidateResult]:
+        starts = starts or [start] * len(groups)
+        args = [(spec, g, measurements, roles, st, bounds, max_nfev, use, weights) for g, st in zip(groups, starts)]
         if not isinstance(workers, cf.Executor) and workers <= 1:
             out = []
             for a in args:
@@ -394,22 +400,38 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                     progress(res[i].name)
             return res
 
+    ne: dict[str, float] = {}
+    if weights:
+        # the refit must maximise the likelihood it is scored by (each stream's residuals counted
+        # n_eff,s / n_s times, over its known variance): a preliminary base refit gives every stream's
+        # effective sample size, the weights are scaled by sqrt of its share, and every candidate (and
+        # the base again) is refitted with them.  With equal weights per point instead, a candidate that
+        # decouples the streams (a base angle moves Fy and Mz without the deflection) gained likelihood
+        # the base had lost only to the refit's other weighting: an inflated likelihood-ratio statistic.
+        from .structure import effective_sample_size
+
+        base0 = run_all([()])[0]
+        if base0.status != "ok":
+            raise RuntimeError(f"the base model refit failed: {base0.message}")
+        n_eff0 = _neff_of(base0, measurements, roles)
+        ne = {s_: max(sum(effective_sample_size(r_) for (st, _), r_ in base0.stream_residuals.items()
+                          if st == s_), 3.0) for s_ in weights}
+        for s_ in weights:
+            share = (ne[s_] / max(base0.stream_n.get(s_, 1), 1)) / (n_eff0 / base0.n_points)
+            weights[s_] *= math.sqrt(share)
+        start = {**dict(start), **{f: base0.values[f] for f in spec.free}}
     first = run_all([()] + [(e,) for e in effects])
     base, singles = first[0], first[1:]
     if base.status != "ok":
         raise RuntimeError(f"the base model refit failed: {base.message}")
-    n_eff = _neff_of(base, measurements, roles)
+    n_eff = _neff_of(base0, measurements, roles) if weights else _neff_of(base, measurements, roles)
     inflate = math.sqrt(base.n_points / n_eff)
     joint = None
     if weights:
-        from .structure import effective_sample_size
-
         jf = {s_: {x.condition.name: (rms(x.std), int(x.grid_m.size)) for x in grouped[s_]
                    if x.condition.name in val_names} for s_ in weights}
         phi = {s_: pooled_floor(grouped[s_], val_names) for s_ in weights}
         phi["deflection"] = floor
-        ne = {s_: max(sum(effective_sample_size(r_) for (st, _), r_ in base.stream_residuals.items() if st == s_),
-                      3.0) for s_ in weights}
         sig = {s_: pooled_floor(grouped[s_], cal_names) for s_ in weights}
         sig["deflection"] = sig_w
         joint = _Joint(jf, phi, ne, sig)
@@ -455,7 +477,12 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         b = sig[0]
         others = [c for c in ranked if c.status == "ok" and c.name != b.name][:n_second]
         groups = [(by_name[b.name], by_name[o.name]) for o in others]
-        pairs = [_intervals(c, by_name, inflate) if c.status == "ok" else c for c in run_all(groups)] if groups else []
+        # warm start from the best single's refit: its tissue fields and effect parameters (the second effect
+        # starts at its null, or from its second start); the pair nests the single, so it can only improve
+        warm = {n: v for n, v in b.values.items() if n in start or n in {p.name for p in by_name[b.name].parameters
+                                                                         if not p.discrete}}
+        fitted = run_all(groups, [warm] * len(groups)) if groups else []
+        pairs = [_intervals(c, by_name, inflate) if c.status == "ok" else c for c in fitted]
         for c in pairs:
             if c.status != "ok":
                 msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
