@@ -1,6 +1,7 @@
 """Withheld-effects harness of the sim-to-real diagnosis (issue 11, section 4).
 
     nice -n 10 python benchmarks/withheld_effects.py [--cases a,b,...] [--quick] [--workers 2] [--json out.json]
+                                                     [--cache DIR | --no-cache]
 
 Virtual-rig insertion data are generated with one withheld effect each (every
 implemented catalogue effect that data can carry, at a realistic magnitude),
@@ -26,9 +27,17 @@ Data (what is and is not in the loop):
   relaxation records, once per phantom, through the same runners as
   ``needle-id fit``; ``--upstream nominal`` uses the gelatin preset instead
   (quick runs and the test suite: then only K_s and C_s differ from the truth);
-* fit: K_s and C_s on the calibration conditions with the paper-protocol
-  numerics (7 modes, 0.2 mm fixed step); diagnosis: every implemented candidate,
-  ``needle_id.diagnose.run_diagnosis``.
+* fit: K_s and C_s on the calibration conditions with 8 modes and a 0.4 mm
+  fixed step (final tip within 0.6 um of the 0.2 mm step, tracking noise 30 um);
+  diagnosis: every implemented candidate, ``needle_id.diagnose.run_diagnosis``.
+
+Run: the cases are tasks on a Dask ``LocalCluster`` (``--workers`` processes, one
+case per worker at a time, the candidates of a case one after the other; the
+upstream identification of a phantom is one task its cases wait for).  Stages
+that do not depend on the diagnosis code are cached (``--cache``, default
+``~/.cache/needle-id/withheld-effects``), keyed by their inputs and the source of
+the code that makes them: the upstream values per phantom, each case's data with
+its detectability, the blind K_s/C_s fit.
 
 Protocol (100 mm, 1 mm grid, 3 repeats each): calibration v10, v20, v50,
 v05-rot40, v20-rot50, v10-tpl; held out v30, v10-rot60, v05-rot40-70, v20-tpl.
@@ -49,336 +58,78 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from needle_id.data.rig.family import DEMO, phantom_family, small_protocol  # noqa: E402
-from needle_id.data.rig.synth import experiment_rng, motion_plan, plan_profile, trial_tissue  # noqa: E402
-from needle_id.data.rig.truth import Truth, truth_from_dict  # noqa: E402
-from needle_id.data.rig.protocol import ExperimentSpec  # noqa: E402
 from needle_id.diagnose import implemented_effects, run_diagnosis  # noqa: E402
-from needle_id.diagnose.evidence import FORCE_STREAMS, StreamSeries, pooled_floor  # noqa: E402
+from needle_id.diagnose.evidence import FORCE_STREAMS, pooled_floor  # noqa: E402
 from needle_id.diagnose.model_adapter import ModelSpec, refit  # noqa: E402
-from needle_id.identify.problem import DeflectionMeasurement, InsertionCondition  # noqa: E402
-from needle_id.model import InsertionProfile, RotationSchedule, SimulationSettings, simulate  # noqa: E402
-from needle_id.params import CarrierParams, tissue_preset  # noqa: E402
+from needle_id.data.rig.truth import Truth  # noqa: E402
+from needle_id.model import SimulationSettings  # noqa: E402
+from withheld_data import (CALIBRATION, CASES, DATA_CONSTANTS, FIT_MODES, FIT_STEP_M, FREE, HELDOUT,  # noqa: E402
+                           NOGAP, NOTHING, UNEXPLAINED, Case, Run, StageCache, _insertion, _null_case, _profile,
+                           code_hash, counted_right, detectability, generate, is_detectable, phantom_truth,
+                           upstream_tissue)
 
-__all__ = ["Case", "CASES", "Run", "CALIBRATION", "HELDOUT", "generate", "run_case", "confusion", "main"]
+__all__ = ["Case", "CASES", "Run", "CALIBRATION", "HELDOUT", "generate", "run_case", "confusion", "main",
+           "phantom_truth", "upstream_tissue", "detectability", "NOTHING"]
 
-FREE = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
-TRACKING_NOISE_M = 3e-5
-FRAME_STEP_M = 6e-4
-DEPTH_MM = 100.0
-FIT_MODES = 8
-NOTHING, NOGAP, UNEXPLAINED = "nothing significant", "nothing: no gap", "nothing: not explained"
-
-
-@dataclass(frozen=True)
-class Run:
-    """One insertion condition of the harness protocol."""
-
-    velocity_mm_s: float
-    rotations_mm: tuple[float, ...] = ()
-    template: bool = False
-    repeats: int = 3
-
-    @property
-    def condition(self) -> InsertionCondition:
-        """The condition the fit sees (constant velocity, commanded rotations)."""
-        name = f"v{self.velocity_mm_s:02g}" + ("-rot" + "-".join(f"{r:g}" for r in self.rotations_mm)
-                                               if self.rotations_mm else "") + ("-tpl" if self.template else "")
-        return InsertionCondition(name, 1e-3 * self.velocity_mm_s, 1e-3 * DEPTH_MM,
-                                  tuple(1e-3 * r for r in self.rotations_mm), self.template)
+def case_data(case: Case, truth: Truth, runs, detect: bool = True):
+    """The case's measured conditions, roles, streams and per-stream detectability (not cached)."""
+    meas, roles, series = generate(case, truth, runs, with_streams=True)
+    floors = {"deflection": float(np.sqrt(np.mean(np.concatenate([m.std_m for m in meas]) ** 2)))}
+    floors.update({n: pooled_floor([x for x in series if x.stream == n]) for n in ("depth_error_m", *FORCE_STREAMS)})
+    det = detectability(case, truth, runs, floors) if detect else {}
+    return meas, roles, series, det
 
 
-CALIBRATION = (Run(10), Run(20), Run(50), Run(5, (40,)), Run(20, (50,)), Run(10, (), True))
-HELDOUT = (Run(30), Run(10, (60,)), Run(5, (40, 70)), Run(20, (), True))
+def base_fit(spec: ModelSpec, cal) -> dict[str, float]:
+    """K_s and C_s fitted blind on the calibration insertions (the ``needle-id fit`` step of the harness)."""
+    start = {"stiffness_Ks_N_m2": 1e5, "damping_Cs_Ns_m2": 1e4}
+    jf, _ = refit(spec, (), cal, start, {"stiffness_Ks_N_m2": (1e3, 1e7), "damping_Cs_Ns_m2": (10.0, 1e6)},
+                  max_nfev=80)
+    return {f: jf.values[f] for f in FREE}
 
 
-@dataclass(frozen=True)
-class Case:
-    """One withheld-effect dataset.
-
-    Attributes
-    ----------
-    name : str
-        Dataset label.
-    truth : str
-        The withheld effect (``"none"``, a catalogue name, or ``"ooc:<what>"``).
-    expect : tuple of str
-        Accepted first-ranked effects; ``()``: nothing significant; ``("not explained",)``: out of catalogue.
-    form : str
-        How the truth makes the effect.
-    differs : bool
-        The truth's form differs from the candidate expected to explain it.
-    phantom, seed : int
-        Phantom (0 demo gelatin, 1 family member 1) and data seed.
-    options : dict
-        Constant ``SimulationSettings`` fields of the truth simulation.
-    """
-
-    name: str
-    truth: str
-    expect: tuple[str, ...]
-    form: str
-    differs: bool = False
-    phantom: int = 0
-    seed: int = 1
-    options: dict[str, Any] = field(default_factory=dict)
-    per_trial: dict[str, tuple[float, float]] = field(default_factory=dict)   # option -> uniform (lo, hi) per insertion
-    torsion_time_s: tuple[float, float] | None = None                        # (delay, duration) of the turn in time
-    friction_scale: float = 1.0
-    slip_mm: tuple[float, float] | None = None                                # uncommanded flip: (depth, jitter)
-    scale_xy: tuple[float, float] = (0.0, 0.0)
-    rotation_rad: float = 0.0
-    clock_s: float = 0.0
-
-
-DEPTH_TISSUE = ("tissue_layer", "tissue_gradient")
-CASES: tuple[Case, ...] = (
-    Case("none-a1", "none", (), "no effect", phantom=0, seed=1),
-    Case("none-b2", "none", (), "no effect", phantom=1, seed=2),
-    Case("none-a3", "none", (), "no effect", phantom=0, seed=3),
-    Case("none-b4", "none", (), "no effect", phantom=1, seed=4),
-    Case("camera_scale", "camera_scale", ("camera_scale",),
-         "anisotropic: depth +8 %, deflection +6 % (board square 6.5 mm entered as 6.0, fy 2 % off fx)", True,
-         0, 11, scale_xy=(0.08, 0.06)),
-    Case("camera_rotation", "camera_rotation", ("camera_rotation",), "tip path turned by 0.015 rad", False, 0, 12,
-         rotation_rad=0.015),
-    Case("clock_offset", "clock_offset", ("clock_offset",),
-         "depth read from the robot 0.2 s late, through the real trapezoidal motion (not V tau)", True, 0, 13,
-         clock_s=0.2),
-    Case("torsion_lag", "torsion_lag", ("torsion_lag",),
-         "the bevel turn starts 0.2 s late and takes 0.8 s (a depth lag growing with velocity)", True, 0, 14,
-         torsion_time_s=(0.2, 0.8)),
-    Case("tissue_gradient", "tissue_gradient", DEPTH_TISSUE, "K_s exp(6/m d)", False, 0, 15,
-         options=dict(stiffness_gradient_1_m=6.0)),
-    Case("tissue_layer", "tissue_layer", DEPTH_TISSUE,
-         "2x stiffer below an uneven interface: depth uniform 35-55 mm per insertion site", True, 0, 16,
-         options=dict(layer_ratio=2.0), per_trial=dict(layer_depth_m=(0.035, 0.055))),
-    Case("strain_stiffening", "strain_stiffening", ("strain_stiffening",), "K_s u (1 + 3e5/m^2 u^2)", False, 0, 17,
-         options=dict(stiffening_1_m2=3e5)),
-    Case("pre_curvature", "pre_curvature", ("pre_curvature",), "rest curvature 0.2 /m", False, 0, 18,
-         options=dict(pre_curvature_1_m=0.2)),
-    Case("template_clearance", "template_clearance", ("template_clearance",),
-         "free play uniform 0.1-0.3 mm per insertion (worn hole)", True, 0, 19,
-         per_trial=dict(template_clearance_m=(1e-4, 3e-4))),
-    Case("material_damping", "material_damping", ("material_damping",), "damping_frame = material", False, 0, 20,
-         options=dict(damping_frame="material")),
-    Case("follower_tip_force", "follower_tip_force", ("follower_tip_force",), "tip_force = follower", False, 0, 21,
-         options=dict(tip_force="follower")),
-    Case("insertion_friction", "insertion_friction", ("insertion_friction",),
-         "friction levels x2.5 during insertions only", False, 0, 22, friction_scale=2.5),
-    Case("sls_springs", "sls_springs", ("sls_springs",),
-         "standard linear solid path springs: 30 % of K_s relaxes with tau 1 s", False, 0, 24,
-         options=dict(sls_tau_s=1.0, sls_ratio=0.3)),
-    Case("ooc-collet-slip", "ooc:collet slip", ("not explained",),
-         "uncommanded 180 deg bevel flip at 65 +- 3 mm in every insertion (the collet slips)", True, 0, 23,
-         slip_mm=(65.0, 3.0)),
-)
-
-
-# ---- truth and upstream ------------------------------------------------------------------------
-
-def phantom_truth(k: int) -> Truth:
-    """Phantom ``k``: 0 the demo gelatin truth (small protocol), 1 member 1 of the recovery family."""
-    proto = small_protocol(insertions=False, calibration=False)
-    if k == 0:
-        return truth_from_dict(dict(name="withheld-gelatin", protocol=proto,
-                                    tissue=dict(preset="gelatin", K_I0_Pa_sqrt_m=DEMO["K_I0_Pa_sqrt_m"])))
-    d = phantom_family(k, seed=2026, protocol=small_protocol())[k - 1]
-    return truth_from_dict(dict(d, protocol=proto))
-
-
-def upstream_tissue(truth: Truth, seed: int, mode: str, workdir: Path):
-    """Sub-model values the fit uses: identified from the rig's raw records, or the gelatin preset."""
-    if mode == "nominal":
-        t = tissue_preset("gelatin")
-        return dataclasses.replace(t, K_I0_Pa_sqrt_m=DEMO["K_I0_Pa_sqrt_m"])
-    from needle_id.data import open_dataset
-    from needle_id.data.rig import synthesize_from_truth
-    from needle_id.identify.runners import relaxation_long_time_modulus, run_cutting, run_friction, run_relaxation
-
-    root = workdir / f"upstream-{truth.name}-{seed}"
-    ds = open_dataset(synthesize_from_truth(truth, root / "data", seed=seed))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        fr = run_friction(ds, root / "friction")
-        rel = run_relaxation(ds, root / "relaxation")
-        e_lt = relaxation_long_time_modulus(ds, rel)
-        cut = run_cutting(ds, root / "cutting", friction=fr.lugre_params(), youngs_modulus_Pa=e_lt)
-    bf = cut.best_fit
-    base = tissue_preset("gelatin")
-    return dataclasses.replace(base, K_I0_Pa_sqrt_m=float(bf["K_I0_Pa_sqrt_m"]),
-                               limiting_crack_speed_m_s=float(bf["limiting_crack_speed_m_s"]),
-                               crack_exponent_m=float(bf["crack_exponent_m"]),
-                               youngs_modulus_Pa=float(e_lt) if e_lt else base.youngs_modulus_Pa,
-                               friction=fr.lugre_params())
-
-
-# ---- data --------------------------------------------------------------------------------------
-
-def _profile(truth: Truth, run: Run) -> InsertionProfile:
-    spec = ExperimentSpec("x", "insertion", {}, dict(depth_mm=DEPTH_MM, velocity_mm_s=float(run.velocity_mm_s)))
-    return plan_profile(motion_plan(truth, spec))
-
-
-def _insertion(truth: Truth, case: Case, run: Run, k: int, noise: bool = True) -> dict[str, np.ndarray]:
-    """One insertion with the case's withheld effect: every stream the recording has.
-
-    Returns ``d``, ``w`` (tracked depth and deflection [m]), ``depth_error_m`` (the camera's
-    tip depth minus the robot's depth at the frame's time stamp, at ``d``), and against
-    ``robot_m`` (the robot's depth on the frame grid) the base force/torque ``Fx_N``,
-    ``Fy_N``, ``Mz_Nm`` with the sensor's noise.  ``noise=False``: no tracking/sensor noise
-    (the per-trial tissue scatter stays), for the detectability check.
-    """
-    eid = f"{run.condition.name}-r{k}"
-    rng = experiment_rng(case.seed, "withheld/" + eid)
-    tissue = trial_tissue(truth, case.seed, eid)
-    if case.friction_scale != 1.0:
-        f, s = tissue.friction, case.friction_scale
-        tissue = dataclasses.replace(tissue, friction=dataclasses.replace(
-            f, coulomb_N_m=s * f.coulomb_N_m, static_N_m=s * f.static_N_m, viscous_Ns_m2=s * f.viscous_Ns_m2))
-    opts = dict(case.options)
-    for name, (lo, hi) in case.per_trial.items():
-        opts[name] = float(rng.uniform(lo, hi))
-    if case.torsion_time_s is not None:
-        v = 1e-3 * run.velocity_mm_s
-        opts.update(rotation_delay_m=v * case.torsion_time_s[0], rotation_span_m=v * case.torsion_time_s[1])
-    rot = list(run.rotations_mm)
-    if case.slip_mm is not None:
-        rot = sorted(rot + [case.slip_mm[0] + float(rng.uniform(-1, 1)) * case.slip_mm[1]])
-    settings = SimulationSettings(n_modes=truth.simulation.n_modes, step_m=truth.simulation.step_m, **opts)
-    res = simulate(truth.needle_params(), tissue, _profile(truth, run), rotations=RotationSchedule.at_depths_mm(*rot),
-                   template=truth.template_params() if run.template else None,
-                   carrier=CarrierParams(mass_kg=truth.phantom.carrier_mass_kg), settings=settings)
-    x = np.maximum.accumulate(res.depth_m)
-    keep = np.concatenate([[True], np.diff(x) > 0])
-    d_true = np.arange(0.0, 1e-3 * DEPTH_MM + 1e-12, FRAME_STEP_M)           # a frame per 0.6 mm of tip travel
-    t = np.interp(d_true, x[keep], res.time_s[keep])
-    w = np.interp(d_true, x[keep], res.tip_deflection_m[keep]) - res.tip_deflection_m[0]   # from the entry point
-    robot = np.interp(t + case.clock_s, res.time_s, x) if case.clock_s else d_true   # robot depth at the stamp
-    cam_d, w_cam = d_true, w
-    if case.rotation_rad:
-        c, s = math.cos(case.rotation_rad), math.sin(case.rotation_rad)
-        cam_d, w_cam = c * d_true - s * w, s * d_true + c * w
-    cam_d, w_cam = (1 + case.scale_xy[0]) * cam_d, (1 + case.scale_xy[1]) * w_cam
-    sd = TRACKING_NOISE_M if noise else 0.0
-    cam_d = cam_d + rng.normal(0.0, sd, cam_d.size)
-    w_cam = w_cam + rng.normal(0.0, sd, w_cam.size)
-    # the deflection is labelled with the camera's depth, or the robot's when the clock case reads it
-    d = robot if case.clock_s else cam_d
-    out = dict(d=d, w=w_cam, depth_error_m=cam_d - robot, robot_m=d_true)
-    # one sensor sample per grid point (no averaging over the 1 kHz samples: conservative)
-    fn, tn = (truth.ft.force_noise_N, truth.ft.torque_noise_Nm) if noise else (0.0, 0.0)
-    for col, sig in (("Fx_N", fn), ("Fy_N", fn), ("Mz_Nm", tn)):
-        out[col] = np.interp(d_true, x[keep], np.asarray(getattr(res, col))[keep]) + rng.normal(0.0, sig, t.size)
-    return out
-
-
-def generate(case: Case, truth: Truth | None = None,
-             runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), noise: bool = True,
-             with_streams: bool = False):
-    """Measured conditions (mean over repeats on a 1 mm grid from 3 mm) and their roles.
-
-    ``with_streams``: also the other streams (``StreamSeries``: the depth stream on the
-    deflection's grid, the base forces on a 1 mm robot-depth grid 3-97 mm, clear of the
-    robot's acceleration phases) as a third return value.
-    """
-    truth = truth or phantom_truth(case.phantom)
-    meas, roles, streams = [], {}, []
-    force_grid = np.arange(3e-3, 1e-3 * DEPTH_MM - 3e-3 + 1e-12, 1e-3)
-    for role, group in zip(("calibration", "validation"), runs):
-        for run in group:
-            reps = [_insertion(truth, case, run, k, noise) for k in range(1, run.repeats + 1)]
-            m = DeflectionMeasurement.from_repeats(run.condition, [(r["d"], r["w"]) for r in reps], 1e-3, 3e-3)
-            meas.append(m)
-            roles[run.condition.name] = role
-            streams.append(StreamSeries.from_repeats("depth_error_m", run.condition,
-                                                     [(r["d"], r["depth_error_m"]) for r in reps], m.depth_m))
-            for col in FORCE_STREAMS:
-                streams.append(StreamSeries.from_repeats(col, run.condition, [(r["robot_m"], r[col]) for r in reps],
-                                                         force_grid))
-    return (meas, roles, streams) if with_streams else (meas, roles)
-
-
-def _null_case(case: Case) -> Case:
-    """The same dataset (phantom, seed, per-trial scatter) with the withheld effect switched off."""
-    return dataclasses.replace(case, options={}, per_trial={}, torsion_time_s=None, friction_scale=1.0, slip_mm=None,
-                               scale_xy=(0.0, 0.0), rotation_rad=0.0, clock_s=0.0)
-
-
-def is_detectable(det: dict[str, float], repeats: int) -> bool:
-    """Detectable in principle: in some stream the effect moves the mean curve by more than its
-    standard error, RMS(on - off) > sigma / sqrt(repeats) (``det`` holds RMS(on - off) / sigma)."""
-    return bool(max(det.values()) > 1.0 / math.sqrt(repeats))
-
-
-def counted_right(right: bool, detectable: bool | None, best_single: str | None, expect: tuple[str, ...]) -> bool:
-    """Right when counting detectability: the right effect, or nothing claimed for an effect no stream can see."""
-    if right or detectable is not False or expect in ((), ("not explained",)):
-        return right
-    return best_single is None
-
-
-def detectability(case: Case, truth: Truth, runs, floors: dict[str, float]) -> dict[str, float]:
-    """Per stream: RMS of (effect-on minus effect-off truth, noise-free means) over its pooled repeat spread.
-
-    The same insertions (phantom, seed, per-trial tissue scatter) are simulated with and
-    without the withheld effect, without tracking or sensor noise; a ratio above
-    ``1 / sqrt(repeats)`` means the effect moves that stream's mean curve by more than its
-    standard error at this protocol (:func:`is_detectable`; for the deflection before any
-    refit: a K_s/C_s refit may still absorb it).
-    """
-    if case.truth == "none":
-        return {}
-    on_m, _, on_s = generate(case, truth, runs, noise=False, with_streams=True)
-    off_m, _, off_s = generate(_null_case(case), truth, runs, noise=False, with_streams=True)
-    out: dict[str, float] = {}
-    d = [np.interp(a.depth_m, b.depth_m, b.deflection_m) - a.deflection_m for a, b in zip(on_m, off_m)]
-    out["deflection"] = float(np.sqrt(np.mean(np.concatenate(d) ** 2))) / floors["deflection"]
-    for name in ("depth_error_m", *FORCE_STREAMS):
-        a_ = [x for x in on_s if x.stream == name]
-        b_ = [x for x in off_s if x.stream == name]
-        d = [np.interp(a.grid_m, b.grid_m, b.mean) - a.mean for a, b in zip(a_, b_)]
-        out[name] = float(np.sqrt(np.mean(np.concatenate(d) ** 2))) / floors[name] if floors.get(name) else math.nan
-    return out
-
-
-# ---- fit and blind diagnosis ------------------------------------------------------------------
-
-def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: int = 2, effects=None,
+def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: Any = 2, effects=None,
              runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), n_second: int = 1,
-             streams: bool = True, detect: bool = True) -> dict[str, Any]:
+             streams: bool = True, detect: bool = True, cache: StageCache | None = None) -> dict[str, Any]:
     """Generate the case, fit K_s and C_s blind, run the diagnosis; the verdict against ``case.expect``.
 
     ``streams``: score the candidates jointly on the depth stream and the base forces as
     well as the deflection (default); ``detect``: also simulate the same insertions
     without the effect and report, per stream, whether the effect is detectable in
-    principle (:func:`detectability`).
+    principle (:func:`detectability`).  ``cache``: the data (with detectability) and the
+    blind K_s/C_s fit are kept under the hash of their inputs and of the code that makes
+    them (rig, simulator, identification); the diagnosis always runs.
     """
     t0 = time.perf_counter()
+    cache = cache or StageCache(None)
     truth = truth or phantom_truth(case.phantom)
-    meas, roles, series = generate(case, truth, runs, with_streams=True)
-    floors = {"deflection": float(np.sqrt(np.mean(np.concatenate([m.std_m for m in meas]) ** 2)))}
-    floors.update({n: pooled_floor([x for x in series if x.stream == n]) for n in ("depth_error_m", *FORCE_STREAMS)})
-    det = detectability(case, truth, runs, floors) if detect else {}
+    data_code = code_hash("data", "model", "params", "diagnose/evidence.py",
+                          funcs=(case_data, generate, _insertion, _profile, detectability, _null_case))
+    (meas, roles, series, det), hit_data = cache.get_or_make(
+        "data", (repr(case), repr(truth), repr(runs), detect, DATA_CONSTANTS, data_code),
+        lambda: case_data(case, truth, runs, detect))
     t_data = time.perf_counter() - t0
     spec = ModelSpec(truth.needle_params(), base_tissue, FREE,
-                     SimulationSettings(n_modes=FIT_MODES, step_m=2e-4, stepping="fixed"), truth.template_params())
+                     SimulationSettings(n_modes=FIT_MODES, step_m=FIT_STEP_M, stepping="fixed"),
+                     truth.template_params())
     cal = [m for m in meas if roles[m.condition.name] == "calibration"]
-    start = {"stiffness_Ks_N_m2": 1e5, "damping_Cs_Ns_m2": 1e4}
-    jf, _ = refit(spec, (), cal, start, {"stiffness_Ks_N_m2": (1e3, 1e7), "damping_Cs_Ns_m2": (10.0, 1e6)},
-                  max_nfev=80)
-    values = {f: jf.values[f] for f in FREE}
+    fit_code = code_hash("model", "params", "identify", "diagnose/model_adapter.py", funcs=(base_fit,))
+    values, hit_fit = cache.get_or_make("basefit", (repr(case), repr(truth), repr(runs), repr(base_tissue),
+                                                    repr(spec), data_code, fit_code),
+                                        lambda: base_fit(spec, cal))
+    t_fit = time.perf_counter() - t0 - t_data
     spec = dataclasses.replace(spec, tissue=dataclasses.replace(base_tissue, **values))
     bounds = {f: (v / 5, v * 5) for f, v in values.items()}
     with warnings.catch_warnings():
@@ -410,6 +161,10 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: in
     dw = d.slices["depth_window"]
     dw = dw[dw["role"] == "validation"].sort_values("rmse_m", ascending=False)
     worst_window = str(dw["slice"].iloc[0]) if len(dw) else ""
+    # out of catalogue: the location is right when the worst held-out depth window starts at or after the
+    # place the effect begins (the collet slip: 62 mm at the earliest, windows of 20 mm)
+    location_right = (float(worst_window.split("-")[0]) >= 20 * math.floor((case.slip_mm[0] - case.slip_mm[1]) / 20)
+                      if case.slip_mm and worst_window else None)
     visible = bool(max(excess.values()) > 1.0 or a.best_single)
     return dict(case=case.name, truth=case.truth, visible=visible, detectable=detectable, detect=det,
                 right_detectable=bool(right_detectable),
@@ -423,8 +178,10 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: in
                                                            "closed_stream", "stream_gaps", "reason")}
                        for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},
-                worst_window=worst_window, summary=d.summary, messages=d.messages,
-                n_calls=d.n_calls, seconds=time.perf_counter() - t0, data_seconds=t_data)
+                cost={c.name: (round(c.seconds, 1), c.n_calls) for c in (a.base, *a.singles, *a.pairs)},
+                worst_window=worst_window, location_right=location_right, summary=d.summary, messages=d.messages,
+                n_calls=d.n_calls, seconds=time.perf_counter() - t0, data_seconds=t_data, fit_seconds=t_fit,
+                cached=[n for n, h in (("data", hit_data), ("fit", hit_fit)) if h])
 
 
 def confusion(results: list[dict[str, Any]]) -> str:
@@ -462,7 +219,7 @@ def scores(results: list[dict[str, Any]]) -> dict[str, Any]:
                 invisible=[r["case"] for r in eff if not r["visible"]],
                 none_right=f"{sum(r['right'] for r in none)}/{len(none)}",
                 mean_closed_pct=float(np.mean(closed)) if closed else float("nan"),
-                ooc=[(r["case"], r["verdict"], r["worst_window"]) for r in ooc])
+                ooc=[(r["case"], r["verdict"], r["worst_window"], r.get("location_right")) for r in ooc])
 
 
 def detect_table(results: list[dict[str, Any]]) -> str:
@@ -494,6 +251,85 @@ def table(results: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "needle-id" / "withheld-effects"
+
+
+def _case_task(name: str, upstream: tuple, cache_dir: str | None, streams: bool) -> dict[str, Any]:
+    """One case in a Dask worker (candidates one after the other: the cases are the parallel work)."""
+    warnings.simplefilter("ignore")
+    base_tissue = upstream[0]
+    case = next(c for c in CASES if c.name == name)
+    return run_case(case, base_tissue, phantom_truth(case.phantom), workers=1, streams=streams,
+                    cache=StageCache(Path(cache_dir) if cache_dir else None))
+
+
+def _upstream_task(phantom: int, mode: str, workdir: str, cache_dir: str | None):
+    warnings.simplefilter("ignore")
+    t = time.perf_counter()
+    out = upstream_tissue(phantom_truth(phantom), 100 + phantom, mode, Path(workdir),
+                          StageCache(Path(cache_dir) if cache_dir else None))
+    return out, time.perf_counter() - t
+
+
+def _report(i: int, n: int, r: dict[str, Any]) -> None:
+    print(f"[{i}/{n}] {r['case']}: {r['verdict']} ({'right' if r['right'] else 'WRONG'}; first {r['first']}, "
+          f"gap {r['gap_mm']:.3f} mm, closed {r['closed_pct']}) {r['seconds']:.0f} s (data {r['data_seconds']:.0f} s, "
+          f"fit {r['fit_seconds']:.0f} s, cached: {', '.join(r['cached']) or 'none'}), {r['n_calls']} simulator calls",
+          flush=True)
+
+
+def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str | None = None, workdir: str = ".",
+              streams: bool = True, json_path: str | None = None) -> list[dict[str, Any]]:
+    """Run ``cases``: on a Dask ``LocalCluster`` of ``workers`` processes (one case per worker at a time), or
+    in this process for ``workers == 1``.  The upstream identification runs once per phantom, before its cases.
+    Results come back in the order of ``cases``; ``json_path`` is rewritten as each case finishes."""
+    done: dict[str, dict[str, Any]] = {}
+
+    def record(r: dict[str, Any]) -> None:
+        done[r["case"]] = r
+        _report(len(done), len(cases), r)
+        if json_path:
+            out = [done[c.name] for c in cases if c.name in done]
+            tmp = Path(json_path).with_suffix(".tmp")
+            tmp.write_text(json.dumps(out, indent=1, default=float))
+            tmp.replace(json_path)
+
+    phantoms = sorted({c.phantom for c in cases})
+    if workers <= 1:
+        ups = {}
+        for k in phantoms:
+            ups[k], sec = _upstream_task(k, mode, workdir, cache_dir)
+            print(f"upstream of phantom {k} ({mode}): {sec:.0f} s", flush=True)
+        for c in cases:
+            record(run_case(c, ups[c.phantom], phantom_truth(c.phantom), workers=2, streams=streams,
+                            cache=StageCache(Path(cache_dir) if cache_dir else None)))
+        return [done[c.name] for c in cases]
+    from distributed import as_completed
+
+    from needle_id.pipeline.executor import DaskExecutor
+
+    here = Path(__file__).resolve()
+    # the workers import this harness's modules and the needle_id of this checkout
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(here.parent), str(here.parents[1]),
+                                                os.environ.get("PYTHONPATH", "")])
+    with DaskExecutor(workers=workers, dashboard=False) as ex:
+        client = ex.client
+        print(f"{ex.description}", flush=True)
+        ups = {k: client.submit(_upstream_task, k, mode, workdir, cache_dir, pure=False, priority=100,
+                                key=f"upstream-{k}") for k in phantoms}
+        futs = {client.submit(_case_task, c.name, ups[c.phantom],
+                              cache_dir, streams, pure=False, key=f"case-{c.name}", priority=len(cases) - i): c.name
+                for i, c in enumerate(cases)}
+        for k, f in ups.items():
+            print(f"upstream of phantom {k} ({mode}): {f.result()[1]:.0f} s", flush=True)
+        for f in as_completed(futs):
+            try:
+                record(f.result())
+            except Exception as exc:  # a case that fails is reported, the others go on
+                print(f"case {futs[f]} failed: {type(exc).__name__}: {exc}", flush=True)
+    return [done[c.name] for c in cases if c.name in done]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default=None, help="comma-separated case names (default: all)")
@@ -501,11 +337,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="a subset (none-a1, tissue_layer, torsion_lag, camera_scale, ooc-collet-slip) with the "
                          "nominal upstream")
     ap.add_argument("--upstream", choices=("identified", "nominal"), default=None)
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2,
+                    help="Dask LocalCluster worker processes; cases run in parallel, one per worker (1: in this "
+                         "process, the candidates in parallel processes instead)")
     ap.add_argument("--deflection-only", action="store_true",
                     help="score candidates on the tip deflection only (the method before the joint streams)")
     ap.add_argument("--json", default=None, help="write every result here (after each dataset)")
     ap.add_argument("--workdir", default=None, help="folder for the upstream raw records (default: a temp dir)")
+    ap.add_argument("--cache", default=str(DEFAULT_CACHE),
+                    help="folder of cached stages (upstream per phantom, each case's data and blind fit), keyed by "
+                         "their inputs and the code that makes them (default: %(default)s)")
+    ap.add_argument("--no-cache", action="store_true", help="compute every stage")
     ap.add_argument("--merge", default=None,
                     help="comma-separated --json files of earlier runs: print their tables (later files win per "
                          "case; detectability re-evaluated with this script's rule), run nothing")
@@ -540,21 +382,11 @@ def main(argv: list[str] | None = None) -> int:
     import tempfile
 
     tmp = tempfile.TemporaryDirectory(dir=args.workdir)
-    results, ups, t0 = [], {}, time.perf_counter()
+    cache_dir = None if args.no_cache else args.cache
+    t0 = time.perf_counter()
     try:
-        for i, case in enumerate(cases):
-            truth = phantom_truth(case.phantom)
-            if case.phantom not in ups:
-                tu = time.perf_counter()
-                ups[case.phantom] = upstream_tissue(truth, 100 + case.phantom, mode, Path(tmp.name))
-                print(f"upstream of phantom {case.phantom} ({mode}): {time.perf_counter() - tu:.0f} s", flush=True)
-            r = run_case(case, ups[case.phantom], truth, workers=args.workers, streams=not args.deflection_only)
-            results.append(r)
-            print(f"[{i + 1}/{len(cases)}] {case.name}: {r['verdict']} ({'right' if r['right'] else 'WRONG'}; "
-                  f"first {r['first']}, gap {r['gap_mm']:.3f} mm, closed {r['closed_pct']}) {r['seconds']:.0f} s, "
-                  f"{r['n_calls']} simulator calls", flush=True)
-            if args.json:
-                Path(args.json).write_text(json.dumps(results, indent=1, default=float))
+        results = run_cases(cases, mode, workers=args.workers, cache_dir=cache_dir, workdir=tmp.name,
+                            streams=not args.deflection_only, json_path=args.json)
     finally:
         tmp.cleanup()
     print()
