@@ -312,12 +312,16 @@ def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str 
     # the workers import this harness's modules and the needle_id of this checkout
     os.environ["PYTHONPATH"] = os.pathsep.join([str(here.parent), str(here.parents[1]),
                                                 os.environ.get("PYTHONPATH", "")])
+    # the tasks by reference to the importable module (not this script's __main__ copy, which would be
+    # pickled by value, without its source for the cache keys)
+    import withheld_effects as harness
+
     with DaskExecutor(workers=workers, dashboard=False) as ex:
         client = ex.client
         print(f"{ex.description}", flush=True)
-        ups = {k: client.submit(_upstream_task, k, mode, workdir, cache_dir, pure=False, priority=100,
+        ups = {k: client.submit(harness._upstream_task, k, mode, workdir, cache_dir, pure=False, priority=100,
                                 key=f"upstream-{k}") for k in phantoms}
-        futs = {client.submit(_case_task, c.name, ups[c.phantom],
+        futs = {client.submit(harness._case_task, c.name, ups[c.phantom],
                               cache_dir, streams, pure=False, key=f"case-{c.name}", priority=len(cases) - i): c.name
                 for i, c in enumerate(cases)}
         for k, f in ups.items():
