@@ -272,7 +272,11 @@ def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Map
         # each stream is its own evidence: an effect explains when it closes enough of the gap in the stream(s)
         # it acts on without opening one elsewhere (the joint gap must not grow); a base misfit in a stream the
         # candidate does not touch (e.g. Fx from the friction test) must not dilute a deflection gap it closes
-        fr = {k: (a - b) / a for k, (a, b) in per_stream.items() if a > 0}
+        # counted in the streams that carry the gap (at least half the largest stream's): closing 31 % of a
+        # 0.8-noise-unit Fy gap beside 3.8 in the deflection and 4.5 in Mz (an out-of-catalogue collet slip) is
+        # not an explanation of the gap
+        top_gap = max((a for a, _ in per_stream.values()), default=0.0)
+        fr = {k: (a - b) / a for k, (a, b) in per_stream.items() if a > 0 and a >= 0.5 * top_gap}
         if fr:
             where = max(fr, key=fr.get)
             closed = fr[where]

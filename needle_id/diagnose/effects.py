@@ -319,8 +319,10 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
     Effect("torsion_lag", "torsion of axial rotation",
            "the bevel turns late / over a finite depth span: its angle ramps from 0 to pi over the tip depths "
            "[d_r + delay, d_r + delay + span] and the transverse cutting force follows cos(angle)",
-           (EffectParameter("rotation_span_m", "m", (0.0, 0.02), 0.0, "depth span of the turn", 0.005),
-            EffectParameter("rotation_delay_m", "m", (0.0, 0.02), 0.0, "depth delay of the turn", 0.005)),
+           (EffectParameter("rotation_span_m", "m", (0.0, 0.02), 0.0, "depth span of the turn", 0.005,
+                            second_start=0.008),
+            EffectParameter("rotation_delay_m", "m", (0.0, 0.02), 0.0, "depth delay of the turn", 0.005,
+                            second_start=0.002)),
            f"{_DOC}#pending", settings=_torsion_settings),
     Effect("tissue_gradient", "depth-varying tissue (gradient)",
            "path-spring stiffness K_s exp(g d), d the depth below the surface",
