@@ -65,7 +65,10 @@ class ExtendedModel:
 
     def simulate(self, values: Sequence[float], eff_values: Mapping[str, float], condition: InsertionCondition):
         """The :class:`~needle_id.model.SimulationResult` of one condition (cached)."""
-        key = (tuple(_key(v) for v in values), self._sim_key_values(eff_values), condition)
+        # the condition by its repr: a NaN field (``cutting_force_N`` by default) makes two equal conditions
+        # unequal, and their hashes differ, once they are distinct objects (after pickling: a worker process,
+        # a cache file); the deflection and each stream of a condition then missed each other's simulation
+        key = (tuple(_key(v) for v in values), self._sim_key_values(eff_values), repr(condition))
         hit = self._cache.get(key)
         if hit is not None:
             return hit
