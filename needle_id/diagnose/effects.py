@@ -356,7 +356,8 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
     Effect("template_clearance", "template clearance (free play)",
            "free play of the needle in the template hole: template spring force zero within |w| < c, "
            "-K_t/l_t (w - c sign w) beyond (dead band)",
-           (EffectParameter("template_clearance_m", "m", (0.0, 5e-4), 0.0, "radial free play", 1e-4),),
+           (EffectParameter("template_clearance_m", "m", (0.0, 5e-4), 0.0, "radial free play", 1e-4,
+                            second_start=1e-4),),
            f"{_DOC}#pending", settings=_clearance_settings),
 )}
 
