@@ -7,8 +7,9 @@ depth-varying-tissue candidates; a bevel turn that lags in *time* (0.1 s late,
 0.4 s long, so its depth lag grows with velocity), explained by the constant
 depth-lag torsion candidate.  The data are the rig's fine numerics with its
 trapezoidal motion, per-trial tissue scatter and tracking noise; the fit sees
-constant-velocity conditions.  Small protocol and a five-candidate catalogue, so
-the test stays well under two minutes; the full run is the benchmark.
+constant-velocity conditions.  Small protocol and a five-candidate catalogue,
+scored jointly over every stream as the benchmark does (fixture 15-18 s here, as
+the deflection-only version's 15 s); the full run is the benchmark.
 """
 
 from __future__ import annotations
@@ -43,11 +44,10 @@ def results(harness):
     truth = h.phantom_truth(0)
     base = h.upstream_tissue(truth, 0, "nominal", Path("."))
     cases = {c.name: c for c in h.CASES}
-    # deflection-only scoring and no detectability pass: the joint score over streams is covered by
-    # tests/test_diagnose_streams.py and the benchmark (with the nominal upstream of this reduced
-    # protocol the joint score put tissue_gradient over torsion_lag once, and it is slower)
+    # the joint score over every stream (deflection, depth stream, Fx, Fy, Mz), as the benchmark; no
+    # detectability pass (it simulates every insertion twice more)
     return {n: h.run_case(cases[n], base, truth, workers=2, effects=effects, runs=runs, n_second=0, detect=False,
-                          streams=False)
+                          streams=True)
             for n in ("none-a1", "tissue_layer", "torsion_lag")}
 
 
@@ -55,7 +55,7 @@ def results(harness):
 def test_no_effect_claims_nothing(results):
     r = results["none-a1"]
     assert r["verdict"].startswith("nothing"), r["summary"]
-    assert set(r["excess"]) == {"deflection"}                                           # deflection only here
+    assert set(r["excess"]) == {"deflection", "depth_error_m", "Fx_N", "Fy_N", "Mz_Nm"}   # every stream scored
 
 
 @pytest.mark.slow
