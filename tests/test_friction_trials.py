@@ -21,7 +21,13 @@ def test_combined_friction_is_the_trial_mean_with_the_between_trial_error():
                ("coulomb_N_m", "viscous_Ns_m2") else p for p in fits[1].parameters)
     fits[1] = dataclasses.replace(fits[1], parameters=p1)
     comb = combine_friction_fits(fits)
-    assert combine_friction_fits(fits[:1]) is fits[0]
+    one = combine_friction_fits(fits[:1])          # one trial: same numbers, an honest note
+    for p, q in zip(one.parameters, fits[0].parameters):
+        assert (p.value, p.stderr, p.ci95, p.identifiable) == (q.value, q.stderr, q.ci95, q.identifiable)
+        if q.value is not None and q.identifiable:
+            assert "one friction trial" in p.note and "trial-to-trial scatter" in p.note
+        else:
+            assert p.note == q.note
     for name in ("coulomb_N_m", "viscous_Ns_m2"):
         a, b = (next(p for p in f.parameters if p.name == name) for f in fits)
         c = next(p for p in comb.parameters if p.name == name)

@@ -101,12 +101,18 @@ def combine_friction_fits(fits: list[FrictionFit]) -> FrictionFit:
     is the larger of the between-trial sd / sqrt(n) and the trials' own standard errors
     / sqrt(n) (each trial has its own friction level, which one trial's white-noise error
     cannot show). The map, RMSE and plot are the first trial's; a note names the trials.
-    One fit is returned unchanged.
+    One fit is returned with a note on each parameter it identified: its standard error is
+    that trial's own, without the trial-to-trial scatter one trial cannot show.
     """
     import dataclasses
 
     if len(fits) == 1:
-        return fits[0]
+        one = fits[0]
+        single = ("one friction trial: the standard error is this trial's own fit and omits the "
+                  "trial-to-trial scatter of the phantom's friction (record more friction trials)")
+        params = tuple(dataclasses.replace(p, note=(p.note + "; " if p.note else "") + single)
+                       if p.value is not None and p.identifiable else p for p in one.parameters)
+        return dataclasses.replace(one, parameters=params)
     first = fits[0]
     params = []
     for k, p in enumerate(first.parameters):

@@ -57,7 +57,7 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
             t = tab.get(k, {})
             recs.append(dict(parameter=k, value=v, stderr=t.get("stderr"), ci95=ci95(t.get("ci95")),
                              unit=units.get(k, ""),
-                             identifiable=t.get("identifiable", True),
+                             identifiable=t.get("identifiable", True), note=t.get("note", "") or "",
                              obtained="LuGre fit of the friction experiment (steady map + pre-sliding)"))
     cu = _res(outcomes, "cutting")
     if cu:
@@ -236,8 +236,9 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
            "## Table III (tip deflection per condition)", "", to_markdown(t3) if len(t3) else "not available\n",
            "## Table IV (kinematic bicycle model per condition)", "", to_markdown(t4) if len(t4) else "not available\n",
            "## Base forces (RMSE per condition, N and N m)", "", to_markdown(bf) if len(bf) else "not available\n",
-           "## All parameters", "", to_markdown(pd.DataFrame(recs)[["parameter", "value", "stderr", "unit",
-                                                                  "identifiable", "obtained"]]) if recs else "",
+           "## All parameters", "", to_markdown(pd.DataFrame(recs).reindex(
+               columns=["parameter", "value", "stderr", "unit", "identifiable", "note", "obtained"]).fillna(
+               {"note": ""})) if recs else "",
            "## Stages", "", to_markdown(status), "## Figures", ""]
     md += [f"### {t}\n\n![{t}](figures/{p.name})\n" for t, p in copied]
     (tmp / "report.md").write_text("\n".join(md) + "\n")
