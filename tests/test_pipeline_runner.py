@@ -165,10 +165,8 @@ def test_tolerated_upstream_failure_runs_the_stage_without_it(tmp_path):
     assert out["d"].status == "skipped" and "upstream stage(s) b (failed)" in out["d"].message
 
 
-def test_stage_code_version_follows_its_modules(tmp_path, monkeypatch):
-    """The key hashes the declared modules and what they import, not the whole package."""
-    from needle_id.pipeline import cache
-
+def _fake_package(tmp_path):
+    """A tiny package: sub/a imports sub/b at the top and c inside a function."""
     pkg = tmp_path / "needle_id"
     (pkg / "sub").mkdir(parents=True)
     (pkg / "__init__.py").write_text("")
@@ -176,6 +174,14 @@ def test_stage_code_version_follows_its_modules(tmp_path, monkeypatch):
     (pkg / "sub" / "a.py").write_text("from . import b\n\ndef f():\n    from needle_id import c\n")
     (pkg / "sub" / "b.py").write_text("x = 1\n")
     (pkg / "c.py").write_text("y = 1\n")
+    return pkg
+
+
+def test_stage_code_version_follows_its_modules(tmp_path, monkeypatch):
+    """The key hashes the declared modules and what they import, not the whole package."""
+    from needle_id.pipeline import cache
+
+    pkg = _fake_package(tmp_path)
     (pkg / "report.py").write_text("z = 1\n")
     monkeypatch.setattr(cache, "_PKG_ROOT", pkg)
     cache.module_closure.cache_clear()
@@ -243,13 +249,7 @@ def test_code_imports_index_is_reused_and_follows_file_contents(tmp_path, monkey
     parses nothing); an edited file is parsed again, and a broken index only means parsing."""
     from needle_id.pipeline import cache
 
-    pkg = tmp_path / "needle_id"
-    (pkg / "sub").mkdir(parents=True)
-    (pkg / "__init__.py").write_text("")
-    (pkg / "sub" / "__init__.py").write_text("")
-    (pkg / "sub" / "a.py").write_text("from . import b\n\ndef f():\n    from needle_id import c\n")
-    (pkg / "sub" / "b.py").write_text("x = 1\n")
-    (pkg / "c.py").write_text("y = 1\n")
+    pkg = _fake_package(tmp_path)
     monkeypatch.setattr(cache, "_PKG_ROOT", pkg)
     monkeypatch.setenv("NEEDLE_ID_CACHE_DIR", str(tmp_path / "index"))
     monkeypatch.setattr(cache, "_INDEX", cache._ImportIndex())
