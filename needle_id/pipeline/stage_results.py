@@ -84,6 +84,10 @@ class CuttingResult(_Plain):
     mean_N: list[float] | None = None
     std_N: list[float | None] | None = None
     n_trials: list[int] | None = None
+    #: issue 9: friction as the cutting trials see it (between-trial scatter, steady line;
+    #: :func:`needle_id.identify.trial_friction.friction_between_trials`), for honest
+    #: friction intervals in the report
+    friction_between_trials: dict[str, float] | None = None
 
 
 @register_result("camera", 1)

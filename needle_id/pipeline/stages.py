@@ -99,6 +99,7 @@ def _relaxation(ds: Dataset):
 def _cutting(ds: Dataset):
     def run(ctx: StageContext) -> CuttingResult:
         from ..identify import run_cutting
+        from ..identify.trial_friction import friction_between_trials
 
         fr = ctx.upstream["friction"].lugre
         e_fb = ctx.upstream["relaxation"].E_long_time_Pa
@@ -114,7 +115,8 @@ def _cutting(ds: Dataset):
                              vmax_m_s=fit.vmax_m_s, velocities_m_s=fit.data.velocity_m_s.tolist(),
                              mean_N=fit.data.mean_N.tolist(),
                              std_N=[None if not np.isfinite(x) else float(x) for x in fit.data.std_N],
-                             n_trials=[int(n) for n in fit.data.n_trials])
+                             n_trials=[int(n) for n in fit.data.n_trials],
+                             friction_between_trials=friction_between_trials(fit.data, fr))
     return run
 
 

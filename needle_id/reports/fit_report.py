@@ -53,11 +53,24 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
         tab = fr.table["parameters"]
         units = {"coulomb_N_m": "N/m", "static_N_m": "N/m", "stribeck_velocity_m_s": "m/s",
                  "viscous_Ns_m2": "N s/m^2", "bristle_stiffness_N_m2": "N/m^2", "bristle_damping_Ns_m2": "N s/m^2"}
+        cut = _res(outcomes, "cutting")
+        between = getattr(cut, "friction_between_trials", None) if cut else None
+        if between:
+            from ..identify.trial_friction import friction_interval_sd
         for k, v in vars(fr.lugre).items():
             t = tab.get(k, {})
-            recs.append(dict(parameter=k, value=v, stderr=t.get("stderr"), ci95=ci95(t.get("ci95")),
-                             unit=units.get(k, ""),
-                             identifiable=t.get("identifiable", True), note=t.get("note", "") or "",
+            se, ci, note = t.get("stderr"), ci95(t.get("ci95")), t.get("note", "") or ""
+            if between and t.get("identifiable", True) and k in ("coulomb_N_m", "static_N_m", "viscous_Ns_m2"):
+                # the friction test's noise error, widened by the trial-to-trial scatter and the
+                # disagreement with the cutting trials' own friction (docs/identification.md)
+                sd = friction_interval_sd(v, se, between, k)
+                if sd is not None and (se is None or sd > se):
+                    se, ci = sd, [v - 1.96 * sd, v + 1.96 * sd]
+                    kept = [x for x in note.split("; ") if x and not x.startswith("one friction trial:")]
+                    note = "; ".join(kept + [f"standard error and interval include the trial-to-trial "
+                                             f"friction scatter of the {int(between['n'])} cutting trials"])
+            recs.append(dict(parameter=k, value=v, stderr=se, ci95=ci, unit=units.get(k, ""),
+                             identifiable=t.get("identifiable", True), note=note,
                              obtained="LuGre fit of the friction experiment (steady map + pre-sliding)"))
     cu = _res(outcomes, "cutting")
     if cu:
