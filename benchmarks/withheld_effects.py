@@ -174,7 +174,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                 best_pair=a.best_pair, gap_mm=1e3 * a.heldout_gap_m, floor_mm=1e3 * a.noise_floor_m,
                 closed_pct=max(closed.values()) if closed else None,
                 first_closed_pct=100 * a.stats[ranked[0]]["gap_closed"] if ranked else None,
-                stats={n: {k: a.stats[n].get(k) for k in ("lr_p", "delta_bic", "gap_closed", "joint_gap_closed",
+                stats={n: {k: a.stats[n].get(k) for k in ("lr_p", "replicate_p", "replicate_t2", "delta_bic", "gap_closed", "joint_gap_closed",
                                                            "closed_stream", "stream_gaps", "reason")}
                        for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},

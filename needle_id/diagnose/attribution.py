@@ -29,6 +29,7 @@ from .effects import Effect
 from .localise import rms
 from .joint import _Joint, _joint_loglik, _stream_gap, heldout_gap, joint_gap, joint_score
 from .model_adapter import ModelSpec, refit
+from .replicate import candidate_blocks, replicate_test
 
 __all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "held_at_bounds",
            "joint_gap", "joint_score", "IDENTIFY_HINTS"]
@@ -248,14 +249,20 @@ def held_at_bounds(c: CandidateResult, effects: Mapping[str, Effect]) -> tuple[s
 
 def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapping[str, tuple[float, int]],
              min_gap_fraction: float, alpha: float, held: tuple[str, ...] | None = None,
-             joint: _Joint | None = None) -> dict:
+             joint: _Joint | None = None,
+             replicate: Callable[[CandidateResult, CandidateResult, int], Any] | None = None) -> dict:
     ll, ll0 = _joint_loglik(c, n_eff, joint), _joint_loglik(ref, n_eff, joint)
     n_tot = n_eff + (sum(joint.neff.values()) if joint else 0.0)
     aic, bic = 2 * c.k - 2 * ll, c.k * math.log(n_tot) - 2 * ll
     aic0, bic0 = 2 * ref.k - 2 * ll0, ref.k * math.log(n_tot) - 2 * ll0
     df = max(c.k - ref.k, 1)
     lr = max(2 * (ll - ll0), 0.0)
-    p = float(stats.chi2.sf(lr, df))
+    p_known = p = float(stats.chi2.sf(lr, df))
+    # the known-variance statistic takes the noise as white with n_eff independent residuals; the repeats
+    # say how large the noise is in the candidate's own (smooth) direction (none-b4, no effect:
+    # tissue_gradient LR 46, p 1e-11, but T^2 = 4.0 against the repeats, p 0.07).  Reported, not gating:
+    # gating lost a withheld tissue layer (81 % of its gap closed, p 0.16 on 12 repeat dof), docs section 3
+    rt = replicate(c, ref, df) if replicate is not None else None
     red = ref.heldout_rmse_m - c.heldout_rmse_m
     gap_ref, gap_c = joint_gap(ref, floors, joint), joint_gap(c, floors, joint)
     closed = (gap_ref - gap_c) / gap_ref if gap_ref > 0 else 0.0
@@ -298,8 +305,13 @@ def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Map
     held = c.at_bounds if held is None else held
     if held:
         reasons.append(f"{', '.join(held)} at a bound")
+    caveat = ""
+    if not reasons and rt is not None and rt.p >= alpha:
+        caveat = (f"{c.name}: not backed by the repeats: against the repeat-to-repeat noise in its own direction "
+                  f"p = {rt.p:.2g} (T^2 = {rt.t2:.3g}, {rt.dof} dof; known-variance p = {p_known:.2g})")
     return dict(reference=ref.name, aic=aic, bic=bic, delta_aic=aic - aic0, delta_bic=bic - bic0, lr_stat=lr,
-                lr_df=df, lr_p=p, heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
+                lr_df=df, lr_p=p, lr_p_known_variance=p_known, replicate_t2=rt.t2 if rt else None,
+                replicate_dof=rt.dof if rt else None, replicate_p=rt.p if rt else None, caveat=caveat, heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
                 reason="; ".join(reasons) if reasons else "significant", gap_ref=gap_ref, gap=gap_c,
                 joint_gap_closed=joint_closed, closed_stream=where,
                 score_reduction=joint_score(ref, floors, joint) - joint_score(c, floors, joint),
@@ -440,11 +452,16 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         sig["deflection"] = sig_w
         joint = _Joint(jf, phi, ne, sig)
     stats_: dict[str, dict] = {}
+
+    def rep(c: CandidateResult, ref: CandidateResult, df: int) -> Any:
+        return replicate_test(candidate_blocks(c, ref, measurements, roles, use, n_eff, joint), df)
+
     for c in singles:
         if c.status != "ok":
             msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
             continue
-        stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name), joint)
+        stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name), joint,
+                                  rep)
         if c.at_bounds:
             pars = {p.name: p for p in by_name[c.name].parameters} if c.name in by_name else {}
             at_null = [n for n in c.at_bounds if n in pars
@@ -492,10 +509,13 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                 msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
                 continue
             stats_[c.name] = _compare(c, b, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name),
-                                      joint)
+                                      joint, rep)
         pairs.sort(key=lambda c: (c.status != "ok", joint_score(c, floors, joint) if c.status == "ok" else 0))
         ok = [c for c in pairs if c.status == "ok" and stats_[c.name]["significant"]]
         best_pair = ok[0].name if ok else None
+    for n_ in (best_single, best_pair):
+        if n_ and stats_[n_].get("caveat"):
+            msgs.append(stats_[n_]["caveat"])
     gap = heldout_gap(base, floors) if val else float("nan")
     sg: dict[str, float] = {}
     if joint:
