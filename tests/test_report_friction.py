@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from needle_id.identify.trial_friction import friction_interval_sd
+from needle_id.identify.trial_friction import ONE_TRIAL_NOTE, friction_interval_sd
 from needle_id.params import LuGreParams
 from needle_id.pipeline.stage_results import CuttingResult, FrictionResult
 from needle_id.reports.fit_report import parameter_records
@@ -15,7 +15,7 @@ from needle_id.reports.fit_report import parameter_records
 LUGRE = LuGreParams(coulomb_N_m=1.0, static_N_m=1.4, stribeck_velocity_m_s=0.002, viscous_Ns_m2=20.0,
                     bristle_stiffness_N_m2=2e4, bristle_damping_Ns_m2=50.0)
 TABLE = {"parameters": {k: {"stderr": 0.005 * v, "ci95": [0.99 * v, 1.01 * v], "identifiable": True,
-                            "note": "one friction trial: the standard error is this trial's own fit"}
+                            "note": ONE_TRIAL_NOTE}
                         for k, v in vars(LUGRE).items()}}
 
 

@@ -107,10 +107,10 @@ def combine_friction_fits(fits: list[FrictionFit]) -> FrictionFit:
     import dataclasses
 
     if len(fits) == 1:
+        from .trial_friction import ONE_TRIAL_NOTE
+
         one = fits[0]
-        single = ("one friction trial: the standard error is this trial's own fit and omits the "
-                  "trial-to-trial scatter of the phantom's friction (record more friction trials)")
-        params = tuple(dataclasses.replace(p, note=(p.note + "; " if p.note else "") + single)
+        params = tuple(dataclasses.replace(p, note=(p.note + "; " if p.note else "") + ONE_TRIAL_NOTE)
                        if p.value is not None and p.identifiable else p for p in one.parameters)
         return dataclasses.replace(one, parameters=params)
     first = fits[0]

@@ -17,7 +17,11 @@ import numpy as np
 from ..params import LuGreParams
 from .cutting import CuttingData
 
-__all__ = ["friction_between_trials", "friction_interval_sd"]
+__all__ = ["ONE_TRIAL_NOTE", "friction_between_trials", "friction_interval_sd"]
+
+#: note on each parameter of a friction result from a single friction trial
+ONE_TRIAL_NOTE = ("one friction trial: the standard error is this trial's own fit and omits the "
+                  "trial-to-trial scatter of the phantom's friction (record more friction trials)")
 
 
 def friction_between_trials(data: CuttingData, friction: LuGreParams | None = None) -> dict[str, float] | None:

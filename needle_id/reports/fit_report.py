@@ -56,7 +56,7 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
         cut = _res(outcomes, "cutting")
         between = getattr(cut, "friction_between_trials", None) if cut else None
         if between:
-            from ..identify.trial_friction import friction_interval_sd
+            from ..identify.trial_friction import ONE_TRIAL_NOTE, friction_interval_sd
         for k, v in vars(fr.lugre).items():
             t = tab.get(k, {})
             se, ci, note = t.get("stderr"), ci95(t.get("ci95")), t.get("note", "") or ""
@@ -66,7 +66,7 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
                 sd = friction_interval_sd(v, se, between, k)
                 if sd is not None and (se is None or sd > se):
                     se, ci = sd, [v - 1.96 * sd, v + 1.96 * sd]
-                    kept = [x for x in note.split("; ") if x and not x.startswith("one friction trial:")]
+                    kept = [x for x in note.split("; ") if x and x != ONE_TRIAL_NOTE]
                     note = "; ".join(kept + [f"standard error and interval include the trial-to-trial "
                                              f"friction scatter of the {int(between['n'])} cutting trials"])
             recs.append(dict(parameter=k, value=v, stderr=se, ci95=ci, unit=units.get(k, ""),
