@@ -254,8 +254,9 @@ def _fade_is_needle(prof: np.ndarray, side: np.ndarray, dark: np.ndarray, offs: 
     spot at the very end): the needle's own point continues past the highlight, whereas a bubble's
     bright centre is held by a ring whose arc runs on beside the needle.
     """
-    if prof.size < 3:
-        return True
+    if prof.size < 3:       # too short to smooth or to place a glint: the plain checks
+        return (float(prof.min()) > -BRIGHT_LIMIT * contrast
+                and float(np.max(prof - np.minimum.accumulate(prof))) < RISE_LIMIT * contrast)
     box = np.ones(3) / 3.0
     pf = np.convolve(prof, box, mode="valid")
     rise = pf - np.minimum.accumulate(pf)

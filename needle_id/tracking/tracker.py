@@ -205,9 +205,7 @@ class TipTracker:
             if len(self._ref_stack) == 5:
                 self._ref_median()
         else:
-            if self.ref_gray is None:
-                self._ref_median()
-            assert self.ref_gray is not None
+            assert self.ref_gray is not None      # taken when the fifth frame came in
             cv2.accumulateWeighted(g.astype(np.float32, copy=False), self.ref_gray, self.bg.alpha)
 
     def _ref_median(self) -> None:
