@@ -19,11 +19,10 @@ import numpy as np
 from ..errors import DatasetError, DataWarning
 from .avi import avi_frame_chunks
 from .frames import FrameSource, decode_image, to_gray
-from .loaders import clipped_fraction
+from .loaders import _CLIP_FRACTION, clipped_fraction
 
 __all__ = ["scan_images", "scan_frames"]
 
-_CLIP_FRACTION = 0.01
 _SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _SIGNATURES = {".png": b"\x89PNG\r\n\x1a\n", ".jpg": b"\xff\xd8", ".jpeg": b"\xff\xd8", ".bmp": b"BM"}
 
@@ -131,7 +130,7 @@ def scan_frames(source: FrameSource, edge: int = 3) -> tuple[tuple[int, int], in
                 if not ok or frame is None:
                     raise DatasetError(f"cannot decode frame {n} (corrupt video?)", path=source.path)
                 checked += 1
-                _check_image(source.path, _checked_frame(source, frame, n), n, clipped)
+                _check_image(source.path, source._checked(n, to_gray(frame), source.path), n, clipped)
             n += 1
     finally:
         cap.release()
@@ -139,14 +138,6 @@ def scan_frames(source: FrameSource, edge: int = 3) -> tuple[tuple[int, int], in
         raise DatasetError(f"truncated video: only {n} of {len(source)} frames readable", path=source.path)
     _warn_clipped(source.path, clipped, checked)
     return source.shape, n
-
-
-def _checked_frame(source: FrameSource, frame: np.ndarray, n: int) -> np.ndarray:
-    image = to_gray(frame)
-    if image.shape[:2] != source.shape:
-        raise DatasetError(f"frame {n} is {image.shape[1]}x{image.shape[0]} pixels, the first "
-                           f"{source.shape[1]}x{source.shape[0]} (frames of different sizes)", path=source.path)
-    return image
 
 
 def _scan_indexed_video(source: FrameSource, complete: int, edge: int) -> tuple[tuple[int, int], int]:
@@ -166,7 +157,7 @@ def _scan_indexed_video(source: FrameSource, complete: int, edge: int) -> tuple[
             ok, frame = cap.read()
             if not ok or frame is None:
                 raise DatasetError(f"cannot decode frame {i} (corrupt video?)", path=source.path)
-            _check_image(source.path, _checked_frame(source, frame, i), i, clipped)
+            _check_image(source.path, source._checked(i, to_gray(frame), source.path), i, clipped)
             pos = i + 1
     finally:
         cap.release()

@@ -92,7 +92,7 @@ def _measurements_key(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineCon
 
     h = hashlib.sha256(f"{ds.root}\0{cfg.grid_step_mm!r}\0{cfg.min_depth_mm!r}".encode())
     try:
-        h.update(file_sha256(ds.root / "manifest.toml").encode())
+        h.update(file_sha256(ds.manifest.path).encode())
         for exp in ds.experiments(kind="insertion"):
             tr = upstream.get(f"track-{exp.id}")
             h.update(f"\0{exp.id}\0".encode())
