@@ -440,7 +440,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     base, singles = first[0], first[1:]
     if base.status != "ok":
         raise RuntimeError(f"the base model refit failed: {base.message}")
-    n_eff = _neff_of(base0, measurements, roles) if weights else _neff_of(base, measurements, roles)
+    n_eff = n_eff0 if weights else _neff_of(base, measurements, roles)
     inflate = math.sqrt(base.n_points / n_eff)
     joint = None
     if weights:

@@ -263,9 +263,8 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     else:
         res = solve(x0)
     if need2:
-        x1 = np.clip(list(res.x[:nt]) + [(p.second_start if p.second_start is not None and p in cold
-                                          else res.x[nt + i] * p.typical) / p.typical
-                                         for i, p in enumerate(cont)], lo, hi)
+        x1 = np.clip(list(res.x[:nt]) + [p.second_start / p.typical if p.second_start is not None and p in cold
+                                         else res.x[nt + i] for i, p in enumerate(cont)], lo, hi)
         res1 = solve(x1)
         if res1.cost < res.cost:
             res = res1

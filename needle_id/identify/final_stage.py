@@ -50,7 +50,7 @@ def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit
 
     def law_fallback(msg: str, new_rows: list[dict[str, Any]]):
         full = law_fit
-        if law_fit.intervals and all(v is None for v in law_fit.intervals.values()):
+        if law_fit.interval_method.startswith("none"):      # the law fit was a point estimate
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 full = fit_tissue(law_problem, start=dict(law_fit.values), profile_intervals=profile_intervals, **kw)

@@ -41,7 +41,7 @@ from ._fitresult import _check_series, _savgol, _uniform_dt
 from .problem import DeflectionProblem, InsertionCondition, TissueModel
 
 __all__ = ["InsertionForceRecord", "SLOPE_WINDOW_M", "attach_insertion_forces", "insertion_cutting_force",
-           "model_slopes", "slope_correction", "tip_slope_from_curve"]
+           "model_slopes", "tip_slope_from_curve"]
 
 #: Width of the Savitzky-Golay derivative of the tracked (and the simulated) curve. 16 mm: the
 #: tracking noise in the slope regressor biases F_c low (errors in variables: -0.2 % at 8 mm,
@@ -180,30 +180,6 @@ def model_slopes(model: TissueModel, values: Sequence[float], condition: Inserti
     return grid, s_curve, np.interp(grid, x, sign * res.tip_slope_rad[first])
 
 
-def slope_correction(model: TissueModel, values: Sequence[float], condition: InsertionCondition,
-                     depth_m: ArrayLike | None = None, window_m: float = SLOPE_WINDOW_M
-                     ) -> tuple[NDArray, NDArray]:
-    """Ratio of the tip slope to d(tip deflection)/d(depth) along one simulated insertion.
-
-    The needle's tangent at the tip is not exactly the direction the tip moves in (the
-    shaft bends behind it): on the rig's phantoms ``psi`` is 3-7 % below the slope of
-    the tip curve, which would bias ``F_c`` by about -5 %. The ratio from a simulation
-    at nearby parameters corrects it. ``depth_m``: the depths the tracked curve is given
-    on; the simulated curve is then sampled there and differentiated exactly as the data
-    are (:func:`model_slopes`, same ``window_m``), so the derivative's smoothing and end
-    effects cancel in the ratio. Differentiating the simulation on its own finer grid
-    instead left the forces -0.5 % (10, 20 mm/s) and -0.1 % (50 mm/s) low on family-06
-    (a velocity tilt worth about -2 % in K_s); sampled like the data they are within
-    -0.1..+0.3 % (docs/identification.md, "Fourth pass"). For insertions without
-    rotations; a rotated one's curve slope crosses zero where the ratio is undefined
-    (:func:`attach_insertion_forces` corrects those additively). Returns ``(depth_m, ratio)``.
-    """
-    grid, s_curve, psi = model_slopes(model, values, condition, depth_m, window_m)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(np.abs(s_curve) > 1e-4, psi / s_curve, 1.0)
-    return grid, ratio
-
-
 def attach_insertion_forces(problem: DeflectionProblem, records: Mapping[str, Sequence[InsertionForceRecord]],
                             values: Sequence[float], *, min_trials: int = 1, rotations_and_template: bool = False
                             ) -> tuple[DeflectionProblem, list[dict[str, Any]]]:
@@ -233,6 +209,9 @@ def attach_insertion_forces(problem: DeflectionProblem, records: Mapping[str, Se
         forces = []
         if not why:
             try:
+                # the tip's tangent is not the direction the tip moves in (the shaft bends behind
+                # it: psi is 3-7 % below the curve's slope); the simulated ratio, sampled and
+                # differentiated like the data, corrects it (docs/identification.md, "Fourth pass")
                 grid, s_model, psi_model = model_slopes(model, values, c, m.depth_m)
                 with np.errstate(divide="ignore", invalid="ignore"):
                     ratio = np.where(np.abs(s_model) > 1e-4, psi_model / s_model, 1.0)

@@ -48,13 +48,13 @@ def ci95(interval: Any) -> list[float] | None:
 def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
     """Every identified parameter: value, stderr, interval, unit and how it was obtained."""
     recs: list[dict] = []
+    cu = _res(outcomes, "cutting")
     fr = _res(outcomes, "friction")
     if fr:
         tab = fr.table["parameters"]
         units = {"coulomb_N_m": "N/m", "static_N_m": "N/m", "stribeck_velocity_m_s": "m/s",
                  "viscous_Ns_m2": "N s/m^2", "bristle_stiffness_N_m2": "N/m^2", "bristle_damping_Ns_m2": "N s/m^2"}
-        cut = _res(outcomes, "cutting")
-        between = getattr(cut, "friction_between_trials", None) if cut else None
+        between = getattr(cu, "friction_between_trials", None) if cu else None
         if between:
             from ..identify.trial_friction import ONE_TRIAL_NOTE, friction_interval_sd
         for k, v in vars(fr.lugre).items():
@@ -72,7 +72,6 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
             recs.append(dict(parameter=k, value=v, stderr=se, ci95=ci, unit=units.get(k, ""),
                              identifiable=t.get("identifiable", True), note=note,
                              obtained="LuGre fit of the friction experiment (steady map + pre-sliding)"))
-    cu = _res(outcomes, "cutting")
     if cu:
         ffr = _res(outcomes, "final-fit")
         design = ((getattr(ffr, "extra", None) or {}).get("design") or {}) if ffr else {}
