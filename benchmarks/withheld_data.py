@@ -14,6 +14,7 @@ import dataclasses
 import hashlib
 import inspect
 import math
+import os
 import pickle
 import warnings
 from dataclasses import dataclass, field
@@ -327,10 +328,6 @@ def detectability(case: Case, truth: Truth, runs, floors: dict[str, float]) -> d
     return out
 
 
-# ---- fit and blind diagnosis ------------------------------------------------------------------
-
-
-
 # ---- content-addressed stage cache -------------------------------------------------------------
 
 def code_hash(*packages: str, funcs: tuple[Callable, ...] = ()) -> str:
@@ -376,7 +373,7 @@ class StageCache:
                 pass
         value = make()
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{id(value)}")
+        tmp = path.with_suffix(f".tmp{os.getpid()}-{id(value)}")
         tmp.write_bytes(pickle.dumps(value))
         tmp.replace(path)
         return value, False
