@@ -25,7 +25,7 @@ import numpy as np
 
 from needle_id.data.rig.family import DEMO, phantom_family, small_protocol
 from needle_id.data.rig.synth import experiment_rng, motion_plan, plan_profile, trial_tissue
-from needle_id.data.rig.truth import Truth, truth_from_dict
+from needle_id.data.rig.truth import InsertionRun, Truth, truth_from_dict
 from needle_id.data.rig.protocol import ExperimentSpec
 from needle_id.diagnose.evidence import FORCE_STREAMS, StreamSeries
 from needle_id.identify.problem import DeflectionMeasurement, InsertionCondition
@@ -47,13 +47,8 @@ NOTHING, NOGAP, UNEXPLAINED = "nothing significant", "nothing: no gap", "nothing
 
 
 @dataclass(frozen=True)
-class Run:
-    """One insertion condition of the harness protocol."""
-
-    velocity_mm_s: float
-    rotations_mm: tuple[float, ...] = ()
-    template: bool = False
-    repeats: int = 3
+class Run(InsertionRun):
+    """One insertion condition of the harness protocol (the rig's run, plus the fit's condition)."""
 
     @property
     def condition(self) -> InsertionCondition:
