@@ -183,3 +183,99 @@ def trial_with_friction(v: float, seed: int, level: float) -> CuttingTrial:
     fr = dataclasses.replace(FRICTION, coulomb_N_m=level * FRICTION.coulomb_N_m,
                              static_N_m=level * FRICTION.static_N_m, viscous_Ns_m2=level * FRICTION.viscous_Ns_m2)
     return trial(v, seed, spread=0.0, friction=fr)
+
+
+# ---- issue 9: honest cutting intervals (profile likelihood with the trial scatter) --------------
+
+def _scatter_data(rng: np.random.Generator, K: float, V_l: float, m: float, velocities_m_s: np.ndarray,
+                  n_trials: int = 3, k_rel: float = 0.02, noise_rel: float = 0.005):
+    """Per-velocity means of trials that each draw their own K_I0 (the rig's and real tissue's scatter)."""
+    from needle_id.identify.cutting import CuttingData
+
+    mean, std, rows = [], [], []
+    for v in velocities_m_s:
+        f = np.array([float(axial_cutting_force_N(v, K * (1 + k_rel * rng.standard_normal()), V_l, m,
+                                                  youngs_modulus_Pa=GEOM[0], poisson_ratio=GEOM[1],
+                                                  cutting_width_m=GEOM[2], bevel_angle_deg=GEOM[3]))
+                      * (1 + noise_rel * rng.standard_normal()) for _ in range(n_trials)])
+        mean.append(f.mean())
+        std.append(f.std(ddof=1))
+        rows += [dict(velocity_setting_m_s=float(v), plateau_velocity_m_s=float(v), cutting_force_N=float(x))
+                 for x in f]
+    return CuttingData(np.asarray(velocities_m_s, float), np.array(mean), np.array(std),
+                       np.full(len(mean), n_trials), tuple(rows), "synthetic")
+
+
+def test_cutting_intervals_cover_the_truth_over_a_family_with_trial_scatter():
+    """Slow, soft-phantom-like and fast crack laws, paper velocities 5-40 mm/s, 2 % K_I0 per trial.
+
+    Every 95 % interval (closed or one-sided) must cover the truth in >= 90 % of the datasets,
+    and a flagged parameter must carry an interval, never a narrow wrong number.
+    """
+    family = [(4000.0, 0.08, 1.5), (4800.0, 0.11, 1.35), (6000.0, 0.145, 1.117), (7000.0, 0.4, 0.7)]
+    vel = np.array([5.0, 9.0, 13.0, 16.0, 20.0, 24.0, 28.0, 32.0, 36.0, 40.0]) * 1e-3
+    rng = np.random.default_rng(2026)
+    covered = dict.fromkeys(TRUTH, 0)
+    n = 0
+    for K, V_l, m in family:
+        truth = {"K_I0_Pa_sqrt_m": K, "limiting_crack_speed_m_s": V_l, "crack_exponent_m": m}
+        for _ in range(6):
+            fit = fit_cutting(_scatter_data(rng, K, V_l, m, vel), *GEOM)
+            n += 1
+            for name, t in truth.items():
+                lo, hi = fit[name].ci95
+                assert lo is not None and hi is not None and lo < hi
+                covered[name] += lo <= t <= hi
+    print(f"cutting 95 % profile coverage over {n} datasets: {covered}")
+    assert all(c >= 0.9 * n for c in covered.values()), covered
+
+
+def test_open_profile_is_reported_one_sided_and_not_identifiable():
+    """5-8 mm/s cannot see a crack speed of 1 m/s: V_l's profile is open above, the bound named."""
+    from needle_id.reports.fit_report import _interval_text
+
+    fit = fit_cutting(_scatter_data(np.random.default_rng(3), 6000.0, 1.0, 1.0, np.linspace(5e-3, 8e-3, 5)),
+                      *GEOM)
+    p = fit["limiting_crack_speed_m_s"]
+    assert not p.identifiable and p.value is None
+    lo, hi = p.ci95
+    assert hi == math.inf and 8e-3 <= lo < 1.0
+    assert "open above" in p.note and "one-sided" in p.note and "V_l >" in p.note
+    assert _interval_text([lo, None]).startswith("> ")
+    # K_I0 stays determined (the force level), with a closed interval around the truth
+    assert fit["K_I0_Pa_sqrt_m"].identifiable and fit["K_I0_Pa_sqrt_m"].covers(6000.0)
+
+
+def test_report_shows_the_cutting_interval_and_the_open_end():
+    from types import SimpleNamespace
+
+    from needle_id.pipeline.stage_results import CuttingResult
+    from needle_id.reports.fit_report import parameter_records
+
+    est = {"K_I0_Pa_sqrt_m": dict(value=6000.0, stderr=50.0, identifiable=True, note="", ci95=[5900.0, 6100.0]),
+           "limiting_crack_speed_m_s": dict(value=None, stderr=None, identifiable=False,
+                                            note="not identifiable: open above", ci95=[0.05, None])}
+    cut = CuttingResult({}, est, 0.01, 3e4, "relaxation")
+    rows = {r["parameter"]: r for r in parameter_records({"cutting": SimpleNamespace(status="done", result=cut)})}
+    assert rows["K_I0_Pa_sqrt_m"]["ci95"] == [5900.0, 6100.0]
+    assert rows["limiting_crack_speed_m_s"]["ci95"] == [0.05, None]
+    assert not rows["limiting_crack_speed_m_s"]["identifiable"]
+
+
+def test_intercept_friction_removal_ignores_the_friction_test():
+    """With friction_removal='intercept' a wrong friction fit changes nothing but the reference slope."""
+    tr = trials(4, n_vel=5)
+    wrong = LuGreParams(coulomb_N_m=3.0, static_N_m=4.0, stribeck_velocity_m_s=2e-3, viscous_Ns_m2=60.0,
+                        bristle_stiffness_N_m2=2e4, bristle_damping_Ns_m2=50.0)
+    a = cutting_force_from_trials(tr, FRICTION, friction_removal="intercept")
+    b = cutting_force_from_trials(tr, wrong, friction_removal="intercept")
+    c = cutting_force_from_trials(tr, None)
+    np.testing.assert_allclose(a.mean_N, b.mean_N, rtol=1e-12)
+    np.testing.assert_allclose(a.mean_N, c.mean_N, rtol=1e-12)
+    assert a.friction_method == "intercept at zero inserted length"
+    assert b.trials[0]["friction_model_N_m"] == pytest.approx(2 * a.trials[0]["friction_model_N_m"], rel=0.05)
+    # subtracting the wrong friction law biases the force
+    d = cutting_force_from_trials(tr, wrong)
+    assert np.all(d.mean_N < a.mean_N - 0.01)
+    with pytest.raises(ParameterError, match="friction_removal"):
+        cutting_force_from_trials(tr, FRICTION, friction_removal="nope")

@@ -10,23 +10,33 @@ whereas :func:`needle_id.model.forces.cutting_force_N` gives the magnitude
 Steady window of a trial: velocity within 5 % of its plateau (median velocity
 of the moving part), tip deeper than the bevel length ``l_b`` plus a margin,
 and the last ``end_margin_m`` of travel left out. The sensor offset is the median
-force before motion. Friction is removed as ``L q_ss(V)`` with ``q_ss`` the
-steady LuGre law of the friction fit; without a friction fit, friction is taken
-as proportional to the inserted length and the cutting force is the intercept at
-``L = 0`` of a straight line fitted to the window.
+force before motion. Friction is taken as proportional to the inserted length:
+by default (``friction_removal="intercept"`` in
+:func:`~needle_id.identify.runners.run_cutting`) the cutting force of a trial is
+the intercept at ``L = 0`` of a straight line fitted to its window, so it does
+not depend on the (single) friction trial; ``"lugre"`` subtracts ``L q_ss(V)``
+with ``q_ss`` the steady LuGre law of the friction fit instead. On seven
+virtual-rig datasets the intercept's per-trial error against the trial's own
+truth was 0.55-0.97 % (sd) against 0.73-1.45 % with the subtraction
+(docs/identification.md, issue 9).
 
 ``V_l`` is constrained above the fastest tested velocity by ``V_l = v_max (1 + e^u)``.
-A parameter is reported **not identifiable** (no number) when its 95 % profile-
-likelihood interval (lmfit ``conf_interval``) is open, its relative standard error
-exceeds 50 % (the covariance is scaled up to the trial-to-trial scatter of the
-per-velocity means when that exceeds the residual scale), or the data have fewer than four distinct velocities (then only
-the velocity-independent apparent K_I0 is given, and V_l and m are not identifiable).
+The fit is least squares on the *relative* residuals of the per-velocity means
+(each trial's own K_I0 scatters its force by a fraction). 95 % intervals are
+F-test profile-likelihood intervals (:mod:`~needle_id.identify.cutting_profile`)
+with the noise of a mean taken from the larger of the residual and the
+trial-to-trial scatter; the covariance (what the final fit propagates) is the
+local one with that noise, widened per coordinate to span the profile interval.
+A parameter is reported **not identifiable** (no number) when its profile is
+open within the plausible range (the interval is then one-sided and the note
+names the bound), its relative standard error exceeds 50 %, or the data have
+fewer than four distinct velocities (then only the velocity-independent
+apparent K_I0 is given, and V_l and m are not identifiable).
 """
 
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -38,6 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..errors import ParameterError
 from ..model.forces import lugre_steady_N_m
 from ..params import LuGreParams
+from .cutting_profile import PLAUSIBLE, ProfileInterval, noise_scale, profile_interval, threshold_sse
 from ._fitresult import (
     FitResult,
     ParameterEstimate,
@@ -148,7 +159,7 @@ def axial_cutting_force_N(velocity_m_s: ArrayLike, K_I0: float, V_l: float, m: f
 # ---- trials -> cutting force per velocity ---------------------------------------------
 
 def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m: float,
-                 end_margin_m: float, min_window_s: float, tolerance: float) -> dict:
+                 end_margin_m: float, min_window_s: float, tolerance: float, subtract: bool) -> dict:
     name = f"cutting trial {tr.label or '?'}"
     t, x, F = _check_series(name, 20, time_s=tr.time_s, position_m=tr.position_m,
                             axial_force_N=tr.axial_force_N)
@@ -186,14 +197,13 @@ def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m:
     dof = max(L.size - 2, 1)
     sxx = float(np.sum((L - L.mean()) ** 2))
     slope_se = float(np.sqrt(np.sum(r_ls**2) / dof / sxx)) if sxx > 0 else math.inf
-    if friction is not None:
-        q_model = lugre_steady_N_m(v[w], friction)
+    q_model = lugre_steady_N_m(v[w], friction) if friction is not None else None
+    q_ref = float(np.mean(q_model)) if q_model is not None else math.nan
+    if subtract and q_model is not None:
         fc = fw - L * q_model
         force, spread = float(np.mean(fc)), float(np.std(fc))
-        q_ref = float(np.mean(q_model))
     else:
         force, spread = float(coef[0]), float(np.std(r_ls))
-        q_ref = math.nan
     return {"label": tr.label, "velocity_setting_m_s": float(tr.velocity_m_s),
             "friction_slope_N_m": float(coef[1]), "friction_slope_se_N_m": slope_se,
             "friction_model_N_m": q_ref,
@@ -205,7 +215,8 @@ def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m:
 def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGreParams | None, *,
                               bevel_length_m: float = DEFAULT_BEVEL_LENGTH_M,
                               end_margin_m: float = 1e-3, min_window_s: float = 0.2,
-                              velocity_tolerance: float = 0.05) -> CuttingData:
+                              velocity_tolerance: float = 0.05,
+                              friction_removal: str = "lugre") -> CuttingData:
     """Axial cutting force per tested velocity from constant-velocity trials.
 
     Parameters
@@ -215,6 +226,11 @@ def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGrePar
     friction : LuGreParams or None
         Friction per unit length from :func:`~needle_id.identify.fit_lugre`; ``None``
         removes friction by the intercept method (module docstring).
+    friction_removal : {"lugre", "intercept"}
+        ``"lugre"``: subtract ``L q_ss(V)`` of ``friction``; ``"intercept"``: each
+        trial's cutting force is the intercept at ``L = 0`` of its own force-length
+        line, independent of the friction test (``friction``, if given, is then only
+        the reference for each trial's ``friction_model_N_m``).
     bevel_length_m : float
         Bevel length ``l_b``; the window starts 0.5 mm deeper.
     end_margin_m : float
@@ -235,8 +251,12 @@ def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGrePar
     """
     if len(trials) == 0:
         raise ParameterError("cutting_force_from_trials: no trials given")
+    if friction_removal not in ("lugre", "intercept"):
+        raise ParameterError(f"cutting_force_from_trials: friction_removal {friction_removal!r} is not "
+                             "'lugre' or 'intercept'")
+    subtract = friction_removal == "lugre" and friction is not None
     rows = [_trial_force(tr, friction, bevel_length_m, end_margin_m, min_window_s,
-                         velocity_tolerance) for tr in trials]
+                         velocity_tolerance, subtract) for tr in trials]
     keys = np.round(np.array([r["velocity_setting_m_s"] for r in rows]) * 1e6).astype(np.int64)
     vel, mean, std, n = [], [], [], []
     for k in np.unique(keys):
@@ -248,7 +268,7 @@ def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGrePar
         n.append(int(f.size))
     return CuttingData(velocity_m_s=np.array(vel), mean_N=np.array(mean), std_N=np.array(std),
                        n_trials=np.array(n), trials=tuple(rows),
-                       friction_method="steady LuGre x inserted length" if friction is not None
+                       friction_method="steady LuGre x inserted length" if subtract
                        else "intercept at zero inserted length")
 
 
@@ -262,8 +282,11 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
                 youngs_modulus_rel_sd: float = 0.0) -> CuttingFit:
     """Fit K_I0, V_l and m of (20)-(22) to the mean axial cutting force per velocity.
 
-    Unweighted least squares on the per-velocity means (the paper's RMSE);
-    standard errors from the scaled covariance, intervals by profile likelihood.
+    Least squares on the relative residuals of the per-velocity means (the
+    reported RMSE is the absolute one, the paper's); standard errors from the
+    covariance scaled to the larger of the residual and the trial scatter and
+    widened to the profile intervals; 95 % intervals by F-test profile
+    likelihood (open ones one-sided, the parameter flagged; module docstring).
     ``youngs_modulus_rel_sd``: relative sd of E (e.g. from the relaxation fits).
     The force depends on K_I0^2 / E only, so E's uncertainty adds
     ``K_I0 sd_E / 2`` to K_I0's standard error and widens its interval
@@ -311,13 +334,16 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
     def kid2(vl: float, m: float) -> NDArray:
         return 1.0 / (1.0 - (V / vl) ** m) ** 2
 
+    # relative residuals: each trial's own K_I0 scatters its force by a constant fraction
+    # (F ~ K_I0^2), so the noise of a mean is relative, not absolute (issue 9)
+    w = 1.0 / Fm
     # start: grid over (V_l, m) with K_I0 in closed form
     best = (math.inf, 0.0, 0.0, 0.0)
     for vl in vmax * (1.0 + np.geomspace(1e-2, 1e2, 41)):
         for m in np.linspace(0.3, 4.0, 38):
-            h = scale * kid2(vl, m)
-            k2 = float(h @ Fm / (h @ h))
-            sse = float(np.sum((k2 * h - Fm) ** 2))
+            h = scale * kid2(vl, m) * w
+            k2 = float(np.sum(h) / (h @ h))
+            sse = float(np.sum((k2 * h - 1.0) ** 2))
             if sse < best[0]:
                 best = (sse, math.sqrt(k2), vl, m)
     pars = lmfit.Parameters()
@@ -327,64 +353,92 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
 
     def res(p: lmfit.Parameters) -> NDArray:
         vl = vmax * (1.0 + math.exp(p["u"].value))
-        return scale * p["K_I0_Pa_sqrt_m"].value**2 * kid2(vl, p["crack_exponent_m"].value) - Fm
+        return (scale * p["K_I0_Pa_sqrt_m"].value**2 * kid2(vl, p["crack_exponent_m"].value) - Fm) * w
 
     mini = lmfit.Minimizer(res, pars)
     r = mini.minimize(method="leastsq")
     k0, u, m = (r.params[n].value for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m"))
     vl = vmax * (1.0 + math.exp(u))
-    rmse = float(np.sqrt(np.mean(r.residual**2)))
+    rmse = float(np.sqrt(np.mean((r.residual / w) ** 2)))
     # covariance in physical parameters: J = d(K, V_l, m)/d(K, u, m)
     order = [r.var_names.index(n) for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m")]
+    x_hat = np.array([k0, u, m])
+    sse = float(np.sum(r.residual**2))
+    # the residual scale has only n - 3 degrees of freedom: never let it claim less noise
+    # than the trial-to-trial scatter of the per-velocity means shows
+    s2, dof, noise_src = noise_scale(sse, int(V.size), np.asarray(data.std_N, float) * w, data.n_trials)
+    thr = threshold_sse(s2, dof)
+    tq = math.sqrt(thr / s2) if s2 > 0 else 1.96
     cov = cov_int = None
-    if r.covar is not None:
-        cov_int = np.asarray(r.covar[np.ix_(order, order)], float)
-        # the residual scale has only n - 3 degrees of freedom: never let it claim less noise
-        # than the trial-to-trial scatter of the per-velocity means shows
-        sd, nt = np.asarray(data.std_N, float), np.asarray(data.n_trials, float)
-        ok_sd = np.isfinite(sd) & (nt > 1)
-        if ok_sd.any() and r.redchi > 0:
-            noise = float(np.mean(sd[ok_sd] ** 2 / nt[ok_sd]))
-            cov_int = cov_int * max(1.0, noise / float(r.redchi))
+    if r.covar is not None and r.redchi > 0:
+        cov_int = np.asarray(r.covar[np.ix_(order, order)], float) * (s2 / float(r.redchi))
+
+    def res_x(x: NDArray) -> NDArray:
+        vl_x = vmax * (1.0 + math.exp(min(float(x[1]), 700.0)))
+        return (scale * x[0] ** 2 * kid2(vl_x, float(x[2])) - Fm) * w
+
+    u_top = math.log(PLAUSIBLE["limiting_crack_speed_m_s"][1] / vmax - 1.0) \
+        if PLAUSIBLE["limiting_crack_speed_m_s"][1] > 2 * vmax else 30.0
+    limits = [(0.0, 100.0 * k0), (-30.0, min(u_top, 30.0)), PLAUSIBLE["crack_exponent_m"]]
+    bounds = (np.array([0.0, -30.0, 0.05]), np.array([np.inf, 30.0, 20.0]))
+    prof: list[ProfileInterval | None] = [None, None, None]
+    if s2 > 0:
+        for j in range(3):
+            se_j = math.sqrt(cov_int[j, j]) if cov_int is not None and cov_int[j, j] > 0 else math.nan
+            try:
+                prof[j] = profile_interval(res_x, x_hat, j, se_j, bounds, limits[j], thr)
+            except (ValueError, RuntimeError) as exc:
+                notes.append(f"profile likelihood of coordinate {j} failed: {type(exc).__name__}: {exc}")
+    notes.append(f"95 % intervals: F-test profile likelihood (t = {tq:.3g}) with the noise of a mean "
+                 f"from the {noise_src} ({dof:.0f} degrees of freedom)")
+    if cov_int is not None:
+        # a curved ridge: widen the linear covariance (correlations kept) so that it spans the
+        # closed profile intervals; this is the covariance the final fit propagates
+        widen = np.ones(3)
+        for j, pj in enumerate(prof):
+            if pj is None or cov_int[j, j] <= 0:
+                continue
+            half = [abs(e - x_hat[j]) for e, o in ((pj.low, pj.open_low), (pj.high, pj.open_high)) if not o]
+            if half:
+                widen[j] = max(1.0, max(half) / (tq * math.sqrt(cov_int[j, j])))
+        cov_int = cov_int * np.outer(widen, widen)
         J = np.diag([1.0, vmax * math.exp(u), 1.0])
         cov = J @ cov_int @ J.T
-    ci: dict = {}
-    ci_msg = ""
-    if cov is not None and V.size > 3:
-        try:
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                ci = lmfit.conf_interval(mini, r, sigmas=[2], maxiter=60)
-            if caught:
-                ci_msg = "; ".join(sorted({str(w.message).split(" with")[0] for w in caught}))
-        except Exception as exc:  # noqa: BLE001 - lmfit raises assorted errors on flat profiles
-            ci_msg = f"profile likelihood failed: {type(exc).__name__}: {exc}"
-    if ci_msg:
-        notes.append(f"conf_interval: {ci_msg}")
-    if cov is None:
+    else:
         notes.append("covariance not available (singular Jacobian): stderr unknown")
-    to_phys = {"K_I0_Pa_sqrt_m": lambda z: z, "crack_exponent_m": lambda z: z,
-               "u": lambda z: vmax * (1.0 + math.exp(min(z, 700.0))) if math.isfinite(z) else
-               (math.inf if z > 0 else vmax)}
+
+    def phys_u(z: float) -> float:
+        return vmax * (1.0 + math.exp(min(z, 700.0)))
+    to_phys = (lambda z: z, phys_u, lambda z: z)
+    limit_txt = (None, f"V_l = {PLAUSIBLE['limiting_crack_speed_m_s'][1]:g} m/s",
+                 f"m = {PLAUSIBLE['crack_exponent_m'][0]:g}..{PLAUSIBLE['crack_exponent_m'][1]:g}")
     params = []
-    for j, (name, iname, val) in enumerate((("K_I0_Pa_sqrt_m", "K_I0_Pa_sqrt_m", k0),
-                                            ("limiting_crack_speed_m_s", "u", vl),
-                                            ("crack_exponent_m", "crack_exponent_m", m))):
+    for j, (name, val) in enumerate((("K_I0_Pa_sqrt_m", k0), ("limiting_crack_speed_m_s", vl),
+                                     ("crack_exponent_m", m))):
         se = float(math.sqrt(cov[j, j])) if cov is not None and cov[j, j] >= 0 else None
         lo = hi = None
-        if iname in ci:
-            lo, hi = (to_phys[iname](float(c[1])) for c in (ci[iname][0], ci[iname][-1]))
         reasons = []
+        pj = prof[j]
+        if pj is not None:
+            lo, hi = to_phys[j](pj.low), to_phys[j](pj.high)
+            if pj.open_low:
+                lo = 0.0 if j != 1 else vmax      # K_I0, m > 0; V_l > the fastest velocity
+            if pj.open_high:
+                hi = math.inf
+            if pj.open_low or pj.open_high:
+                side = ("above" if pj.open_high else "") + (" and " if pj.open_low and pj.open_high else "") \
+                    + ("below" if pj.open_low else "")
+                short = ("K_I0", "V_l", "m")[j]
+                bound = (f"{short} > {lo:.3g}" if pj.open_high and not pj.open_low else
+                         f"{short} < {hi:.3g}" if pj.open_low and not pj.open_high else "no bound")
+                reasons.append(f"95 % profile-likelihood interval open {side} within the plausible range"
+                               f"{' (' + limit_txt[j] + ')' if limit_txt[j] else ''}: one-sided, {bound}")
+        else:
+            reasons.append("no profile-likelihood interval")
         if se is None or not math.isfinite(se):
             reasons.append("no standard error")
         elif 2 * se > abs(val):
             reasons.append(f"relative stderr {100 * se / abs(val):.0f} % > 50 %")
-        p_int = r.params[iname]
-        if iname in ci and (not math.isfinite(float(ci[iname][0][1])) or
-                            not math.isfinite(float(ci[iname][-1][1])) or
-                            any(abs(float(c[1]) - b) < 1e-6 * max(1.0, abs(b))
-                                for c in (ci[iname][0], ci[iname][-1]) for b in (p_int.min, p_int.max))):
-            reasons.append("95 % profile-likelihood interval reaches a bound")
         ok = not reasons
         params.append(ParameterEstimate(
             name, float(val) if ok else None, se if ok else None, _UNITS[name],

@@ -167,7 +167,8 @@ def run_friction(dataset: Dataset, out_dir: str | os.PathLike | None = None) -> 
 def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,
                 friction: LuGreParams | FrictionFit | None = None,
                 youngs_modulus_Pa: float | None = None,
-                youngs_modulus_rel_sd: float | None = None) -> CuttingFit:
+                youngs_modulus_rel_sd: float | None = None,
+                friction_removal: str = "intercept") -> CuttingFit:
     """Cutting force per velocity and the fracture-model fit of the ``cutting`` experiments.
 
     E comes from the manifest's ``[phantom] youngs_modulus_Pa``; when the manifest
@@ -176,6 +177,13 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,
     ``youngs_modulus_rel_sd`` (with the relaxation E; see
     :func:`relaxation_modulus_rel_sd`) widens K_I0's standard error and interval
     by E's uncertainty; it does not touch the fitted force.
+
+    ``friction_removal="intercept"`` (default, issue 9): each trial's cutting force is
+    the intercept at zero inserted length of its own force-length line, so the single
+    friction trial's error (and the trial-to-trial friction scatter) does not enter the
+    cutting force; ``friction`` is then the reference of each trial's friction slope
+    (:func:`~needle_id.identify.trial_friction.friction_between_trials`). ``"lugre"``
+    subtracts ``L q_ss(V)`` of ``friction`` instead (docs/identification.md compares them).
     """
     stage = "cutting identification"
     exps = _experiments(dataset, "cutting", stage)
@@ -195,7 +203,8 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,
         trials.append(CuttingTrial(t, x, f, 1e-3 * float(s["velocity_mm_s"]), label=e.id,
                                    needle_length_m=1e-3 * float(s.get("needle_length_mm", np.inf))))
     try:
-        data = cutting_force_from_trials(trials, fr, bevel_length_m=needle.bevel_length_m)
+        data = cutting_force_from_trials(trials, fr, bevel_length_m=needle.bevel_length_m,
+                                         friction_removal=friction_removal)
         fit = fit_cutting(data, float(ph["youngs_modulus_Pa"]), float(ph.get("poisson_ratio") or 0.49),
                           needle.effective_cutting_width_m, needle.bevel_angle_deg,
                           youngs_modulus_rel_sd=e_rel_sd)

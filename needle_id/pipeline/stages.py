@@ -106,7 +106,10 @@ def _cutting(ds: Dataset):
         fit = run_cutting(ds, ctx.out_dir / "report", friction=fr, youngs_modulus_Pa=e_fb,
                           youngs_modulus_rel_sd=getattr(ctx.upstream["relaxation"], "E_long_time_rel_sd", None))
         e_used = float(ds.phantom.get("youngs_modulus_Pa") or e_fb)
-        est = {p.name: dict(value=p.value, stderr=p.stderr, identifiable=p.identifiable, note=p.note)
+        # ci95: the profile interval (issue 9); an open end is None (the note names the bound)
+        est = {p.name: dict(value=p.value, stderr=p.stderr, identifiable=p.identifiable, note=p.note,
+                            ci95=[None if c is None or not math.isfinite(c) else float(c)
+                                  for c in (p.ci95 or (None, None))])
                for p in fit.parameters}
         cov = fit.covariance_internal
         return CuttingResult(dict(fit.best_fit), est, fit.rmse, e_used,

@@ -45,6 +45,18 @@ def ci95(interval: Any) -> list[float] | None:
     return [float(lo), float(hi)] if ok else None
 
 
+def _interval_text(ci: Any) -> str:
+    """A 95 % interval for the tables: ``[lo, hi]``, ``> lo`` / ``< hi`` when one end is open."""
+    if not ci or all(c is None for c in ci):
+        return ""
+    lo, hi = ci
+    if hi is None:
+        return f"> {lo:.4g}"
+    if lo is None:
+        return f"< {hi:.4g}"
+    return f"[{lo:.4g}, {hi:.4g}]"
+
+
 def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
     """Every identified parameter: value, stderr, interval, unit and how it was obtained."""
     recs: list[dict] = []
@@ -83,7 +95,9 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
                 note = "; ".join(x for x in (note, "weakly determined by the cutting velocities"
                                              + (f" (corr(V_l, m) = {corr:.2f})" if corr is not None else "")
                                              + ": see the experiment-design advice") if x)
-            recs.append(dict(parameter=k, value=e["value"], stderr=e["stderr"], ci95=None,
+            ci = e.get("ci95")
+            ci = None if not ci or all(c is None for c in ci) else [ci[0], ci[1]]
+            recs.append(dict(parameter=k, value=e["value"], stderr=e["stderr"], ci95=ci,
                              unit={"K_I0_Pa_sqrt_m": "Pa sqrt(m)", "limiting_crack_speed_m_s": "m/s"}.get(k, "-"),
                              identifiable=e["identifiable"], note=note,
                              obtained="fracture model (20)-(22) fitted to the axial cutting force per velocity"))
@@ -248,8 +262,9 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
            "## Table III (tip deflection per condition)", "", to_markdown(t3) if len(t3) else "not available\n",
            "## Table IV (kinematic bicycle model per condition)", "", to_markdown(t4) if len(t4) else "not available\n",
            "## Base forces (RMSE per condition, N and N m)", "", to_markdown(bf) if len(bf) else "not available\n",
-           "## All parameters", "", to_markdown(pd.DataFrame(recs).reindex(
-               columns=["parameter", "value", "stderr", "unit", "identifiable", "note", "obtained"]).fillna(
+           "## All parameters", "", to_markdown(pd.DataFrame([dict(r, ci95=_interval_text(r.get("ci95")))
+                                                               for r in recs]).reindex(
+               columns=["parameter", "value", "stderr", "ci95", "unit", "identifiable", "note", "obtained"]).fillna(
                {"note": ""})) if recs else "",
            "## Stages", "", to_markdown(status), "## Figures", ""]
     md += [f"### {t}\n\n![{t}](figures/{p.name})\n" for t, p in copied]
