@@ -279,3 +279,23 @@ def test_intercept_friction_removal_ignores_the_friction_test():
     assert np.all(d.mean_N < a.mean_N - 0.01)
     with pytest.raises(ParameterError, match="friction_removal"):
         cutting_force_from_trials(tr, FRICTION, friction_removal="nope")
+
+
+def test_profile_interval_is_open_at_a_limit_the_estimate_already_passes():
+    """An estimate outside the plausible range gives an open end there, not an end below the estimate."""
+    from needle_id.identify.cutting_profile import profile_interval
+
+    x = np.linspace(0.0, 1.0, 8)
+    y = 2.0 + 3.0 * x
+
+    def res(p):
+        return p[0] + p[1] * x - y
+    pi = profile_interval(res, np.array([2.0, 3.0]), 1, 0.1, (np.array([-10.0, -10.0]), np.array([10.0, 10.0])),
+                          (0.0, 2.5), threshold=0.01)
+    assert pi.open_high and pi.high == 3.0 and not pi.open_low and pi.low < 3.0
+    # linear model: the profile interval is the exact +- sqrt(threshold / Sxx') half-width
+    pi = profile_interval(res, np.array([2.0, 3.0]), 1, 0.1, (np.array([-10.0, -10.0]), np.array([10.0, 10.0])),
+                          (-10.0, 10.0), threshold=0.01)
+    sxx = float(np.sum((x - x.mean()) ** 2))
+    assert pi.high - 3.0 == pytest.approx(math.sqrt(0.01 / sxx), rel=1e-3)
+    assert 3.0 - pi.low == pytest.approx(math.sqrt(0.01 / sxx), rel=1e-3)

@@ -106,6 +106,8 @@ def profile_interval(residual: Callable[[NDArray], NDArray], x_hat: NDArray, j: 
         start["x"] = best.x
         return 2.0 * float(best.cost) - sse0 - threshold
 
+    # an estimate beyond a plausible limit: the profile is open on that side
+    limits = (min(float(limits[0]), float(x_hat[j])), max(float(limits[1]), float(x_hat[j])))
     ends, opened = [], []
     step = abs(step) if math.isfinite(step) and step > 0 else 0.1 * max(abs(x_hat[j]), 1.0)
     for sign, limit in ((-1.0, limits[0]), (1.0, limits[1])):
