@@ -99,6 +99,32 @@ def test_clearance_step_convergence(setup):
     assert abs(adaptive - fine) < 1e-3
 
 
+def test_clearance_base_forces_converge_and_recover_the_linear_template(setup):
+    """The base forces of the dead band: c -> 0 gives the linear template's, and they converge under step
+    refinement also where the active set does not settle in a step (an edge node flipping in and out of
+    contact at the onset of contact; re-evaluating the dead band at the step end there gave spikes of
+    250-1350 N at the 0.2-0.4 mm steps for a 20 um clearance, against a true |Fy| of 0.02 N)."""
+    needle, tis, _ = setup
+    prof = InsertionProfile.constant_velocity(0.01, 0.06)
+
+    def run(step_m, **kw):
+        return simulate(needle, tis, prof, template=template_preset(), options=ModelOptions(**kw),
+                        solver=SolverSettings(stepping="fixed", step_m=step_m))
+
+    lin, near0 = run(2e-4), run(2e-4, template_clearance_m=1e-12)
+    assert np.max(np.abs(near0.Fy_N - lin.Fy_N)) < 1e-5          # quadrature of the dead band vs the table
+    assert np.max(np.abs(near0.Mz_Nm - lin.Mz_Nm)) < 1e-7
+    fine = run(5e-5, template_clearance_m=2e-5)
+    err = {}
+    for step in (4e-4, 2e-4):
+        r = run(step, template_clearance_m=2e-5)
+        err[step] = (np.max(np.abs(r.Fy_N - np.interp(r.depth_m, fine.depth_m, fine.Fy_N))),
+                     np.max(np.abs(r.Mz_Nm - np.interp(r.depth_m, fine.depth_m, fine.Mz_Nm))))
+    # measured: 0.071 / 0.019 N and 3.8e-3 / 1.0e-3 N m, at a few nodes in 3-14 mm (the contact onset)
+    assert err[4e-4][0] < 0.1 and err[4e-4][1] < 5e-3, err
+    assert err[2e-4][0] < 0.5 * err[4e-4][0] and err[2e-4][1] < 0.5 * err[4e-4][1], err
+
+
 # ---- torsion lag ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("stepping", STEPPINGS)

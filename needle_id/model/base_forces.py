@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .kernel_util import herm2, mode_values
+from .kernel_util import herm2
 
 __all__ = ["base_forces"]
 
@@ -24,12 +24,15 @@ def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, 
     ``tabs`` = (a0, da0, a1, da1, step), ``tmpl`` = (on, K_t / l_t, d_t, l_t),
     ``par`` = (l, K_s, C_s, material, rho A, carrier mass, gravity),
     ``bext`` = (clearance on, clearance, dead-band nodes, weights, tissue variation on,
-    g, d_l, r, weighted tables) of the model extensions (P0, P1 then hold the
-    stiffness-weighted path moments).
+    g, d_l, r, weighted tables, dead-band template force and moment per node) of the
+    model extensions (P0, P1 then hold the stiffness-weighted path moments).  The
+    dead-band template's load is the one the kernel applied in the step
+    (:func:`~needle_id.model.kernel_template.deadband_load`): re-evaluating the dead band
+    at the step-end state gave spikes of 10-2000 N where the active set had not settled
+    (the template's stiffness times a few um).
     """
-    clear_on, clr, tqx, tqw, tis_on, grad, dlay, rlay, wtabs = bext
+    clear_on, _clr, _tqx, _tqw, tis_on, grad, dlay, rlay, wtabs, tload_y, tload_m = bext
     tB, tdB, tb0, tdb0, tb1, tdb1, wstep = wtabs
-    wv = np.zeros(phi.shape[1])
     k0 = np.zeros(phi.shape[1])
     k1 = np.zeros(phi.shape[1])
     beta, b, gam, kap, gm1 = shape
@@ -110,17 +113,8 @@ def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, 
         templ_y = 0.0
         templ_m = 0.0
         if has_t and clear_on:
-            lo = min(max(l - x - dist_t - len_t, 0.0), l)
-            hi = min(max(l - x - dist_t, 0.0), l)
-            for q in range(tqx.shape[0]):
-                xq = lo + (hi - lo) * tqx[q]
-                mode_values(shape, xq, wv)
-                wq = 0.0
-                for i in range(n):
-                    wq += wv[i] * phi[k, i]
-                dev = wq - clr if wq > clr else (wq + clr if wq < -clr else 0.0)
-                templ_y -= kdist * (hi - lo) * tqw[q] * dev
-                templ_m -= kdist * (hi - lo) * tqw[q] * xq * dev
+            templ_y = tload_y[k]
+            templ_m = tload_m[k]
         elif has_t:
             lo = min(max(l - x - dist_t - len_t, 0.0), l)
             hi = min(max(l - x - dist_t, 0.0), l)

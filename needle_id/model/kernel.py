@@ -78,14 +78,14 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
     cap = grid.shape[0] if not adaptive else 256
     T_out = np.zeros(cap)
     S_out = np.zeros((cap, ns))
-    P_out = np.zeros((cap, 5))
+    P_out = np.zeros((cap, 7))
     pcap = cap + 2
     pd = np.zeros(pcap)
     pv = np.zeros(pcap)
     npath = np.int64(0)     # not Literal[int](0): one compiled signature of step, not two
     S = np.zeros(ns)
-    node = np.zeros(8)
-    node2 = np.zeros(8)
+    node = np.zeros(10)
+    node2 = np.zeros(10)
     mq = np.zeros(6)
     z2 = np.zeros((2, n, n))
     ws = (z2.copy(), z2.copy(), z2.copy(), z2.copy(), z2.copy(), np.zeros((2, 2, n, n)),
@@ -132,7 +132,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
             S[:] = Snew
             T_out[nout] = grid[k + 1]
             S_out[nout] = S
-            P_out[nout] = node[3:8]
+            P_out[nout] = node[3:10]
             nout += 1
         return T_out, S_out, P_out, pd[:npath], pv[:npath], itmax, itsum, solves, rejected, failed
     Sb = np.zeros(ns)
@@ -191,7 +191,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
                 P_out = _grow2(P_out, cap)
             T_out[nout] = t_mid
             S_out[nout] = S1
-            P_out[nout] = node[3:8]
+            P_out[nout] = node[3:10]
             nout += 1
             if node2[0] != 0.0:
                 pd[npath] = node2[1]
@@ -200,7 +200,7 @@ def run_kernel(mats, tabs, mot, tmpl, xi, wq, par, grid, events, adaptive, tol_e
             t = t_ev if hit else t + hh
             T_out[nout] = t
             S_out[nout] = S2
-            P_out[nout] = node2[3:8]
+            P_out[nout] = node2[3:10]
             nout += 1
             S[:] = S2
             fac = 4.0 if ratio < 1e-8 else min(4.0, 0.9 * ratio ** -0.25)

@@ -22,7 +22,7 @@ from .kernel_motion import motion
 from .kernel_path import path_stage, sls_path_moments
 from .kernel_sls import sls_stage_terms, sls_table_views, sls_update, sls_wviews
 from .kernel_springs import base_angle_force, stiffening_linearise, stiffening_nodes, tissue_stiffness
-from .kernel_template import deadband_linearise, deadband_nodes, template_stiffness
+from .kernel_template import deadband_linearise, deadband_load, deadband_nodes, template_stiffness
 from .kernel_util import RADAU_A, RADAU_C, herm, herm2, herm_rect, mode_values, solve
 
 __all__ = ["step", "state_size", "motion", "herm", "herm2", "mode_values"]
@@ -301,6 +301,15 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
     node[2] = W2
     for c in range(5):
         node[3 + c] = ms[1, c]
+    if dead:
+        # the dead-band template's force and moment on the needle as this step applied them (the active set
+        # of the last solve, at the step-end state): the base forces take these, not the dead-band law
+        # re-evaluated at the end state, which differs where the set did not settle within the passes
+        # (an edge node flipping in and out of contact: times the template's stiffness a spike of 10-1000 N)
+        node[8], node[9] = deadband_load(Wt, wtq, clr, Phi, chi, length, ms[1, 0], dist_t, len_t, tqx)
+    else:
+        node[8] = 0.0
+        node[9] = 0.0
     return it + 1
 
 

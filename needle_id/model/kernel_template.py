@@ -7,7 +7,8 @@ its stiffness matrix is a difference of the Galerkin table ``A``
 ``template_clearance``) the spring acts only where ``|w| > c``: the span's
 Gauss nodes and weights are set per stage (:func:`deadband_nodes`) and the
 active set and linear law are updated at every pass of the stage iteration
-(:func:`deadband_linearise`).
+(:func:`deadband_linearise`).  The load the step applied (that set, at the
+step-end state) is passed on to the base forces (:func:`deadband_load`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from numba import njit
 
 from .kernel_util import herm, mode_values
 
-__all__ = ["template_span", "template_stiffness", "deadband_nodes", "deadband_linearise"]
+__all__ = ["template_span", "template_stiffness", "deadband_nodes", "deadband_linearise", "deadband_load"]
 
 
 @njit(cache=True, inline="always")
@@ -77,3 +78,27 @@ def deadband_linearise(Wt, wtq, clr, Phi, chi, dK, dF):
                     for j in range(n):
                         dK[s, i, j] += wi * Wt[s, q, j]
     return set_changed
+
+
+@njit(cache=True, inline="always")
+def deadband_load(Wt, wtq, clr, Phi, chi, length, Xst, dist_t, len_t, tqx):
+    """Lateral force and moment about the base of the dead-band template on the needle, stage 2.
+
+    With the active set ``chi`` the stage system was solved with (not re-evaluated from
+    ``Phi``): ``-sum_q w_q (w(x_q) - c chi_q)`` over the active nodes, and the same times ``x_q``.
+    """
+    lo, hi = template_span(length, Xst, dist_t, len_t)
+    n = Phi.shape[1]
+    fy = 0.0
+    mz = 0.0
+    for q in range(Wt.shape[1]):
+        sg = chi[1, q]
+        if sg != 1.0 and sg != -1.0:
+            continue
+        wv = 0.0
+        for i in range(n):
+            wv += Wt[1, q, i] * Phi[1, i]
+        dev = wv - clr * sg
+        fy -= wtq[1, q] * dev
+        mz -= wtq[1, q] * (lo + (hi - lo) * tqx[q]) * dev
+    return fy, mz

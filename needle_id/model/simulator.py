@@ -337,6 +337,11 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
         tmpl_b = (True, template.distributed_stiffness_N_m2, template.distance_m, template.length_m)
     else:
         tmpl_b = (False, 0.0, 0.0, 0.0)
+    if bext[0]:
+        # the dead-band template's load as the kernel applied it (kernel_template.deadband_load)
+        bext = (*bext, pres[:, 5].copy(), pres[:, 6].copy())
+    else:
+        bext = (*bext, np.zeros(1), np.zeros(1))
     w_tip, psi, friction, Fx, Fy, Mz = base_forces(
         X, V_n, acc_n, phi, dphi, ddphi, P0, P1, Fxi_n, Feta_n, qf_n, dWl, shape, btabs, tmpl_b,
         (l, tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2, opts.damping_frame == "material",
