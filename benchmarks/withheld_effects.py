@@ -137,6 +137,11 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
         d = run_diagnosis(spec, values, bounds, meas, roles, effects or implemented_effects(), workers=workers,
                           name=case.name, n_second=n_second, streams=series if streams else ())
     a = d.attribution
+    if os.environ.get("NEEDLE_ID_WITHHELD_DUMP"):  # development: every candidate's fit, to rescore offline
+        import pickle
+        dump = Path(os.environ["NEEDLE_ID_WITHHELD_DUMP"]) / f"{case.name}.pkl"
+        dump.parent.mkdir(parents=True, exist_ok=True)
+        dump.write_bytes(pickle.dumps(dict(attribution=a, measurements=meas, roles=roles, series=series)))
     ranked = [c.name for c in a.singles if c.status == "ok"]
     # some stream's held-out base RMSE beyond its pooled repeat spread (the diagnosis' "gap" in its own words)
     excess = {"deflection": a.base.heldout_rmse_m / a.noise_floor_m}
@@ -174,7 +179,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                 best_pair=a.best_pair, gap_mm=1e3 * a.heldout_gap_m, floor_mm=1e3 * a.noise_floor_m,
                 closed_pct=max(closed.values()) if closed else None,
                 first_closed_pct=100 * a.stats[ranked[0]]["gap_closed"] if ranked else None,
-                stats={n: {k: a.stats[n].get(k) for k in ("lr_p", "replicate_p", "replicate_t2", "delta_bic", "gap_closed", "joint_gap_closed",
+                stats={n: {k: a.stats[n].get(k) for k in ("p", "lr_p", "replicate_p", "heldout_p", "replicate_t2", "delta_bic", "gap_closed", "joint_gap_closed",
                                                            "closed_stream", "stream_gaps", "reason")}
                        for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},

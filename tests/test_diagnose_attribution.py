@@ -119,3 +119,30 @@ def test_failing_candidate_and_missing_holdout_are_reported_others_still_run():
                        [CATALOGUE["camera_scale"]], workers=1)
     assert d2.attribution is None and d2.howfar is None
     assert "no held-out insertions" in d2.summary and len(d2.gaps) == len(meas)
+
+
+def _wiggle_observe(values, velocity_m_s, curve):
+    # a measurement effect whose misfit has many local minima away from its null (a = 0: the identity)
+    a = float(values["wiggle"])
+    return curve[0], curve[1] + 1e-4 * np.sin(a * curve[0] / 1e-3)
+
+
+def test_flat_null_candidate_is_refitted_from_a_start_off_the_base_optimum():
+    """Deflection-only scoring, start off the optimum (the tissue preset; truth K_s x1.15, C_s x0.9).
+
+    refit only *evaluates* a candidate whose null is flat (it is the base model there) and refits it from
+    its second start; the better of the two is kept.  That is right only when the start is the base optimum:
+    before attribute always refitted the base first, a candidate whose second start fits worse came back
+    with the unrefitted start, worse than the (refitted) base model it nests.
+    """
+    from needle_id.diagnose.attribution import attribute
+
+    spec, values, bounds, meas, roles = synth({}, seed=3)
+    wiggle = Effect("wiggle", "test", "w + 0.1 mm sin(a d / 1 mm)",
+                    (EffectParameter("wiggle", "1", (0.0, 60.0), 0.0, "frequency", 1.0, second_start=50.0),),
+                    "", observe=_wiggle_observe)
+    a = attribute(spec, [wiggle], meas, roles, values, bounds, workers=1)
+    c = a.get("wiggle")
+    assert c.status == "ok"
+    assert c.values["stiffness_Ks_N_m2"] != values["stiffness_Ks_N_m2"]
+    assert c.rss_m2 <= a.base.rss_m2 * (1 + 1e-9), (c.rss_m2, a.base.rss_m2, c.values)

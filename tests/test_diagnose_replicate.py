@@ -4,7 +4,9 @@ Pure-noise synthetic data: the base model is right, every repeat carries white n
 smooth random bend (the per-insertion tissue scatter of the rig), and the candidate adds a
 smooth regressor that is not in the truth.  The known-variance likelihood-ratio test with
 AR(1) n_eff (the joint score's) rejects far above its level there; the replicate test must
-stay near it, and still find a candidate that is in the truth.
+stay near it, and still find a candidate that is in the truth.  The same holds for the
+held-out test (the candidate's prediction change on held-out conditions against their own
+repeats) and for the decision rule's Fisher combination of the two.
 """
 
 from __future__ import annotations
@@ -13,18 +15,19 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from needle_id.diagnose.replicate import Block, replicate_test
+from needle_id.diagnose.replicate import Block, combined_p, heldout_test, replicate_test
 from needle_id.diagnose.structure import effective_sample_size
 from needle_id.errors import ParameterError
 
 X = np.linspace(0.0, 1.0, 97)
 N_COND, N_REP = 6, 3
+N_HELD = 4      # held-out conditions (the harness: 6 calibration, 4 held out, 3 repeats)
 
 
-def _dataset(rng: np.random.Generator, effect: float = 0.0):
+def _dataset(rng: np.random.Generator, effect: float = 0.0, n_cond: int = N_COND, first: int = 0):
     """Per condition: base regressor, mean curve and repeats (truth: base 1.0 x c, plus ``effect`` x^2)."""
     out = []
-    for c in range(N_COND):
+    for c in range(first, first + n_cond):
         x0 = (1 + 0.3 * c) * X ** 1.5
         truth = x0 + effect * X ** 2
         reps = truth + rng.normal(0, 0.1, (N_REP, 1)) * X ** 2 + rng.normal(0, 0.1, (N_REP, 1)) * X \
@@ -51,6 +54,38 @@ def _p_values(data):
     n_eff = sum(effective_sample_size(r) for r in r0)
     lr = n_eff / r0.size * (np.sum(r0 ** 2) - np.sum(r1 ** 2)) / sig2
     return p_rep, float(stats.chi2.sf(lr, 1))
+
+
+def _decision_p(rng: np.random.Generator, effect: float = 0.0):
+    """(calibration replicate p, held-out p, combined p) of the x^2 candidate on one synthetic dataset."""
+    cal, held = _dataset(rng, effect), _dataset(rng, effect, N_HELD, first=N_COND)
+    y = np.concatenate([r.mean(axis=0) for _, r in cal])
+    a0 = np.concatenate([x0 for x0, _ in cal])[:, None]
+    a1 = np.hstack([a0, np.tile(X ** 2, N_COND)[:, None]])
+    b0, b1 = np.linalg.lstsq(a0, y, rcond=None)[0], np.linalg.lstsq(a1, y, rcond=None)[0]
+    r0, r1 = (y - a0 @ b0).reshape(N_COND, -1), (y - a1 @ b1).reshape(N_COND, -1)
+    blocks = [[Block(1.0, r0[c], r0[c] - r1[c], rep - rep.mean(axis=0))] for c, (_, rep) in enumerate(cal)]
+    p_cal = replicate_test(blocks, 1).p
+    hb = []
+    for x0, rep in held:
+        p0, p1 = b0[0] * x0, b1[0] * x0 + b1[1] * X ** 2
+        hb.append([Block(1.0, rep.mean(axis=0) - p0, p1 - p0, rep - rep.mean(axis=0))])
+    p_ho = heldout_test(hb).p
+    return p_cal, p_ho, combined_p(p_cal, p_ho)
+
+
+def test_decision_rule_level_and_power_on_smooth_repeat_noise():
+    rng = np.random.default_rng(13)
+    p = np.array([_decision_p(rng) for _ in range(400)])
+    # binomial sd over 400 trials: 1.1 % at 5 %, 0.5 % at 1 %; the held-out test is one-sided
+    # measured over 2000 trials: held out 7.8 %, combined 5.4 % at 5 %; combined 1.4 % at 1 % (Satterthwaite dof on
+    # 4 x 2 repeat dof, and a candidate that corrects the base fit's own scale error does predict better)
+    assert 0.02 <= np.mean(p[:, 1] < 0.05) <= 0.10, np.mean(p[:, 1] < 0.05)
+    assert 0.02 <= np.mean(p[:, 2] < 0.05) <= 0.085, np.mean(p[:, 2] < 0.05)
+    assert np.mean(p[:, 2] < 0.01) <= 0.025, np.mean(p[:, 2] < 0.01)
+    rng = np.random.default_rng(14)
+    pe = np.array([_decision_p(rng, effect=0.5) for _ in range(100)])
+    assert np.mean(pe[:, 2] < 0.01) > 0.9, np.mean(pe[:, 2] < 0.01)
 
 
 def test_false_positive_rate_near_nominal_on_smooth_repeat_noise():

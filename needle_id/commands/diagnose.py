@@ -43,7 +43,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
         for _, r in rank.iterrows():
             print(f"  {r.candidate:<40s} held-out RMSE {r.heldout_rmse_mm:7.3f} mm"
                   + ("" if r.candidate == "base" else
-                     f"  gap closed {r.gap_closed_pct:5.1f} %  p={r.lr_p:.2g}  dBIC={r.delta_bic:+.1f}"
+                     f"  gap closed {r.gap_closed_pct:5.1f} %  p={r.p:.2g}  dBIC={r.delta_bic:+.1f}"
                      f"  {'SIGNIFICANT' if r.significant else ''}"))
     print(f"\ndiagnosis: {files['md']} (+ .html, .json, figures/; {d.n_calls} simulator calls, {d.seconds:.1f} s)")
     return 0

@@ -22,14 +22,14 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
-from scipy import stats
 
 from ..identify.problem import DeflectionMeasurement
 from .effects import Effect
 from .localise import rms
-from .joint import _Joint, _joint_loglik, _stream_gap, heldout_gap, joint_gap, joint_score
+from .decision import compare
+from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
 from .model_adapter import ModelSpec, refit
-from .replicate import candidate_blocks, replicate_test
+from .replicate import candidate_blocks, heldout_test, replicate_test
 
 __all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "held_at_bounds",
            "joint_gap", "joint_score", "IDENTIFY_HINTS"]
@@ -80,6 +80,9 @@ class CandidateResult:
         (SI unit squared) and points, per stream.
     stream_rmse : dict
         stream -> condition -> RMSE of that stream (every condition).
+    stream_residuals : dict
+        (stream, condition) -> residuals of that stream (every condition; the depth stream after
+        the calibration offset).
     """
 
     name: str
@@ -156,8 +159,7 @@ def fit_candidate(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequ
             if x.stream == "depth_error_m":
                 r_ = r_ + jf.depth_offset_m     # the nuisance offset fitted on the calibration insertions
             srmse.setdefault(x.stream, {})[x.condition.name] = rms(r_)
-            if roles.get(x.condition.name) == "calibration":
-                sres[(x.stream, x.condition.name)] = r_
+            sres[(x.stream, x.condition.name)] = r_
         k = len(spec.free) + sum(len(e.parameters) for e in effects)
         msg = jf.message if not jf.success else ""
         if jf.at_bounds:
@@ -245,77 +247,6 @@ def held_at_bounds(c: CandidateResult, effects: Mapping[str, Effect]) -> tuple[s
             continue
         out.append(n)
     return tuple(out)
-
-
-def _compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapping[str, tuple[float, int]],
-             min_gap_fraction: float, alpha: float, held: tuple[str, ...] | None = None,
-             joint: _Joint | None = None,
-             replicate: Callable[[CandidateResult, CandidateResult, int], Any] | None = None) -> dict:
-    ll, ll0 = _joint_loglik(c, n_eff, joint), _joint_loglik(ref, n_eff, joint)
-    n_tot = n_eff + (sum(joint.neff.values()) if joint else 0.0)
-    aic, bic = 2 * c.k - 2 * ll, c.k * math.log(n_tot) - 2 * ll
-    aic0, bic0 = 2 * ref.k - 2 * ll0, ref.k * math.log(n_tot) - 2 * ll0
-    df = max(c.k - ref.k, 1)
-    lr = max(2 * (ll - ll0), 0.0)
-    p_known = p = float(stats.chi2.sf(lr, df))
-    # the known-variance statistic takes the noise as white with n_eff independent residuals; the repeats
-    # say how large the noise is in the candidate's own (smooth) direction (none-b4, no effect:
-    # tissue_gradient LR 46, p 1e-11, but T^2 = 4.0 against the repeats, p 0.07).  Reported, not gating:
-    # gating lost a withheld tissue layer (81 % of its gap closed, p 0.16 on 12 repeat dof), docs section 3
-    rt = replicate(c, ref, df) if replicate is not None else None
-    red = ref.heldout_rmse_m - c.heldout_rmse_m
-    gap_ref, gap_c = joint_gap(ref, floors, joint), joint_gap(c, floors, joint)
-    closed = (gap_ref - gap_c) / gap_ref if gap_ref > 0 else 0.0
-    per_stream = {}
-    if joint and joint.floors:
-        g0, g1 = heldout_gap(ref, floors), heldout_gap(c, floors)
-        per_stream["deflection"] = (g0 / joint.phi["deflection"], g1 / joint.phi["deflection"])
-        for s_ in joint.streams:
-            per_stream[s_] = (_stream_gap(ref, s_, joint.floors[s_]) / joint.phi[s_],
-                              _stream_gap(c, s_, joint.floors[s_]) / joint.phi[s_])
-    reasons = []
-    joint_closed, where = closed, ""
-    if per_stream:
-        # each stream is its own evidence: an effect explains when it closes enough of the gap in the stream(s)
-        # it acts on without opening one elsewhere (the joint gap must not grow); a base misfit in a stream the
-        # candidate does not touch (e.g. Fx from the friction test) must not dilute a deflection gap it closes
-        # counted in the streams that carry the gap (at least half the largest stream's): closing 31 % of a
-        # 0.8-noise-unit Fy gap beside 3.8 in the deflection and 4.5 in Mz (an out-of-catalogue collet slip) is
-        # not an explanation of the gap
-        top_gap = max((a for a, _ in per_stream.values()), default=0.0)
-        fr = {k: (a - b) / a for k, (a, b) in per_stream.items() if a > 0 and a >= 0.5 * top_gap}
-        if fr:
-            where = max(fr, key=fr.get)
-            closed = fr[where]
-        # the held-out misfit over all streams (RMSE in noise units) must not grow: the gap beyond the noise is
-        # thresholded condition by condition (max(RMSE^2 - floor^2, 0)), so at a fraction of a noise unit it
-        # "grows" from 0 by noise alone (withheld SLS springs: Fy gap 0.23 -> 0, deflection 0 -> 0.26, while
-        # the held-out misfit fell most of all candidates)
-        if joint_score(c, floors, joint) > joint_score(ref, floors, joint):
-            reasons.append("the joint held-out misfit grows")
-    if gap_ref <= 0:
-        reasons.append("no held-out gap beyond the noise floor to explain")
-    if p >= alpha:
-        reasons.append(f"likelihood-ratio p = {p:.2g} >= {alpha}")
-    if bic >= bic0:
-        reasons.append("BIC does not improve")
-    if closed < min_gap_fraction:
-        reasons.append(f"closes {100 * closed:.0f} % of the held-out gap{' in ' + where if where else ''} "
-                       f"(< {100 * min_gap_fraction:.0f} %)")
-    held = c.at_bounds if held is None else held
-    if held:
-        reasons.append(f"{', '.join(held)} at a bound")
-    caveat = ""
-    if not reasons and rt is not None and rt.p >= alpha:
-        caveat = (f"{c.name}: not backed by the repeats: against the repeat-to-repeat noise in its own direction "
-                  f"p = {rt.p:.2g} (T^2 = {rt.t2:.3g}, {rt.dof} dof; known-variance p = {p_known:.2g})")
-    return dict(reference=ref.name, aic=aic, bic=bic, delta_aic=aic - aic0, delta_bic=bic - bic0, lr_stat=lr,
-                lr_df=df, lr_p=p, lr_p_known_variance=p_known, replicate_t2=rt.t2 if rt else None,
-                replicate_dof=rt.dof if rt else None, replicate_p=rt.p if rt else None, caveat=caveat, heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
-                reason="; ".join(reasons) if reasons else "significant", gap_ref=gap_ref, gap=gap_c,
-                joint_gap_closed=joint_closed, closed_stream=where,
-                score_reduction=joint_score(ref, floors, joint) - joint_score(c, floors, joint),
-                stream_gaps=per_stream)
 
 
 def _intervals(c: CandidateResult, effects: Mapping[str, Effect], inflate: float) -> CandidateResult:
@@ -417,27 +348,33 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             return res
 
     ne: dict[str, float] = {}
+    # the base is refitted first and every candidate starts from its optimum: refit's flat-null shortcut only
+    # evaluates a candidate at its null (it is then the base model) and relies on the start being the base's
+    # optimum; from any other start (e.g. the fitted values of `needle-id fit`) such a candidate kept an
+    # unrefitted start whenever its second start fitted worse
+    base0 = run_all([()])[0]
+    if base0.status != "ok":
+        raise RuntimeError(f"the base model refit failed: {base0.message}")
+    start = {**dict(start), **{f: base0.values[f] for f in spec.free}}
+    n_eff0 = _neff_of(base0, measurements, roles)
     if weights:
         # the refit must maximise the likelihood it is scored by (each stream's residuals counted
-        # n_eff,s / n_s times, over its known variance): a preliminary base refit gives every stream's
+        # n_eff,s / n_s times, over its known variance): the preliminary base refit gives every stream's
         # effective sample size, the weights are scaled by sqrt of its share, and every candidate (and
         # the base again) is refitted with them.  With equal weights per point instead, a candidate that
         # decouples the streams (a base angle moves Fy and Mz without the deflection) gained likelihood
         # the base had lost only to the refit's other weighting: an inflated likelihood-ratio statistic.
         from .structure import effective_sample_size
 
-        base0 = run_all([()])[0]
-        if base0.status != "ok":
-            raise RuntimeError(f"the base model refit failed: {base0.message}")
-        n_eff0 = _neff_of(base0, measurements, roles)
-        ne = {s_: max(sum(effective_sample_size(r_) for (st, _), r_ in base0.stream_residuals.items()
-                          if st == s_), 3.0) for s_ in weights}
+        ne = {s_: max(sum(effective_sample_size(r_) for (st, cn), r_ in base0.stream_residuals.items()
+                          if st == s_ and cn in cal_names), 3.0) for s_ in weights}
         for s_ in weights:
             share = (ne[s_] / max(base0.stream_n.get(s_, 1), 1)) / (n_eff0 / base0.n_points)
             weights[s_] *= math.sqrt(share)
-        start = {**dict(start), **{f: base0.values[f] for f in spec.free}}
-    first = run_all([()] + [(e,) for e in effects])
-    base, singles = first[0], first[1:]
+        first = run_all([()] + [(e,) for e in effects])
+        base, singles = first[0], first[1:]
+    else:
+        base, singles = base0, run_all([(e,) for e in effects])
     if base.status != "ok":
         raise RuntimeError(f"the base model refit failed: {base.message}")
     n_eff = n_eff0 if weights else _neff_of(base, measurements, roles)
@@ -456,12 +393,32 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     def rep(c: CandidateResult, ref: CandidateResult, df: int) -> Any:
         return replicate_test(candidate_blocks(c, ref, measurements, roles, use, n_eff, joint), df)
 
+    # the held-out test weighs each stream as the ranking score does (its squared held-out RMSE in units of
+    # its pooled held-out repeat spread): it tests whether the candidate's reduction of that score is more
+    # than the held-out repeats' noise in its direction.  (With the likelihood's n_eff,s / n_s weights the
+    # smooth deflection counted ~50x less than the forces, n_eff 7 of 400 points against ~300 of 570.)
+    hw: dict[str, float] = {}
+    if val:
+        nd = sum(m.depth_m.size for m in val)
+        hw["deflection"] = 1.0 / (nd * floor ** 2) if joint is not None and floor > 0 else 1.0
+    if joint is not None:
+        for s_ in joint.streams:
+            ns = sum(x.grid_m.size for x in grouped[s_] if x.condition.name in val_names)
+            if ns and joint.phi[s_] > 0:
+                hw[s_] = 1.0 / (ns * joint.phi[s_] ** 2)
+
+    def hold(c: CandidateResult, ref: CandidateResult) -> Any:
+        return heldout_test(candidate_blocks(c, ref, measurements, roles, use, n_eff, joint, role="validation",
+                                             weights=hw))
+
+    n_units = sum(m.n_repeats for m in measurements if m.condition.name in cal_names)
+
     for c in singles:
         if c.status != "ok":
             msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
             continue
-        stats_[c.name] = _compare(c, base, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name), joint,
-                                  rep)
+        stats_[c.name] = compare(c, base, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name), joint,
+                                 rep, hold, n_units)
         if c.at_bounds:
             pars = {p.name: p for p in by_name[c.name].parameters} if c.name in by_name else {}
             at_null = [n for n in c.at_bounds if n in pars
@@ -508,8 +465,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             if c.status != "ok":
                 msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
                 continue
-            stats_[c.name] = _compare(c, b, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name),
-                                      joint, rep)
+            stats_[c.name] = compare(c, b, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name),
+                                     joint, rep, hold, n_units)
         pairs.sort(key=lambda c: (c.status != "ok", joint_score(c, floors, joint) if c.status == "ok" else 0))
         ok = [c for c in pairs if c.status == "ok" and stats_[c.name]["significant"]]
         best_pair = ok[0].name if ok else None

@@ -32,7 +32,8 @@ from scipy import stats
 
 from ..errors import ParameterError
 
-__all__ = ["Block", "ReplicateTest", "replicate_test", "candidate_blocks"]
+__all__ = ["Block", "ReplicateTest", "HeldoutTest", "replicate_test", "heldout_test", "combined_p",
+           "candidate_blocks"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,21 +90,10 @@ def replicate_test(conditions: Sequence[Sequence[Block]], df: int) -> ReplicateT
         raise ParameterError(f"replicate test: df must be >= 1, got {df}")
     gain, var, nu = 0.0, 0.0, 0
     for blocks in conditions:
-        proj = None
-        for b in blocks:
-            r0, u = np.asarray(b.r0, float), np.asarray(b.u, float)
-            d = np.atleast_2d(np.asarray(b.deviations, float))
-            if r0.shape != u.shape or d.shape[-1] != u.size:
-                raise ParameterError(f"replicate test: residuals {r0.shape}, change {u.shape} and repeats "
-                                     f"{d.shape} differ in length")
-            gain += b.weight * float(r0 @ u)
-            p_ = b.weight * (d @ u)
-            if proj is None:
-                proj = p_
-            elif proj.shape != p_.shape:
-                return None
-            else:
-                proj = proj + p_
+        g, _, proj = _projections(blocks)
+        if proj is None and blocks:
+            return None
+        gain += g
         if proj is None or proj.size < 2:
             continue
         m = proj.size
@@ -117,9 +107,89 @@ def replicate_test(conditions: Sequence[Sequence[Block]], df: int) -> ReplicateT
     return ReplicateTest(gain=gain, variance=var, t2=t2, dof=nu, df=df, p=p if math.isfinite(p) else 1.0)
 
 
+@dataclass(frozen=True)
+class HeldoutTest:
+    """Result of :func:`heldout_test`: held-out deviance gain ``D``, its repeat variance, ``t``, dof, p."""
+
+    gain: float
+    variance: float
+    t: float
+    dof: float
+    p: float
+
+
+def _projections(blocks: Sequence[Block]) -> tuple[float, float, np.ndarray | None]:
+    """``(sum w r0.u, sum w u.u, per-repeat sum w u.d_i)`` of one condition's streams (None: counts differ)."""
+    g, uu, proj = 0.0, 0.0, None
+    for b in blocks:
+        r0, u = np.asarray(b.r0, float), np.asarray(b.u, float)
+        d = np.atleast_2d(np.asarray(b.deviations, float))
+        if r0.shape != u.shape or d.shape[-1] != u.size:
+            raise ParameterError(f"replicate test: residuals {r0.shape}, change {u.shape} and repeats "
+                                 f"{d.shape} differ in length")
+        g += b.weight * float(r0 @ u)
+        uu += b.weight * float(u @ u)
+        p_ = b.weight * (d @ u)
+        if proj is not None and proj.shape != p_.shape:
+            return g, uu, None
+        proj = p_ if proj is None else proj + p_
+    return g, uu, proj
+
+
+def heldout_test(conditions: Sequence[Sequence[Block]]) -> HeldoutTest | None:
+    """One-sided test that a candidate predicts the held-out conditions better than its reference.
+
+    The prediction change ``u = r0 - r1`` on a held-out condition is a function of the
+    calibration insertions only, so against the held-out insertions' noise it is a fixed
+    direction.  The held-out deviance gain ``D = sum w (|r0|^2 - |r1|^2) = sum w (2 r0.u - u.u)``
+    has, given ``u``, the noise ``2 sum w u.e`` (``e``: the noise of the held-out means); its
+    variance is estimated from the held-out repeats as in :func:`replicate_test`,
+    ``Var D = 4 sum_c sum_i (sum w u.d_i)^2 / (m_c (m_c - 1))``, with Satterthwaite's degrees of
+    freedom over the conditions.  Null hypothesis: the candidate does not predict better
+    (``E[D] <= 0``); ``t = D / sqrt(Var D)`` against Student's t.
+
+    Returns None when no held-out condition has two repeats or the variance is 0.
+    """
+    gain, parts, dofs = 0.0, [], []
+    for blocks in conditions:
+        g, uu, proj = _projections(blocks)
+        if proj is None and blocks:
+            return None
+        if proj is None or proj.size < 2:
+            continue
+        m = proj.size
+        gain += 2.0 * g - uu
+        parts.append(4.0 * float(proj @ proj) / (m * (m - 1)))
+        dofs.append(m - 1)
+    var = float(sum(parts))
+    if not parts or not var > 0:
+        return None
+    nu = var * var / sum(v * v / d for v, d in zip(parts, dofs) if v > 0)
+    t = gain / math.sqrt(var)
+    p = float(stats.t.sf(t, nu))
+    return HeldoutTest(gain=gain, variance=var, t=t, dof=nu, p=p if math.isfinite(p) else 1.0)
+
+
+def combined_p(*ps: float | None) -> float | None:
+    """Fisher's combination of independent p-values (``None`` entries skipped; None if none is left).
+
+    ``-2 sum log p ~ chi^2(2 k)`` under the joint null: the calibration replicate test and the
+    held-out test are independent given the null (the held-out noise is independent of the
+    calibration insertions that set the candidate's direction).
+    """
+    ok = [min(max(float(p), 1e-300), 1.0) for p in ps if p is not None and math.isfinite(p)]
+    if not ok:
+        return None
+    return float(stats.chi2.sf(-2.0 * sum(math.log(p) for p in ok), 2 * len(ok)))
+
+
 def candidate_blocks(c: Any, ref: Any, measurements: Sequence[Any], roles: Mapping[str, str],
-                     streams: Sequence[Any] = (), n_eff: float = 1.0, joint: Any = None) -> list[list[Block]]:
-    """The :class:`Block` s of candidate ``c`` against ``ref`` over the calibration conditions.
+                     streams: Sequence[Any] = (), n_eff: float = 1.0, joint: Any = None,
+                     role: str = "calibration", weights: Mapping[str, float] | None = None) -> list[list[Block]]:
+    """The :class:`Block` s of candidate ``c`` against ``ref`` over the conditions of ``role``
+    (``"calibration"``, or ``"validation"`` for :func:`heldout_test`).  ``weights``: stream ->
+    weight of a squared residual (``"deflection"`` included; a stream not named is left out);
+    default the calibration likelihood's, ``(n_eff,s / n_s) / sigma_s^2``.
 
     ``measurements``: the deflection (``DeflectionMeasurement``, with ``repeats_m``); ``streams``:
     the other streams (``StreamSeries``) scored jointly, with their weights from ``joint``
@@ -129,18 +199,23 @@ def candidate_blocks(c: Any, ref: Any, measurements: Sequence[Any], roles: Mappi
     out: list[list[Block]] = []
     for m in measurements:
         nm = m.condition.name
-        if roles.get(nm) != "calibration" or m.n_repeats < 2:
+        if roles.get(nm) != role or m.n_repeats < 2:
             continue
         r0 = m.deflection_m - ref.predictions[nm]
-        w = n_eff / ref.n_points / joint.sigma["deflection"] ** 2 if joint is not None else 1.0
+        if weights is not None:
+            w = weights.get("deflection", 0.0)
+        else:
+            w = n_eff / ref.n_points / joint.sigma["deflection"] ** 2 if joint is not None else 1.0
         blocks = [Block(w, r0, r0 - (m.deflection_m - c.predictions[nm]), m.repeats_m - m.deflection_m)]
         for x in streams:
             key = (x.stream, nm)
             if (x.condition.name != nm or joint is None or x.stream not in joint.neff
-                    or key not in ref.stream_residuals or key not in c.stream_residuals):
+                    or key not in ref.stream_residuals or key not in c.stream_residuals
+                    or (weights is not None and x.stream not in weights)):
                 continue
             r0s = ref.stream_residuals[key]
-            ws = joint.neff[x.stream] / ref.stream_n[x.stream] / joint.sigma[x.stream] ** 2
+            ws = (weights[x.stream] if weights is not None
+                  else joint.neff[x.stream] / ref.stream_n[x.stream] / joint.sigma[x.stream] ** 2)
             blocks.append(Block(ws, r0s, r0s - c.stream_residuals[key], x.repeats - x.mean))
         out.append(blocks)
     return out

@@ -17,7 +17,8 @@ from .structure import ResidualStructure
 __all__ = ["Diagnosis", "catalogue_table"]
 
 _RANK_COLS = ["candidate", "status", "k", "rmse_cal_mm", "heldout_rmse_mm", "heldout_reduction_mm",
-              "gap_closed_pct", "lr_p", "delta_aic", "delta_bic", "significant", "reason", "parameters"]
+              "gap_closed_pct", "p", "replicate_p", "heldout_p", "lr_p", "delta_aic", "delta_bic", "significant",
+              "reason", "parameters"]
 
 
 def catalogue_table() -> pd.DataFrame:
@@ -94,7 +95,10 @@ class Diagnosis:
                 candidate=c.name, status=c.status, k=c.k, rmse_cal_mm=1e3 * c.rmse_cal_m,
                 heldout_rmse_mm=1e3 * c.heldout_rmse_m,
                 heldout_reduction_mm=1e3 * st["heldout_reduction_m"] if st else np.nan,
-                gap_closed_pct=100 * st["gap_closed"] if st else np.nan, lr_p=st.get("lr_p", np.nan),
+                gap_closed_pct=100 * st["gap_closed"] if st else np.nan, p=st.get("p", np.nan),
+                replicate_p=st.get("replicate_p") if st.get("replicate_p") is not None else np.nan,
+                heldout_p=st.get("heldout_p") if st.get("heldout_p") is not None else np.nan,
+                lr_p=st.get("lr_p", np.nan),
                 delta_aic=st.get("delta_aic", np.nan), delta_bic=st.get("delta_bic", np.nan),
                 significant=st.get("significant", False),
                 reason=st.get("reason", "reference" if c is a.base else c.message.splitlines()[0] if c.message else ""),

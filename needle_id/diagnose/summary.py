@@ -107,8 +107,8 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
     elif att.best_single:
         st = att.stats[att.best_single]
         txt = (f"Of the catalogue, {att.best_single} explains the gap best: it closes {100 * st['gap_closed']:.0f} % "
-               f"of the held-out gap beyond the noise (likelihood-ratio p = {st['lr_p']:.2g}, dBIC = "
-               f"{st['delta_bic']:.1f})")
+               f"of the held-out gap beyond the noise (p = {st['p']:.2g} against the repeats' noise, calibration "
+               f"and held-out evidence combined; dBIC = {st['delta_bic']:.1f})")
         if att.best_pair:
             txt += f"; adding a second effect, {att.best_pair}, closes {100 * att.stats[att.best_pair]['gap_closed']:.0f} % of what is left"
         s.append(txt + ".")

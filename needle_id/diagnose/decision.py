@@ -1,0 +1,131 @@
+"""When a candidate explains the gap: the acceptance rule of the attribution.
+
+A nested candidate ``c`` is compared with its reference ``ref`` (the base model, or the
+best single for a forward-selection pair) by two independent pieces of evidence, each
+measured against the repeat-to-repeat noise in the candidate's own direction
+(:mod:`~needle_id.diagnose.replicate`; docs/diagnosis.md, section 3, "Decision rule"):
+
+- *calibration*: the Hotelling test of the refit's gain on the calibration insertions
+  (:func:`~needle_id.diagnose.replicate.replicate_test`);
+- *held out*: the one-sided test that the candidate's predictions of the held-out
+  conditions are better than the reference's (:func:`~needle_id.diagnose.replicate.heldout_test`;
+  the prediction change is a function of the calibration insertions only, so this test is
+  independent of the first under the null).
+
+Their p-values are combined by Fisher's method; the candidate explains when the combined
+``p < alpha``, it closes at least ``min_gap_fraction`` of the held-out gap beyond the noise
+(in one stream), the joint held-out misfit does not grow and no parameter is held at a
+bound other than its null.  The known-variance likelihood-ratio test and its AIC/BIC (white
+noise with AR(1) ``n_eff`` residuals, the repeat spread taken as known) are still reported
+(``lr_p``, ``delta_aic_known_variance``, ``delta_bic_known_variance``) but no longer decide:
+on smooth per-insertion scatter they are over-confident by an order of magnitude in a smooth
+candidate's direction.  ``delta_aic`` / ``delta_bic`` are taken from the calibration statistic
+of the rule, ``T^2`` (the likelihood-ratio statistic with the noise measured by the repeats),
+with ``log`` of the number of calibration insertions in BIC.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any, Callable, Mapping
+
+from scipy import stats
+
+from .joint import _Joint, _joint_loglik, _stream_gap, heldout_gap, joint_gap, joint_score
+from .replicate import combined_p
+
+if TYPE_CHECKING:
+    from .attribution import CandidateResult
+
+__all__ = ["compare"]
+
+
+def _stream_fractions(c: CandidateResult, ref: CandidateResult, floors: Mapping[str, tuple[float, int]],
+                      joint: _Joint | None) -> dict[str, tuple[float, float]]:
+    """Per stream the held-out gap beyond the noise of ``ref`` and ``c`` in noise units (empty: deflection only)."""
+    per_stream: dict[str, tuple[float, float]] = {}
+    if joint and joint.floors:
+        g0, g1 = heldout_gap(ref, floors), heldout_gap(c, floors)
+        per_stream["deflection"] = (g0 / joint.phi["deflection"], g1 / joint.phi["deflection"])
+        for s_ in joint.streams:
+            per_stream[s_] = (_stream_gap(ref, s_, joint.floors[s_]) / joint.phi[s_],
+                              _stream_gap(c, s_, joint.floors[s_]) / joint.phi[s_])
+    return per_stream
+
+
+def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapping[str, tuple[float, int]],
+            min_gap_fraction: float, alpha: float, held: tuple[str, ...] | None = None,
+            joint: _Joint | None = None,
+            replicate: Callable[[CandidateResult, CandidateResult, int], Any] | None = None,
+            heldout: Callable[[CandidateResult, CandidateResult], Any] | None = None,
+            n_units: int | None = None) -> dict:
+    """Statistics of candidate ``c`` against ``ref`` and whether it explains the gap (``significant``).
+
+    ``replicate(c, ref, q)`` and ``heldout(c, ref)`` give the two repeat-based tests (or None);
+    without either, the known-variance likelihood-ratio p stands in for the calibration part.
+    ``n_units``: number of calibration insertions (BIC of the repeat-based statistic).
+    """
+    ll, ll0 = _joint_loglik(c, n_eff, joint), _joint_loglik(ref, n_eff, joint)
+    n_tot = n_eff + (sum(joint.neff.values()) if joint else 0.0)
+    dk = c.k - ref.k
+    df = max(dk, 1)
+    lr = max(2 * (ll - ll0), 0.0)
+    p_known = float(stats.chi2.sf(lr, df))
+    rt = replicate(c, ref, df) if replicate is not None else None
+    ht = heldout(c, ref) if heldout is not None else None
+    p_cal = rt.p if rt is not None else p_known
+    p_ho = ht.p if ht is not None else None
+    p = combined_p(p_cal, p_ho)
+    p = 1.0 if p is None else p
+    # the calibration evidence in repeat units: T^2 is the likelihood-ratio statistic with the noise of the
+    # candidate's direction measured by the repeats (each insertion one observation of it)
+    lr_rep = rt.t2 if rt is not None else lr
+    n_bic = n_units if (rt is not None and n_units) else n_tot
+    red = ref.heldout_rmse_m - c.heldout_rmse_m
+    gap_ref, gap_c = joint_gap(ref, floors, joint), joint_gap(c, floors, joint)
+    closed = (gap_ref - gap_c) / gap_ref if gap_ref > 0 else 0.0
+    per_stream = _stream_fractions(c, ref, floors, joint)
+    reasons = []
+    joint_closed, where = closed, ""
+    if per_stream:
+        # each stream is its own evidence: an effect explains when it closes enough of the gap in the stream(s)
+        # it acts on, counted in the streams that carry the gap (at least half the largest stream's): closing
+        # 31 % of a 0.8-noise-unit Fy gap beside 3.8 in the deflection and 4.5 in Mz (an out-of-catalogue
+        # collet slip) is not an explanation of the gap
+        top_gap = max((a for a, _ in per_stream.values()), default=0.0)
+        fr = {k: (a - b) / a for k, (a, b) in per_stream.items() if a > 0 and a >= 0.5 * top_gap}
+        if fr:
+            where = max(fr, key=fr.get)
+            closed = fr[where]
+        # the held-out misfit over all streams (RMSE in noise units) must not grow; the gap beyond the noise is
+        # thresholded condition by condition, so at a fraction of a noise unit it "grows" from 0 by noise alone
+        if joint_score(c, floors, joint) > joint_score(ref, floors, joint):
+            reasons.append("the joint held-out misfit grows")
+    if gap_ref <= 0:
+        reasons.append("no held-out gap beyond the noise floor to explain")
+    if p >= alpha:
+        parts = [f"calibration repeats {p_cal:.2g}" + ("" if rt is not None else " (known variance)")]
+        if p_ho is not None:
+            parts.append(f"held out {p_ho:.2g}")
+        reasons.append(f"p = {p:.2g} >= {alpha} ({', '.join(parts)})")
+    if closed < min_gap_fraction:
+        reasons.append(f"closes {100 * closed:.0f} % of the held-out gap{' in ' + where if where else ''} "
+                       f"(< {100 * min_gap_fraction:.0f} %)")
+    held = c.at_bounds if held is None else held
+    if held:
+        reasons.append(f"{', '.join(held)} at a bound")
+    caveat = ""
+    if not reasons and rt is None:
+        caveat = (f"{c.name}: the calibration evidence is the known-variance likelihood-ratio test "
+                  f"(p = {p_known:.2g}): too few repeats for the replicate test")
+    return dict(reference=ref.name, delta_aic=2 * dk - lr_rep, delta_bic=dk * math.log(n_bic) - lr_rep,
+                delta_aic_known_variance=2 * dk - lr, delta_bic_known_variance=dk * math.log(n_tot) - lr,
+                lr_stat=lr, lr_df=df, lr_p=p_known, lr_p_known_variance=p_known,
+                replicate_t2=rt.t2 if rt else None, replicate_dof=rt.dof if rt else None,
+                replicate_p=rt.p if rt else None, heldout_t=ht.t if ht else None,
+                heldout_dof=ht.dof if ht else None, heldout_p=p_ho, p=p, caveat=caveat,
+                heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
+                reason="; ".join(reasons) if reasons else "significant", gap_ref=gap_ref, gap=gap_c,
+                joint_gap_closed=joint_closed, closed_stream=where,
+                score_reduction=joint_score(ref, floors, joint) - joint_score(c, floors, joint),
+                stream_gaps=per_stream)
