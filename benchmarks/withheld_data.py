@@ -108,6 +108,11 @@ CASES: tuple[Case, ...] = (
     Case("none-b2", "none", (), "no effect", phantom=1, seed=2),
     Case("none-a3", "none", (), "no effect", phantom=0, seed=3),
     Case("none-b4", "none", (), "no effect", phantom=1, seed=4),
+    # four more seeds of pure noise: the level of the decision rule on no-effect data (8 datasets)
+    Case("none-a5", "none", (), "no effect", phantom=0, seed=5),
+    Case("none-b6", "none", (), "no effect", phantom=1, seed=6),
+    Case("none-a7", "none", (), "no effect", phantom=0, seed=7),
+    Case("none-b8", "none", (), "no effect", phantom=1, seed=8),
     Case("camera_scale", "camera_scale", ("camera_scale",),
          "anisotropic: depth +8 %, deflection +6 % (board square 6.5 mm entered as 6.0, fy 2 % off fx)", True,
          0, 11, scale_xy=(0.08, 0.06)),
