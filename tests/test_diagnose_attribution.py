@@ -146,3 +146,23 @@ def test_flat_null_candidate_is_refitted_from_a_start_off_the_base_optimum():
     assert c.status == "ok"
     assert c.values["stiffness_Ks_N_m2"] != values["stiffness_Ks_N_m2"]
     assert c.rss_m2 <= a.base.rss_m2 * (1 + 1e-9), (c.rss_m2, a.base.rss_m2, c.values)
+
+
+def test_candidates_on_a_dask_executor_give_the_in_process_answer():
+    """`needle-id diagnose` sends the candidate fits to a Dask cluster (``Client.get_executor``)."""
+    distributed = pytest.importorskip("distributed")
+    from needle_id.diagnose.attribution import attribute
+
+    spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=2)
+    effects = [CATALOGUE["camera_scale"], CATALOGUE["clock_offset"]]
+    ref = attribute(spec, effects, meas, roles, values, bounds, workers=1, n_second=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                      dashboard_address=None) as lc, distributed.Client(lc) as client:
+            a = attribute(spec, effects, meas, roles, values, bounds, workers=client.get_executor(pure=False),
+                          n_second=0)
+    assert [c.name for c in a.singles] == [c.name for c in ref.singles]
+    assert a.best_single == ref.best_single == "camera_scale"
+    for c, r in zip(a.singles, ref.singles):
+        assert c.values == pytest.approx(r.values, rel=1e-12)

@@ -25,12 +25,22 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
             bar.set_postfix_str(name)
             bar.update(1)
 
+    # the candidate fits run on a Dask LocalCluster, the executor of `needle-id batch` (one process: in order)
+    cluster, workers = None, args.workers
+    if args.workers > 1:
+        from ..pipeline.executor import DaskExecutor
+
+        cluster = DaskExecutor(args.workers, dashboard=False).start()
     try:
-        d = diagnose(args.dataset, args.fit, args.effects, workers=args.workers, pipeline=args.pipeline,
+        if cluster is not None:
+            workers = cluster.client.get_executor(pure=False)
+        d = diagnose(args.dataset, args.fit, args.effects, workers=workers, pipeline=args.pipeline,
                      run_fit=args.run_fit, joint_streams=args.joint_streams, progress=tick)
     finally:
         if bar is not None:
             bar.close()
+        if cluster is not None:
+            cluster.close()
     out = Path(args.out) if args.out else (Path(args.fit) if args.fit else Path("reports") /
                                            open_dataset(args.dataset).name) / "diagnosis"
     files = write_diagnosis(d, out)
@@ -62,7 +72,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="output folder of 'needle-id fit' (default: reports/<dataset-name>)")
     p.add_argument("--effects", metavar="NAME,...", default=None,
                    help="catalogue effects to test (default: every implemented one)")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="worker processes (default 2)")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="worker processes of the Dask LocalCluster the candidate fits run on (default 2; "
+                   "1: one after the other in this process)")
     p.add_argument("--out", metavar="DIR", default=None, help="output folder (default: <fit>/diagnosis)")
     p.add_argument("--pipeline", metavar="FILE", default=None,
                    help="the pipeline file the fit was made with (default: pipelines/paper-protocol.toml)")

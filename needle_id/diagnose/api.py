@@ -27,7 +27,7 @@ __all__ = ["diagnose", "run_diagnosis"]
 def run_diagnosis(spec: ModelSpec, values: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
                   measurements: Sequence[DeflectionMeasurement], roles: Mapping[str, str],
                   effects: Sequence[Effect] | None = None, *, dataset: Any = None,
-                  stages: Mapping[str, Any] | None = None, workers: int = 2, name: str = "",
+                  stages: Mapping[str, Any] | None = None, workers: int | Any = 2, name: str = "",
                   fit_dir: Path | None = None, messages: Sequence[str] = (),
                   progress: Callable[[str], None] | None = None, **attribute_kw: Any) -> Diagnosis:
     """Localise, attribute and measure the gap for a base model and measured conditions.
@@ -46,8 +46,9 @@ def run_diagnosis(spec: ModelSpec, values: Mapping[str, float], bounds: Mapping[
         For the base-force stream (raw robot and force files).
     stages : mapping, optional
         Stored stage results (sub-model stream).
-    workers : int
-        Processes for the candidate refits.
+    workers : int or concurrent.futures.Executor
+        Processes for the candidate refits, or an executor to send them to (``needle-id diagnose``
+        and ``needle-id batch``: the Dask cluster's).
     """
     t0 = time.perf_counter()
     msgs = list(messages)
@@ -92,7 +93,7 @@ def run_diagnosis(spec: ModelSpec, values: Mapping[str, float], bounds: Mapping[
 
 
 def diagnose(dataset: str | Path, fit: str | Path | None = None, effects: str | Sequence[str] | None = None, *,
-             workers: int = 2, pipeline: str | Path | None = None, run_fit: bool = False,
+             workers: int | Any = 2, pipeline: str | Path | None = None, run_fit: bool = False,
              joint_streams: bool = False, progress: Callable[[str], None] | None = None,
              **attribute_kw: Any) -> Diagnosis:
     """Diagnose the sim-to-real gap of a fitted dataset.
@@ -106,8 +107,9 @@ def diagnose(dataset: str | Path, fit: str | Path | None = None, effects: str | 
     effects : str or sequence of str, optional
         Catalogue names (comma-separated string allowed); default every implemented effect.
         Pending effects are reported and skipped; an unknown name raises ``ParameterError``.
-    workers : int
-        Processes for the candidate refits.
+    workers : int or concurrent.futures.Executor
+        Processes for the candidate refits, or an executor to send them to (``needle-id diagnose``
+        and ``needle-id batch``: the Dask cluster's).
     pipeline : path, optional
         The pipeline file the fit was made with (default ``pipelines/paper-protocol.toml``).
     run_fit : bool

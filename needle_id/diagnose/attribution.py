@@ -3,11 +3,13 @@
 For each candidate (and the base model, refitted the same way for a fair
 comparison) :func:`~needle_id.diagnose.model_adapter.refit` fits K_s, C_s and
 the candidate's continuous parameters; discrete switches are enumerated.
-Candidates are ranked by the reduction of the held-out RMSE.  AIC, BIC and a
-likelihood-ratio test use a Gaussian likelihood with the *effective* number of
-independent residuals ``n_eff`` (AR(1) of the base calibration residuals):
-residuals along depth are strongly correlated, and counting every grid point
-would make any extra parameter "significant".
+Candidates are ranked by the reduction of the held-out RMSE.  Whether one
+explains the gap is decided by :func:`~needle_id.diagnose.decision.compare`:
+calibration and held-out evidence, each against the repeats' own noise in the
+candidate's direction (:mod:`~needle_id.diagnose.replicate`).  The Gaussian
+likelihood with the *effective* number of independent residuals ``n_eff``
+(AR(1) of the base calibration residuals) and its likelihood-ratio test are
+reported beside it.
 """
 
 from __future__ import annotations
@@ -189,8 +191,8 @@ class Attribution:
     pairs : tuple of CandidateResult
         Second-step candidates (best single + another effect).
     stats : dict
-        name -> dict(aic, bic, delta_aic, delta_bic, lr_stat, lr_df, lr_p, reference, heldout_reduction_m,
-        gap_closed, significant, reason).
+        name -> dict(p, replicate_p, heldout_p, delta_aic, delta_bic, lr_stat, lr_df, lr_p, reference,
+        heldout_reduction_m, gap_closed, significant, reason, ...) (:func:`~needle_id.diagnose.decision.compare`).
     best_single, best_pair : str or None
         Accepted effects (``None``: nothing significant).
     n_eff : float
@@ -286,7 +288,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         Worker processes (1: in this process), or an executor to submit the candidate
         fits to (e.g. the Dask cluster of ``needle-id batch``; it is not shut down).
     alpha : float
-        Level of the likelihood-ratio test.
+        Level of the decision test (:mod:`~needle_id.diagnose.decision`).
     min_gap_fraction : float
         Smallest fraction of the held-out gap (beyond the noise floor) an accepted effect must close.
     n_second : int
@@ -348,14 +350,17 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             return res
 
     ne: dict[str, float] = {}
-    # the base is refitted first and every candidate starts from its optimum: refit's flat-null shortcut only
-    # evaluates a candidate at its null (it is then the base model) and relies on the start being the base's
-    # optimum; from any other start (e.g. the fitted values of `needle-id fit`) such a candidate kept an
-    # unrefitted start whenever its second start fitted worse
+    # the base is refitted first: refit's flat-null shortcut only evaluates a candidate at its null (it is
+    # then the base model) and relies on the start being the base's optimum; from any other start (e.g. the
+    # fitted values of `needle-id fit`) such a candidate kept an unrefitted start whenever its second start
+    # fitted worse.  So a candidate with a flat null always starts from the base optimum.  (Without streams
+    # the others keep the given start: in a degenerate valley the refit stops by its tolerance, and from the
+    # base optimum a camera scale stopped at 0.029 for 0.036 from the given start, a 6 % higher RSS.)
     base0 = run_all([()])[0]
     if base0.status != "ok":
         raise RuntimeError(f"the base model refit failed: {base0.message}")
-    start = {**dict(start), **{f: base0.values[f] for f in spec.free}}
+    given = dict(start)
+    start = {**given, **{f: base0.values[f] for f in spec.free}}
     n_eff0 = _neff_of(base0, measurements, roles)
     if weights:
         # the refit must maximise the likelihood it is scored by (each stream's residuals counted
@@ -374,7 +379,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         first = run_all([()] + [(e,) for e in effects])
         base, singles = first[0], first[1:]
     else:
-        base, singles = base0, run_all([(e,) for e in effects])
+        flat = [any(p.second_start is not None for p in e.parameters) for e in effects]
+        base, singles = base0, run_all([(e,) for e in effects], [start if f else given for f in flat])
     if base.status != "ok":
         raise RuntimeError(f"the base model refit failed: {base.message}")
     n_eff = n_eff0 if weights else _neff_of(base, measurements, roles)
