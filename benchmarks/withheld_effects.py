@@ -3,6 +3,9 @@
     nice -n 10 python benchmarks/withheld_effects.py [--cases a,b,...] [--quick] [--workers 2] [--json out.json]
                                                      [--cache DIR | --no-cache]
 
+(``NEEDLE_ID_WITHHELD_DUMP=DIR``: each case's attribution, measurements and streams are also pickled
+to ``DIR/<case>.pkl``, to rescore the candidate fits offline.)
+
 Virtual-rig insertion data are generated with one withheld effect each (every
 implemented catalogue effect that data can carry, at a realistic magnitude),
 with none (several phantoms and seeds), and with one effect the catalogue does
