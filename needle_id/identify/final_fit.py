@@ -92,6 +92,12 @@ class TissueFit:
         Profile-likelihood intervals (independent points; for comparison only).
     numerics : dict
         How the fit simulated: stepping, Jacobian, modes, step, steps of the frozen grids.
+    sandwich_parts : dict
+        In memory only: the pieces of the trial-clustered sandwich per calibration condition
+        (``conditions``, ``jacobians`` d curve / d log parameter, ``deviations`` each repeat's
+        deviation less its measured force's part, ``force_sensitivity``, ``n_repeats``) and
+        ``lack_of_fit``, ``cutting_covariance`` (log space), for the experiment-design advice
+        of :mod:`~needle_id.identify.tissue_design`. Empty for a point estimate.
     minimizer_result : lmfit.minimizer.MinimizerResult
         lmfit's result of the best start (``chisqr``, ``aic``, ``bic``, ``fit_report``);
         in memory only. Its statistics treat every residual as independent, which the
@@ -121,6 +127,7 @@ class TissueFit:
     start_rule: str = "given"
     minimizer_result: Any = field(default=None, repr=False, compare=False)
     numerics: dict[str, Any] = field(default_factory=dict)
+    sandwich_parts: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def on_bound(self) -> tuple[str, ...]:
@@ -344,8 +351,8 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
         r_all = problem.residuals(best_vals)
     cuts = np.cumsum([m.depth_m.size for m in meas])[:-1]
     sens = [force_sensitivity(problem, m, best_vals) for m in meas]
-    sw = trial_sandwich(Jc, [_trial_deviations(problem, m, best_vals, s) for m, s in zip(meas, sens)],
-                        np.split(r_all, cuts))
+    devs = [_trial_deviations(problem, m, best_vals, s) for m, s in zip(meas, sens)]
+    sw = trial_sandwich(Jc, devs, np.split(r_all, cuts))
     V = sw.covariance.copy()
     if any(s is not None for s in sens):       # the measured forces' own error, independent per condition
         cols = []
@@ -448,4 +455,10 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
                      fit_time_s=time.perf_counter() - t0, starts=pd.DataFrame(rows), guard=guard,
                      message="; ".join(messages), residuals_m=r_all, identifiable=ident, notes=notes,
                      uncertainty=uncert, profile_intervals=prof, start_rule=rule, minimizer_result=res,
-                     numerics=numerics)
+                     numerics=numerics,
+                     sandwich_parts=dict(conditions=[m.condition.name for m in meas], jacobians=list(Jc),
+                                         deviations=devs, force_sensitivity=sens,
+                                         n_repeats=[int(m.n_repeats) for m in meas],
+                                         lack_of_fit=float(sw.lack_of_fit) if math.isfinite(sw.lack_of_fit) else 1.0,
+                                         cutting_covariance=V_nuis if np.all(np.isfinite(V_nuis))
+                                         else np.zeros_like(V)))

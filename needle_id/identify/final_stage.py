@@ -10,6 +10,8 @@ import math
 import warnings
 from typing import Any, Mapping, Sequence
 
+import numpy as np
+
 from ..errors import ParameterError
 from .chain import cutting_nuisance
 from .checks import pooled_spread_mm
@@ -18,6 +20,7 @@ from .final_fit import TissueFit, fit_tissue
 from .insertion_force import InsertionForceRecord, attach_insertion_forces
 from .problem import FITTABLE_PARAMETERS, DeflectionMeasurement, DeflectionProblem
 from .starts import scan_start
+from .tissue_design import TARGET_REL_HALF_WIDTH, tissue_design, tissue_design_lines
 
 __all__ = ["run_final_fit", "FORCE_ITERATIONS", "FORCE_TOLERANCE"]
 
@@ -90,6 +93,7 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                   all_measurements: Sequence[DeflectionMeasurement] = (), n_starts: int = 1, seed: int = 0,
                   profile_intervals: bool = False,
                   insertion_forces: Mapping[str, Sequence[InsertionForceRecord]] | None = None,
+                  design_target: float = TARGET_REL_HALF_WIDTH,
                   ) -> tuple[TissueFit, dict[str, Any]]:
     """Scan for a start, fit, propagate the cutting covariance; return the fit and report extras.
 
@@ -109,6 +113,9 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         the order of the repeats): each condition is then simulated with the cutting force
         its own insertions measured (:func:`~needle_id.identify.insertion_force.attach_insertion_forces`)
         instead of the cutting law's, refitted from the cutting-law fit (:func:`_fit_with_measured_forces`).
+    design_target : float
+        Relative 95 % half-width of the free tissue parameters the final fit's design advice
+        (:func:`~needle_id.identify.tissue_design.tissue_design`) aims at.
     """
     scan = scan_start(problem)
     cut = upstream.get("cutting") or {}
@@ -161,13 +168,24 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                 advice = design_advice_lines(design)
             except (ValueError, TypeError, ZeroDivisionError, FloatingPointError) as exc:
                 advice = [f"experiment-design advice unavailable: {exc}"]
+    tdesign = None
+    tadvice: list[str] = []
+    if fit.sandwich_parts:
+        calls0 = problem.model.n_calls
+        try:
+            tdesign = tissue_design(fit, problem, target=design_target,
+                                    max_velocity_m_s=max(vel) if vel else None)
+            tadvice = tissue_design_lines(tdesign)
+        except (ParameterError, ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+            tadvice = [f"experiment-design advice for the final fit unavailable: {exc}"]
+        n_stage_sims += problem.model.n_calls - calls0
     spread = pooled_spread_mm(all_measurements or problem.measurements)
     extra = dict(start_scan=dict(rule=scan.rule, start=scan.start, bounds={k: list(v) for k, v in scan.bounds.items()},
                                  rmse_m=scan.rmse_m, edge=list(scan.edge), n_calls=scan.n_calls),
                  relaxation_rule_start=dict(start=dict(preset_start),
                                             bounds={k: list(v) for k, v in preset_bounds.items()}),
                  final_fit_warnings=loud, uncertainty_notes=notes + ([fit.message] if fit.message else []),
-                 design=design, design_advice=advice,
+                 design=design, design_advice=advice, tissue_design=tdesign, tissue_design_advice=tadvice,
                  repeat_spread_mm={k: (None if not math.isfinite(v) else v) for k, v in spread.items()},
                  identifiable=dict(fit.identifiable), notes=dict(fit.notes),
                  n_calls_stage=n_stage_sims,

@@ -25,11 +25,12 @@ import tempfile
 import time
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from ..data import open_dataset
+from ..errors import ParameterError
 from ..data.rig import synthesize_from_truth
 from ..data.rig.truth import truth_from_dict
 from ..data.rig.protocol import experiment_specs
@@ -45,10 +46,11 @@ from .insertion_force import InsertionForceRecord, attach_insertion_forces
 from .problem import (DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel,
                       stage_acceleration_m_s2)
 from .trial_friction import friction_between_trials, friction_interval_sd
+from .tissue_design import TARGET_REL_HALF_WIDTH
 from .runners import (relaxation_long_time_modulus, relaxation_modulus_rel_sd, run_cutting, run_friction,
                       run_relaxation)
 
-__all__ = ["recover_phantom", "TRACKING_NOISE_M"]
+__all__ = ["recover_phantom", "dense_insertions", "TRACKING_NOISE_M"]
 
 #: White noise added to the rig's tip deflection (stands in for tip tracking).
 TRACKING_NOISE_M = 3e-5
@@ -94,11 +96,31 @@ def _insertion_measurements(truth, seed: int, min_depth_m: float = 3e-3
     return meas, records
 
 
+def dense_insertions(protocol: dict[str, Any], velocities_mm_s: Sequence[float], repeats: int
+                     ) -> list[dict[str, Any]]:
+    """The ``insertions`` of ``protocol`` with its calibration runs (no rotation, no template)
+    replaced by ``repeats`` repeats at each of ``velocities_mm_s``; held-out runs at other
+    velocities are kept (for :func:`recover_phantom`'s ``insertions`` option)."""
+    if repeats < 2 or not velocities_mm_s:
+        raise ParameterError(f"dense_insertions: need >= 2 repeats and a velocity, got {repeats}, {velocities_mm_s}")
+    cal = [float(v) for v in velocities_mm_s]
+    keep = [dict(r) for r in protocol["insertions"]
+            if r.get("rotations_mm") or r.get("template")
+            or not any(abs(float(r["velocity_mm_s"]) - v) < 1e-9 for v in cal)]
+    return [dict(velocity_mm_s=v, repeats=int(repeats)) for v in cal] + keep
+
+
 def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str | Path | None = None,
                     calibration_velocities_mm_s: tuple[float, ...] = (10.0, 20.0, 50.0),
                     n_modes: int = MAX_MODES, step_m: float = 2e-4, reference: bool = False,
-                    insertion_forces: bool = True) -> dict[str, Any]:
+                    insertion_forces: bool = True, insertions: Sequence[dict[str, Any]] | None = None,
+                    design_target: float = TARGET_REL_HALF_WIDTH) -> dict[str, Any]:
     """Synthesize one phantom (no camera), identify it, and compare with its truth.
+
+    ``insertions`` replaces the ``[[protocol.insertions]]`` of the truth (e.g.
+    :func:`dense_insertions`: more repeats or velocities; the calibration set is then
+    ``calibration_velocities_mm_s``); ``design_target`` is the half-width the final fit's
+    design advice aims at.
 
     ``insertion_forces=True`` (default): each calibration condition is simulated with the
     cutting force its own insertions measured (base Fx, :mod:`~needle_id.identify.insertion_force`);
@@ -121,6 +143,9 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
     t0 = time.perf_counter()
     d = dict(truth_dict)
     proto = dict(d["protocol"])
+    if insertions is not None:
+        proto["insertions"] = [dict(r) for r in insertions]
+        d["protocol"] = proto
     ins_proto = dict(proto, calibration=False)
     truth = truth_from_dict(d)
     no_ins = truth_from_dict(dict(d, protocol=dict(ins_proto, insertions=[])))
@@ -158,7 +183,8 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             fit, extra = run_final_fit(DeflectionProblem(model, cal), upstream, {}, {}, all_measurements=meas,
-                                       insertion_forces=records if insertion_forces else None)
+                                       insertion_forces=records if insertion_forces else None,
+                                       design_target=design_target)
         vals = [fit.values[n] for n in model.free]
         rows = []
         spread = pooled_spread_mm(meas)
@@ -235,6 +261,9 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
                 friction_between_trials=fr_scatter, E_rel_sd=e_sd, reference=ref,
                 acceleration_m_s2={m.condition.name: m.condition.acceleration_m_s2 for m in meas},
                 warnings=extra["final_fit_warnings"], design_advice=extra["design_advice"],
+                tissue_design=extra["tissue_design"], tissue_design_advice=extra["tissue_design_advice"],
+                calibration=[dict(condition=m.condition.name, velocity_mm_s=1e3 * m.condition.velocity_m_s,
+                                  repeats=int(m.n_repeats)) for m in cal],
                 uncertainty=fit.uncertainty, seconds=time.perf_counter() - t0, synth_seconds=t_synth,
                 data_seconds=t_data, fit_seconds=fit.fit_time_s, n_calls=fit.n_calls,
                 insertion_cutting_forces=extra["insertion_cutting_forces"], calibration_cutting_force_N=forced)
