@@ -1,7 +1,8 @@
 """Recovery benchmark over a seeded family of virtual-rig phantoms (issue 9).
 
     nice -n 10 python benchmarks/recovery.py [--n 12] [--seed 2026] [--only 1,6] [--no-reference]
-                                             [--json out.json]
+                                             [--json out.json] [--dense [--dense-velocities 5,10,20,30,40,50]
+                                             [--dense-repeats 10]]
 
 Each phantom (``needle_id.data.rig.family``: K_s 0.3-5x, C_s 0.2-10x, E 0.3-4x the
 demo, V_l 0.08-0.5 m/s, m 0.6-1.6, K_I0 and friction over similar spreads) is
@@ -17,6 +18,15 @@ the K_s, C_s error of the *reference fit*: the same calibration curves fitted
 with every upstream parameter at the truth and the rig's own number of modes,
 i.e. the sampling error of the trials themselves (each trial has its own K_s,
 C_s, K_I0 and friction), which no identification chain can remove.
+
+Also printed: the final fit's design advice for K_s, C_s per phantom
+(``needle_id.identify.tissue_design``). ``--dense`` runs every phantom a second time
+with a dense calibration protocol (default 5, 10, 20, 30, 40, 50 mm/s x 10
+repeats; held-out runs at other velocities kept; not slower than 5 mm/s, the
+slowest insertion of the default protocol: at 2 mm/s the measured per-trial
+cutting forces scattered 0.5-2.0 N on family-06), prints its tables (the 5 % target
+counted where the reported 95 % half-width is <= 5 %) and the default fit's
+predicted half-width for that protocol against the achieved one.
 """
 
 from __future__ import annotations
@@ -34,13 +44,79 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from needle_id.data.rig.family import phantom_family  # noqa: E402
-from needle_id.identify.recovery import recover_phantom  # noqa: E402
+from needle_id.identify.recovery import dense_insertions, recover_phantom  # noqa: E402
 
 TARGET_REL = {"K_s": 0.05, "C_s": 0.05}
 
 
 def summarize(results: list[dict]) -> str:
-    """The two tables as Markdown."""
+    """The tables as Markdown; with ``--dense`` results also the dense protocol's and the design check."""
+    out = _tables(results)
+    advice = [r for r in results if r.get("tissue_design")]
+    if advice:
+        out += "\n\n" + _design_section(results)
+    dense = [r["dense"] for r in results if r.get("dense")]
+    if dense:
+        c = dense[0]["calibration"]
+        out += ("\n\n## Dense protocol: calibration " + ", ".join(f"{q['velocity_mm_s']:g}" for q in c)
+                + f" mm/s x {c[0]['repeats']} repeats (same phantoms and data seeds, more trials)\n\n"
+                + _tables(dense) + "\n\n" + _design_check(results))
+    return out
+
+
+def _hw(q: dict) -> float | None:
+    return None if not q["ci95"] else (q["ci95"][1] - q["ci95"][0]) / 2 / q["value"]
+
+
+def _design_section(results: list[dict]) -> str:
+    """Per phantom: the final fit's half-width of K_s, C_s, the design advice's scatter model and recommendation."""
+    lines = ["Design advice for K_s, C_s (`identify/tissue_design.py`, target "
+             f"{100 * results[0]['tissue_design']['target']:g} %):", "",
+             "| phantom | half-width K_s / C_s (fit) | same, scatter model | per-trial sd K_s / C_s seen | "
+             "recommended (fewest insertions reaching the target) | floor of 'more repeats' K_s / C_s |",
+             "|---|---|---|---|---|---|"]
+    for r in results:
+        d = r.get("tissue_design")
+        if not d:
+            continue
+        cur = d["current"]
+        rec = d["options"][d["recommended"]] if d["recommended"] is not None else None
+        rtxt = "none within the search" if rec is None else (
+            f"{rec['label']}, {max(rec['repeats'])} repeats ({rec['n_insertions']} insertions): "
+            f"{100 * rec['rel_half_width'][0]:.1f} / {100 * rec['rel_half_width'][1]:.1f} %")
+        fl = d["options"][0]["floor_rel_half_width"]
+        lines.append(f"| {r['name']} | {100 * cur['fit_rel_half_width'][0]:.1f} / {100 * cur['fit_rel_half_width'][1]:.1f} % | "
+                     f"{100 * cur['model_rel_half_width'][0]:.1f} / {100 * cur['model_rel_half_width'][1]:.1f} % | "
+                     f"{100 * d['trial_sd'][0]:.1f} / {100 * d['trial_sd'][1]:.1f} % | {rtxt} | "
+                     f"{100 * fl[0]:.1f} / {100 * fl[1]:.1f} % |")
+    return "\n".join(lines)
+
+
+def _design_check(results: list[dict]) -> str:
+    """Predicted (from the default protocol's fit) against achieved (dense fit) half-widths."""
+    lines = ["Design prediction (from the default protocol's fit) against the dense protocol's fit:", "",
+             "| phantom | K_s half-width predicted / achieved | C_s half-width predicted / achieved | "
+             "K_s err (dense) | C_s err (dense) |", "|---|---|---|---|---|"]
+    ratios = []
+    for r in results:
+        d, dn = r.get("tissue_design"), r.get("dense")
+        if not d or not dn or not d.get("predicted"):
+            continue
+        pred = d["predicted"][0]["rel_half_width"]
+        p = {q["parameter"]: q for q in dn["parameters"]}
+        ach = [_hw(p["K_s"]), _hw(p["C_s"])]
+        ratios += [a / b for a, b in zip(ach, pred) if a and b]
+        lines.append(f"| {r['name']} | {100 * pred[0]:.1f} / {100 * ach[0]:.1f} % | {100 * pred[1]:.1f} / "
+                     f"{100 * ach[1]:.1f} % | {100 * (p['K_s']['value'] / p['K_s']['truth'] - 1):+.1f} % | "
+                     f"{100 * (p['C_s']['value'] / p['C_s']['truth'] - 1):+.1f} % |")
+    if ratios:
+        lines += ["", f"achieved / predicted half-width: median {float(np.median(ratios)):.2f}, range "
+                  f"{min(ratios):.2f}-{max(ratios):.2f} over {len(ratios)} (parameter, phantom) pairs"]
+    return "\n".join(lines)
+
+
+def _tables(results: list[dict]) -> str:
+    """The two tables and the target lines as Markdown."""
     names = [p["parameter"] for p in results[0]["parameters"]]
     lines = ["| parameter | identified in | median abs error | max abs error | not identifiable | "
              "95 % interval covers truth |", "|---|---|---|---|---|---|"]
@@ -138,6 +214,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="skip the reference fit (upstream at truth, the rig's modes; ~20 s per phantom)")
     ap.add_argument("--json", default=None, help="write every result here")
     ap.add_argument("--from-json", default=None, help="only print the tables of a --json file written before")
+    ap.add_argument("--dense", action="store_true",
+                    help="also run every phantom with the dense calibration protocol (--dense-velocities x "
+                         "--dense-repeats) and check the default fit's design prediction for it")
+    ap.add_argument("--dense-velocities", default="5,10,20,30,40,50",
+                    help="calibration velocities of the dense protocol [mm/s]")
+    ap.add_argument("--dense-repeats", type=int, default=10, help="repeats per velocity of the dense protocol")
     ap.add_argument("--law", action="store_true",
                     help="use the cutting stage's law for every condition (no per-insertion measured force)")
     args = ap.parse_args(argv)
@@ -151,12 +233,22 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     for k in pick:
         truth = fam[k]
+        dv = tuple(float(v) for v in args.dense_velocities.split(","))
+        dense = [dict(label="dense", velocities_mm_s=list(dv), repeats=args.dense_repeats)] if args.dense else []
         r = recover_phantom(truth, seed=1000 * args.data_seed + k, reference=not args.no_reference,
-                           insertion_forces=not args.law)
+                           insertion_forces=not args.law, design_protocols=dense)
+        if args.dense:
+            r["dense"] = recover_phantom(truth, seed=1000 * args.data_seed + k, insertion_forces=not args.law,
+                                         insertions=dense_insertions(truth["protocol"], dv, args.dense_repeats),
+                                         calibration_velocities_mm_s=dv)
+            r["seconds_dense"] = r["dense"]["seconds"]
         results.append(r)
         p = {q["parameter"]: q for q in r["parameters"]}
         print(f"[{k + 1}/{len(fam)}] {r['name']}: K_s {100 * (p['K_s']['value'] / p['K_s']['truth'] - 1):+.1f} %, "
-              f"C_s {100 * (p['C_s']['value'] / p['C_s']['truth'] - 1):+.1f} % ({r['seconds']:.0f} s)", flush=True)
+              f"C_s {100 * (p['C_s']['value'] / p['C_s']['truth'] - 1):+.1f} % ({r['seconds']:.0f} s)"
+              + (f"; dense: K_s {100 * (r['dense']['parameters'][0]['value'] / p['K_s']['truth'] - 1):+.1f} %, "
+                 f"C_s {100 * (r['dense']['parameters'][1]['value'] / p['C_s']['truth'] - 1):+.1f} % "
+                 f"({r['seconds_dense']:.0f} s)" if r.get("dense") else ""), flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=1, default=float))
     print()

@@ -125,3 +125,84 @@ def test_advice_lines_name_the_recommended_experiment_and_how_to_add_it():
     assert "target not reached with 60 repeats" in text
     assert tissue_design_lines(_design(met=True)) == tissue_design_lines(_design(met=True))[:1]
     assert "met" in tissue_design_lines(_design(met=True))[0]
+
+
+@pytest.mark.slow
+def test_predicted_half_width_matches_a_denser_protocol_on_the_rig():
+    """The advice from 3 x 3 rig insertions predicts the half-widths 3 x 9 insertions achieve.
+
+    family-06's tip curves from the rig (per-trial K_s, C_s, K_I0 and friction scatter,
+    tracking noise), every upstream parameter at the truth and the rig's modes (the
+    reference fit of the recovery benchmark), each condition at its measured cutting
+    force. The prediction rests on the per-trial scatter 6 degrees of freedom show, and
+    the achieved half-width is itself an estimate from 24: stated factor 2 either way.
+    """
+    import dataclasses
+    import warnings
+
+    from needle_id.data.rig.family import phantom_family
+    from needle_id.data.rig.truth import truth_from_dict
+    from needle_id.identify.final_fit import fit_tissue
+    from needle_id.identify.insertion_force import attach_insertion_forces
+    from needle_id.identify.problem import DeflectionProblem, TissueModel
+    from needle_id.identify.recovery import _insertion_measurements
+    from needle_id.identify.tissue_design import tissue_design
+    from needle_id.model import SimulationSettings
+
+    d = phantom_family(12)[5]
+    vel = (10.0, 20.0, 50.0)
+
+    def fit(repeats: int):
+        t = truth_from_dict(dict(d, protocol=dict(d["protocol"], insertions=[
+            dict(velocity_mm_s=v, repeats=repeats) for v in vel])))
+        meas, records = _insertion_measurements(t, 1005)
+        tp = t.tissue_params()
+        truth = {"stiffness_Ks_N_m2": tp.stiffness_Ks_N_m2, "damping_Cs_Ns_m2": tp.damping_Cs_Ns_m2}
+        model = TissueModel(t.needle_params(), dataclasses.replace(tp, stiffness_Ks_N_m2=1e5, damping_Cs_Ns_m2=1e4),
+                            template=t.template_params(),
+                            settings=SimulationSettings(n_modes=t.simulation.n_modes, step_m=2e-4))
+        prob, _ = attach_insertion_forces(DeflectionProblem(model, tuple(meas)), records, list(truth.values()))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            f = fit_tissue(prob, start=truth, bounds={k: (v / 10, v * 10) for k, v in truth.items()}, n_starts=1)
+        return f, prob
+
+    f3, p3 = fit(3)
+    adv = tissue_design(f3, p3, candidate_velocities_mm_s=(), protocols=[dict(velocities_mm_s=vel, repeats=9)])
+    pred = adv["predicted"][0]["rel_half_width"]
+    f9, _ = fit(9)
+    for i, n in enumerate(f9.names):
+        lo, hi = f9.intervals[n]
+        achieved = (hi - lo) / 2 / f9.values[n]
+        assert 0.5 < achieved / pred[i] < 2.0, (n, achieved, pred[i])
+        # and the dense protocol is better than the sparse one, as predicted
+        lo3, hi3 = f3.intervals[n]
+        assert achieved < (hi3 - lo3) / 2 / f3.values[n]
+
+
+def test_dense_insertions_replace_the_calibration_runs_and_keep_the_held_out_ones():
+    from needle_id.data.rig.family import small_protocol
+    from needle_id.identify.recovery import dense_insertions
+
+    runs = dense_insertions(small_protocol(), (5.0, 10.0, 20.0, 30.0), 10)
+    plain = {r["velocity_mm_s"]: r["repeats"] for r in runs if not r.get("rotations_mm")}
+    assert plain == {5.0: 10, 10.0: 10, 20.0: 10, 30.0: 10, 50.0: 3}     # 50 mm/s kept as it was
+    assert [r for r in runs if r.get("rotations_mm")] == [dict(velocity_mm_s=5.0, rotations_mm=[50.0], repeats=2)]
+    with pytest.raises(ParameterError):
+        dense_insertions(small_protocol(), (10.0,), 1)
+
+
+def test_pipeline_design_target_is_read_and_checked(tmp_path):
+    from needle_id.errors import DatasetError
+    from needle_id.pipeline.config import DEFAULT_PIPELINE, load_pipeline
+
+    assert load_pipeline().design_target == 0.05
+    text = DEFAULT_PIPELINE.read_text()
+    for value, ok in (("0.1", True), ("1.5", False)):
+        p = tmp_path / f"p{value}.toml"
+        p.write_text(text.replace("design_target = 0.05", f"design_target = {value}"))
+        if ok:
+            assert load_pipeline(p).design_target == pytest.approx(float(value))
+        else:
+            with pytest.raises(DatasetError, match="design_target"):
+                load_pipeline(p)

@@ -93,7 +93,7 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                   all_measurements: Sequence[DeflectionMeasurement] = (), n_starts: int = 1, seed: int = 0,
                   profile_intervals: bool = False,
                   insertion_forces: Mapping[str, Sequence[InsertionForceRecord]] | None = None,
-                  design_target: float = TARGET_REL_HALF_WIDTH,
+                  design_target: float = TARGET_REL_HALF_WIDTH, design_protocols: Sequence[dict[str, Any]] = (),
                   ) -> tuple[TissueFit, dict[str, Any]]:
     """Scan for a start, fit, propagate the cutting covariance; return the fit and report extras.
 
@@ -115,7 +115,8 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         instead of the cutting law's, refitted from the cutting-law fit (:func:`_fit_with_measured_forces`).
     design_target : float
         Relative 95 % half-width of the free tissue parameters the final fit's design advice
-        (:func:`~needle_id.identify.tissue_design.tissue_design`) aims at.
+        (:func:`~needle_id.identify.tissue_design.tissue_design`) aims at; ``design_protocols``:
+        given protocols it predicts as well (its ``protocols``).
     """
     scan = scan_start(problem)
     cut = upstream.get("cutting") or {}
@@ -174,7 +175,8 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         calls0 = problem.model.n_calls
         try:
             tdesign = tissue_design(fit, problem, target=design_target,
-                                    max_velocity_m_s=max(vel) if vel else None)
+                                    max_velocity_m_s=max(vel) if vel else None, protocols=design_protocols,
+                                    slowest_m_s=[m.condition.velocity_m_s for m in all_measurements or ()])
             tadvice = tissue_design_lines(tdesign)
         except (ParameterError, ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
             tadvice = [f"experiment-design advice for the final fit unavailable: {exc}"]

@@ -53,6 +53,7 @@ MAX_REPEATS = 60
 #: Candidate extra calibration velocities [mm/s] (those below the limit set by the cutting
 #: protocol and V_l and not yet tested are evaluated).
 CANDIDATE_VELOCITIES_MM_S = (2.0, 5.0, 30.0, 40.0, 60.0, 80.0, 100.0)
+#: (Only those between the slowest recorded insertion and the fastest cutting velocity tested.)
 
 
 def rel_half_width(sd_log: NDArray, df: NDArray, level: float = 0.95) -> NDArray:
@@ -206,7 +207,8 @@ def _new_condition_terms(problem: DeflectionProblem, vals: list[float], template
 
 def tissue_design(fit: Any, problem: DeflectionProblem, *, target: float = TARGET_REL_HALF_WIDTH,
                   candidate_velocities_mm_s: Sequence[float] = CANDIDATE_VELOCITIES_MM_S,
-                  max_velocity_m_s: float | None = None, max_repeats: int = MAX_REPEATS) -> dict[str, Any]:
+                  max_velocity_m_s: float | None = None, max_repeats: int = MAX_REPEATS,
+                  protocols: Sequence[dict[str, Any]] = (), slowest_m_s: Sequence[float] = ()) -> dict[str, Any]:
     """How well the calibration insertions determine the free tissue parameters, and what would reach ``target``.
 
     Parameters
@@ -222,6 +224,13 @@ def tissue_design(fit: Any, problem: DeflectionProblem, *, target: float = TARGE
     max_velocity_m_s : float, optional
         Fastest velocity to propose (e.g. the fastest cutting velocity tested; always
         below 0.8 x the fitted V_l).
+    slowest_m_s : sequence of float
+        Velocities of every recorded insertion (held-out ones too): no candidate slower
+        than the slowest of them (default: the calibration velocities).
+    protocols : sequence of dict
+        Given protocols to predict as they are (``label``, ``velocities_mm_s``, ``repeats``
+        per velocity or one number): the calibration velocities tested and any others
+        (simulated at the fitted values); returned under ``predicted``.
 
     Returns
     -------
@@ -256,13 +265,17 @@ def tissue_design(fit: Any, problem: DeflectionProblem, *, target: float = TARGE
     tested = [m.condition.velocity_m_s for m in meas]
     vl = float(problem.model.tissue.limiting_crack_speed_m_s)
     vmax = min(max_velocity_m_s if max_velocity_m_s else max(tested), 0.8 * vl)
+    # not slower than any insertion recorded: each condition's cutting force is measured from its
+    # own base force, and how well that works at a slower velocity is not known (on the rig at
+    # 2 mm/s the trials' forces scattered 0.5-2.0 N, at 5 mm/s 0.99-1.05 N: family-06)
+    vmin = min([float(v) for v in slowest_m_s] if slowest_m_s else tested)
     with_force = any(s is not None for s in sens)
     # the template of a new condition: the calibration condition with the most points (no rotation)
     tpl = max(meas, key=lambda m: m.depth_m.size)
     new: dict[float, tuple[NDArray, NDArray | None]] = {}
     for v_mm in candidate_velocities_mm_s:
         v = 1e-3 * float(v_mm)
-        if v > vmax * (1 + 1e-9) or any(abs(v - t) < 1e-6 for t in tested):
+        if v > vmax * (1 + 1e-9) or v < vmin * (1 - 1e-9) or any(abs(v - t) < 1e-6 for t in tested):
             continue
         try:
             new[v] = _new_condition_terms(problem, vals, tpl.condition, tpl.depth_m, v, with_force)
@@ -297,6 +310,25 @@ def tissue_design(fit: Any, problem: DeflectionProblem, *, target: float = TARGE
         vs = sorted(new)
         add(f"add {', '.join(f'{1e3 * v:.3g}' for v in vs)} mm/s", Js + [new[v][0] for v in vs],
             sens + [new[v][1] for v in vs], reps + [n_typ] * len(vs), cur_v + [1e3 * v for v in vs])
+    predicted = []
+    for spec in protocols:
+        pv = [float(v) for v in spec["velocities_mm_s"]]
+        pr = spec["repeats"]
+        pr = [int(pr)] * len(pv) if np.isscalar(pr) else [int(x) for x in pr]
+        J_l, s_l, r_l = [], [], []
+        for v_mm, n in zip(pv, pr):
+            v = 1e-3 * v_mm
+            k = next((i for i, t in enumerate(tested) if abs(t - v) < 1e-6), None)
+            if k is not None:
+                J, s = Js[k], sens[k]
+            else:
+                J, s = new[v] if v in new else _new_condition_terms(problem, vals, tpl.condition, tpl.depth_m, v,
+                                                                   with_force)
+            J_l.append(J), s_l.append(s), r_l.append(n)
+        q = predict_protocol(J_l, r_l, scatter, force_sensitivity=s_l, lack_of_fit=lof, extra_covariance=extra)
+        predicted.append(dict(label=spec.get("label", ""), velocities_mm_s=pv, repeats=r_l,
+                              rel_half_width=[float(x) for x in q["rel_half_width"]],
+                              df_eff=[float(x) for x in q["df_eff"]]))
     ok = [i for i, o in enumerate(options) if o["reaches_target"]]
     rec = min(ok, key=lambda i: (options[i]["n_insertions"], len(options[i]["velocities_mm_s"]))) if ok else None
     return dict(parameters=[FITTABLE_PARAMETERS[n][0] for n in names], target=float(target),
@@ -304,7 +336,8 @@ def tissue_design(fit: Any, problem: DeflectionProblem, *, target: float = TARGE
                              model_rel_half_width=[float(x) for x in model_now["rel_half_width"]],
                              df_eff=[float(x) for x in model_now["df_eff"]]),
                 trial_sd=[float(x) for x in sd_trial], trial_corr=float(corr[0, 1]) if len(names) > 1 else None,
-                options=options, recommended=rec, max_velocity_mm_s=1e3 * vmax)
+                options=options, recommended=rec, max_velocity_mm_s=1e3 * vmax, min_velocity_mm_s=1e3 * vmin,
+                predicted=predicted)
 
 
 def _pct(x: float | None) -> str:

@@ -64,6 +64,7 @@ class PipelineConfig:
     profile_intervals: bool = True
     grid_step_mm: float = 1.0
     min_depth_mm: float = 3.0
+    design_target: float = 0.05
     tracking_axis: str = "auto"
     model: tuple[tuple[str, Any], ...] = ()
     source: str = ""
@@ -128,7 +129,8 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
     trk = _get(raw, "tracking", dict, path, "", default={})
     for tname, table, keys in (("calibration.", cal, {"velocities_mm_s", "rotations", "template"}),
                                ("fit.", fit, {"free", "n_modes", "step_mm", "entry", "n_starts", "seed",
-                                              "profile_intervals", "grid_step_mm", "min_depth_mm"}),
+                                              "profile_intervals", "grid_step_mm", "min_depth_mm",
+                                              "design_target"}),
                                ("tracking.", trk, {"axis"})):
         extra = sorted(set(table) - keys)
         if extra:
@@ -152,6 +154,10 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
     n_starts = _get(fit, "n_starts", int, path, "fit.", default=3)
     if n_starts < 1:
         raise DatasetError("fit.n_starts must be >= 1", path=path)
+    design_target = _get(fit, "design_target", float, path, "fit.", default=0.05)
+    if not 0 < design_target < 1:
+        raise DatasetError(f"fit.design_target = {design_target}: a relative 95 % half-width in (0, 1), "
+                           "e.g. 0.05", path=path)
     model = _model_table(_get(raw, "model", dict, path, "", default={}), entry, "entry" in fit, path)
     entry = model.pop("entry", entry)
     return PipelineConfig(
@@ -165,6 +171,7 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
         profile_intervals=_get(fit, "profile_intervals", bool, path, "fit.", default=True),
         grid_step_mm=_get(fit, "grid_step_mm", float, path, "fit.", default=1.0),
         min_depth_mm=_get(fit, "min_depth_mm", float, path, "fit.", default=3.0),
+        design_target=design_target,
         tracking_axis=_get(trk, "axis", str, path, "tracking.", default="auto"),
         model=tuple(sorted(model.items())), source=str(path), raw=raw)
 

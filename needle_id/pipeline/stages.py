@@ -206,7 +206,8 @@ def _final_fit(ds: Dataset, cfg: PipelineConfig):
         fit, extra = run_final_fit(DeflectionProblem(model, cal), {"cutting": ctx.upstream["cutting"].to_dict()},
                                    start, bounds, all_measurements=meas, n_starts=cfg.n_starts, seed=cfg.seed,
                                    profile_intervals=cfg.profile_intervals,
-                                   insertion_forces=force_records(found, {m.condition.name for m in cal}))
+                                   insertion_forces=force_records(found, {m.condition.name for m in cal}),
+                                   design_target=cfg.design_target)
         rows = [dict(condition=m.condition.name, depth_mm=1e3 * d, mean_mm=1e3 * w, std_mm=1e3 * s,
                      n_repeats=m.n_repeats)
                 for m in meas for d, w, s in zip(m.depth_m, m.deflection_m, m.std_m)]

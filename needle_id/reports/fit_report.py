@@ -223,6 +223,10 @@ def write_fit_report(out_root: Path, dataset: Any, cfg: Any, outcomes: Mapping[s
                *(["Experiment design (Fisher information of the cutting protocol):", ""]
                  + [f"- {a}" for a in (getattr(ff, "extra", None) or {}).get("design_advice", [])] + [""]
                  if (getattr(ff, "extra", None) or {}).get("design_advice") else []),
+               *(["Experiment design for the final fit (its own sandwich: per-trial scatter of the repeats, "
+                  "the measured forces' error; `identify/tissue_design.py`):", ""]
+                 + [f"- {a}" for a in (getattr(ff, "extra", None) or {}).get("tissue_design_advice", [])] + [""]
+                 if (getattr(ff, "extra", None) or {}).get("tissue_design_advice") else []),
                "Multi-start optima:", "", to_markdown(pd.DataFrame(fit["multistart"])), ""]
     if val and val.validation_rmse_mm is not None:
         md += [f"Validation RMSE (RMS over the insertions not used for calibration of each condition's "
