@@ -135,7 +135,9 @@ def test_predicted_half_width_matches_a_denser_protocol_on_the_rig():
     tracking noise), every upstream parameter at the truth and the rig's modes (the
     reference fit of the recovery benchmark), each condition at its measured cutting
     force. The prediction rests on the per-trial scatter 6 degrees of freedom show, and
-    the achieved half-width is itself an estimate from 24: stated factor 2 either way.
+    the achieved half-width is itself an estimate from 24: stated factor 1.5 either way
+    (when written: K_s predicted 9.5 %, achieved 8.1 %; C_s 13.6 %, 14.2 %; from 20.6 %
+    and 21.9 % with 3 repeats).
     """
     import dataclasses
     import warnings
@@ -174,7 +176,7 @@ def test_predicted_half_width_matches_a_denser_protocol_on_the_rig():
     for i, n in enumerate(f9.names):
         lo, hi = f9.intervals[n]
         achieved = (hi - lo) / 2 / f9.values[n]
-        assert 0.5 < achieved / pred[i] < 2.0, (n, achieved, pred[i])
+        assert 1 / 1.5 < achieved / pred[i] < 1.5, (n, achieved, pred[i])     # 0.85, 1.05 when written
         # and the dense protocol is better than the sparse one, as predicted
         lo3, hi3 = f3.intervals[n]
         assert achieved < (hi3 - lo3) / 2 / f3.values[n]
