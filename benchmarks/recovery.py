@@ -85,7 +85,8 @@ def _design_section(results: list[dict]) -> str:
             f"{rec['label']}, {max(rec['repeats'])} repeats ({rec['n_insertions']} insertions): "
             f"{100 * rec['rel_half_width'][0]:.1f} / {100 * rec['rel_half_width'][1]:.1f} %")
         fl = d["options"][0]["floor_rel_half_width"]
-        lines.append(f"| {r['name']} | {100 * cur['fit_rel_half_width'][0]:.1f} / {100 * cur['fit_rel_half_width'][1]:.1f} % | "
+        fh = ["-" if h is None else f"{100 * h:.1f}" for h in cur["fit_rel_half_width"]]
+        lines.append(f"| {r['name']} | {fh[0]} / {fh[1]} % | "
                      f"{100 * cur['model_rel_half_width'][0]:.1f} / {100 * cur['model_rel_half_width'][1]:.1f} % | "
                      f"{100 * d['trial_sd'][0]:.1f} / {100 * d['trial_sd'][1]:.1f} % | {rtxt} | "
                      f"{100 * fl[0]:.1f} / {100 * fl[1]:.1f} % |")
