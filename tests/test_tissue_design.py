@@ -172,6 +172,8 @@ def test_predicted_half_width_matches_a_denser_protocol_on_the_rig():
     f3, p3 = fit(3)
     adv = tissue_design(f3, p3, candidate_velocities_mm_s=(), protocols=[dict(velocities_mm_s=vel, repeats=9)])
     pred = adv["predicted"][0]["rel_half_width"]
+    deep = [o for o in adv["options"] if o.get("depth_mm")]
+    assert len(deep) == 1 and deep[0]["depth_mm"] > 140 and all(0 < h < 1 for h in deep[0]["rel_half_width"])
     f9, _ = fit(9)
     for i, n in enumerate(f9.names):
         lo, hi = f9.intervals[n]
@@ -208,3 +210,12 @@ def test_pipeline_design_target_is_read_and_checked(tmp_path):
         else:
             with pytest.raises(DatasetError, match="design_target"):
                 load_pipeline(p)
+
+
+def test_advice_for_deeper_insertions_says_how_deep():
+    d = _design()
+    d["options"].append(dict(d["options"][0], label="the calibration insertions to 150 mm", depth_mm=150.0,
+                             n_insertions=9, repeats=[3, 3, 3]))
+    d["recommended"] = 3
+    last = tissue_design_lines(d)[-1]
+    assert "to 150 mm" in last and "insertion_depth_mm" in last

@@ -25,7 +25,8 @@ reported figure is the relative 95 % half-width ``(hi - lo) / 2 / value =
 sinh(t sd_log)``, as the recovery benchmark counts it.
 
 :func:`tissue_design` evaluates: more repeats of the current calibration conditions,
-and each candidate extra velocity (alone, and the two best together) with the
+the same insertions 1.5 x deeper (within the needle's free length), and each
+candidate extra velocity (alone, the two best together, all together) with the
 smallest number of repeats per condition that reaches the target.
 """
 
@@ -54,6 +55,9 @@ MAX_REPEATS = 60
 #: protocol and V_l and not yet tested are evaluated).
 CANDIDATE_VELOCITIES_MM_S = (2.0, 5.0, 30.0, 40.0, 60.0, 80.0, 100.0)
 #: (Only those between the slowest recorded insertion and the fastest cutting velocity tested.)
+#: Deeper calibration insertions evaluated: this factor times the deepest one (at most 0.9 x the
+#: needle's free length).
+DEPTH_FACTOR = 1.5
 
 
 def rel_half_width(sd_log: NDArray, df: NDArray, level: float = 0.95) -> NDArray:
@@ -186,7 +190,8 @@ def _new_condition_terms(problem: DeflectionProblem, vals: list[float], template
 
     model = problem.model
     name = f"design-v{1e3 * velocity_m_s:g}"
-    cond = replace(template, name=name, velocity_m_s=velocity_m_s, cutting_force_N=math.nan)
+    cond = replace(template, name=name, velocity_m_s=velocity_m_s, cutting_force_N=math.nan,
+                   depth_m=max(float(template.depth_m), float(depth_m[-1])))
     logv = np.log(vals)
     cols = []
     for i in range(logv.size):
@@ -284,7 +289,7 @@ def tissue_design(fit: Any, problem: DeflectionProblem, *, target: float = TARGE
     n_typ = int(np.median(reps))
     options: list[dict[str, Any]] = []
 
-    def add(label: str, J_list, sens_list, base_n, vel_mm):
+    def add(label: str, J_list, sens_list, base_n, vel_mm, depth_mm: float | None = None):
         n, pred = _min_repeats(J_list, base_n, scatter, sens_list, lof, extra, target, max_repeats)
         n_used = [max(n, b) for b in base_n] if n else [max(max_repeats, b) for b in base_n]
         floor = predict_protocol(J_list, [10**6] * len(J_list), scatter, force_sensitivity=sens_list,
@@ -292,9 +297,26 @@ def tissue_design(fit: Any, problem: DeflectionProblem, *, target: float = TARGE
         options.append(dict(label=label, velocities_mm_s=vel_mm, repeats=n_used, n_insertions=int(sum(n_used)),
                             rel_half_width=[float(x) for x in pred["rel_half_width"]],
                             df_eff=[float(x) for x in pred["df_eff"]], reaches_target=n is not None,
-                            floor_rel_half_width=[float(x) for x in floor]))
+                            floor_rel_half_width=[float(x) for x in floor], depth_mm=depth_mm))
     cur_v = [1e3 * m.condition.velocity_m_s for m in meas]
     add("more repeats of the calibration conditions", Js, sens, reps, cur_v)
+    # deeper calibration insertions (same velocities): DEPTH_FACTOR x, within 0.9 x the needle's free length
+    d_now = max(float(m.depth_m[-1]) for m in meas)
+    d_new = min(DEPTH_FACTOR * d_now, 0.9 * float(problem.model.needle.length_m))
+    deep = None
+    if d_new > 1.1 * d_now:
+        try:
+            deep = []
+            for m in meas:
+                step = float(np.median(np.diff(m.depth_m)))
+                grid = np.arange(float(m.depth_m[0]), d_new + 1e-12, step)
+                deep.append(_new_condition_terms(problem, vals, replace(m.condition, depth_m=d_new), grid,
+                                                 m.condition.velocity_m_s, with_force))
+        except (ParameterError, ValueError, FloatingPointError):     # the simulator refuses the depth
+            deep = None
+    if deep:
+        add(f"the calibration insertions to {1e3 * d_new:.3g} mm (were {1e3 * d_now:.3g} mm; if the phantom "
+            "allows)", [J for J, _ in deep], [sv for _, sv in deep], reps, cur_v, depth_mm=1e3 * d_new)
     singles = []
     for v, (J, s) in new.items():
         one = predict_protocol(Js + [J], reps + [n_typ], scatter, force_sensitivity=sens + [s], lack_of_fit=lof,
@@ -372,6 +394,11 @@ def tissue_design_lines(d: dict[str, Any]) -> list[str]:
     if d["recommended"] is not None:
         o = d["options"][d["recommended"]]
         new = [v for v in o["velocities_mm_s"] if v not in cur["velocities_mm_s"]]
+        if o.get("depth_mm"):
+            lines.append(f"To add it: record the calibration insertions to {o['depth_mm']:.3g} mm (manifest "
+                         "`settings.depth_mm` of each insertion; on the virtual rig `insertion_depth_mm` of "
+                         "`[protocol]` in the truth file), with the repeats above.")
+            return lines
         lines.append("To add it: record the insertions (manifest `kind = \"insertion\"`, `velocity_mm_s`, one "
                      "experiment per repeat) and list every calibration velocity in `[calibration] velocities_mm_s` "
                      "of the pipeline file" + (f" (add {', '.join(f'{v:.3g}' for v in new)})" if new else "")
