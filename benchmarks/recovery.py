@@ -1,7 +1,7 @@
 """Recovery benchmark over a seeded family of virtual-rig phantoms (issue 9).
 
     nice -n 10 python benchmarks/recovery.py [--n 12] [--seed 2026] [--only 1,6] [--no-reference]
-                                             [--json out.json] [--dense [--dense-velocities 5,10,20,30,40,50]
+                                             [--json out.json] [--dense [--dense-velocities 5,10,15,...,50]
                                              [--dense-repeats 10]]
 
 Each phantom (``needle_id.data.rig.family``: K_s 0.3-5x, C_s 0.2-10x, E 0.3-4x the
@@ -21,8 +21,8 @@ C_s, K_I0 and friction), which no identification chain can remove.
 
 Also printed: the final fit's design advice for K_s, C_s per phantom
 (``needle_id.identify.tissue_design``). ``--dense`` runs every phantom a second time
-with a dense calibration protocol (default 5, 10, 20, 30, 40, 50 mm/s x 10
-repeats; held-out runs at other velocities kept; not slower than 5 mm/s, the
+with a dense calibration protocol (default 5, 10, 15, ..., 50 mm/s x 10
+repeats, 100 insertions; held-out runs at other velocities kept; not slower than 5 mm/s, the
 slowest insertion of the default protocol: at 2 mm/s the measured per-trial
 cutting forces scattered 0.5-2.0 N on family-06), prints its tables (the 5 % target
 counted where the reported 95 % half-width is <= 5 %) and the default fit's
@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dense", action="store_true",
                     help="also run every phantom with the dense calibration protocol (--dense-velocities x "
                          "--dense-repeats) and check the default fit's design prediction for it")
-    ap.add_argument("--dense-velocities", default="5,10,20,30,40,50",
+    ap.add_argument("--dense-velocities", default="5,10,15,20,25,30,35,40,45,50",
                     help="calibration velocities of the dense protocol [mm/s]")
     ap.add_argument("--dense-repeats", type=int, default=10, help="repeats per velocity of the dense protocol")
     ap.add_argument("--law", action="store_true",
