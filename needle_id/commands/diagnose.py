@@ -3,10 +3,35 @@
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 __all__ = ["add_parsers"]
+
+
+class _LazyDask(cf.Executor):
+    """A Dask LocalCluster's executor that starts the cluster at the first submitted task."""
+
+    def __init__(self, n_workers: int) -> None:
+        self._n = n_workers
+        self._cluster: Any = None
+        self._ex: cf.Executor | None = None
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> cf.Future:
+        if self._ex is None:
+            from ..pipeline.executor import DaskExecutor
+
+            self._cluster = DaskExecutor(self._n, dashboard=False).start()
+            self._ex = self._cluster.client.get_executor(pure=False)
+        return self._ex.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = self._ex = None
 
 
 def _cmd_diagnose(args: argparse.Namespace) -> int:
@@ -25,22 +50,17 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
             bar.set_postfix_str(name)
             bar.update(1)
 
-    # the candidate fits run on a Dask LocalCluster, the executor of `needle-id batch` (one process: in order)
-    cluster, workers = None, args.workers
-    if args.workers > 1:
-        from ..pipeline.executor import DaskExecutor
-
-        cluster = DaskExecutor(args.workers, dashboard=False).start()
+    # the candidate fits run on a Dask LocalCluster, the executor of `needle-id batch` (one process: in
+    # order); it starts at the first candidate, so bad input and a --run-fit fit do not wait for it
+    workers: int | _LazyDask = _LazyDask(args.workers) if args.workers > 1 else args.workers
     try:
-        if cluster is not None:
-            workers = cluster.client.get_executor(pure=False)
         d = diagnose(args.dataset, args.fit, args.effects, workers=workers, pipeline=args.pipeline,
                      run_fit=args.run_fit, joint_streams=args.joint_streams, progress=tick)
     finally:
         if bar is not None:
             bar.close()
-        if cluster is not None:
-            cluster.close()
+        if isinstance(workers, _LazyDask):
+            workers.shutdown()
     out = Path(args.out) if args.out else (Path(args.fit) if args.fit else Path("reports") /
                                            open_dataset(args.dataset).name) / "diagnosis"
     files = write_diagnosis(d, out)

@@ -422,7 +422,7 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
         if pj is not None:
             lo, hi = to_phys[j](pj.low), to_phys[j](pj.high)
             if pj.open_low:
-                lo = 0.0 if j != 1 else vmax      # K_I0, m > 0; V_l > the fastest velocity
+                lo = -math.inf      # one-sided: the note names the bound (K_I0, m > 0; V_l > vmax)
             if pj.open_high:
                 hi = math.inf
             if pj.open_low or pj.open_high:
@@ -449,10 +449,10 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
         if k.identifiable and k.value:
             h = 0.5 * float(youngs_modulus_rel_sd)
             se = math.hypot(k.stderr or 0.0, h * k.value)
-            lo, hi = k.ci95 if k.ci95 and None not in k.ci95 else (k.value - 1.96 * (k.stderr or 0.0),
-                                                                   k.value + 1.96 * (k.stderr or 0.0))
-            wl = math.hypot(math.log(k.value / lo) if lo and lo > 0 else 0.0, 1.96 * h)
-            wh = math.hypot(math.log(hi / k.value) if hi and hi > 0 else 0.0, 1.96 * h)
+            lo, hi = k.ci95 if k.ci95 and None not in k.ci95 else (k.value - tq * (k.stderr or 0.0),
+                                                                   k.value + tq * (k.stderr or 0.0))
+            wl = math.hypot(math.log(k.value / lo) if lo and lo > 0 else 0.0, tq * h)
+            wh = math.hypot(math.log(hi / k.value) if hi and hi > 0 else 0.0, tq * h)
             params[0] = ParameterEstimate(k.name, k.value, se, k.unit, ci95=(k.value * math.exp(-wl),
                                                                               k.value * math.exp(wh)),
                                           identifiable=True, note=k.note)

@@ -1,7 +1,7 @@
 """Profile-likelihood intervals of the cutting fit with the honest noise scale (issue 9).
 
-The cutting fit (:func:`~needle_id.identify.cutting.fit_cutting`) is unweighted
-least squares on the per-velocity mean forces in the internal coordinates
+The cutting fit (:func:`~needle_id.identify.cutting.fit_cutting`) is least
+squares on the relative residuals of the per-velocity mean forces in the internal coordinates
 ``x = (K_I0, u, m)``, ``V_l = V_max (1 + e^u)``. Its noise variance is the larger of
 the residual variance ``SSE / (n - 3)`` and the variance of a mean that the
 trial-to-trial scatter shows (``mean(sd_v^2 / n_v)``: each trial has its own
@@ -67,7 +67,7 @@ def noise_scale(sse: float, n_points: int, std_N: NDArray, n_trials: NDArray) ->
 def profile_interval(residual: Callable[[NDArray], NDArray], x_hat: NDArray, j: int, step: float,
                      bounds: tuple[NDArray, NDArray], limits: tuple[float, float], threshold: float,
                      ) -> ProfileInterval:
-    """95 % profile interval of coordinate ``j`` of an unweighted least-squares fit.
+    """95 % profile interval of coordinate ``j`` of a least-squares fit (residuals as given, weights included).
 
     Parameters
     ----------
