@@ -12,8 +12,8 @@ from typing import Any, Callable, Mapping
 import pytest
 
 from needle_id.pipeline import Stage
-from needle_id.pipeline.executor import (STAGE_COST_S, Executor, GraphJob, SyncExecutor, run_jobs,
-                                         stage_priorities)
+from needle_id.pipeline.executor import (JOB_GROUP_STEP, STAGE_COST_S, Executor, GraphJob, SyncExecutor,
+                                         run_jobs, stage_priorities)
 
 
 def _v(ctx):
@@ -40,9 +40,15 @@ def test_priorities_are_the_longest_path_to_the_end_of_the_job():
     # what others wait for, through long stages, goes first
     assert p["camera"] > p["track-A1"] > p["cutting"] > p["final-fit"] > p["validation"]
     assert p["friction"] > p["cutting"] and p["relaxation"] > p["cutting"]
-    # later jobs of a batch give up 1 s of path per place in the list
-    later = stage_priorities(_dataset_stages(), job_index=3)
-    assert all(p[n] - later[n] == 30 for n in p)
+    # jobs go in groups of the workers' number: one group shares its priorities (its datasets
+    # interleave, their final fits run side by side), and every stage of a group outranks the
+    # next group's, so groups run in list order
+    assert stage_priorities(_dataset_stages(), job_index=1, group_size=2) == p
+    later = stage_priorities(_dataset_stages(), job_index=2, group_size=2)
+    assert min(p.values()) > max(later.values())
+    assert all(p[n] - later[n] == p["camera"] - later["camera"] for n in p)
+    one_by_one = [stage_priorities(_dataset_stages(), job_index=i) for i in range(3)]
+    assert min(one_by_one[0].values()) > max(one_by_one[1].values()) > max(one_by_one[2].values())
 
 
 class _Recording(Executor):
@@ -71,9 +77,24 @@ def test_run_jobs_annotates_every_task_and_the_results_do_not_change(tmp_path):
     assert {o.status for r in out.values() for o in r.outcomes.values()} == {"done"}
     assert all(r.finished == 9 for r in out.values())
     assert len(ex.priority) == 2 * (9 + 1) and None not in ex.priority.values()
-    by = {k.rsplit("-", 1)[0] if not k.startswith("finish-") else k.split("-")[1]: v
-          for k, v in ex.priority.items() if k.startswith(("camera-", "finish-"))}
-    assert by["camera"] > 0 and {by["d0"], by["d1"]} == {10, 0}      # the report tasks: 1 s, minus 1 s for d1
+    by = {k.split("-")[1]: v for k, v in ex.priority.items() if k.startswith("finish-")}
+    # the in-process executor runs one task at a time: groups of one job, in list order
+    assert by["d0"] == 10 and by["d1"] == 10 - JOB_GROUP_STEP                  # the report tasks: 1 s of path
+
+
+class _TwoWide(_Recording):
+    @property
+    def parallelism(self) -> int:
+        return 2
+
+
+def test_a_group_of_jobs_as_wide_as_the_executor_shares_its_priorities(tmp_path):
+    jobs = [GraphJob(f"d{i}", tuple(_dataset_stages()), tmp_path / f"d{i}", finish=lambda o: len(o))
+            for i in range(3)]
+    ex = _TwoWide()
+    run_jobs(jobs, ex)
+    fin = {k.split("-")[1]: v for k, v in ex.priority.items() if k.startswith("finish-")}
+    assert fin["d0"] == fin["d1"] == 10 and fin["d2"] == 10 - JOB_GROUP_STEP
 
 
 def test_inner_tasks_outrank_every_stage():

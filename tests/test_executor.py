@@ -203,6 +203,52 @@ def test_local_workers_have_one_thread_and_plain_malloc(cluster):
         assert st["setup"]["on_worker"] and not st["setup"]["malloc_adjusted"]
 
 
+def _process_origin() -> dict:
+    import sys
+
+    ppid = os.getppid()
+    server_env = dict(e.split(b"=", 1) for e in Path(f"/proc/{ppid}/environ").read_bytes().split(b"\0") if b"=" in e)
+    return dict(preloaded="needle_id.pipeline.worker_preload" in sys.modules, ppid=ppid,
+                server_cmd=Path(f"/proc/{ppid}/cmdline").read_bytes(),
+                server_blas=server_env.get(b"OPENBLAS_NUM_THREADS"), server_omp=server_env.get(b"OMP_NUM_THREADS"))
+
+
+def _busy_cpu(seconds: float) -> float:
+    import resource
+
+    t = time.process_time()
+    while time.process_time() - t < seconds:
+        pass
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads /proc (Linux)")
+def test_local_workers_are_forks_of_a_server_that_imported_the_stage_code_and_is_reaped_at_close():
+    import resource
+
+    from needle_id.pipeline import worker
+
+    users = worker._FORKSERVER_USERS
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    with DaskExecutor(workers=1, dashboard=False) as ex:
+        # each spawned worker imported numpy/scipy/numba/lmfit/needle-id itself (~2.6 s CPU, docs/scaling.md)
+        st = ex.client.submit(_process_origin, pure=False).result()
+        assert st["preloaded"] and st["ppid"] != os.getpid() and b"forkserver" in st["server_cmd"]
+        # the server imported numpy with the workers' one-thread limits
+        assert st["server_blas"] == b"1" and st["server_omp"] == b"1"
+        assert worker._FORKSERVER_USERS == users + 1
+        used = ex.client.submit(_busy_cpu, 0.5, pure=False).result()
+    server = st["ppid"]
+    assert worker._FORKSERVER_USERS == users
+    if users == 0:   # no other cluster of this process keeps it running (run alone, or first)
+        with pytest.raises(ProcessLookupError):
+            os.kill(server, 0)
+        # the server and the worker it forked were waited for: their CPU counts as this process's children's
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        assert after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime >= used
+
+
 def test_workers_of_an_existing_cluster_get_their_malloc_thresholds_restored():
     from distributed import Client, LocalCluster
 

@@ -267,6 +267,7 @@ def test_code_imports_index_is_reused_and_follows_file_contents(tmp_path, monkey
     monkeypatch.setattr(cache, "_raw_imports", no_parse)
     monkeypatch.setattr(cache, "_INDEX", cache._ImportIndex())  # a new process: reads the index
     cache.module_closure.cache_clear()
+    cache._found_imports.cache_clear()
     assert cache.module_closure(("needle_id.sub.a",)) == closure
     (pkg / "sub" / "a.py").write_text("from . import b\n")    # edited: its old entry does not apply
     cache.module_closure.cache_clear()

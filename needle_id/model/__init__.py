@@ -1,13 +1,37 @@
-"""The two-body needle model: modes, Galerkin tables, force laws, simulator."""
+"""The two-body needle model: modes, Galerkin tables, force laws, simulator.
 
-from .bicycle import BicycleFit, bicycle_deflection, fit_bicycle
-from .forces import cutting_components_N, cutting_force_N, entry_factor, lugre_response, lugre_steady_N_m
-from .modes import MAX_MODES, ModeSet, beta_roots, mode_set
-from .profile import InsertionProfile, RotationSchedule
-from .result import SimulationResult
-from .settings import DEFAULT_STEP_M, ModelOptions, SimulationSettings, SolverSettings
-from .sensitivity import Sensitivities, simulate_sensitivities
-from .simulator import simulate, simulate_constant_velocity
+The names are imported on first use (PEP 562 ``__getattr__``): a process that only
+needs :mod:`.settings` (a batch client checking a pipeline file) does not load numba,
+the simulator's kernels and ``scipy.optimize``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # (also what the stage cache's code fingerprint follows for this package)
+    from .bicycle import BicycleFit, bicycle_deflection, fit_bicycle
+    from .forces import cutting_components_N, cutting_force_N, entry_factor, lugre_response, lugre_steady_N_m
+    from .modes import MAX_MODES, ModeSet, beta_roots, mode_set
+    from .profile import InsertionProfile, RotationSchedule
+    from .result import SimulationResult
+    from .settings import DEFAULT_STEP_M, ModelOptions, SimulationSettings, SolverSettings
+    from .sensitivity import Sensitivities, simulate_sensitivities
+    from .simulator import simulate, simulate_constant_velocity
+
+#: Public name -> the submodule that defines it.
+_SOURCES: dict[str, str] = {
+    **dict.fromkeys(("BicycleFit", "bicycle_deflection", "fit_bicycle"), ".bicycle"),
+    **dict.fromkeys(("cutting_components_N", "cutting_force_N", "entry_factor", "lugre_response",
+                     "lugre_steady_N_m"), ".forces"),
+    **dict.fromkeys(("MAX_MODES", "ModeSet", "beta_roots", "mode_set"), ".modes"),
+    **dict.fromkeys(("InsertionProfile", "RotationSchedule"), ".profile"),
+    "SimulationResult": ".result",
+    **dict.fromkeys(("DEFAULT_STEP_M", "ModelOptions", "SimulationSettings", "SolverSettings"), ".settings"),
+    **dict.fromkeys(("Sensitivities", "simulate_sensitivities"), ".sensitivity"),
+    **dict.fromkeys(("simulate", "simulate_constant_velocity"), ".simulator"),
+}
 
 __all__ = [
     "MAX_MODES",
@@ -34,3 +58,17 @@ __all__ = [
     "bicycle_deflection",
     "fit_bicycle",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """Import a public name's submodule on first use (then it is a plain attribute)."""
+    source = _SOURCES.get(name)
+    if source is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(source, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -153,7 +153,18 @@ _INDEX = _ImportIndex()
 
 def _imports(path: Path, module: str, module_level_only: bool = False) -> set[str]:
     """Every ``needle_id`` module imported in ``path``: anywhere (also inside functions),
-    or only what runs at import time (``module_level_only``)."""
+    or only what runs at import time (``module_level_only``).
+
+    Found once per file version and process (every stage kind's code fingerprint walks
+    the same files; the on-disk index saves the parsing, this the reading and hashing).
+    """
+    st = path.stat()
+    return set(_found_imports(path, module, module_level_only, st.st_mtime_ns, st.st_size, st.st_ino))
+
+
+@lru_cache(maxsize=4096)
+def _found_imports(path: Path, module: str, module_level_only: bool, _mtime_ns: int, _size: int,
+                   _inode: int) -> frozenset[str]:
     is_pkg = path.name == "__init__.py"
     here = module.split(".") if is_pkg else module.split(".")[:-1]
     found: set[str] = set()
@@ -172,7 +183,7 @@ def _imports(path: Path, module: str, module_level_only: bool = False) -> set[st
         for name in names:          # ``from . import x`` may name a submodule
             if _module_file(f"{mod}.{name}") is not None:
                 found.add(f"{mod}.{name}")
-    return found
+    return frozenset(found)
 
 
 @lru_cache(maxsize=None)

@@ -34,7 +34,8 @@ from .runner import (Stage, StageOutcome, _order, blocking_upstream, cached_outc
                      skipped_outcome, stage_key_of)
 
 __all__ = ["Executor", "DaskExecutor", "SyncExecutor", "make_executor", "GraphJob", "JobResult",
-           "run_jobs", "stage_kind", "stage_priorities", "STAGE_COST_S", "default_workers"]
+           "run_jobs", "stage_kind", "stage_priorities", "finish_priority", "STAGE_COST_S",
+           "default_workers"]
 
 Progress = Callable[[str, str, str], None]
 
@@ -65,6 +66,11 @@ class Executor(ABC):
     def dashboard_link(self) -> str | None:
         """Address of the Dask dashboard, when one is running."""
         return None
+
+    @property
+    def parallelism(self) -> int:
+        """How many tasks run at once (the group size of :func:`stage_priorities`)."""
+        return 1
 
     @property
     def description(self) -> str:
@@ -140,6 +146,11 @@ class DaskExecutor(Executor):
     warm_up : bool
         Import the stage code in every worker as soon as it is up (a task per
         worker), so the first stage of each worker does not pay for it.
+    forkserver : bool
+        Local worker processes are forks of one server process that imported the
+        stage code once (``multiprocessing`` forkserver,
+        :func:`~needle_id.pipeline.worker.forkserver_preload`) instead of fresh
+        interpreters that each import it (distributed's default ``spawn``).
 
     Every worker gets :class:`~needle_id.pipeline.worker.WorkerSetup` (OpenCV on one thread; glibc's malloc
     thresholds back to plain-process values when the worker's nanny set
@@ -149,7 +160,7 @@ class DaskExecutor(Executor):
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None, *,
                  processes: bool = True, dashboard: bool = True, host: str = "127.0.0.1",
-                 warm_up: bool = True) -> None:
+                 warm_up: bool = True, forkserver: bool = True) -> None:
         if workers is not None and workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers or os.cpu_count() or 1
@@ -158,17 +169,21 @@ class DaskExecutor(Executor):
         self.dashboard = dashboard
         self.host = host
         self.warm_up = warm_up
+        self.forkserver = forkserver
+        self._forked = False
         self._cluster: Any = None
         self._client: Any = None
         self._warm: list[Any] = []
         self._starting: _Starter | None = None
 
     def _connect(self) -> Any:
+        import multiprocessing
+
         from distributed import Client, LocalCluster
 
         import dask
 
-        from .worker import QUIET_RUNTIME, WORKER_ENV, WorkerSetup, _warm_up
+        from .worker import QUIET_RUNTIME, WORKER_ENV, WorkerSetup, _warm_up, forkserver_preload
 
         if self.scheduler is not None:
             client = Client(self.scheduler, timeout="30s")
@@ -177,7 +192,16 @@ class DaskExecutor(Executor):
             # stage code 20-40 % more CPU in page faults (docs/scaling.md): ours has only the
             # one-thread limits; and Dask's background work is slowed to what seconds-long
             # tasks need (QUIET_RUNTIME; scheduler, nannies and workers read it as they start).
-            with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV), **QUIET_RUNTIME}):
+            # Worker processes are forks of one server that imported the stage code once
+            # (forkserver_preload), not N fresh interpreters importing it side by side.
+            conf: dict[str, Any] = {"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV), **QUIET_RUNTIME}
+            fork = self.processes and self.forkserver and "forkserver" in multiprocessing.get_all_start_methods()
+            if fork:
+                conf["distributed.worker.multiprocessing-method"] = "forkserver"
+            with dask.config.set(conf):
+                if fork:
+                    forkserver_preload()
+                    self._forked = True
                 # (thread workers talk to the scheduler in memory: no host to listen on)
                 where = dict(host=self.host) if self.processes else {}
                 self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
@@ -254,6 +278,17 @@ class DaskExecutor(Executor):
         return self._client.dashboard_link
 
     @property
+    def parallelism(self) -> int:
+        """Workers of the local cluster; on an existing scheduler, the threads of its workers now."""
+        if self.scheduler is None:
+            return self.workers
+        try:
+            info = self.client.scheduler_info()["workers"].values()
+            return max(1, sum(int(w.get("nthreads", 1)) for w in info))
+        except Exception:  # noqa: BLE001 - only an ordering hint
+            return 1
+
+    @property
     def description(self) -> str:
         if self.scheduler is not None:
             return f"Dask scheduler {self.scheduler}"
@@ -273,6 +308,11 @@ class DaskExecutor(Executor):
         if self._cluster is not None:
             self._cluster.close(timeout=20)
             self._cluster = None
+        if self._forked:
+            from .worker import forkserver_release
+
+            self._forked = False
+            forkserver_release()
 
 
 def default_workers() -> int:
@@ -312,20 +352,28 @@ STAGE_COST_S: dict[str, float] = {"friction": 1.5, "relaxation": 1.0, "cutting":
                                   "track": 3.0, "final-fit": 4.0, "validation": 6.0}
 #: Cost of a job's finish (report) task, and of a stage of any other kind.
 FINISH_COST_S, OTHER_COST_S = 1.0, 1.0
-#: Priority given up per job of a batch (s of estimated path): neighbouring datasets interleave,
-#: datasets far apart in the list run in list order (their reports and catalogue rows come in turn).
-JOB_PRIORITY_STEP_S = 1.0
+#: Priority given up per group of jobs (tenths of a second of path: more than any job's longest
+#: path), so that the groups of a batch run in list order (see :func:`stage_priorities`).
+JOB_GROUP_STEP = 10 ** 4
 
 
-def stage_priorities(stages: Sequence[Stage], finish: bool = True, job_index: int = 0) -> dict[str, int]:
+def stage_priorities(stages: Sequence[Stage], finish: bool = True, job_index: int = 0,
+                     group_size: int = 1) -> dict[str, int]:
     """Dask priority of each stage: the estimated length of the longest path from it to the job's end.
 
     A stage that many others wait for, through long stages, starts first (the camera
-    and the force fits before the tracking, the tracking before a final fit), so the
-    last dataset of a batch does not end in a chain of single stages while other
-    workers idle.  Lengths are :data:`STAGE_COST_S` (tenths of a second);
-    ``job_index`` lowers them by :data:`JOB_PRIORITY_STEP_S` per job.  Priorities only
-    order tasks that are ready at the same time; results do not depend on them.
+    and the force fits before the tracking, the tracking before a final fit).  Lengths
+    are :data:`STAGE_COST_S` (tenths of a second).
+
+    The jobs of a batch go in groups of ``group_size`` (the number of workers): job
+    ``job_index`` is in group ``job_index // group_size``, and every stage of a group
+    outranks every stage of the groups after it (:data:`JOB_GROUP_STEP`).  Within a
+    group the datasets interleave by path length alone, so their chains of single
+    stages (final fit, validation, report) run side by side on the workers instead
+    of one dataset ending alone while the other workers idle; a worker with nothing
+    of its group left takes the next group's stages.  The groups run in list order,
+    so reports and catalogue rows arrive in turn.  Priorities only order tasks that
+    are ready at the same time; results do not depend on them.
     """
     down: dict[str, list[str]] = {s.name: [] for s in stages}
     for s in stages:
@@ -335,7 +383,13 @@ def stage_priorities(stages: Sequence[Stage], finish: bool = True, job_index: in
     for s in reversed(_order(stages)):
         after = max((path[d] for d in down[s.name]), default=FINISH_COST_S if finish else 0.0)
         path[s.name] = STAGE_COST_S.get(stage_kind(s.name), OTHER_COST_S) + after
-    return {n: int(round(10 * (v - JOB_PRIORITY_STEP_S * job_index))) for n, v in path.items()}
+    offset = JOB_GROUP_STEP * (job_index // max(1, group_size))
+    return {n: int(round(10 * v)) - offset for n, v in path.items()}
+
+
+def finish_priority(job_index: int = 0, group_size: int = 1) -> int:
+    """Dask priority of a job's finish (report) task, in the terms of :func:`stage_priorities`."""
+    return int(round(10 * FINISH_COST_S)) - JOB_GROUP_STEP * (job_index // max(1, group_size))
 
 
 def stage_kind(name: str) -> str:
@@ -473,8 +527,9 @@ def run_jobs(jobs: Sequence[GraphJob], executor: Executor | None = None, *,
         if progress is not None:
             progress(label, name, status)
 
+    group = executor.parallelism
     for index, job in enumerate(jobs):
-        prio = stage_priorities(job.stages, job.finish is not None, index)
+        prio = stage_priorities(job.stages, job.finish is not None, index, group)
         root = Path(job.out_dir).resolve() / "stages"
         root.mkdir(parents=True, exist_ok=True)
         kn: dict[str, StageOutcome] = {}
@@ -520,7 +575,7 @@ def run_jobs(jobs: Sequence[GraphJob], executor: Executor | None = None, *,
         if job.finish is not None:
             names = tuple(pend)
             fkey = f"finish-{job.label}-{dask.base.tokenize(tuple(pend.values()), str(job.out_dir))}"
-            with dask.annotate(priority=int(round(10 * (FINISH_COST_S - JOB_PRIORITY_STEP_S * index)))):
+            with dask.annotate(priority=finish_priority(index, group)):
                 tasks[fkey] = dask.delayed(_run_finish_task, pure=False)(
                     _FinishTask(job.finish, dict(kn), names), *[delayed_of[x] for x in names],
                     dask_key_name=fkey)

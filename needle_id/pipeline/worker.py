@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
 from typing import Any
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-__all__ = ["WORKER_ENV", "QUIET_RUNTIME", "WorkerSetup", "worker_setup", "runtime_settings"]
+__all__ = ["WORKER_ENV", "QUIET_RUNTIME", "WorkerSetup", "worker_setup", "runtime_settings",
+           "STAGE_MODULES", "import_stage_code", "forkserver_preload", "forkserver_release"]
 
 #: Environment of the local cluster's worker processes (set before they start): one
 #: thread for the BLAS libraries and numba, as distributed's default, but not its
@@ -185,11 +187,91 @@ def runtime_settings() -> dict[str, Any]:
     return out
 
 
+#: The modules stage tasks run (what a worker's warm-up and the forkserver preload import).
+#: ``needle_id.identify`` and ``needle_id.model`` import their names lazily, so the stage
+#: code is named module by module.
+STAGE_MODULES: tuple[str, ...] = (
+    "needle_id.pipeline.stages", "needle_id.pipeline.validation_stage", "needle_id.reports.fit_report",
+    "needle_id.identify.runners", "needle_id.identify.final_stage", "needle_id.identify.final_fit",
+    "needle_id.tracking", "needle_id.tracking.calibration", "needle_id.model.simulator",
+    "needle_id.model.sensitivity")
+
+
+def import_stage_code() -> None:
+    """Import :data:`STAGE_MODULES` (once per process)."""
+    import importlib
+
+    for m in STAGE_MODULES:
+        importlib.import_module(m)
+
+
 def _warm_up() -> float:
-    """Import the code the stages run (seconds taken); a task sent to each new worker."""
+    """Import the code the stages run (seconds taken); a task sent to each new worker.
+
+    In a worker forked from the local cluster's forkserver (see
+    :func:`forkserver_preload`) the modules are imported already and this takes
+    milliseconds.
+    """
     t = time.perf_counter()
     worker_setup()
-    import needle_id.pipeline.stages  # noqa: F401  (pulls in identify, tracking, the model)
-    import needle_id.pipeline.validation_stage  # noqa: F401
-    import needle_id.reports.fit_report  # noqa: F401
+    import_stage_code()
     return time.perf_counter() - t
+
+
+#: Module the local cluster's forkserver imports before it forks any worker.
+PRELOAD_MODULE = "needle_id.pipeline.worker_preload"
+
+
+def forkserver_preload() -> None:
+    """Make the local cluster's workers forks of one process that imported the stage code.
+
+    With distributed's default ``spawn``, every worker process imports numpy, scipy,
+    pandas, numba, lmfit, OpenCV, distributed and needle-id itself (~2.6 s of CPU
+    each, measured here), and two workers starting at once on two cores compete with
+    each other and with the client for the cores before the first stage.  With the
+    ``forkserver`` method, one server process imports all of it once
+    (:mod:`needle_id.pipeline.worker_preload`) and each worker is a fork of it that
+    shares those pages.  The server is started with the environment of the first
+    worker (the nanny puts ``WORKER_ENV`` into the environment before it starts a
+    worker), so BLAS and numba are on one thread there too.
+
+    Call inside the ``dask.config`` block that sets
+    ``distributed.worker.multiprocessing-method`` to ``forkserver`` (it exists on
+    Linux and macOS, not on Windows), and :func:`forkserver_release` when the cluster
+    is closed.  A forkserver already running in this process keeps what it imported.
+    """
+    global _FORKSERVER_USERS
+    from distributed.utils import get_mp_context
+
+    ctx = get_mp_context()   # (the first call sets distributed's own preload list)
+    ctx.set_forkserver_preload(["distributed", PRELOAD_MODULE])
+    with _FORKSERVER_LOCK:
+        _FORKSERVER_USERS += 1
+
+
+def forkserver_release() -> None:
+    """A cluster of :func:`forkserver_preload` closed: the last one stops the forkserver.
+
+    The server would otherwise outlive the cluster (holding its memory) and, once this
+    process exits, be reparented without anyone waiting for it, so the CPU time of the
+    workers it forked would be missing from this process's children (``RUSAGE_CHILDREN``,
+    what ``benchmarks/bench_batch.py`` counts).  Its workers have exited (and been reaped
+    by it) when their cluster has closed.
+    """
+    global _FORKSERVER_USERS
+    with _FORKSERVER_LOCK:
+        _FORKSERVER_USERS = max(0, _FORKSERVER_USERS - 1)
+        if _FORKSERVER_USERS:
+            return
+        from multiprocessing import forkserver
+
+        stop = getattr(getattr(forkserver, "_forkserver", None), "_stop", None)
+        if stop is not None:
+            try:
+                stop()
+            except OSError:      # already gone
+                pass
+
+
+_FORKSERVER_USERS = 0
+_FORKSERVER_LOCK = threading.Lock()
