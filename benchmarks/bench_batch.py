@@ -321,7 +321,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "needle-id-bench-batch")
     ap.add_argument("--n", type=int, default=4, help="number of datasets (>= 4)")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of plain, sync, w1, w1t, w2")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of the modes")
+    ap.add_argument("--modes", default="plain,sync,w1,w1t,w2",
+                    help="comma-separated subset of plain,sync,w1,w1t,w2 (the targets need plain, w1, w2)")
     ap.add_argument("--demo", action="store_true", help="also the demo fit on 2 workers (slow)")
     ap.add_argument("--summary-from", type=Path, default=None, help="print the figures of a saved run")
     ap.add_argument("--demo-part", action="store_true", help=argparse.SUPPRESS)
@@ -345,12 +347,14 @@ def main() -> None:
               + (": this run shares the CPU equally with every other busy session" if auto else ""))
     except OSError:
         pass
-    modes = ["plain", "sync", "w1", "w1t", "w2"]
+    all_modes = ["plain", "sync", "w1", "w1t", "w2"]
+    modes = [m for m in all_modes if m in args.modes.split(",")]
+    if not {"plain", "w1", "w2"} <= set(modes):
+        ap.error("--modes must include plain, w1 and w2")
     runs: dict[str, list[dict]] = {m: [] for m in modes}
     if args.summary_from is not None:        # print the figures of an earlier run again
         runs = json.loads(args.summary_from.read_text())
-        for m in modes:                      # (a file of an older version may lack a mode)
-            runs.setdefault(m, [])
+        modes = [m for m in all_modes if runs.get(m)]   # (a file of an older version may lack a mode)
         args.repeats = len(runs["plain"])
     else:
         make_datasets(args.work, args.n)
@@ -380,28 +384,28 @@ def main() -> None:
     cpu = {m: median([d["cpu"] for d in runs[m]]) for m in modes}
     paired_over = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["w1"], runs["plain"])]
     paired_speed = [a["wall"] / b["wall"] for a, b in zip(runs["w1"], runs["w2"])]
-    paired_over_t = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["w1t"], runs["plain"])]
     print(f"\nmedians over {args.repeats} rounds ({args.n} datasets, cold):")
-    print(f"  plain sequential loop, no Dask:   wall {wall['plain']:7.1f} s   CPU {cpu['plain']:7.1f} s")
-    print(f"  run_batch(workers=1) = needle-id batch --workers 1 (Dask synchronous scheduler, in-process): "
-          f"wall {wall['sync']:7.1f} s   CPU {cpu['sync']:7.1f} s")
-    print(f"  run_batch, LocalCluster 1 worker: wall {wall['w1']:7.1f} s   CPU {cpu['w1']:7.1f} s")
-    print(f"  run_batch, 1 worker thread (processes=False): wall {wall['w1t']:7.1f} s   CPU {cpu['w1t']:7.1f} s")
-    print(f"  run_batch, LocalCluster 2 workers: wall {wall['w2']:6.1f} s   CPU {cpu['w2']:7.1f} s")
+    label = {"plain": "plain sequential loop, no Dask:",
+             "sync": "run_batch(workers=1) = needle-id batch --workers 1 (Dask synchronous scheduler, in-process):",
+             "w1": "run_batch, LocalCluster 1 worker:", "w1t": "run_batch, 1 worker thread (processes=False):",
+             "w2": "run_batch, LocalCluster 2 workers:"}
+    for m in modes:
+        print(f"  {label[m]} wall {wall[m]:7.1f} s   CPU {cpu[m]:7.1f} s")
     print("  cores obtained (CPU / wall, median): " + ", ".join(
         f"{m} {median([d['cpu'] / d['wall'] for d in runs[m]]):.2f}" for m in modes))
     print(f"  speed-up 1 -> 2 workers (target >= 1.7x): {wall['w1'] / wall['w2']:.2f}x "
-          f"(per round: {', '.join(f'{x:.2f}' for x in paired_speed)})")
+          f"(per round: {', '.join(f'{x:.2f}' for x in paired_speed)}); "
+          f"CPU of 2 workers / 1 worker {cpu['w2'] / cpu['w1']:.2f}")
     print(f"  Dask overhead, 1 worker vs plain loop (target <= 10 %): {100 * (wall['w1'] / wall['plain'] - 1):+.1f} % "
           f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_over)} %); "
           f"in CPU time {100 * (cpu['w1'] / cpu['plain'] - 1):+.1f} %")
-    paired_sync = [a["wall"] / b["wall"] - 1 for a, b in zip(runs["sync"], runs["plain"])]
-    print(f"  Dask's synchronous scheduler (--workers 1) vs plain loop: {100 * (wall['sync'] / wall['plain'] - 1):+.1f} % "
-          f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_sync)} %); "
-          f"in CPU time {100 * (cpu['sync'] / cpu['plain'] - 1):+.1f} %")
-    print(f"  the same with the worker a thread of the client process: {100 * (wall['w1t'] / wall['plain'] - 1):+.1f} % "
-          f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired_over_t)} %); "
-          f"in CPU time {100 * (cpu['w1t'] / cpu['plain'] - 1):+.1f} %")
+    for m, what in (("sync", "Dask's synchronous scheduler (--workers 1)"),
+                    ("w1t", "the same with the worker a thread of the client process")):
+        if m in modes:
+            paired = [a["wall"] / b["wall"] - 1 for a, b in zip(runs[m], runs["plain"])]
+            print(f"  {what} vs plain loop: {100 * (wall[m] / wall['plain'] - 1):+.1f} % "
+                  f"(per round: {', '.join(f'{100 * x:+.0f}' for x in paired)} %); "
+                  f"in CPU time {100 * (cpu[m] / cpu['plain'] - 1):+.1f} %")
     print("  where the wall time goes (median s; from the start of the run's Python code, after the interpreter's"
           " start-up): before the first stage | first stage start to last stage end | after it, to the result"
           " (reports, catalogue) | cluster close and exit")
@@ -409,7 +413,7 @@ def main() -> None:
         ph = [(min(t[3] for t in d["times"]) - d["t0"], max(t[3] + t[1] for t in d["times"]) - min(t[3] for t in d["times"]),
                d["end"] - max(t[3] + t[1] for t in d["times"]), d["exit"] - d["end"]) for d in runs[m]]
         print(f"    {m:>5}: " + " | ".join(f"{median([p[i] for p in ph]):6.2f}" for i in range(4)))
-    for m in ("w1", "w1t", "w2"):
+    for m in [m for m in ("w1", "w1t", "w2") if m in modes]:
         conc = []
         for d in runs[m]:
             st = d["times"]
@@ -423,7 +427,8 @@ def main() -> None:
         print(f"  results: {same_catalogues(args.work, modes, args.repeats)}")
     print(f"  load average now {os.getloadavg()[0]:.1f}")
     print("\nper stage kind, median over datasets, insertions and rounds: wall s | thread CPU s")
-    print(f"  {'stage':>11}  {'plain':>13}  {'sync':>13}  {'1 worker':>13}  {'1 w. thread':>13}  {'2 workers':>13}  CPU w1/plain")
+    head = {"plain": "plain", "sync": "sync", "w1": "1 worker", "w1t": "1 w. thread", "w2": "2 workers"}
+    print(f"  {'stage':>11}  " + "  ".join(f"{head[m]:>13}" for m in modes) + "  CPU w1/plain  CPU w2/w1")
     kinds = sorted({kind(t[0]) for t in runs["plain"][0]["times"]})
     for k in kinds:
         cells, c = [], {}
@@ -431,7 +436,8 @@ def main() -> None:
             ts = [t for d in runs[m] for t in d["times"] if kind(t[0]) == k]
             c[m] = median([t[2] for t in ts])
             cells.append(f"{median([t[1] for t in ts]):5.2f} | {c[m]:5.2f}")
-        print(f"  {k:>11}  " + "  ".join(f"{x:>13}" for x in cells) + f"  {c['w1'] / c['plain']:.2f}")
+        print(f"  {k:>11}  " + "  ".join(f"{x:>13}" for x in cells) + f"  {c['w1'] / c['plain']:12.2f}"
+              f"  {c['w2'] / c['w1']:9.2f}")
     if args.demo:
         res = subprocess.run([sys.executable, __file__, "--demo-part", "--work", str(args.work)], cwd=ROOT,
                              capture_output=True, text=True, check=True)

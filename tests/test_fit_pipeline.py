@@ -138,6 +138,20 @@ def test_measurements_are_reused_on_the_same_bytes_only(tiny, tmp_path, monkeypa
     track.write_text("\n".join(lines[:-1]) + "\n")             # one frame fewer
     insertions.measurements(ds, up, cfg, file_of)
     assert len(calls) == 2
+    # with the tracking stages' content keys (which cover the track files and robot logs) only the
+    # manifest is hashed, and a changed key is a different measurement
+    import importlib
+
+    provenance = importlib.import_module("needle_id.io.provenance")   # (needle_id.io.provenance is also a function)
+    keys = {n: json.loads((stages / n / "stage.json").read_text())["key"] for n in up}
+    hashed = []
+    sha = provenance.file_sha256
+    monkeypatch.setattr(provenance, "file_sha256", lambda p: hashed.append(p) or sha(p))
+    insertions.measurements(ds, up, cfg, file_of, keys)
+    insertions.measurements(ds, up, cfg, file_of, keys)
+    assert len(calls) == 3 and len(hashed) == 2                  # one new measurement; the manifest, twice
+    insertions.measurements(ds, up, cfg, file_of, {**keys, next(iter(keys)): "0" * 64})
+    assert len(calls) == 4
 
 
 def test_unreadable_record_stops_before_tracking_and_keeps_the_good_report(tiny, tmp_path, capsys):

@@ -63,6 +63,20 @@ def test_condition_force_sets_the_cutting_force_at_its_velocity(needle):
             InsertionCondition("v20", 0.02, 0.1, cutting_force_N=bad)
 
 
+def test_a_condition_without_a_measured_force_equals_its_copy():
+    import pickle
+
+    c = InsertionCondition("v20", 0.02, 0.1, (0.05,), acceleration_m_s2=1.0)
+    assert c.cutting_force_N is None
+    back = pickle.loads(pickle.dumps(c))          # a worker process, a cache file
+    assert back == c and hash(back) == hash(c) and {back: 1}[c] == 1
+    # nan (the old sentinel) is taken as None: no NaN field to make a condition unequal to itself
+    assert InsertionCondition("v20", 0.02, 0.1, (0.05,), acceleration_m_s2=1.0, cutting_force_N=math.nan) == c
+    assert dataclasses.replace(c, cutting_force_N=0.5) != c
+    with pytest.raises(ParameterError, match="cutting_force_N"):
+        InsertionCondition("v20", 0.02, 0.1, cutting_force_N="0.5")
+
+
 def _trial_records(needle, tissue, k_scale, v=0.02, depth=0.06, seed=0, rotations=()):
     """Simulated repeats whose K_I0 differ (as the rig's trials), with their base Fx records."""
     rng = np.random.default_rng(seed)
@@ -100,7 +114,7 @@ def test_attached_forces_match_each_simulated_trial_and_explain_its_scatter(need
     assert np.sqrt(np.mean(corr**2)) < 0.15 * np.sqrt(np.mean(raw**2))
     # no records, or a count that does not match the repeats: the cutting law stays, with the reason
     p2, rows2 = attach_insertion_forces(DeflectionProblem(model, (m,)), {"v20": recs[:2]}, vals)
-    assert math.isnan(p2.measurements[0].condition.cutting_force_N) and not rows2[0]["used"]
+    assert p2.measurements[0].condition.cutting_force_N is None and not rows2[0]["used"]
     assert "2 force records for 3 repeats" in rows2[0]["reason"]
 
 

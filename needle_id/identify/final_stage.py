@@ -63,11 +63,11 @@ def _fit_with_measured_forces(law_problem: DeflectionProblem, law_fit: TissueFit
         if problem is not law_problem:
             change = max((abs(b.condition.cutting_force_N / a.condition.cutting_force_N - 1)
                           for a, b in zip(problem.measurements, new_problem.measurements)
-                          if not math.isnan(a.condition.cutting_force_N)), default=0.0)
+                          if a.condition.cutting_force_N is not None), default=0.0)
             converged = change <= FORCE_TOLERANCE
             if converged:
                 break
-        if all(math.isnan(m.condition.cutting_force_N) for m in new_problem.measurements):
+        if all(m.condition.cutting_force_N is None for m in new_problem.measurements):
             return law_fallback("no measured insertion force usable: the cutting law is used", new_rows)
         try:
             with warnings.catch_warnings():
@@ -174,5 +174,5 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                  insertion_cutting_forces=force_rows,
                  calibration_cutting_force_N={m.condition.name: m.condition.cutting_force_N
                                               for m in problem.measurements
-                                              if not math.isnan(m.condition.cutting_force_N)})
+                                              if m.condition.cutting_force_N is not None})
     return fit, extra

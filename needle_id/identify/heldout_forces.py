@@ -64,7 +64,7 @@ def heldout_force_rows(model: TissueModel, values: Sequence[float], measurements
     try:
         prob, rows = attach_insertion_forces(DeflectionProblem(model, meas), records, values,
                                              rotations_and_template=True)
-        forced = {m.condition.name: m for m in prob.measurements if not math.isnan(m.condition.cutting_force_N)}
+        forced = {m.condition.name: m for m in prob.measurements if m.condition.cutting_force_N is not None}
         reasons = {r["condition"]: r.get("reason", "") for r in rows if not r["used"]}
     except (ParameterError, ValueError, FloatingPointError) as exc:   # e.g. the simulator refuses a condition
         reasons = {m.condition.name: f"force extraction failed: {exc}" for m in meas}

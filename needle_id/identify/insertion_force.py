@@ -163,7 +163,7 @@ def model_slopes(model: TissueModel, values: Sequence[float], condition: Inserti
     taken from the simulation's cutting components as ``Feta tan(alpha) / Fxi``), i.e.
     the coefficient of ``F_c cos(alpha)`` in ``Fx``.
     """
-    res = model.run(values, dataclasses.replace(condition, cutting_force_N=math.nan))
+    res = model.run(values, dataclasses.replace(condition, cutting_force_N=None))
     first = np.flatnonzero(np.diff(np.r_[-np.inf, np.maximum.accumulate(res.depth_m)]) > 0)   # first reach
     x = res.depth_m[first]
     ok = x > 1e-3

@@ -130,12 +130,13 @@ class InsertionCondition:
         acceleration changes the whole deflection curve (0.08-0.55 mm RMS at
         10-50 mm/s on a weakly damped phantom with 1 m/s^2): estimate it from
         the robot log (:func:`stage_acceleration_m_s2`).
-    cutting_force_N : float
+    cutting_force_N : float or None
         Cutting-force magnitude at ``velocity_m_s`` measured during these insertions
         (mean over the repeats, :mod:`needle_id.identify.insertion_force`); the
         simulation scales K_I0 so that the tissue's cutting law gives it at this
-        velocity (the law's velocity shape still acts in the stage's ramp). ``nan``
-        (default): the tissue's cutting law as it is.
+        velocity (the law's velocity shape still acts in the stage's ramp). ``None``
+        (default): the tissue's cutting law as it is (``nan`` is taken as ``None``; a
+        NaN field made a condition unequal to its own copy once pickled).
     """
 
     name: str
@@ -144,7 +145,7 @@ class InsertionCondition:
     rotation_depths_m: tuple[float, ...] = ()
     template: bool = False
     acceleration_m_s2: float = math.inf
-    cutting_force_N: float = math.nan
+    cutting_force_N: float | None = None
 
     def __post_init__(self) -> None:
         a = self.acceleration_m_s2
@@ -152,13 +153,16 @@ class InsertionCondition:
             raise ParameterError(f"condition {self.name!r}: acceleration_m_s2 = {a!r} must be > 0 (inf: "
                                  "constant velocity from the surface)")
         f = self.cutting_force_N
-        if isinstance(f, bool) or not (math.isnan(f) or (math.isfinite(f) and f > 0)):
-            raise ParameterError(f"condition {self.name!r}: cutting_force_N = {f!r} must be > 0 (nan: the "
+        if f is not None and not isinstance(f, bool) and isinstance(f, (int, float)) and math.isnan(f):
+            object.__setattr__(self, "cutting_force_N", None)      # the one "no measured force"
+        elif f is not None and (isinstance(f, bool) or not isinstance(f, (int, float))
+                                or not (math.isfinite(f) and f > 0)):
+            raise ParameterError(f"condition {self.name!r}: cutting_force_N = {f!r} must be > 0 (None: the "
                                  "tissue's cutting law)")
 
     def tissue_for(self, tissue: TissueParams, needle: NeedleParams) -> TissueParams:
         """``tissue`` with K_I0 scaled to this condition's measured cutting force (if any)."""
-        if math.isnan(self.cutting_force_N):
+        if self.cutting_force_N is None:
             return tissue
         from ..model.forces import cutting_force_N
 

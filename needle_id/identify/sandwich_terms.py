@@ -40,7 +40,7 @@ FORCE_SYSTEMATIC_REL_SD = 0.01
 def force_sensitivity(problem: DeflectionProblem, m: DeflectionMeasurement, vals: list[float],
                        h: float = 0.02) -> np.ndarray | None:
     """d(simulated curve)/d(log measured force) of a condition with measured forces (2 runs), else None."""
-    if m.trial_force_N is None or math.isnan(m.condition.cutting_force_N):
+    if m.trial_force_N is None or m.condition.cutting_force_N is None:
         return None
     f = m.condition.cutting_force_N
     up = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 + h)), m.depth_m)
@@ -58,7 +58,7 @@ def trial_deviations(problem: DeflectionProblem, m: DeflectionMeasurement, vals:
     :func:`force_sensitivity` unless given). Without trial forces: ``w_j - w_mean``.
     """
     dev = m.repeats_m - m.deflection_m
-    if m.trial_force_N is None or math.isnan(m.condition.cutting_force_N) or m.n_repeats < 2:
+    if m.trial_force_N is None or m.condition.cutting_force_N is None or m.n_repeats < 2:
         return dev
     s = sensitivity if sensitivity is not None else force_sensitivity(problem, m, vals)
     rel = np.asarray(m.trial_force_N, float) / m.condition.cutting_force_N - 1.0

@@ -179,6 +179,7 @@ class Execution:
                    for n in ("final-fit", "validation"))
 
 
+@shared_file_hashes()      # the check and the stage keys read the same files: each is hashed once
 def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, progress: bool = False,
             force: bool = False, workers: int | None = 1, scheduler: str | None = None,
             executor: Any = None) -> Execution:
@@ -186,42 +187,30 @@ def execute(dataset: str | Path, pipeline: str | Path | None, out_dir: Path, *, 
 
     ``workers``, ``scheduler`` and ``executor`` choose where the stages run (see :func:`run_fit`).
     """
+    from .executor import default_workers, make_executor
+
     t0 = time.perf_counter()
     ds = open_dataset(dataset)
     cfg = load_pipeline(pipeline)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    from .executor import default_workers, make_executor
-
     own = executor is None
     if own and workers is None and scheduler is None:
         workers = default_workers()               # one per idle core (docs/scaling.md)
     # a cold run starts its workers now: they boot and import the stage code during the check
     cold = force or not (out_dir / "stages" / "dataset-check" / "stage.json").exists()
     early = make_executor(workers, scheduler) if own and cold else None
-    with shared_file_hashes():      # the check and the stage keys read the same files
-        try:
-            chk = _check_while_workers_start(ds, out_dir, force, early)
-            if chk.status not in ("done", "cached"):
-                raise StageError(chk.message.splitlines()[0])
-        except BaseException:
-            if early is not None:
-                early.close()
-            raise
-        warnings: list[str] = []
-        drop, fatal = _excluded(ds, chk.result["errors"])
-        stages = build_stages(ds, cfg, out_dir)
-        return _run(ds, cfg, out_dir, chk, stages, drop, fatal, warnings, t0, progress=progress, force=force,
-                    own=own, early=early, workers=workers, scheduler=scheduler, executor=executor)
-
-
-def _run(ds: Dataset, cfg: PipelineConfig, out_dir: Path, chk: StageOutcome, stages: list[Stage],
-         drop: dict[str, str], fatal: list[str], warnings: list[str], t0: float, *, progress: bool,
-         force: bool, own: bool, early: Any, workers: int | None, scheduler: str | None,
-         executor: Any) -> Execution:
-    """:func:`execute` after the dataset check: run the stages and collect the warnings."""
-    from .executor import make_executor
-
+    try:
+        chk = _check_while_workers_start(ds, out_dir, force, early)
+        if chk.status not in ("done", "cached"):
+            raise StageError(chk.message.splitlines()[0])
+    except BaseException:
+        if early is not None:
+            early.close()
+        raise
+    warnings: list[str] = []
+    drop, fatal = _excluded(ds, chk.result["errors"])
+    stages = build_stages(ds, cfg, out_dir)
     if fatal:
         stages = []
         warnings += [f"dataset validation: {t}" for t in fatal]

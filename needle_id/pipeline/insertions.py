@@ -86,36 +86,48 @@ _MEASURED_KEEP = 4
 
 
 def _measurements_key(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
-                      file_of: Callable[[str, str], Path]) -> str | None:
-    """Hash of everything :func:`measurements` reads (None when a file cannot be read)."""
+                      file_of: Callable[[str, str], Path], upstream_keys: Mapping[str, str] | None = None) -> str | None:
+    """Hash of everything :func:`measurements` reads (None when a file cannot be read).
+
+    A tracking stage's content key covers its track file and the robot log (inputs of the
+    stage), so with the keys of the tracking stages only the manifest is hashed; without
+    them (or for a stage without one) the track file and the robot log are.
+    """
     from ..io.provenance import file_sha256
 
+    keys = upstream_keys or {}
     h = hashlib.sha256(f"{ds.root}\0{cfg.grid_step_mm!r}\0{cfg.min_depth_mm!r}".encode())
     try:
         h.update(file_sha256(ds.manifest.path).encode())
         for exp in ds.experiments(kind="insertion"):
-            tr = upstream.get(f"track-{exp.id}")
+            stage = f"track-{exp.id}"
+            tr = upstream.get(stage)
             h.update(f"\0{exp.id}\0".encode())
-            if tr is not None:
-                h.update(file_sha256(file_of(f"track-{exp.id}", tr.tip_track)).encode())
-            h.update(file_sha256(exp.file("robot")).encode())
+            if tr is None:
+                h.update(b"-")
+            elif keys.get(stage):
+                h.update(f"key:{keys[stage]}".encode())
+            else:
+                h.update(file_sha256(file_of(stage, tr.tip_track)).encode())
+                h.update(file_sha256(exp.file("robot")).encode())
     except (OSError, ValueError, AttributeError):
         return None
     return h.hexdigest()
 
 
 def measurements(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineConfig,
-                 file_of: Callable[[str, str], Path]) -> Measurements:
+                 file_of: Callable[[str, str], Path], upstream_keys: Mapping[str, str] | None = None) -> Measurements:
     """Measured deflection per condition from the tracking stages' results.
 
     An insertion whose tracking stage failed (absent from ``upstream``) or whose
     track has no usable curve drops out of its condition with a reason; a
     condition with no usable repeat left raises :class:`StageError` naming its
     insertions.  ``file_of(stage, relative)`` resolves a stage's file.  A second
-    call on the same bytes (track files, robot logs, manifest) in this process
-    reuses the first one's result (the validation stage after the final fit).
+    call on the same inputs in this process (the tracking stages' content keys,
+    ``upstream_keys``, or else the bytes of the track files and robot logs; and the
+    manifest) reuses the first one's result (the validation stage after the final fit).
     """
-    key = _measurements_key(ds, upstream, cfg, file_of)
+    key = _measurements_key(ds, upstream, cfg, file_of, upstream_keys)
     if key is not None and key in _MEASURED:
         return _copy(_MEASURED[key])
     found = _measure(ds, upstream, cfg, file_of)

@@ -43,6 +43,7 @@ class StageContext:
     upstream: Mapping[str, Any]
     out_dir: Path
     upstream_dirs: Mapping[str, Path] = field(default_factory=dict)
+    upstream_keys: Mapping[str, str] = field(default_factory=dict)
 
     def upstream_file(self, stage: str, relative: str | Path) -> Path:
         """A file of an upstream stage, from the path its result stores (relative to its folder)."""
@@ -192,7 +193,8 @@ def execute_stage(st: Stage, key: str, folder: Path, upstream: Mapping[str, Stag
     try:
         with atomic_output_dir(folder) as tmp:
             result = st.func(StageContext(st.name, st.settings, results, tmp,
-                                          {d: folder.parent / d for d in st.depends_on}))
+                                          {d: folder.parent / d for d in st.depends_on},
+                                          {d: upstream[d].key for d in results if upstream[d].key}))
             secs = time.perf_counter() - t0
             write_json(tmp / "stage.json", dict(key=key, stage=st.name, result=encode_result(result),
                                                 seconds=secs, package_version=__version__))

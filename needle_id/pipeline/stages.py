@@ -187,7 +187,7 @@ def _tissue(ds: Dataset, up: dict, cfg: PipelineConfig) -> tuple[TissueParams, d
 
 def _measurements(ds: Dataset, ctx: StageContext, cfg: PipelineConfig):
     """Measurements per condition of the tracked insertions (see :func:`insertions.measurements`)."""
-    return _insertion_measurements(ds, ctx.upstream, cfg, ctx.upstream_file)
+    return _insertion_measurements(ds, ctx.upstream, cfg, ctx.upstream_file, ctx.upstream_keys)
 
 
 def _final_fit(ds: Dataset, cfg: PipelineConfig):

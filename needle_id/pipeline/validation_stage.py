@@ -42,7 +42,7 @@ def validation_stage(ds: Dataset, cfg: PipelineConfig) -> Callable[[StageContext
         fit = ctx.upstream["final-fit"]
         model = build_model(ds, fit.tissue, cfg)
         values = [fit.values[f] for f in cfg.free]
-        found = measurements(ds, ctx.upstream, cfg, ctx.upstream_file)
+        found = measurements(ds, ctx.upstream, cfg, ctx.upstream_file, ctx.upstream_keys)
         meas = found.items
         roles = {m.condition.name: "calibration" if is_calibration(m.condition, cfg) else "validation"
                  for m in meas}
