@@ -21,16 +21,11 @@ from numpy.typing import ArrayLike, NDArray
 from ..errors import ParameterError
 from ..model import InsertionProfile, RotationSchedule, SimulationResult, SimulationSettings, simulate
 from ..params import CarrierParams, NeedleParams, TemplateParams, TissueParams
+from .fittable import FITTABLE_PARAMETERS
 
 __all__ = ["InsertionCondition", "DeflectionMeasurement", "TissueModel", "DeflectionProblem",
            "FITTABLE_PARAMETERS", "stage_acceleration_m_s2", "trapezoid_profile"]
 
-#: Tissue fields that may be free in a fit, with their short names and units.
-FITTABLE_PARAMETERS: dict[str, tuple[str, str]] = {
-    "stiffness_Ks_N_m2": ("K_s", "N/m^2"),
-    "damping_Cs_Ns_m2": ("C_s", "N s/m^2"),
-    "K_I0_Pa_sqrt_m": ("K_I0", "Pa sqrt(m)"),
-}
 
 
 def trapezoid_profile(velocity_m_s: float, depth_m: float, acceleration_m_s2: float, *,

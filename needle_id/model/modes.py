@@ -19,7 +19,6 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import brentq
 
 __all__ = ["MAX_MODES", "ModeSet", "beta_roots", "mode_set"]
 
@@ -30,6 +29,8 @@ MAX_MODES = 8
 @lru_cache(maxsize=None)
 def beta_roots(n: int) -> tuple[float, ...]:
     """First ``n`` roots of ``1 + cos(b) cosh(b) = 0`` (clamped-free beam)."""
+    from scipy.optimize import brentq   # (here: reading settings need not import scipy.optimize)
+
     roots = []
     for i in range(1, n + 1):
         guess = (2 * i - 1) * math.pi / 2

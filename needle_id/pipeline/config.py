@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import DatasetError, NeedleIdError
-from ..identify.problem import FITTABLE_PARAMETERS
+from ..identify.fittable import FITTABLE_PARAMETERS
 from ..io.toml import TOMLDecodeError, read_toml
 from ..io.toml_check import TomlChecker
 
