@@ -2,7 +2,26 @@
 
 Usage (from the repository root; ~10-20 min on a shared 2-core machine)::
 
-    nice -n 10 python benchmarks/bench_batch.py [--work DIR] [--n 4] [--repeats 3] [--demo]
+    nice -n 10 python benchmarks/bench_batch.py [--work DIR] [--n 8] [--repeats 3]
+                                                [--modes plain,sync,w1,w1t,w2] [--demo]
+
+The quiet measurement (the figures in README and docs/scaling.md): on an otherwise idle
+machine (``uptime``: load average well under 1; nothing else running, since with
+``sched_autogroup`` every busy session takes an equal share of the cores and a second
+worker gains nothing), from the repository root::
+
+    python benchmarks/bench_batch.py --n 8 --repeats 3 --modes plain,w1,w2   # the targets, ~10 min
+    python benchmarks/bench_batch.py --n 4 --repeats 3 --modes plain,w1,w2   # the earlier batch size
+    python benchmarks/bench_batch.py --n 8 --repeats 3                       # all five modes
+
+It prints the medians, the speed-up 1 -> 2 workers and the Dask overhead with the
+per-round (paired) ratios, the CPU of 2 workers against 1, and the load average before
+and after each run: a round whose load grew is not a quiet round.  The datasets are
+synthesised once into ``--work`` (default under the temporary folder) and reused.
+
+Batch size: ``--n 8`` by default (was 4, the issue's minimum): users reprocess whole
+collections, and on 4 datasets of ~8 s each the cluster's start and the last dataset's
+final fit are a large part of the wall time; ``--n 4`` still runs the earlier size.
 
 1. Makes ``--n`` (>= 4) small virtual-rig datasets once (kept in ``--work``) with
    ``needle-id dataset synth`` from ``datasets/truth/demo-gelatin.toml`` with a
@@ -320,7 +339,7 @@ def part_main(args: argparse.Namespace) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "needle-id-bench-batch")
-    ap.add_argument("--n", type=int, default=4, help="number of datasets (>= 4)")
+    ap.add_argument("--n", type=int, default=8, help="number of datasets (>= 4; default 8, was 4)")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of the modes")
     ap.add_argument("--modes", default="plain,sync,w1,w1t,w2",
                     help="comma-separated subset of plain,sync,w1,w1t,w2 (the targets need plain, w1, w2)")
