@@ -190,7 +190,7 @@ def _new_condition_terms(problem: DeflectionProblem, vals: list[float], template
 
     model = problem.model
     name = f"design-v{1e3 * velocity_m_s:g}"
-    cond = replace(template, name=name, velocity_m_s=velocity_m_s, cutting_force_N=math.nan,
+    cond = replace(template, name=name, velocity_m_s=velocity_m_s, cutting_force_N=None,
                    depth_m=max(float(template.depth_m), float(depth_m[-1])))
     logv = np.log(vals)
     cols = []
