@@ -78,8 +78,10 @@ def test_decision_rule_level_and_power_on_smooth_repeat_noise():
     rng = np.random.default_rng(13)
     p = np.array([_decision_p(rng) for _ in range(400)])
     # binomial sd over 400 trials: 1.1 % at 5 %, 0.5 % at 1 %; the held-out test is one-sided
-    # measured over 2000 trials: held out 7.8 %, combined 5.4 % at 5 %; combined 1.4 % at 1 % (Satterthwaite dof on
-    # 4 x 2 repeat dof, and a candidate that corrects the base fit's own scale error does predict better)
+    # measured over 2000 trials: calibration 4.6 % (6.6 % with sum(m_c - 1) dof instead of Satterthwaite's),
+    # held out 7.8 %, combined 4.6 % at 5 %, 0.95 % at 1 % (held out: Satterthwaite dof on 4 x 2 repeat
+    # dof, and a candidate that corrects the base fit's own scale error does predict better); the two
+    # p-values are negatively dependent under the null (Spearman -0.27), so the combined level is empirical
     assert 0.02 <= np.mean(p[:, 1] < 0.05) <= 0.10, np.mean(p[:, 1] < 0.05)
     assert 0.02 <= np.mean(p[:, 2] < 0.05) <= 0.085, np.mean(p[:, 2] < 0.05)
     assert np.mean(p[:, 2] < 0.01) <= 0.025, np.mean(p[:, 2] < 0.01)

@@ -118,6 +118,9 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
     if not reasons and rt is None:
         caveat = (f"{c.name}: the calibration evidence is the known-variance likelihood-ratio test "
                   f"(p = {p_known:.2g}): too few repeats for the replicate test")
+    elif not reasons and rt.p >= alpha:
+        caveat = (f"{c.name}: accepted on the held-out evidence (p = {p_ho:.2g}); the calibration "
+                  f"repeats alone do not back it (replicate test p = {rt.p:.2g})")
     return dict(reference=ref.name, delta_aic=2 * dk - lr_rep, delta_bic=dk * math.log(n_bic) - lr_rep,
                 delta_aic_known_variance=2 * dk - lr, delta_bic_known_variance=dk * math.log(n_tot) - lr,
                 lr_stat=lr, lr_df=df, lr_p=p_known, lr_p_known_variance=p_known,

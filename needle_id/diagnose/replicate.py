@@ -65,7 +65,7 @@ class ReplicateTest:
     gain: float
     variance: float
     t2: float
-    dof: int
+    dof: float
     df: int
     p: float
 
@@ -88,7 +88,7 @@ def replicate_test(conditions: Sequence[Sequence[Block]], df: int) -> ReplicateT
     """
     if df < 1:
         raise ParameterError(f"replicate test: df must be >= 1, got {df}")
-    gain, var, nu = 0.0, 0.0, 0
+    gain, var, den, nu_sum = 0.0, 0.0, 0.0, 0
     for blocks in conditions:
         g, _, proj = _projections(blocks)
         if proj is None and blocks:
@@ -97,9 +97,17 @@ def replicate_test(conditions: Sequence[Sequence[Block]], df: int) -> ReplicateT
         if proj is None or proj.size < 2:
             continue
         m = proj.size
-        var += float(proj @ proj) / (m * (m - 1))
-        nu += m - 1
-    if nu < df + 1 or not var > 0:
+        v = float(proj @ proj) / (m * (m - 1))
+        var += v
+        den += v * v / (m - 1)
+        nu_sum += m - 1
+    if nu_sum < df + 1 or not var > 0:
+        return None
+    # V sums per-condition variances of different sizes (the candidate's change differs between
+    # conditions): Welch-Satterthwaite degrees of freedom, as in heldout_test; sum(m_c - 1) would
+    # over-count them and reject too often (7 % at 5 % on pure noise, 4.6 % with these)
+    nu = min(float(nu_sum), var * var / den)
+    if nu < df:
         return None
     t2 = gain * gain / var if gain > 0 else 0.0
     f = t2 * (nu - df + 1) / (nu * df)
