@@ -176,14 +176,30 @@ def test_gradient_and_layer_directions(setup):
     assert _tip(_run(setup, stiffness_gradient_1_m=5.0)) < base < _tip(_run(setup, stiffness_gradient_1_m=-5.0))
     assert _tip(_run(setup, layer_depth_m=0.05, layer_ratio=3.0)) < base
     assert _tip(_run(setup, layer_depth_m=0.05, layer_ratio=0.5)) > base
-    # a layer acts only once the tip is below it (same fixed grid: identical to round-off before it)
+    # a layer acts only once the tip is below it (the base on the layer run's fixed grid: identical to
+    # round-off before it)
     r = _run(setup, "fixed", layer_depth_m=0.05, layer_ratio=3.0)
-    b = _run(setup, "fixed")
+    needle, tis, prof = setup
+    b = simulate(needle, tis, prof, solver=SolverSettings(stepping="fixed", step_m=2e-4), time_grid=r.time_s)
     before = r.depth_m <= 0.05
     assert np.max(np.abs(r.tip_deflection_m[before] - b.tip_deflection_m[before])) < 1e-12
     assert abs(r.final_tip_deflection_m - b.final_tip_deflection_m) > 1e-5
-    # the layer depth is a step end of the adaptive stepper
-    assert np.min(np.abs(_run(setup, layer_depth_m=0.05, layer_ratio=3.0).depth_m - 0.05)) < 1e-9
+    # the layer depth is a step end of the adaptive stepper and a node of the fixed grid
+    for stepping in STEPPINGS:
+        assert np.min(np.abs(_run(setup, stepping, layer_depth_m=0.05, layer_ratio=3.0).depth_m - 0.05)) < 1e-9
+
+
+def test_fixed_step_sensitivity_to_the_layer_depth_matches_adaptive(setup):
+    # the stiffness jumps at the interface: inside a fixed step the response depended on where in the step it
+    # fell, so at a 0.4 mm step d(final tip)/d(layer depth) was 17x the converged (adaptive) value and the
+    # misfit was rugged in the depth at the step's scale (a gradient refit of the depth stayed at its start).
+    # With the interface a node of the fixed grid the sensitivity is the converged one
+    def slope(stepping, step_m):
+        t = [_tip(_run(setup, stepping, step_m=step_m, layer_depth_m=d, layer_ratio=2.0)) for d in (0.045, 0.0452)]
+        return (t[1] - t[0]) / 2e-4
+    ref = slope("adaptive", 2e-4)
+    assert abs(ref) > 0
+    assert abs(slope("fixed", 4e-4) - ref) < 0.1 * abs(ref)
 
 
 def test_gradient_lies_between_its_bounding_uniform_tissues(setup):

@@ -182,6 +182,19 @@ def _sls_data(opts: ModelOptions, n: int, l: float, table_step_m: float) -> np.n
     return sls_pack(n, l, table_step_m, float(opts.sls_tau_s), float(opts.sls_ratio))
 
 
+def _layer_kink(opts: ModelOptions, profile: InsertionProfile) -> np.ndarray:
+    """Time the tip reaches a layer interface (empty without one): a node of the step grid.
+
+    The path-spring stiffness jumps there; inside a fixed step the jump made the response
+    depend on where in the step it fell (a misfit rugged in the layer depth at the step's
+    scale, which a gradient refit cannot follow), so fixed stepping puts a node there, as
+    adaptive stepping always did.
+    """
+    if opts.layer_ratio != 1.0 and 0.0 < opts.layer_depth_m < profile.max_depth_m:
+        return np.array([profile.time_at_depth(opts.layer_depth_m)])
+    return np.zeros(0)
+
+
 def _extension_data(opts: ModelOptions, n: int, l: float, EI: float, table_step_m: float,
                     shape: tuple, has_template: bool) -> tuple[tuple, np.ndarray, tuple]:
     """Kernel data of the model extensions: ``ext`` for the step, rest state, ``bext`` for base forces."""
@@ -290,14 +303,11 @@ def simulate(needle: NeedleParams, tissue: TissueParams, profile: InsertionProfi
     elif adaptive:
         grid = np.array([0.0, T])
         events = _events(profile, rotations, needle.bevel_length_m if ramped else 0.0)
-        extra = [lag_ev]
-        if opts.layer_ratio != 1.0 and 0.0 < opts.layer_depth_m < profile.max_depth_m:
-            extra.append(np.array([profile.time_at_depth(opts.layer_depth_m)]))   # kink of the springs
-        extra = np.concatenate(extra)
+        extra = np.concatenate([lag_ev, _layer_kink(opts, profile)])
         if extra.size:
             events = np.unique(np.concatenate([events, extra[extra < T * (1 - 1e-12)]]))
     else:
-        events = np.concatenate([rot_t, profile.breakpoints_s(), lag_ev])
+        events = np.concatenate([rot_t, profile.breakpoints_s(), lag_ev, _layer_kink(opts, profile)])
         grid = graded_time_grid(T, events, h_nom, sol.grading_first_fraction, sol.grading_growth)
         events = grid[-1:]
     xi, wq = _gauss(sol.quadrature_points)
