@@ -153,8 +153,11 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
               and roles[x.condition.name] == "validation"}
         num = sum(n * a.base.stream_rmse[sname][k] ** 2 for k, n in fl.items())
         excess[sname] = math.sqrt(num / sum(fl.values())) / a.stream_floors[sname]
+    # a tie (the data cannot tell the chosen effect apart from others: ``Attribution.tied``) is answered with all
+    # of them; it is right only when every tied effect is an accepted one, never by the tie-break's coin flip
+    answer = (a.best_single, *a.tied) if a.best_single else ()
     if a.best_single:
-        verdict = a.best_single
+        verdict = " ~ ".join(sorted(answer)) if a.tied else a.best_single
     else:
         verdict = NOGAP if not max(excess.values()) > 1.0 else UNEXPLAINED
     if case.expect == ():
@@ -162,7 +165,8 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     elif case.expect == ("not explained",):
         right = verdict == UNEXPLAINED
     else:
-        right = verdict in case.expect
+        right = bool(answer) and all(n in case.expect for n in answer)
+    tied_with_right = bool(a.tied) and not right and any(n in case.expect for n in answer)
     detectable = is_detectable(det, min(r.repeats for g in runs for r in g)) if det else None
     right_detectable = counted_right(right, detectable, a.best_single, case.expect)
     closed = {n: 100 * a.stats[n]["gap_closed"] for n in case.expect if n in a.stats}
@@ -178,12 +182,13 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                 right_detectable=bool(right_detectable),
                 excess=excess, stream_gaps=dict(a.stream_gaps),
                 expect=list(case.expect), form=case.form, differs=case.differs,
-                verdict=verdict, right=bool(right), ranked=ranked[:4], first=ranked[0] if ranked else None,
+                verdict=verdict, right=bool(right), tied=list(a.tied), tied_with_right=tied_with_right,
+                ranked=ranked[:4], first=ranked[0] if ranked else None,
                 best_pair=a.best_pair, gap_mm=1e3 * a.heldout_gap_m, floor_mm=1e3 * a.noise_floor_m,
                 closed_pct=max(closed.values()) if closed else None,
                 first_closed_pct=100 * a.stats[ranked[0]]["gap_closed"] if ranked else None,
                 stats={n: {k: a.stats[n].get(k) for k in ("p", "lr_p", "replicate_p", "heldout_p", "replicate_t2", "delta_bic", "gap_closed", "joint_gap_closed",
-                                                           "closed_stream", "stream_gaps", "reason")}
+                                                           "closed_stream", "stream_gaps", "reason", "apart_p")}
                        for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},
                 cost={c.name: (round(c.seconds, 1), c.n_calls) for c in (a.base, *a.singles, *a.pairs)},
@@ -225,6 +230,8 @@ def scores(results: list[dict[str, Any]]) -> dict[str, Any]:
                 right_counting_not_detectable_as_nothing=f"{sum(r.get('right_detectable', r['right']) for r in eff)}"
                                                          f"/{len(eff)}",
                 invisible=[r["case"] for r in eff if not r["visible"]],
+                # ties that name the right effect beside a wrong one: reported, not counted as right
+                tied_with_right=[(r["case"], r["verdict"]) for r in eff if r.get("tied_with_right")],
                 none_right=f"{sum(r['right'] for r in none)}/{len(none)}",
                 mean_closed_pct=float(np.mean(closed)) if closed else float("nan"),
                 ooc=[(r["case"], r["verdict"], r["worst_window"], r.get("location_right")) for r in ooc])

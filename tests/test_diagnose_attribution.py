@@ -166,3 +166,23 @@ def test_candidates_on_a_dask_executor_give_the_in_process_answer():
     assert a.best_single == ref.best_single == "camera_scale"
     for c, r in zip(a.singles, ref.singles):
         assert c.values == pytest.approx(r.values, rel=1e-12)
+
+
+def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie():
+    # two names for the same effect: both explain the withheld camera scale, fit and predict identically, so the
+    # tie-break on calibration BIC is a coin flip; the answer must name both ("the data cannot tell them apart")
+    spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=3)
+    twin = dataclasses.replace(CATALOGUE["camera_scale"], name="camera_scale_twin")
+    d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], twin], workers=1, n_second=0)
+    a = d.attribution
+    assert {a.best_single, *a.tied} == {"camera_scale", "camera_scale_twin"}, d.to_pandas()
+    other = a.tied[0]
+    # identical predictions: no difference to test (None), else not significant
+    assert a.stats[other]["apart_from"] == a.best_single
+    assert a.stats[other]["apart_p"] is None or a.stats[other]["apart_p"] >= 0.01
+    assert "cannot tell it apart from" in d.summary
+    assert any("the data cannot tell" in m for m in d.messages)
+    # a clear winner is not tied: the clock offset does not explain a pure scale error as well
+    d2 = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], CATALOGUE["clock_offset"]],
+                       workers=1, n_second=0)
+    assert d2.attribution.best_single == "camera_scale" and d2.attribution.tied == (), d2.to_pandas()

@@ -31,7 +31,7 @@ from .localise import rms
 from .decision import compare
 from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
 from .model_adapter import ModelSpec, refit
-from .replicate import candidate_blocks, heldout_test, replicate_test
+from .replicate import candidate_blocks, combined_p, heldout_test, replicate_test
 
 __all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "held_at_bounds",
            "joint_gap", "joint_score", "IDENTIFY_HINTS"]
@@ -203,6 +203,10 @@ class Attribution:
     messages : list of str
     streams : tuple of str
         Other streams scored jointly (empty: deflection only).
+    tied : tuple of str
+        Significant candidates the data cannot tell apart from ``best_single`` (held-out equivalent,
+        and ``best_single`` neither fits nor predicts them significantly better; ``stats[name]["apart_p"]``):
+        the answer is then all of them, not ``best_single`` alone.
     stream_floors, stream_gaps, stream_neff : dict
         Per stream (``"deflection"`` included when streams are used): pooled held-out
         repeat spread (SI), the base's held-out gap beyond the noise in units of that
@@ -223,6 +227,7 @@ class Attribution:
     stream_floors: dict[str, float] = field(default_factory=dict)
     stream_gaps: dict[str, float] = field(default_factory=dict)
     stream_neff: dict[str, float] = field(default_factory=dict)
+    tied: tuple[str, ...] = ()
 
     def get(self, name: str | None) -> CandidateResult | None:
         """The candidate called ``name``."""
@@ -419,6 +424,13 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 
     n_units = sum(m.n_repeats for m in measurements if m.condition.name in cal_names)
 
+    def _apart_p(x: CandidateResult, y: CandidateResult) -> float | None:
+        # one-sided: x fits (calibration, deviance of the likelihood's weights) and predicts (held out) better than y
+        ct = heldout_test(candidate_blocks(x, y, measurements, roles, use, n_eff, joint))
+        return combined_p(ct.p if ct is not None else None, (hold(x, y) or _NoTest).p)
+
+    tied: list[str] = []
+
     for c in singles:
         if c.status != "ok":
             msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
@@ -454,6 +466,24 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                         f"{chosen.name!r} is taken for its better BIC on the calibration insertions "
                         f"({stats_[chosen.name]['delta_bic']:.1f} vs {stats_[sig[0].name]['delta_bic']:.1f})")
         sig = [chosen] + [c for c in sig if c is not chosen]
+        # the BIC only orders the held-out equivalent candidates: whether the data tell the chosen one apart from
+        # each of them is its own test, of the chosen one's predictions against the other's (non-nested, same
+        # repeat noise as the decision rule: a calibration deviance test a la Vuong and the held-out test, Fisher
+        # combined).  Not told apart at alpha: the answer is a tie, every tied candidate is named
+        for c in near:
+            if c is chosen:
+                continue
+            pa = _apart_p(chosen, c)
+            stats_[c.name]["apart_from"] = chosen.name
+            stats_[c.name]["apart_p"] = pa
+            if pa is None or pa >= alpha:
+                tied.append(c.name)
+        if tied:
+            msgs.append(f"the data cannot tell {' and '.join(repr(n) for n in (chosen.name, *tied))} apart: each is "
+                        f"significant and closes about the same part of the held-out gap, and {chosen.name!r} "
+                        f"predicts no better than "
+                        + ", ".join(f"{n!r} (p = {_fmt_p(stats_[n]['apart_p'])})" for n in tied)
+                        + f" against the repeats' noise (alpha {alpha})")
     best_single = sig[0].name if sig else None
     pairs: list[CandidateResult] = []
     best_pair = None
@@ -486,9 +516,18 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         sg.update({s_: _stream_gap(base, s_, joint.floors[s_]) / joint.phi[s_] for s_ in joint.streams})
     return Attribution(base=base, singles=tuple(ranked), pairs=tuple(pairs), stats=stats_,
                        best_single=best_single, best_pair=best_pair, n_eff=n_eff, noise_floor_m=floor,
+                       tied=tuple(tied),
                        heldout_gap_m=gap, messages=msgs, streams=joint.streams if joint else (),
                        stream_floors=dict(joint.phi) if joint else {}, stream_gaps=sg,
                        stream_neff=dict(joint.neff) if joint else {})
+
+
+class _NoTest:
+    p = None
+
+
+def _fmt_p(p: float | None) -> str:
+    return "n/a" if p is None else f"{p:.2g}"
 
 
 def _neff_of(base: CandidateResult, measurements: Sequence[DeflectionMeasurement],

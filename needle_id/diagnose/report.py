@@ -104,7 +104,8 @@ def _sections(d: Diagnosis) -> list[tuple[str, str, pd.DataFrame | None]]:
         out.append(("Which effect: candidates refitted on calibration, scored on held-out insertions",
                     f"n_eff = {a.n_eff:.1f} effective independent calibration residuals; held-out noise floor "
                     f"{1e3 * a.noise_floor_m:.3f} mm; held-out gap beyond it {1e3 * a.heldout_gap_m:.3f} mm; "
-                    f"best single: {a.best_single or 'none significant'}; best pair: {a.best_pair or 'none'}",
+                    f"best single: {a.best_single or 'none significant'}"
+                    f"{'; the data cannot tell it apart from ' + ', '.join(a.tied) if a.tied else ''}; best pair: {a.best_pair or 'none'}",
                     d.to_pandas()))
         ok = [c for c in (a.base, *a.singles, *a.pairs) if c.status == "ok"]
         per = pd.DataFrame({c.name: {n: 1e3 * v["rmse_m"] for n, v in c.per_condition.items()} for c in ok})

@@ -109,6 +109,10 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
         txt = (f"Of the catalogue, {att.best_single} explains the gap best: it closes {100 * st['gap_closed']:.0f} % "
                f"of the held-out gap beyond the noise (p = {st['p']:.2g} against the repeats' noise, calibration "
                f"and held-out evidence combined; dBIC = {st['delta_bic']:.1f})")
+        if att.tied:
+            txt += (f"; but the data cannot tell it apart from {', '.join(att.tied)}: "
+                    f"{' and '.join(att.tied)} also explain{'s' if len(att.tied) == 1 else ''} the gap significantly, "
+                    f"and {att.best_single} neither fits nor predicts significantly better")
         if att.best_pair:
             txt += f"; adding a second effect, {att.best_pair}, closes {100 * att.stats[att.best_pair]['gap_closed']:.0f} % of what is left"
         s.append(txt + ".")
