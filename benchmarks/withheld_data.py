@@ -52,7 +52,8 @@ class Run(InsertionRun):
 
     @property
     def condition(self) -> InsertionCondition:
-        """The condition the fit sees (constant velocity, commanded rotations)."""
+        """The condition the fit sees (commanded velocity and rotations; :func:`generate` adds the stage's
+        acceleration)."""
         name = f"v{self.velocity_mm_s:02g}" + ("-rot" + "-".join(f"{r:g}" for r in self.rotations_mm)
                                                if self.rotations_mm else "") + ("-tpl" if self.template else "")
         return InsertionCondition(name, 1e-3 * self.velocity_mm_s, 1e-3 * DEPTH_MM,
@@ -271,16 +272,22 @@ def generate(case: Case, truth: Truth | None = None,
     truth = truth or phantom_truth(case.phantom)
     meas, roles, streams = [], {}, []
     force_grid = np.arange(3e-3, 1e-3 * DEPTH_MM - 3e-3 + 1e-12, 1e-3)
+    # the fit's conditions carry the stage's acceleration (the encoder's, 1000 mm/s^2 here), as `needle-id fit`
+    # reads it from the robot log: with the ideal constant-velocity start instead, the rig's trapezoid was a
+    # base-model error in every dataset that a flexible candidate described: on the no-effect twin of the 6 /m
+    # gradient dataset pre_curvature was claimed at p = 1.3e-4 (0.08 with the acceleration)
+    acc = 1e-3 * truth.encoder.acceleration_mm_s2
     for role, group in zip(("calibration", "validation"), runs):
         for run in group:
+            cond = dataclasses.replace(run.condition, acceleration_m_s2=acc)
             reps = [_insertion(truth, case, run, k, noise) for k in range(1, run.repeats + 1)]
-            m = DeflectionMeasurement.from_repeats(run.condition, [(r["d"], r["w"]) for r in reps], 1e-3, 3e-3)
+            m = DeflectionMeasurement.from_repeats(cond, [(r["d"], r["w"]) for r in reps], 1e-3, 3e-3)
             meas.append(m)
-            roles[run.condition.name] = role
-            streams.append(StreamSeries.from_repeats("depth_error_m", run.condition,
+            roles[cond.name] = role
+            streams.append(StreamSeries.from_repeats("depth_error_m", cond,
                                                      [(r["d"], r["depth_error_m"]) for r in reps], m.depth_m))
             for col in FORCE_STREAMS:
-                streams.append(StreamSeries.from_repeats(col, run.condition, [(r["robot_m"], r[col]) for r in reps],
+                streams.append(StreamSeries.from_repeats(col, cond, [(r["robot_m"], r[col]) for r in reps],
                                                          force_grid))
     return (meas, roles, streams) if with_streams else (meas, roles)
 

@@ -119,7 +119,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     cache = cache or StageCache(None)
     truth = truth or phantom_truth(case.phantom)
     data_code = code_hash("data", "model", "params", "diagnose/evidence.py",
-                          funcs=(case_data, generate, _insertion, _profile, detectability, _null_case))
+                          funcs=(case_data, generate, _insertion, _profile, detectability, _null_case, Run))
     (meas, roles, series, det), hit_data = cache.get_or_make(
         "data", (repr(case), repr(truth), repr(runs), detect, DATA_CONSTANTS, data_code),
         lambda: case_data(case, truth, runs, detect))

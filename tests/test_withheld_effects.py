@@ -11,7 +11,7 @@ first and closes the gap but is not significant against the repeats' own noise
 (calibration p 0.16, held out 0.20, combined 0.14; a 4x layer is at the margin,
 0.007): it is checked for rank and closure, the other two also for acceptance.  The data are the rig's fine numerics with its
 trapezoidal motion, per-trial tissue scatter and tracking noise; the fit sees
-constant-velocity conditions.  Small protocol and a five-candidate catalogue,
+the conditions with the stage's acceleration (was: constant velocity).  Small protocol and a five-candidate catalogue,
 scored jointly over every stream as the benchmark does (fixture 28 s for the four
 datasets on the shared machine; 15-18 s for three before); the full run is the benchmark.
 """
@@ -112,3 +112,37 @@ def test_the_effect_off_twin_of_every_case_has_no_withheld_effect(harness):
                                    "Mz_Nm": 19.5}, detectable=True, verdict="nothing: no gap")]
     t = h.detect_table(rows)
     assert "| x | 0.4 | 0 | 0.1 | 2.6 | 20 | yes | nothing: no gap |" in t
+
+
+@pytest.mark.slow
+def test_the_fit_conditions_carry_the_stage_acceleration_of_the_rig(harness):
+    # the rig moves in a trapezoid (the encoder's acceleration); a fit condition with the ideal constant-velocity
+    # start was a base-model error in every dataset that flexible candidates described (on the no-effect twin of
+    # the 6 /m gradient dataset pre_curvature was claimed, p = 1.3e-4)
+    import dataclasses
+
+    import numpy as np
+
+    from needle_id.diagnose.model_adapter import ExtendedModel, ModelSpec
+    from needle_id.model import SimulationSettings
+
+    h = harness
+    truth = h.phantom_truth(0)
+    none = next(c for c in h.CASES if c.name == "none-a1")
+    meas, _ = h.generate(none, truth, ((h.Run(50, repeats=2),), ()), noise=False)
+    m = meas[0]
+    assert m.condition.acceleration_m_s2 == pytest.approx(1e-3 * truth.encoder.acceleration_mm_s2)
+    tis = h.upstream_tissue(truth, 0, "nominal", Path("."))
+    tis = dataclasses.replace(tis, stiffness_Ks_N_m2=truth.tissue_params().stiffness_Ks_N_m2,
+                              damping_Cs_Ns_m2=truth.tissue_params().damping_Cs_Ns_m2)
+    spec = ModelSpec(truth.needle_params(), tis, h.FREE, SimulationSettings(n_modes=h.FIT_MODES, step_m=h.FIT_STEP_M,
+                                                                          stepping="fixed"), truth.template_params())
+    model = ExtendedModel(spec)
+    vals = [getattr(tis, f) for f in h.FREE]
+
+    def misfit(cond):
+        return float(np.sqrt(np.mean((model.predict(vals, {}, cond, m.depth_m) - m.deflection_m) ** 2)))
+
+    with_acc = misfit(m.condition)
+    without = misfit(dataclasses.replace(m.condition, acceleration_m_s2=float("inf")))
+    assert with_acc < 0.5 * without, (with_acc, without)
