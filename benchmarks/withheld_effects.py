@@ -13,8 +13,9 @@ not contain; the fit and the diagnosis then run **blind**: they get the tracked
 tip curves, the conditions and the sub-model (friction, cutting, relaxation)
 values identified from the rig's raw records, never the truth.  Printed: the
 confusion matrix (true effect x first-ranked accepted effect, or "nothing
-significant" split into "no gap" / "not explained") and per dataset the
-held-out gap closed.
+significant" split into "no gap" / "not explained"; a tie of candidates the
+data cannot tell apart as ``a ~ b``, right only when every tied effect is an
+accepted answer) and per dataset the held-out gap closed.
 
 Data (what is and is not in the loop):
 
@@ -30,7 +31,8 @@ Data (what is and is not in the loop):
   relaxation records, once per phantom, through the same runners as
   ``needle-id fit``; ``--upstream nominal`` uses the gelatin preset instead
   (quick runs and the test suite: then only K_s and C_s differ from the truth);
-* fit: K_s and C_s on the calibration conditions with 8 modes and a 0.4 mm
+* fit: K_s and C_s on the calibration conditions (with the stage's acceleration,
+  as ``needle-id fit`` reads it from the robot log) with 8 modes and a 0.4 mm
   fixed step (final tip within 0.6 um of the 0.2 mm step, tracking noise 30 um);
   diagnosis: every implemented candidate, ``needle_id.diagnose.run_diagnosis``.
 
