@@ -6,10 +6,10 @@ drawn per insertion, so the mean curves see a smeared step), explained by the
 depth-varying-tissue candidates; a bevel turn that lags in *time* (0.1 s late,
 0.4 s long, so its depth lag grows with velocity), explained by the constant
 depth-lag torsion candidate; an *anisotropic* camera scale (depth +8 %, deflection
-+6 %), explained by the isotropic one.  At this small protocol the layer is ranked
-first and closes the gap but is not significant against the repeats' own noise
-(calibration p 0.16, held out 0.20, combined 0.14; a 4x layer is at the margin,
-0.007): it is checked for rank and closure, the other two also for acceptance.  The data are the rig's fine numerics with its
++6 %), explained by the isotropic one.  Each is ranked first, closes the gap and is
+accepted (the layer at p = 0.003: calibration 0.003, held out 0.12; it was 0.14 and not
+accepted while the fixed-step simulator had no grid node at the interface, so the refit
+could not move the layer depth).  The data are the rig's fine numerics with its
 trapezoidal motion, per-trial tissue scatter and tracking noise; the fit sees
 the conditions with the stage's acceleration (was: constant velocity).  Small protocol and a five-candidate catalogue,
 scored jointly over every stream as the benchmark does (fixture 28 s for the four
@@ -67,8 +67,7 @@ def test_no_effect_claims_nothing(results):
 def test_withheld_effect_of_another_form_is_ranked_first_and_closes_the_gap(results, name):
     r = results[name]
     assert r["differs"]
-    if name != "tissue_layer":     # the layer: not significant against the repeats at this protocol (docstring)
-        assert r["right"], (r["verdict"], r["ranked"], r["stats"])
+    assert r["right"], (r["verdict"], r["ranked"], r["stats"])
     assert r["first"] in r["expect"], r["ranked"]
     assert r["closed_pct"] is not None and r["closed_pct"] >= 20.0, r["stats"]   # the acceptance level itself
 
