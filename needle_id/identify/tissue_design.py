@@ -43,6 +43,7 @@ from scipy import stats
 from ..errors import ParameterError
 from .problem import FITTABLE_PARAMETERS, DeflectionProblem
 from .sandwich_terms import FORCE_SYSTEMATIC_REL_SD
+from .uncertainty import satterthwaite_dof
 
 __all__ = ["TARGET_REL_HALF_WIDTH", "trial_scatter", "predict_protocol", "rel_half_width", "tissue_design",
            "tissue_design_lines", "MAX_REPEATS"]
@@ -160,14 +161,7 @@ def predict_protocol(jacobians: Sequence[NDArray], n_repeats: Sequence[int], sca
                 V = V + np.outer(g, g)
     if extra_covariance is not None:
         V = V + np.asarray(extra_covariance, float)
-    if parts and df > 0:
-        w = np.array([q for q, _ in parts])
-        nu = np.array([float(d) for _, d in parts])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            df_eff = np.sum(w, axis=0) ** 2 / np.sum(w**2 / nu[:, None], axis=0)
-        df_eff = np.where(np.isfinite(df_eff), np.clip(df_eff, 1.0, float(df)), 1.0)
-    else:
-        df_eff = np.ones(p)
+    df_eff = satterthwaite_dof(parts, df) if parts and df > 0 else np.ones(p)
     sd = np.sqrt(np.clip(np.diag(V), 0.0, None))
     return dict(covariance=V, sd_log=sd, df_eff=df_eff, rel_half_width=rel_half_width(sd, df_eff, level))
 

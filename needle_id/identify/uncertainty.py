@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-__all__ = ["SandwichResult", "trial_sandwich", "propagate", "finite_jacobian", "t_interval"]
+__all__ = ["SandwichResult", "trial_sandwich", "propagate", "finite_jacobian", "t_interval", "satterthwaite_dof"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,6 +73,28 @@ class SandwichResult:
     df_eff: NDArray
     lack_of_fit: float
     naive_covariance: NDArray
+
+
+def satterthwaite_dof(parts: Sequence[tuple[NDArray, int]], df: int) -> NDArray:
+    """Welch-Satterthwaite degrees of freedom of a sum of per-condition variance terms.
+
+    Parameters
+    ----------
+    parts : sequence of (ndarray, int)
+        Per condition, its variance contribution to each parameter and its degrees of freedom.
+    df : int
+        The total degrees of freedom (the upper limit).
+
+    Returns
+    -------
+    ndarray
+        Per parameter ``(sum w)^2 / sum(w^2 / nu)``, clipped to ``[1, df]`` (1 where undefined).
+    """
+    w = np.array([q for q, _ in parts])
+    nu = np.array([float(d) for _, d in parts])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.sum(w, axis=0) ** 2 / np.sum(w**2 / nu[:, None], axis=0)
+    return np.where(np.isfinite(out), np.clip(out, 1.0, float(df)), 1.0)
 
 
 def trial_sandwich(jacobians: Sequence[NDArray], deviations: Sequence[NDArray],
@@ -111,14 +133,7 @@ def trial_sandwich(jacobians: Sequence[NDArray], deviations: Sequence[NDArray],
     dof = max(r.size - p, 1)
     naive = A_inv * float(np.sum(r**2)) / dof
     V = A_inv @ B @ A_inv * (lof if math.isfinite(lof) else 1.0)
-    if parts:
-        w = np.array([q for q, _ in parts])
-        nu = np.array([float(d) for _, d in parts])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            df_eff = np.sum(w, axis=0) ** 2 / np.sum(w**2 / nu[:, None], axis=0)
-        df_eff = np.where(np.isfinite(df_eff), np.clip(df_eff, 1.0, float(df)), 1.0)
-    else:
-        df_eff = np.full(p, float(max(dof, 1)))
+    df_eff = satterthwaite_dof(parts, df) if parts else np.full(p, float(max(dof, 1)))
     if df == 0:                                     # no repeats: nothing better than the naive estimate
         V = naive
     return SandwichResult(covariance=V, df=df, df_eff=df_eff, lack_of_fit=lof, naive_covariance=naive)
