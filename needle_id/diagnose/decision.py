@@ -123,7 +123,7 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
                   f"repeats alone do not back it (replicate test p = {rt.p:.2g})")
     return dict(reference=ref.name, delta_aic=2 * dk - lr_rep, delta_bic=dk * math.log(n_bic) - lr_rep,
                 delta_aic_known_variance=2 * dk - lr, delta_bic_known_variance=dk * math.log(n_tot) - lr,
-                lr_stat=lr, lr_df=df, lr_p=p_known, lr_p_known_variance=p_known,
+                lr_stat=lr, lr_df=df, lr_p=p_known,
                 replicate_t2=rt.t2 if rt else None, replicate_dof=rt.dof if rt else None,
                 replicate_p=rt.p if rt else None, heldout_t=ht.t if ht else None,
                 heldout_dof=ht.dof if ht else None, heldout_p=p_ho, p=p, caveat=caveat,
