@@ -52,8 +52,7 @@ TARGET_REL = {"K_s": 0.05, "C_s": 0.05}
 def summarize(results: list[dict]) -> str:
     """The tables as Markdown; with ``--dense`` results also the dense protocol's and the design check."""
     out = _tables(results)
-    advice = [r for r in results if r.get("tissue_design")]
-    if advice:
+    if any(r.get("tissue_design") for r in results):
         out += "\n\n" + _design_section(results)
     dense = [r["dense"] for r in results if r.get("dense")]
     if dense:
@@ -232,10 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     pick = [int(x) - 1 for x in args.only.split(",")] if args.only else list(range(len(fam)))
     results = []
     t0 = time.perf_counter()
+    dv = tuple(float(v) for v in args.dense_velocities.split(","))
+    dense = [dict(label="dense", velocities_mm_s=list(dv), repeats=args.dense_repeats)] if args.dense else []
     for k in pick:
         truth = fam[k]
-        dv = tuple(float(v) for v in args.dense_velocities.split(","))
-        dense = [dict(label="dense", velocities_mm_s=list(dv), repeats=args.dense_repeats)] if args.dense else []
         r = recover_phantom(truth, seed=1000 * args.data_seed + k, reference=not args.no_reference,
                            insertion_forces=not args.law, design_protocols=dense)
         if args.dense:

@@ -427,7 +427,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     def _apart_p(x: CandidateResult, y: CandidateResult) -> float | None:
         # one-sided: x fits (calibration, deviance of the likelihood's weights) and predicts (held out) better than y
         ct = heldout_test(candidate_blocks(x, y, measurements, roles, use, n_eff, joint))
-        return combined_p(ct.p if ct is not None else None, (hold(x, y) or _NoTest).p)
+        ht = hold(x, y)
+        return combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None)
 
     tied: list[str] = []
 
@@ -520,10 +521,6 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                        heldout_gap_m=gap, messages=msgs, streams=joint.streams if joint else (),
                        stream_floors=dict(joint.phi) if joint else {}, stream_gaps=sg,
                        stream_neff=dict(joint.neff) if joint else {})
-
-
-class _NoTest:
-    p = None
 
 
 def _fmt_p(p: float | None) -> str:

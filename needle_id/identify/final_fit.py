@@ -370,8 +370,9 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
             messages.append(f"cutting uncertainty not propagated ({type(exc).__name__}: {exc}); "
                             "the intervals ignore it")
             V_nuis = np.full_like(V, np.nan)
-        if np.all(np.isfinite(V_nuis)):
-            V = V + V_nuis
+    nuis_finite = bool(np.all(np.isfinite(V_nuis)))
+    if nuisance is not None and nuis_finite:
+        V = V + V_nuis
     sd = np.sqrt(np.clip(np.diag(V), 0.0, None))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = V / np.outer(sd, sd)
@@ -407,8 +408,8 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
                   sd_log=[float(x) for x in sd],
                   sd_log_naive=[float(x) for x in np.sqrt(np.clip(np.diag(sw.naive_covariance), 0, None))],
                   sd_log_cutting=[float(x) for x in np.sqrt(np.clip(np.diag(V_nuis), 0, None))]
-                  if nuisance is not None and np.all(np.isfinite(V_nuis)) else None,
-                  cutting_propagated=bool(nuisance is not None and np.all(np.isfinite(V_nuis))))
+                  if nuisance is not None and nuis_finite else None,
+                  cutting_propagated=nuisance is not None and nuis_finite)
     if sw.df == 0:
         messages.append("single repeats: no repeat scatter, intervals from independent-point residuals "
                         "(too narrow when residuals are correlated)")
@@ -460,5 +461,5 @@ def fit_tissue(problem: DeflectionProblem, start: Mapping[str, float] | None = N
                                          deviations=devs, force_sensitivity=sens,
                                          n_repeats=[int(m.n_repeats) for m in meas],
                                          lack_of_fit=float(sw.lack_of_fit) if math.isfinite(sw.lack_of_fit) else 1.0,
-                                         cutting_covariance=V_nuis if np.all(np.isfinite(V_nuis))
+                                         cutting_covariance=V_nuis if nuis_finite
                                          else np.zeros_like(V)))

@@ -43,7 +43,7 @@ from scipy import stats
 from ..errors import ParameterError
 from .problem import FITTABLE_PARAMETERS, DeflectionProblem
 from .sandwich_terms import FORCE_SYSTEMATIC_REL_SD
-from .uncertainty import satterthwaite_dof
+from .uncertainty import finite_jacobian, satterthwaite_dof
 
 __all__ = ["TARGET_REL_HALF_WIDTH", "trial_scatter", "predict_protocol", "rel_half_width", "tissue_design",
            "tissue_design_lines", "MAX_REPEATS"]
@@ -186,14 +186,7 @@ def _new_condition_terms(problem: DeflectionProblem, vals: list[float], template
     name = f"design-v{1e3 * velocity_m_s:g}"
     cond = replace(template, name=name, velocity_m_s=velocity_m_s, cutting_force_N=None,
                    depth_m=max(float(template.depth_m), float(depth_m[-1])))
-    logv = np.log(vals)
-    cols = []
-    for i in range(logv.size):
-        e = np.zeros_like(logv)
-        e[i] = h
-        up = model.simulate(list(np.exp(logv + e)), cond, depth_m)
-        dn = model.simulate(list(np.exp(logv - e)), cond, depth_m)
-        cols.append((up - dn) / (2 * h))
+    J = finite_jacobian(lambda x: model.simulate(list(np.exp(x)), cond, depth_m), np.log(vals), h)
     sens = None
     if with_force:
         tissue = replace(model.tissue, **dict(zip(model.free, vals)))
@@ -201,7 +194,7 @@ def _new_condition_terms(problem: DeflectionProblem, vals: list[float], template
         up = model.simulate(vals, replace(cond, cutting_force_N=f * (1 + h)), depth_m)
         dn = model.simulate(vals, replace(cond, cutting_force_N=f * (1 - h)), depth_m)
         sens = (up - dn) / (2 * h)
-    return np.column_stack(cols), sens
+    return J, sens
 
 
 def tissue_design(fit: Any, problem: DeflectionProblem, *, target: float = TARGET_REL_HALF_WIDTH,

@@ -305,7 +305,7 @@ def step(S, t0, h, out, mats, tabs, mot, tmpl, xi, wq, pd, pv, npath, par, node,
         # the dead-band template's force and moment on the needle as this step applied them (the active set
         # of the last solve, at the step-end state): the base forces take these, not the dead-band law
         # re-evaluated at the end state, which differs where the set did not settle within the passes
-        # (an edge node flipping in and out of contact: times the template's stiffness a spike of 10-1000 N)
+        # (an edge node flipping in and out of contact: times the template's stiffness a spike of 10-2000 N)
         node[8], node[9] = deadband_load(Wt, wtq, clr, Phi, chi, length, ms[1, 0], dist_t, len_t, tqx)
     else:
         node[8] = 0.0

@@ -383,13 +383,18 @@ def stage_priorities(stages: Sequence[Stage], finish: bool = True, job_index: in
     for s in reversed(_order(stages)):
         after = max((path[d] for d in down[s.name]), default=FINISH_COST_S if finish else 0.0)
         path[s.name] = STAGE_COST_S.get(stage_kind(s.name), OTHER_COST_S) + after
-    offset = JOB_GROUP_STEP * (job_index // max(1, group_size))
+    offset = _group_offset(job_index, group_size)
     return {n: int(round(10 * v)) - offset for n, v in path.items()}
 
 
 def finish_priority(job_index: int = 0, group_size: int = 1) -> int:
     """Dask priority of a job's finish (report) task, in the terms of :func:`stage_priorities`."""
-    return int(round(10 * FINISH_COST_S)) - JOB_GROUP_STEP * (job_index // max(1, group_size))
+    return int(round(10 * FINISH_COST_S)) - _group_offset(job_index, group_size)
+
+
+def _group_offset(job_index: int, group_size: int) -> int:
+    """Priority offset of a job's group: the jobs of one group share it, later groups rank below."""
+    return JOB_GROUP_STEP * (job_index // max(1, group_size))
 
 
 def stage_kind(name: str) -> str:

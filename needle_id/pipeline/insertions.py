@@ -105,8 +105,8 @@ def _measurements_key(ds: Dataset, upstream: Mapping[str, Any], cfg: PipelineCon
             h.update(f"\0{exp.id}\0".encode())
             if tr is None:
                 h.update(b"-")
-            elif keys.get(stage):
-                h.update(f"key:{keys[stage]}".encode())
+            elif key := keys.get(stage):
+                h.update(f"key:{key}".encode())
             else:
                 h.update(file_sha256(file_of(stage, tr.tip_track)).encode())
                 h.update(file_sha256(exp.file("robot")).encode())
