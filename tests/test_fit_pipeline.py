@@ -312,6 +312,48 @@ def test_pipeline_model_table_sets_model_options(tmp_path):
         load_pipeline(p)
 
 
+@pytest.mark.skipif(not (DEMO / "manifest.toml").exists(), reason="demo dataset not present")
+def test_pipeline_cutting_table_sets_the_friction_removal(tmp_path, monkeypatch):
+    """[cutting] friction_removal: checked, in the cutting stage's cache key, passed to run_cutting."""
+    from types import SimpleNamespace
+
+    import needle_id.identify
+    from needle_id.data import open_dataset
+    from needle_id.errors import DatasetError
+    from needle_id.pipeline.config import load_pipeline
+    from needle_id.pipeline.runner import StageContext
+    from needle_id.pipeline.stages import build_stages
+
+    p = tmp_path / "p.toml"
+    p.write_text(PIPE)
+    default = load_pipeline(p)
+    assert default.cutting_friction_removal == "intercept" == load_pipeline().cutting_friction_removal
+    p.write_text(PIPE + '\n[cutting]\nfriction_removal = "lugre"\n')
+    lugre = load_pipeline(p)
+    assert lugre.cutting_friction_removal == "lugre"
+    for bad, msg in (('friction_removal = "none"', r"cutting.friction_removal = 'none': must be one of"),
+                     ("friction_removal = 1", "cutting.friction_removal"), ("removal = \"lugre\"", "cutting.removal")):
+        p.write_text(PIPE + f"\n[cutting]\n{bad}\n")
+        with pytest.raises(DatasetError, match=msg) as exc:
+            load_pipeline(p)
+        assert "p.toml" in str(exc.value)
+    ds = open_dataset(DEMO)
+    cut = {c.cutting_friction_removal: next(s for s in build_stages(ds, c) if s.name == "cutting")
+           for c in (default, lugre)}
+    assert cut["intercept"].settings != cut["lugre"].settings          # part of the stage's cache key
+    seen = {}
+
+    def fake_run_cutting(*args, **kw):
+        seen.update(kw)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(needle_id.identify, "run_cutting", fake_run_cutting)
+    up = {"friction": SimpleNamespace(lugre=None), "relaxation": SimpleNamespace(E_long_time_Pa=6e4)}
+    with pytest.raises(RuntimeError, match="stop"):
+        cut["lugre"].func(StageContext("cutting", cut["lugre"].settings, up, tmp_path))
+    assert seen["friction_removal"] == "lugre"
+
+
 def test_python_api_fit_in_memory(tiny, tmp_path):
     """needle_id.fit: parameters with intervals in one table layout, tables, plot, report."""
     import needle_id

@@ -73,9 +73,10 @@ def test_axial_model_is_sin_alpha_times_forward_magnitude():
     np.testing.assert_allclose(got, expect, rtol=1e-12)
 
 
-@pytest.mark.parametrize("friction", [FRICTION, None], ids=["lugre", "intercept"])
-def test_recovers_cutting_parameters(friction):
-    data = cutting_force_from_trials(trials(0), friction)
+@pytest.mark.parametrize("friction, removal", [(FRICTION, "lugre"), (None, "intercept")],
+                         ids=["lugre", "intercept"])
+def test_recovers_cutting_parameters(friction, removal):
+    data = cutting_force_from_trials(trials(0), friction, friction_removal=removal)
     assert data.velocity_m_s.size == 12 and np.all(data.n_trials == 3)
     fit = fit_cutting(data, *GEOM)
     assert fit.value("K_I0_Pa_sqrt_m") == pytest.approx(6000.0, rel=0.05)
@@ -275,8 +276,13 @@ def test_intercept_friction_removal_ignores_the_friction_test():
     assert a.friction_method == "intercept at zero inserted length"
     assert b.trials[0]["friction_model_N_m"] == pytest.approx(2 * a.trials[0]["friction_model_N_m"], rel=0.05)
     # subtracting the wrong friction law biases the force
-    d = cutting_force_from_trials(tr, wrong)
+    d = cutting_force_from_trials(tr, wrong, friction_removal="lugre")
     assert np.all(d.mean_N < a.mean_N - 0.01)
+    assert d.friction_method == "steady LuGre x inserted length"
+    # the default is the intercept, as the cutting stage's (run_cutting, the pipeline's [cutting])
+    e = cutting_force_from_trials(tr, wrong)
+    np.testing.assert_allclose(e.mean_N, a.mean_N, rtol=1e-12)
+    assert e.friction_method == a.friction_method
     with pytest.raises(ParameterError, match="friction_removal"):
         cutting_force_from_trials(tr, FRICTION, friction_removal="nope")
 

@@ -11,8 +11,9 @@ Steady window of a trial: velocity within 5 % of its plateau (median velocity
 of the moving part), tip deeper than the bevel length ``l_b`` plus a margin,
 and the last ``end_margin_m`` of travel left out. The sensor offset is the median
 force before motion. Friction is taken as proportional to the inserted length:
-by default (``friction_removal="intercept"`` in
-:func:`~needle_id.identify.runners.run_cutting`) the cutting force of a trial is
+by default (``friction_removal="intercept"`` here, in
+:func:`~needle_id.identify.runners.run_cutting` and in ``[cutting]`` of the pipeline
+file) the cutting force of a trial is
 the intercept at ``L = 0`` of a straight line fitted to its window, so it does
 not depend on the (single) friction trial; ``"lugre"`` subtracts ``L q_ss(V)``
 with ``q_ss`` the steady LuGre law of the friction fit instead. On seven
@@ -57,6 +58,7 @@ from ._fitresult import (
     _uniform_dt,
     correlation_from_covariance,
 )
+from .fittable import FRICTION_REMOVALS
 
 if TYPE_CHECKING:  # pragma: no cover
     import pandas as pd
@@ -216,7 +218,7 @@ def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGrePar
                               bevel_length_m: float = DEFAULT_BEVEL_LENGTH_M,
                               end_margin_m: float = 1e-3, min_window_s: float = 0.2,
                               velocity_tolerance: float = 0.05,
-                              friction_removal: str = "lugre") -> CuttingData:
+                              friction_removal: str = "intercept") -> CuttingData:
     """Axial cutting force per tested velocity from constant-velocity trials.
 
     Parameters
@@ -225,12 +227,14 @@ def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGrePar
         The trials; trials with the same velocity setting (to 1 um/s) are grouped.
     friction : LuGreParams or None
         Friction per unit length from :func:`~needle_id.identify.fit_lugre`; ``None``
-        removes friction by the intercept method (module docstring).
-    friction_removal : {"lugre", "intercept"}
-        ``"lugre"``: subtract ``L q_ss(V)`` of ``friction``; ``"intercept"``: each
-        trial's cutting force is the intercept at ``L = 0`` of its own force-length
-        line, independent of the friction test (``friction``, if given, is then only
-        the reference for each trial's ``friction_model_N_m``).
+        removes friction by the intercept method whatever ``friction_removal`` says.
+    friction_removal : {"intercept", "lugre"}
+        ``"intercept"`` (default, as the cutting stage's): each trial's cutting force is
+        the intercept at ``L = 0`` of its own force-length line, independent of the
+        friction test (``friction``, if given, is then only the reference for each
+        trial's ``friction_model_N_m``); it measured closer to each trial's own truth
+        than the subtraction (module docstring).  ``"lugre"``: subtract ``L q_ss(V)``
+        of ``friction``.
     bevel_length_m : float
         Bevel length ``l_b``; the window starts 0.5 mm deeper.
     end_margin_m : float
@@ -251,9 +255,9 @@ def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGrePar
     """
     if len(trials) == 0:
         raise ParameterError("cutting_force_from_trials: no trials given")
-    if friction_removal not in ("lugre", "intercept"):
+    if friction_removal not in FRICTION_REMOVALS:
         raise ParameterError(f"cutting_force_from_trials: friction_removal {friction_removal!r} is not "
-                             "'lugre' or 'intercept'")
+                             f"one of {', '.join(map(repr, FRICTION_REMOVALS))}")
     subtract = friction_removal == "lugre" and friction is not None
     rows = [_trial_force(tr, friction, bevel_length_m, end_margin_m, min_window_s,
                          velocity_tolerance, subtract) for tr in trials]

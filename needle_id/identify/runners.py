@@ -184,6 +184,7 @@ def run_cutting(dataset: Dataset, out_dir: str | os.PathLike | None = None, *,
     cutting force; ``friction`` is then the reference of each trial's friction slope
     (:func:`~needle_id.identify.trial_friction.friction_between_trials`). ``"lugre"``
     subtracts ``L q_ss(V)`` of ``friction`` instead (docs/identification.md compares them).
+    The pipeline's ``[cutting] friction_removal`` sets it.
     """
     stage = "cutting identification"
     exps = _experiments(dataset, "cutting", stage)

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import DatasetError, NeedleIdError
-from ..identify.fittable import FITTABLE_PARAMETERS
+from ..identify.fittable import FITTABLE_PARAMETERS, FRICTION_REMOVALS
 from ..io.toml import TOMLDecodeError, read_toml
 from ..io.toml_check import TomlChecker
 
@@ -65,6 +65,7 @@ class PipelineConfig:
     grid_step_mm: float = 1.0
     min_depth_mm: float = 3.0
     design_target: float = 0.05
+    cutting_friction_removal: str = FRICTION_REMOVALS[0]
     tracking_axis: str = "auto"
     model: tuple[tuple[str, Any], ...] = ()
     source: str = ""
@@ -118,7 +119,7 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
         raise DatasetError(f"cannot read pipeline file: {exc.strerror or exc}", path=path) from None
     except TOMLDecodeError as exc:
         raise DatasetError(f"not valid TOML: {exc}", path=path) from None
-    allowed = {"schema", "name", "description", "calibration", "fit", "tracking", "model"}
+    allowed = {"schema", "name", "description", "calibration", "fit", "cutting", "tracking", "model"}
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise DatasetError(f"unknown top-level key(s) {unknown}; allowed {sorted(allowed)}", path=path)
@@ -127,10 +128,12 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
     cal = _get(raw, "calibration", dict, path, "", required=True)
     fit = _get(raw, "fit", dict, path, "", default={})
     trk = _get(raw, "tracking", dict, path, "", default={})
+    cut = _get(raw, "cutting", dict, path, "", default={})
     for tname, table, keys in (("calibration.", cal, {"velocities_mm_s", "rotations", "template"}),
                                ("fit.", fit, {"free", "n_modes", "step_mm", "entry", "n_starts", "seed",
                                               "profile_intervals", "grid_step_mm", "min_depth_mm",
                                               "design_target"}),
+                               ("cutting.", cut, {"friction_removal"}),
                                ("tracking.", trk, {"axis"})):
         extra = sorted(set(table) - keys)
         if extra:
@@ -158,6 +161,10 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
     if not 0 < design_target < 1:
         raise DatasetError(f"fit.design_target = {design_target}: a relative 95 % half-width in (0, 1), "
                            "e.g. 0.05", path=path)
+    friction_removal = _get(cut, "friction_removal", str, path, "cutting.", default=FRICTION_REMOVALS[0])
+    if friction_removal not in FRICTION_REMOVALS:
+        raise DatasetError(f"cutting.friction_removal = {friction_removal!r}: must be one of "
+                           f"{', '.join(map(repr, FRICTION_REMOVALS))}", path=path)
     model = _model_table(_get(raw, "model", dict, path, "", default={}), entry, "entry" in fit, path)
     entry = model.pop("entry", entry)
     return PipelineConfig(
@@ -171,7 +178,7 @@ def load_pipeline(path: str | Path | None = None) -> PipelineConfig:
         profile_intervals=_get(fit, "profile_intervals", bool, path, "fit.", default=True),
         grid_step_mm=_get(fit, "grid_step_mm", float, path, "fit.", default=1.0),
         min_depth_mm=_get(fit, "min_depth_mm", float, path, "fit.", default=3.0),
-        design_target=design_target,
+        design_target=design_target, cutting_friction_removal=friction_removal,
         tracking_axis=_get(trk, "axis", str, path, "tracking.", default="auto"),
         model=tuple(sorted(model.items())), source=str(path), raw=raw)
 

@@ -96,7 +96,7 @@ def _relaxation(ds: Dataset):
     return run
 
 
-def _cutting(ds: Dataset):
+def _cutting(ds: Dataset, cfg: PipelineConfig):
     def run(ctx: StageContext) -> CuttingResult:
         from ..identify import run_cutting
         from ..identify.trial_friction import friction_between_trials
@@ -104,7 +104,8 @@ def _cutting(ds: Dataset):
         fr = ctx.upstream["friction"].lugre
         e_fb = ctx.upstream["relaxation"].E_long_time_Pa
         fit = run_cutting(ds, ctx.out_dir / "report", friction=fr, youngs_modulus_Pa=e_fb,
-                          youngs_modulus_rel_sd=getattr(ctx.upstream["relaxation"], "E_long_time_rel_sd", None))
+                          youngs_modulus_rel_sd=getattr(ctx.upstream["relaxation"], "E_long_time_rel_sd", None),
+                          friction_removal=cfg.cutting_friction_removal)
         e_used = float(ds.phantom.get("youngs_modulus_Pa") or e_fb)
         # ci95: the profile interval (issue 9); an open end is None (the note names the bound)
         est = {p.name: dict(value=p.value, stderr=p.stderr, identifiable=p.identifiable, note=p.note,
@@ -240,9 +241,10 @@ def build_stages(ds: Dataset, cfg: PipelineConfig, out_root: Path | None = None)
               describe=f"friction experiments of {ds.root}", code=STAGE_CODE["friction"]),
         Stage("relaxation", _relaxation(ds), inputs=files("relaxation", ("force",)) + manifest,
               describe=f"relaxation experiments of {ds.root}", code=STAGE_CODE["relaxation"]),
-        Stage("cutting", _cutting(ds), depends_on=("friction", "relaxation"),
-              inputs=files("cutting", ("ft", "robot")) + manifest, describe=f"cutting experiments of {ds.root}",
-              code=STAGE_CODE["cutting"]),
+        Stage("cutting", _cutting(ds, cfg), depends_on=("friction", "relaxation"),
+              inputs=files("cutting", ("ft", "robot")) + manifest,
+              settings=dict(friction_removal=cfg.cutting_friction_removal),
+              describe=f"cutting experiments of {ds.root}", code=STAGE_CODE["cutting"]),
     ]
     cal = ds.calibration()
     stages.append(Stage("camera", _camera(ds),
