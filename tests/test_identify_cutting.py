@@ -305,3 +305,20 @@ def test_profile_interval_is_open_at_a_limit_the_estimate_already_passes():
     sxx = float(np.sum((x - x.mean()) ** 2))
     assert pi.high - 3.0 == pytest.approx(math.sqrt(0.01 / sxx), rel=1e-3)
     assert 3.0 - pi.low == pytest.approx(math.sqrt(0.01 / sxx), rel=1e-3)
+
+
+def test_crack_speed_coordinate_round_trips_and_cannot_overflow():
+    """V_l = V_max (1 + e^u), the one transform of the cutting fit and the propagated nuisance."""
+    from needle_id.identify.chain import cutting_nuisance, u_from_vl, vl_from_u
+
+    assert vl_from_u(0.0, 0.04) == pytest.approx(0.08, rel=1e-15)
+    for vl in (0.0401, 0.145, 3.0):
+        assert vl_from_u(u_from_vl(vl, 0.04), 0.04) == pytest.approx(vl, rel=1e-12)
+    assert u_from_vl(0.145, 0.04) == pytest.approx(math.log(0.145 / 0.04 - 1.0), rel=1e-15)
+    assert math.isfinite(vl_from_u(1e4, 0.04)) and vl_from_u(1e4, 0.04) == vl_from_u(700.0, 0.04)
+    assert math.isfinite(u_from_vl(0.04, 0.04))           # V_l at V_max: very negative, not an error
+    # the nuisance's coordinates give back the cutting fit's V_l
+    nu = cutting_nuisance({"covariance_internal": np.eye(3).tolist(), "vmax_m_s": 0.04,
+                           "best_fit": {"K_I0_Pa_sqrt_m": 6000.0, "limiting_crack_speed_m_s": 0.145,
+                                        "crack_exponent_m": 1.117}})
+    assert nu.tissue(TISSUE, nu.z).limiting_crack_speed_m_s == pytest.approx(0.145, rel=1e-12)

@@ -19,7 +19,24 @@ from numpy.typing import NDArray
 
 from ..params import TissueParams
 
-__all__ = ["Nuisance", "cutting_nuisance"]
+__all__ = ["Nuisance", "cutting_nuisance", "u_from_vl", "vl_from_u"]
+
+
+def vl_from_u(u: float, vmax_m_s: float) -> float:
+    """The limiting crack speed ``V_l = V_max (1 + exp(u))`` [m/s] of the coordinate ``u``.
+
+    ``u`` is clipped at 700 so that ``exp`` cannot overflow (``V_l`` is then
+    ~1e304 ``V_max``, no velocity dependence).
+    """
+    return float(vmax_m_s) * (1.0 + math.exp(min(float(u), 700.0)))
+
+
+def u_from_vl(vl_m_s: float, vmax_m_s: float) -> float:
+    """The coordinate ``u = log(V_l / V_max - 1)`` of a limiting crack speed above ``V_max``.
+
+    The inverse of :func:`vl_from_u`; ``V_l <= V_max`` gives about -690, not an error.
+    """
+    return math.log(max(float(vl_m_s) / float(vmax_m_s) - 1.0, 1e-300))
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,7 +69,7 @@ class Nuisance:
         """``base`` with the cutting parameters set from coordinates ``z``."""
         k0, u, m = (float(v) for v in z)
         return dataclasses.replace(base, K_I0_Pa_sqrt_m=k0, crack_exponent_m=m,
-                                   limiting_crack_speed_m_s=self.vmax_m_s * (1.0 + math.exp(min(u, 50.0))))
+                                   limiting_crack_speed_m_s=vl_from_u(min(u, 50.0), self.vmax_m_s))
 
 
 def cutting_nuisance(cutting: Mapping[str, Any]) -> Nuisance | None:
@@ -70,7 +87,7 @@ def cutting_nuisance(cutting: Mapping[str, Any]) -> Nuisance | None:
     if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
         return None
     vl = float(bf["limiting_crack_speed_m_s"])
-    u = math.log(max(vl / float(vmax) - 1.0, 1e-300)) if math.isfinite(vl) else 50.0
+    u = u_from_vl(vl, vmax) if math.isfinite(vl) else 50.0
     return Nuisance(names=("K_I0_Pa_sqrt_m", "u = log(V_l/V_max - 1)", "crack_exponent_m"),
                     z=np.array([float(bf["K_I0_Pa_sqrt_m"]), u, float(bf["crack_exponent_m"])]),
                     covariance=cov, vmax_m_s=float(vmax))

@@ -58,6 +58,7 @@ from ._fitresult import (
     _uniform_dt,
     correlation_from_covariance,
 )
+from .chain import u_from_vl, vl_from_u
 from .fittable import FRICTION_REMOVALS
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -352,17 +353,17 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
                 best = (sse, math.sqrt(k2), vl, m)
     pars = lmfit.Parameters()
     pars.add("K_I0_Pa_sqrt_m", value=best[1], min=0.0)
-    pars.add("u", value=math.log(best[2] / vmax - 1.0), min=-30.0, max=30.0)
+    pars.add("u", value=u_from_vl(best[2], vmax), min=-30.0, max=30.0)
     pars.add("crack_exponent_m", value=best[3], min=0.05, max=20.0)
 
     def res(p: lmfit.Parameters) -> NDArray:
-        vl = vmax * (1.0 + math.exp(p["u"].value))
+        vl = vl_from_u(p["u"].value, vmax)
         return (scale * p["K_I0_Pa_sqrt_m"].value**2 * kid2(vl, p["crack_exponent_m"].value) - Fm) * w
 
     mini = lmfit.Minimizer(res, pars)
     r = mini.minimize(method="leastsq")
     k0, u, m = (r.params[n].value for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m"))
-    vl = vmax * (1.0 + math.exp(u))
+    vl = vl_from_u(u, vmax)
     rmse = float(np.sqrt(np.mean((r.residual / w) ** 2)))
     # covariance in physical parameters: J = d(K, V_l, m)/d(K, u, m)
     order = [r.var_names.index(n) for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m")]
@@ -378,10 +379,9 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
         cov_int = np.asarray(r.covar[np.ix_(order, order)], float) * (s2 / float(r.redchi))
 
     def res_x(x: NDArray) -> NDArray:
-        vl_x = vmax * (1.0 + math.exp(min(float(x[1]), 700.0)))
-        return (scale * x[0] ** 2 * kid2(vl_x, float(x[2])) - Fm) * w
+        return (scale * x[0] ** 2 * kid2(vl_from_u(x[1], vmax), float(x[2])) - Fm) * w
 
-    u_top = math.log(PLAUSIBLE["limiting_crack_speed_m_s"][1] / vmax - 1.0) \
+    u_top = u_from_vl(PLAUSIBLE["limiting_crack_speed_m_s"][1], vmax) \
         if PLAUSIBLE["limiting_crack_speed_m_s"][1] > 2 * vmax else 30.0
     limits = [(0.0, 100.0 * k0), (-30.0, min(u_top, 30.0)), PLAUSIBLE["crack_exponent_m"]]
     bounds = (np.array([0.0, -30.0, 0.05]), np.array([np.inf, 30.0, 20.0]))
@@ -411,9 +411,7 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
     else:
         notes.append("covariance not available (singular Jacobian): stderr unknown")
 
-    def phys_u(z: float) -> float:
-        return vmax * (1.0 + math.exp(min(z, 700.0)))
-    to_phys = (lambda z: z, phys_u, lambda z: z)
+    to_phys = (lambda z: z, lambda z: vl_from_u(z, vmax), lambda z: z)
     limit_txt = (None, f"V_l = {PLAUSIBLE['limiting_crack_speed_m_s'][1]:g} m/s",
                  f"m = {PLAUSIBLE['crack_exponent_m'][0]:g}..{PLAUSIBLE['crack_exponent_m'][1]:g}")
     params = []
