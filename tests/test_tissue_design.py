@@ -219,3 +219,37 @@ def test_advice_for_deeper_insertions_says_how_deep():
     d["recommended"] = 3
     last = tissue_design_lines(d)[-1]
     assert "to 150 mm" in last and "insertion_depth_mm" in last
+
+
+def test_an_untested_condition_has_the_fits_force_sensitivity():
+    """The design advice's force sensitivity of a new condition is the sandwich's for a measured one.
+
+    Both are d curve / d log F at the cutting law's force; and the central difference agrees with
+    a five times wider one (the curve is nearly linear in the force: 4e-7 apart when written).
+    """
+    import dataclasses
+
+    from needle_id.identify.problem import DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel
+    from needle_id.identify.sandwich_terms import condition_force_sensitivity, force_sensitivity
+    from needle_id.identify.tissue_design import _new_condition_terms
+    from needle_id.model import SimulationSettings
+    from needle_id.model.forces import cutting_force_N
+    from needle_id.params import needle_preset, tissue_preset
+
+    needle, tissue = needle_preset("brachytherapy-18G"), tissue_preset("gelatin")
+    model = TissueModel(needle, tissue, settings=SimulationSettings(n_modes=4, step_m=4e-4))
+    vals = [tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2]
+    d = np.linspace(5e-3, 0.06, 12)
+    tpl = InsertionCondition("c", 0.02, 0.06)
+    f = float(cutting_force_N(0.02, tissue, needle))
+    cond = dataclasses.replace(tpl, cutting_force_N=f)
+    w = model.simulate(vals, cond, d)
+    m = DeflectionMeasurement(cond, d, w, np.zeros_like(d), 2, np.array([w, w]), trial_force_N=np.array([f, f]))
+    measured = force_sensitivity(DeflectionProblem(model, (m,)), m, vals)
+    _, new = _new_condition_terms(DeflectionProblem(model, (m,)), vals, tpl, d, 0.02, with_force=True)
+    np.testing.assert_allclose(new, measured, rtol=1e-12, atol=0.0)
+    assert np.max(np.abs(measured)) > 1e-4                       # the force matters: 1.3 mm per log unit
+    wide = condition_force_sensitivity(model, cond, vals, d, h=0.1)
+    np.testing.assert_allclose(measured, wide, rtol=1e-3, atol=1e-4 * np.max(np.abs(measured)))
+    with pytest.raises(ParameterError, match="cutting_force_N"):
+        condition_force_sensitivity(model, tpl, vals, d)

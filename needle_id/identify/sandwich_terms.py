@@ -15,12 +15,12 @@ import numpy as np
 
 from ..errors import ParameterError
 from .chain import Nuisance
-from .problem import DeflectionMeasurement, DeflectionProblem, TissueModel
+from .problem import DeflectionMeasurement, DeflectionProblem, InsertionCondition, TissueModel
 from .problem_grid import GridObjective
 from .uncertainty import finite_jacobian, propagate
 
-__all__ = ["FORCE_SYSTEMATIC_REL_SD", "curves_jacobian", "force_sensitivity", "nuisance_propagation",
-           "trial_deviations"]
+__all__ = ["FORCE_SYSTEMATIC_REL_SD", "condition_force_sensitivity", "curves_jacobian", "force_sensitivity",
+           "nuisance_propagation", "trial_deviations"]
 
 
 def curves_jacobian(problem: DeflectionProblem, names, log_vals: np.ndarray, h: float) -> list[np.ndarray]:
@@ -37,15 +37,26 @@ def curves_jacobian(problem: DeflectionProblem, names, log_vals: np.ndarray, h: 
 FORCE_SYSTEMATIC_REL_SD = 0.01
 
 
+def condition_force_sensitivity(model: TissueModel, condition: InsertionCondition, vals: list[float],
+                                depth_m: np.ndarray, h: float = 0.02) -> np.ndarray:
+    """d(simulated curve)/d(log cutting force) of ``condition`` at its ``cutting_force_N`` [m].
+
+    Central difference in ``log F`` with step ``h`` (2 runs of ``model`` at ``depth_m``).
+    """
+    f = condition.cutting_force_N
+    if f is None:
+        raise ParameterError(f"condition {condition.name!r}: no cutting_force_N to perturb")
+    up = model.simulate(vals, replace(condition, cutting_force_N=f * (1 + h)), depth_m)
+    dn = model.simulate(vals, replace(condition, cutting_force_N=f * (1 - h)), depth_m)
+    return (up - dn) / (2 * h)
+
+
 def force_sensitivity(problem: DeflectionProblem, m: DeflectionMeasurement, vals: list[float],
                        h: float = 0.02) -> np.ndarray | None:
     """d(simulated curve)/d(log measured force) of a condition with measured forces (2 runs), else None."""
     if m.trial_force_N is None or m.condition.cutting_force_N is None:
         return None
-    f = m.condition.cutting_force_N
-    up = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 + h)), m.depth_m)
-    dn = problem.model.simulate(vals, replace(m.condition, cutting_force_N=f * (1 - h)), m.depth_m)
-    return (up - dn) / (2 * h)
+    return condition_force_sensitivity(problem.model, m.condition, vals, m.depth_m, h)
 
 
 def trial_deviations(problem: DeflectionProblem, m: DeflectionMeasurement, vals: list[float],

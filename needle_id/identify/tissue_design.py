@@ -42,7 +42,7 @@ from scipy import stats
 
 from ..errors import ParameterError
 from .problem import FITTABLE_PARAMETERS, DeflectionProblem
-from .sandwich_terms import FORCE_SYSTEMATIC_REL_SD
+from .sandwich_terms import FORCE_SYSTEMATIC_REL_SD, condition_force_sensitivity
 from .uncertainty import finite_jacobian, satterthwaite_dof
 
 __all__ = ["TARGET_REL_HALF_WIDTH", "trial_scatter", "predict_protocol", "rel_half_width", "tissue_design",
@@ -191,9 +191,7 @@ def _new_condition_terms(problem: DeflectionProblem, vals: list[float], template
     if with_force:
         tissue = replace(model.tissue, **dict(zip(model.free, vals)))
         f = float(cutting_force_N(velocity_m_s, tissue, model.needle))
-        up = model.simulate(vals, replace(cond, cutting_force_N=f * (1 + h)), depth_m)
-        dn = model.simulate(vals, replace(cond, cutting_force_N=f * (1 - h)), depth_m)
-        sens = (up - dn) / (2 * h)
+        sens = condition_force_sensitivity(model, replace(cond, cutting_force_N=f), vals, depth_m, h)
     return J, sens
 
 
