@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.dense:
             r["dense"] = recover_phantom(truth, seed=1000 * args.data_seed + k, insertion_forces=not args.law,
                                          insertions=dense_insertions(truth["protocol"], dv, args.dense_repeats),
-                                         calibration_velocities_mm_s=dv)
+                                         calibration_velocities_mm_s=dv, advise=False)   # advice unused
             r["seconds_dense"] = r["dense"]["seconds"]
         results.append(r)
         p = {q["parameter"]: q for q in r["parameters"]}

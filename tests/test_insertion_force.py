@@ -162,13 +162,17 @@ def test_final_fit_with_measured_forces_removes_the_trials_toughness_scatter(nee
     truth = {"stiffness_Ks_N_m2": tis.stiffness_Ks_N_m2, "damping_Cs_Ns_m2": tis.damping_Cs_Ns_m2}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        law, _ = run_final_fit(DeflectionProblem(model, tuple(meas)), {}, {}, {})
+        law, law_extra = run_final_fit(DeflectionProblem(model, tuple(meas)), {}, {}, {}, advise=False)
         fit, extra = run_final_fit(DeflectionProblem(model, tuple(meas)), {}, {}, {}, insertion_forces=recs)
     err = {n: fit.values[n] / truth[n] - 1 for n in truth}
     assert abs(err["stiffness_Ks_N_m2"]) < 0.01 and abs(err["damping_Cs_Ns_m2"]) < 0.02, err
     assert abs(law.values["damping_Cs_Ns_m2"] / truth["damping_Cs_Ns_m2"] - 1) > 3 * abs(err["damping_Cs_Ns_m2"])
     assert any("forces converged" in n for n in extra["uncertainty_notes"]), extra["uncertainty_notes"]
     assert set(extra["calibration_cutting_force_N"]) == {"v10", "v20", "v40"}
+    # the design advice is made unless it is switched off
+    assert extra["tissue_design"] is not None and extra["tissue_design_advice"]
+    assert law_extra["tissue_design"] is None and law_extra["tissue_design_advice"] == []
+    assert law.sandwich_parts                                   # it would have been made
     for n in truth:
         lo, hi = fit.intervals[n]
         assert lo < fit.values[n] < hi and fit.stderr[n] > 0

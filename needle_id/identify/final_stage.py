@@ -94,7 +94,7 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                   profile_intervals: bool = False,
                   insertion_forces: Mapping[str, Sequence[InsertionForceRecord]] | None = None,
                   design_target: float = TARGET_REL_HALF_WIDTH, design_protocols: Sequence[dict[str, Any]] = (),
-                  ) -> tuple[TissueFit, dict[str, Any]]:
+                  advise: bool = True) -> tuple[TissueFit, dict[str, Any]]:
     """Scan for a start, fit, propagate the cutting covariance; return the fit and report extras.
 
     Parameters
@@ -117,6 +117,10 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
         Relative 95 % half-width of the free tissue parameters the final fit's design advice
         (:func:`~needle_id.identify.tissue_design.tissue_design`) aims at; ``design_protocols``:
         given protocols it predicts as well (its ``protocols``).
+    advise : bool
+        ``False`` skips both design advices, the cutting protocol's and the final fit's
+        (``design`` and ``tissue_design`` are then ``None``, the advice lists empty), for a
+        caller that does not read them (the recovery benchmark's dense protocol run).
     """
     scan = scan_start(problem)
     cut = upstream.get("cutting") or {}
@@ -154,7 +158,7 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
     design = None
     advice: list[str] = []
     vel = cut.get("velocities_m_s")
-    if vel and cut.get("best_fit"):
+    if advise and vel and cut.get("best_fit"):
         bf = cut["best_fit"]
         fastest = max(m.condition.velocity_m_s for m in (all_measurements or problem.measurements))
         vl = bf.get("limiting_crack_speed_m_s")
@@ -171,7 +175,7 @@ def run_final_fit(problem: DeflectionProblem, upstream: Mapping[str, Any],
                 advice = [f"experiment-design advice unavailable: {exc}"]
     tdesign = None
     tadvice: list[str] = []
-    if fit.sandwich_parts:
+    if advise and fit.sandwich_parts:
         calls0 = problem.model.n_calls
         try:
             tdesign = tissue_design(fit, problem, target=design_target,

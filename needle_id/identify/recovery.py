@@ -115,14 +115,15 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
                     n_modes: int = MAX_MODES, step_m: float = 2e-4, reference: bool = False,
                     insertion_forces: bool = True, insertions: Sequence[dict[str, Any]] | None = None,
                     design_target: float = TARGET_REL_HALF_WIDTH,
-                    design_protocols: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
+                    design_protocols: Sequence[dict[str, Any]] = (), advise: bool = True) -> dict[str, Any]:
     """Synthesize one phantom (no camera), identify it, and compare with its truth.
 
     ``insertions`` replaces the ``[[protocol.insertions]]`` of the truth (e.g.
     :func:`dense_insertions`: more repeats or velocities; the calibration set is then
     ``calibration_velocities_mm_s``); ``design_target`` is the half-width the final fit's
     design advice aims at, ``design_protocols`` protocols it predicts
-    (:func:`~needle_id.identify.tissue_design.tissue_design`).
+    (:func:`~needle_id.identify.tissue_design.tissue_design`); ``advise=False`` skips the
+    design advice (``design_advice``, ``tissue_design`` and its advice are then empty).
 
     ``insertion_forces=True`` (default): each calibration condition is simulated with the
     cutting force its own insertions measured (base Fx, :mod:`~needle_id.identify.insertion_force`);
@@ -186,7 +187,8 @@ def recover_phantom(truth_dict: dict[str, Any], *, seed: int = 1, workdir: str |
             warnings.simplefilter("ignore", RuntimeWarning)
             fit, extra = run_final_fit(DeflectionProblem(model, cal), upstream, {}, {}, all_measurements=meas,
                                        insertion_forces=records if insertion_forces else None,
-                                       design_target=design_target, design_protocols=design_protocols)
+                                       design_target=design_target, design_protocols=design_protocols,
+                                       advise=advise)
         vals = [fit.values[n] for n in model.free]
         rows = []
         spread = pooled_spread_mm(meas)
