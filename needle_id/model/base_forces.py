@@ -23,15 +23,15 @@ def base_forces(X, V, acc, phi, dphi, ddphi, P0, P1, Fxi, Feta, qf, dWl, shape, 
     ``shape`` = (beta, b, gamma, kappa, (gamma-1) e^beta) of the modes,
     ``tabs`` = (a0, da0, a1, da1, step), ``tmpl`` = (on, K_t / l_t, d_t, l_t),
     ``par`` = (l, K_s, C_s, material, rho A, carrier mass, gravity),
-    ``bext`` = (clearance on, clearance, dead-band nodes, weights, tissue variation on,
-    g, d_l, r, weighted tables, dead-band template force and moment per node) of the
+    ``bext`` = (clearance on, tissue variation on, g, d_l, r, weighted tables, dead-band
+    template force and moment per node) of the
     model extensions (P0, P1 then hold the stiffness-weighted path moments).  The
     dead-band template's load is the one the kernel applied in the step
     (:func:`~needle_id.model.kernel_template.deadband_load`): re-evaluating the dead band
     at the step-end state gave spikes of 10-2000 N where the active set had not settled
     (the template's stiffness times a few um).
     """
-    clear_on, _clr, _tqx, _tqw, tis_on, grad, dlay, rlay, wtabs, tload_y, tload_m = bext
+    clear_on, tis_on, grad, dlay, rlay, wtabs, tload_y, tload_m = bext
     tB, tdB, tb0, tdb0, tb1, tdb1, wstep = wtabs
     k0 = np.zeros(phi.shape[1])
     k1 = np.zeros(phi.shape[1])

@@ -214,7 +214,7 @@ def _extension_data(opts: ModelOptions, n: int, l: float, EI: float, table_step_
     sq = deadband_nodes(_STIFF_SUB) if opts.stiffening_1_m2 != 0.0 else _NO_NODES
     ext = (clear_on, float(opts.template_clearance_m), shape, tis_on, g, dl, r, wt, theta, fpre,
            tq[0], tq[1], float(opts.stiffening_1_m2), sq[0], sq[1], _sls_data(opts, n, l, table_step_m))
-    bext = (clear_on, float(opts.template_clearance_m), tq[0], tq[1], tis_on, g, dl, r, wt)
+    bext = (clear_on, tis_on, g, dl, r, wt)
     return ext, phi0, bext
 
 
