@@ -124,3 +124,45 @@ def test_wheel_installs_and_runs_outside_the_source_tree(tmp_path):
                            capture_output=True, text=True, timeout=600, env=env)
         assert r.returncode == 0 and "39/39 trials analysed" in r.stdout, r.stdout[-500:] + r.stderr[-500:]
         assert (away / "liver").is_dir()
+
+
+def _top_level_names(tree: ast.Module) -> set[str]:
+    """Names a module binds at its top level (also inside top-level ``if``/``try`` blocks)."""
+    names: set[str] = set()
+
+    def visit(body):
+        for node in body:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                names.add(node.name)
+            elif isinstance(node, (ast.Import, ast.ImportFrom)):
+                names.update((a.asname or a.name).split(".")[0] for a in node.names)
+            elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+                for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                    names.update(n.id for n in ast.walk(t) if isinstance(n, ast.Name))
+            elif isinstance(node, (ast.If, ast.Try)):
+                visit(node.body)
+                visit(getattr(node, "orelse", []))
+                for h in getattr(node, "handlers", []):
+                    visit(h.body)
+    visit(tree.body)
+    return names
+
+
+@pytest.mark.parametrize("package", ["identify", "model"])
+def test_every_module_declares_what_it_exports(package):
+    """Explicit ``__all__`` in every module of identify and model, naming only what the module defines."""
+    missing, unknown = [], []
+    for path in sorted((PKG / package).rglob("*.py")):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        decl = [n for n in tree.body if isinstance(n, (ast.Assign, ast.AnnAssign))
+                and any(isinstance(t, ast.Name) and t.id == "__all__"
+                        for t in (n.targets if isinstance(n, ast.Assign) else [n.target]))]
+        rel = path.relative_to(PKG)
+        if not decl:
+            missing.append(str(rel))
+            continue
+        defined = _top_level_names(tree)
+        lazy = "__getattr__" in defined                  # a lazy package resolves its names on access
+        unknown += [f"{rel}: {n}" for n in ast.literal_eval(decl[0].value) if n not in defined and not lazy]
+    assert not missing, missing
+    assert not unknown, unknown

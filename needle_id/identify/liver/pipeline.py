@@ -21,6 +21,9 @@ from .force_diagnosis import diagnose_trial_forces
 from .trial import analyse_liver_trial
 
 
+__all__ = ["analyse_liver"]
+
+
 def _list_trials(root: Path) -> tuple[list[Any], list[dict[str, Any]]]:
     """Sampled trials of the dataset; a trial whose metadata cannot be read is a failure."""
     from ...data.adapters.liver import N_SAMPLED, LiverTrial, open_liver_dataset

@@ -12,6 +12,9 @@ from .settings import QUANTITIES
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
+__all__: list[str] = []          # helpers of the package's other modules only
+
+
 _PLOTTED = ("friction_N_per_m", "cutting_baseline_N", "n_punctures", "puncture_drop_median_N",
             "sls_tau_s", "relaxed_fraction", "kv_over_sls_rmse", "K_I0_over_sqrtE_sqrtN_m")
 

@@ -12,6 +12,9 @@ from scipy.ndimage import median_filter
 from ...errors import ParameterError
 from .settings import PunctureDetector
 
+__all__ = ["detect_punctures"]
+
+
 _PUNCTURE_COLUMNS = ["time_s", "depth_mm", "peak_force_N", "drop_N", "drop_duration_s",
                      "peak_index", "min_index"]
 

@@ -17,6 +17,9 @@ if TYPE_CHECKING:  # pragma: no cover
     from .summary import LiverAnalysis
 
 
+__all__: list[str] = []          # helpers of the package's other modules only
+
+
 def _f(x: Any, d: int = 3) -> str:
     try:
         x = float(x)

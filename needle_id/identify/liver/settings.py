@@ -8,6 +8,9 @@ from pathlib import Path
 
 from ...errors import ParameterError
 
+__all__ = ["DEFAULT_OUT", "CUTTING_WIDTH_M", "TIP_ANGLE_DEG", "QUANTITIES", "PunctureDetector", "LiverSettings"]
+
+
 DEFAULT_OUT = Path("reports/liver-axial-force")
 """Default result folder."""
 

@@ -19,6 +19,9 @@ if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
 
+__all__ = ["LiverAnalysis"]
+
+
 def _iqr_table(frame: pd.DataFrame, by: str | None) -> pd.DataFrame:
     ok = frame[frame["status"] == "ok"]
     groups: list[tuple[Any, pd.DataFrame, pd.DataFrame]] = []

@@ -18,6 +18,9 @@ if TYPE_CHECKING:  # pragma: no cover
     from ...data.adapters.liver import LiverTrial
 
 
+__all__ = ["analyse_liver_trial"]
+
+
 def _velocity(x_m: np.ndarray, dt: float, window_s: float = 0.301) -> np.ndarray:
     win = min(_odd(round(window_s / dt)), x_m.size - (1 - x_m.size % 2))
     return savgol_filter(x_m, max(win, 5), 2, deriv=1, delta=dt, mode="interp")
