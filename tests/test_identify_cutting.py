@@ -322,3 +322,18 @@ def test_crack_speed_coordinate_round_trips_and_cannot_overflow():
                            "best_fit": {"K_I0_Pa_sqrt_m": 6000.0, "limiting_crack_speed_m_s": 0.145,
                                         "crack_exponent_m": 1.117}})
     assert nu.tissue(TISSUE, nu.z).limiting_crack_speed_m_s == pytest.approx(0.145, rel=1e-12)
+
+
+def test_steady_window_helpers():
+    """The longest run (first of equals) and the sensor offset at rest before the motion."""
+    from needle_id.identify._fitresult import _longest_run, _pre_motion_offset
+
+    assert _longest_run(np.array([0, 1, 1, 0, 1, 1, 1, 0, 1, 1, 1], bool)) == (4, 7)
+    assert _longest_run(np.ones(4, bool)) == (0, 4) and _longest_run(np.zeros(4, bool)) is None
+    n = 100
+    x = np.r_[np.zeros(30), np.linspace(0.0, 0.01, n - 30)]
+    v = np.r_[np.zeros(30), np.full(n - 30, 0.01)]
+    F = np.r_[np.full(30, 0.07), np.ones(n - 30)]
+    assert _pre_motion_offset(F, v, x, 0.01, v > 0.005) == (pytest.approx(0.07), True)
+    assert _pre_motion_offset(F[10:], v[10:], x[10:], 0.01, v[10:] > 0.005) == (pytest.approx(0.07), True)
+    assert _pre_motion_offset(F[11:], v[11:], x[11:], 0.01, v[11:] > 0.005) == (0.0, False)   # 19 at rest

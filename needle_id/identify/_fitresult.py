@@ -312,3 +312,41 @@ def _savgol(x: NDArray, dt: float, window_s: float, deriv: int, polyorder: int =
     n += 1 - n % 2
     n = min(n, x.size - (1 - x.size % 2))
     return savgol_filter(x, n, polyorder, deriv=deriv, delta=dt, mode="interp")
+
+
+def _constant_velocity_motion(what: str, time_s: NDArray, position_m: NDArray,
+                              velocity_m_s: float) -> tuple[float, NDArray, NDArray, float]:
+    """Sampling interval, velocity, moving mask and plateau velocity of a constant-velocity trial.
+
+    The velocity is the Savitzky-Golay derivative (50 ms) of the position; "moving" is
+    above half the velocity setting ``velocity_m_s`` [m/s] (at least 10 samples); the
+    plateau is the median velocity of the moving part.
+    """
+    if not (velocity_m_s > 0 and math.isfinite(velocity_m_s)):
+        raise ParameterError(f"{what}: velocity setting {velocity_m_s!r} must be > 0")
+    dt = _uniform_dt(what, time_s)
+    v = _savgol(position_m, dt, 0.05, 1)
+    moving = v > 0.5 * velocity_m_s
+    if moving.sum() < 10:
+        raise ParameterError(f"{what}: the needle hardly moves (set {1e3 * velocity_m_s:g} mm/s)")
+    return dt, v, moving, float(np.median(v[moving]))
+
+
+def _longest_run(ok: NDArray) -> tuple[int, int] | None:
+    """``(start, stop)`` of the longest run of ``True`` in ``ok`` (the first of equals), or None."""
+    edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
+    runs = edges.reshape(-1, 2)
+    if runs.size == 0:
+        return None
+    i0, i1 = runs[np.argmax(runs[:, 1] - runs[:, 0])]
+    return int(i0), int(i1)
+
+
+def _pre_motion_offset(force_N: NDArray, v: NDArray, position_m: NDArray, plateau_m_s: float,
+                       moving: NDArray) -> tuple[float, bool]:
+    """The sensor offset: median force at rest (below 5 % of the plateau, tip within 0.1 mm of
+    the surface) before the motion starts; 0 when fewer than 20 such samples (second value False)."""
+    pre = np.flatnonzero((np.abs(v) < 0.05 * plateau_m_s) & (position_m <= 1e-4))
+    pre = pre[pre < np.argmax(moving)]
+    found = pre.size >= 20
+    return (float(np.median(force_N[pre])) if found else 0.0), bool(found)

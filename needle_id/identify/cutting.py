@@ -54,8 +54,9 @@ from ._fitresult import (
     FitResult,
     ParameterEstimate,
     _check_series,
-    _savgol,
-    _uniform_dt,
+    _constant_velocity_motion,
+    _longest_run,
+    _pre_motion_offset,
     correlation_from_covariance,
 )
 from .chain import u_from_vl, vl_from_u
@@ -166,30 +167,19 @@ def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m:
     name = f"cutting trial {tr.label or '?'}"
     t, x, F = _check_series(name, 20, time_s=tr.time_s, position_m=tr.position_m,
                             axial_force_N=tr.axial_force_N)
-    if not (tr.velocity_m_s > 0 and math.isfinite(tr.velocity_m_s)):
-        raise ParameterError(f"{name}: velocity setting {tr.velocity_m_s!r} must be > 0")
-    dt = _uniform_dt(name, t)
-    v = _savgol(x, dt, 0.05, 1)
-    moving = v > 0.5 * tr.velocity_m_s
-    if moving.sum() < 10:
-        raise ParameterError(f"{name}: the needle hardly moves (set {1e3 * tr.velocity_m_s:g} mm/s)")
-    plateau = float(np.median(v[moving]))
+    dt, v, moving, plateau = _constant_velocity_motion(name, t, x, tr.velocity_m_s)
     ok = (np.abs(v - plateau) <= tolerance * plateau) & (x >= bevel_length_m + 0.5e-3) \
         & (x <= x.max() - end_margin_m)
-    # longest contiguous run
-    edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
-    runs = edges.reshape(-1, 2)
-    if runs.size == 0:
+    run = _longest_run(ok)
+    if run is None:
         raise ParameterError(f"{name}: no steady window (velocity within {100 * tolerance:g} % of "
                              f"the plateau beyond the bevel length {1e3 * bevel_length_m:.3g} mm)")
-    i0, i1 = runs[np.argmax(runs[:, 1] - runs[:, 0])]
+    i0, i1 = run
     if (i1 - i0) * dt < min_window_s:
         raise ParameterError(f"{name}: the steady window lasts {(i1 - i0) * dt:.3g} s, shorter than "
                              f"{min_window_s:g} s: the trial is too short (depth "
                              f"{1e3 * x.max():.3g} mm at {1e3 * plateau:.3g} mm/s)")
-    pre = np.flatnonzero((np.abs(v) < 0.05 * plateau) & (x <= 1e-4))
-    pre = pre[pre < np.argmax(moving)]
-    offset = float(np.median(F[pre])) if pre.size >= 20 else 0.0
+    offset, from_pre = _pre_motion_offset(F, v, x, plateau, moving)
     w = slice(i0, i1)
     L = np.clip(np.minimum(x[w], tr.needle_length_m), 0.0, None)
     fw = F[w] - offset
@@ -212,7 +202,7 @@ def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m:
             "friction_model_N_m": q_ref,
                 "plateau_velocity_m_s": plateau, "cutting_force_N": force, "window_std_N": spread,
                 "window_start_s": float(t[i0]), "window_end_s": float(t[i1 - 1]), "n_samples": int(i1 - i0),
-                "offset_N": offset, "offset_from_pre_contact": bool(pre.size >= 20)}
+                "offset_N": offset, "offset_from_pre_contact": from_pre}
 
 
 def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGreParams | None, *,

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import ParameterError
-from ._fitresult import _check_series, _savgol, _uniform_dt
+from ._fitresult import _check_series, _constant_velocity_motion, _longest_run, _pre_motion_offset, _savgol
 from .problem import DeflectionProblem, InsertionCondition, TissueModel
 
 __all__ = ["InsertionForceRecord", "SLOPE_WINDOW_M", "attach_insertion_forces", "insertion_cutting_force",
@@ -106,28 +106,18 @@ def insertion_cutting_force(time_s: ArrayLike, position_m: ArrayLike, axial_forc
     """
     name = f"insertion {label or '?'}"
     t, x, F = _check_series(name, 20, time_s=time_s, position_m=position_m, axial_force_N=axial_force_N)
-    if not (velocity_m_s > 0 and math.isfinite(velocity_m_s)):
-        raise ParameterError(f"{name}: velocity setting {velocity_m_s!r} must be > 0")
-    dt = _uniform_dt(name, t)
-    v = _savgol(x, dt, 0.05, 1)
-    moving = v > 0.5 * velocity_m_s
-    if moving.sum() < 10:
-        raise ParameterError(f"{name}: the needle hardly moves (set {1e3 * velocity_m_s:g} mm/s)")
-    plateau = float(np.median(v[moving]))
+    dt, v, moving, plateau = _constant_velocity_motion(name, t, x, velocity_m_s)
     grid, slope = np.asarray(slope_depth_m, float), np.asarray(tip_slope, float)
     x_hi = min(float(x.max()) - end_margin_m, float(grid[-1]))
     ok = (np.abs(v - plateau) <= velocity_tolerance * plateau) & (x >= bevel_length_m + 0.5e-3) \
         & (x >= grid[0]) & (x <= x_hi)
-    edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
-    runs = edges.reshape(-1, 2)
-    if runs.size == 0:
+    run = _longest_run(ok)
+    if run is None:
         raise ParameterError(f"{name}: no steady window beyond the bevel")
-    i0, i1 = runs[np.argmax(runs[:, 1] - runs[:, 0])]
+    i0, i1 = run
     if (i1 - i0) * dt < min_window_s:
         raise ParameterError(f"{name}: the steady window lasts {(i1 - i0) * dt:.3g} s (< {min_window_s:g} s)")
-    pre = np.flatnonzero((np.abs(v) < 0.05 * plateau) & (x <= 1e-4))
-    pre = pre[pre < np.argmax(moving)]
-    offset = float(np.median(F[pre])) if pre.size >= 20 else 0.0
+    offset, _ = _pre_motion_offset(F, v, x, plateau, moving)
     w = slice(i0, i1)
     psi = np.interp(x[w], grid, slope)
     A = np.column_stack([math.sin(bevel_angle_rad) + math.cos(bevel_angle_rad) * psi, x[w]])

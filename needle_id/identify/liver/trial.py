@@ -11,6 +11,7 @@ from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
 from ...errors import DatasetError
+from .._fitresult import _longest_run
 from .punctures import _odd, detect_punctures
 from .settings import LiverSettings
 
@@ -31,12 +32,9 @@ def _steady(v: np.ndarray, tol: float) -> np.ndarray:
     cruise = float(np.median(v))
     ok = np.abs(v - cruise) <= tol * abs(cruise)
     mask = np.zeros_like(ok)
-    if not ok.any():
-        return mask
-    e = np.diff(np.concatenate(([0], ok.astype(np.int8), [0])))
-    starts, ends = np.flatnonzero(e == 1), np.flatnonzero(e == -1)
-    j = int(np.argmax(ends - starts))
-    mask[starts[j]:ends[j]] = True
+    run = _longest_run(ok)
+    if run is not None:
+        mask[run[0]:run[1]] = True
     return mask
 
 
