@@ -73,9 +73,10 @@ def test_axial_model_is_sin_alpha_times_forward_magnitude():
     np.testing.assert_allclose(got, expect, rtol=1e-12)
 
 
-@pytest.mark.parametrize("friction", [FRICTION, None], ids=["lugre", "intercept"])
-def test_recovers_cutting_parameters(friction):
-    data = cutting_force_from_trials(trials(0), friction)
+@pytest.mark.parametrize("friction, removal", [(FRICTION, "lugre"), (None, "intercept")],
+                         ids=["lugre", "intercept"])
+def test_recovers_cutting_parameters(friction, removal):
+    data = cutting_force_from_trials(trials(0), friction, friction_removal=removal)
     assert data.velocity_m_s.size == 12 and np.all(data.n_trials == 3)
     fit = fit_cutting(data, *GEOM)
     assert fit.value("K_I0_Pa_sqrt_m") == pytest.approx(6000.0, rel=0.05)
@@ -275,8 +276,13 @@ def test_intercept_friction_removal_ignores_the_friction_test():
     assert a.friction_method == "intercept at zero inserted length"
     assert b.trials[0]["friction_model_N_m"] == pytest.approx(2 * a.trials[0]["friction_model_N_m"], rel=0.05)
     # subtracting the wrong friction law biases the force
-    d = cutting_force_from_trials(tr, wrong)
+    d = cutting_force_from_trials(tr, wrong, friction_removal="lugre")
     assert np.all(d.mean_N < a.mean_N - 0.01)
+    assert d.friction_method == "steady LuGre x inserted length"
+    # the default is the intercept, as the cutting stage's (run_cutting, the pipeline's [cutting])
+    e = cutting_force_from_trials(tr, wrong)
+    np.testing.assert_allclose(e.mean_N, a.mean_N, rtol=1e-12)
+    assert e.friction_method == a.friction_method
     with pytest.raises(ParameterError, match="friction_removal"):
         cutting_force_from_trials(tr, FRICTION, friction_removal="nope")
 
@@ -299,3 +305,35 @@ def test_profile_interval_is_open_at_a_limit_the_estimate_already_passes():
     sxx = float(np.sum((x - x.mean()) ** 2))
     assert pi.high - 3.0 == pytest.approx(math.sqrt(0.01 / sxx), rel=1e-3)
     assert 3.0 - pi.low == pytest.approx(math.sqrt(0.01 / sxx), rel=1e-3)
+
+
+def test_crack_speed_coordinate_round_trips_and_cannot_overflow():
+    """V_l = V_max (1 + e^u), the one transform of the cutting fit and the propagated nuisance."""
+    from needle_id.identify.chain import cutting_nuisance, u_from_vl, vl_from_u
+
+    assert vl_from_u(0.0, 0.04) == pytest.approx(0.08, rel=1e-15)
+    for vl in (0.0401, 0.145, 3.0):
+        assert vl_from_u(u_from_vl(vl, 0.04), 0.04) == pytest.approx(vl, rel=1e-12)
+    assert u_from_vl(0.145, 0.04) == pytest.approx(math.log(0.145 / 0.04 - 1.0), rel=1e-15)
+    assert math.isfinite(vl_from_u(1e4, 0.04)) and vl_from_u(1e4, 0.04) == vl_from_u(700.0, 0.04)
+    assert math.isfinite(u_from_vl(0.04, 0.04))           # V_l at V_max: very negative, not an error
+    # the nuisance's coordinates give back the cutting fit's V_l
+    nu = cutting_nuisance({"covariance_internal": np.eye(3).tolist(), "vmax_m_s": 0.04,
+                           "best_fit": {"K_I0_Pa_sqrt_m": 6000.0, "limiting_crack_speed_m_s": 0.145,
+                                        "crack_exponent_m": 1.117}})
+    assert nu.tissue(TISSUE, nu.z).limiting_crack_speed_m_s == pytest.approx(0.145, rel=1e-12)
+
+
+def test_steady_window_helpers():
+    """The longest run (first of equals) and the sensor offset at rest before the motion."""
+    from needle_id.identify._fitresult import _longest_run, _pre_motion_offset
+
+    assert _longest_run(np.array([0, 1, 1, 0, 1, 1, 1, 0, 1, 1, 1], bool)) == (4, 7)
+    assert _longest_run(np.ones(4, bool)) == (0, 4) and _longest_run(np.zeros(4, bool)) is None
+    n = 100
+    x = np.r_[np.zeros(30), np.linspace(0.0, 0.01, n - 30)]
+    v = np.r_[np.zeros(30), np.full(n - 30, 0.01)]
+    F = np.r_[np.full(30, 0.07), np.ones(n - 30)]
+    assert _pre_motion_offset(F, v, x, 0.01, v > 0.005) == (pytest.approx(0.07), True)
+    assert _pre_motion_offset(F[10:], v[10:], x[10:], 0.01, v[10:] > 0.005) == (pytest.approx(0.07), True)
+    assert _pre_motion_offset(F[11:], v[11:], x[11:], 0.01, v[11:] > 0.005) == (0.0, False)   # 19 at rest

@@ -11,8 +11,9 @@ Steady window of a trial: velocity within 5 % of its plateau (median velocity
 of the moving part), tip deeper than the bevel length ``l_b`` plus a margin,
 and the last ``end_margin_m`` of travel left out. The sensor offset is the median
 force before motion. Friction is taken as proportional to the inserted length:
-by default (``friction_removal="intercept"`` in
-:func:`~needle_id.identify.runners.run_cutting`) the cutting force of a trial is
+by default (``friction_removal="intercept"`` here, in
+:func:`~needle_id.identify.runners.run_cutting` and in ``[cutting]`` of the pipeline
+file) the cutting force of a trial is
 the intercept at ``L = 0`` of a straight line fitted to its window, so it does
 not depend on the (single) friction trial; ``"lugre"`` subtracts ``L q_ss(V)``
 with ``q_ss`` the steady LuGre law of the friction fit instead. On seven
@@ -53,10 +54,13 @@ from ._fitresult import (
     FitResult,
     ParameterEstimate,
     _check_series,
-    _savgol,
-    _uniform_dt,
+    _constant_velocity_motion,
+    _longest_run,
+    _pre_motion_offset,
     correlation_from_covariance,
 )
+from .chain import u_from_vl, vl_from_u
+from .fittable import FRICTION_REMOVALS
 
 if TYPE_CHECKING:  # pragma: no cover
     import pandas as pd
@@ -163,30 +167,19 @@ def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m:
     name = f"cutting trial {tr.label or '?'}"
     t, x, F = _check_series(name, 20, time_s=tr.time_s, position_m=tr.position_m,
                             axial_force_N=tr.axial_force_N)
-    if not (tr.velocity_m_s > 0 and math.isfinite(tr.velocity_m_s)):
-        raise ParameterError(f"{name}: velocity setting {tr.velocity_m_s!r} must be > 0")
-    dt = _uniform_dt(name, t)
-    v = _savgol(x, dt, 0.05, 1)
-    moving = v > 0.5 * tr.velocity_m_s
-    if moving.sum() < 10:
-        raise ParameterError(f"{name}: the needle hardly moves (set {1e3 * tr.velocity_m_s:g} mm/s)")
-    plateau = float(np.median(v[moving]))
+    dt, v, moving, plateau = _constant_velocity_motion(name, t, x, tr.velocity_m_s)
     ok = (np.abs(v - plateau) <= tolerance * plateau) & (x >= bevel_length_m + 0.5e-3) \
         & (x <= x.max() - end_margin_m)
-    # longest contiguous run
-    edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
-    runs = edges.reshape(-1, 2)
-    if runs.size == 0:
+    run = _longest_run(ok)
+    if run is None:
         raise ParameterError(f"{name}: no steady window (velocity within {100 * tolerance:g} % of "
                              f"the plateau beyond the bevel length {1e3 * bevel_length_m:.3g} mm)")
-    i0, i1 = runs[np.argmax(runs[:, 1] - runs[:, 0])]
+    i0, i1 = run
     if (i1 - i0) * dt < min_window_s:
         raise ParameterError(f"{name}: the steady window lasts {(i1 - i0) * dt:.3g} s, shorter than "
                              f"{min_window_s:g} s: the trial is too short (depth "
                              f"{1e3 * x.max():.3g} mm at {1e3 * plateau:.3g} mm/s)")
-    pre = np.flatnonzero((np.abs(v) < 0.05 * plateau) & (x <= 1e-4))
-    pre = pre[pre < np.argmax(moving)]
-    offset = float(np.median(F[pre])) if pre.size >= 20 else 0.0
+    offset, from_pre = _pre_motion_offset(F, v, x, plateau, moving)
     w = slice(i0, i1)
     L = np.clip(np.minimum(x[w], tr.needle_length_m), 0.0, None)
     fw = F[w] - offset
@@ -209,14 +202,14 @@ def _trial_force(tr: CuttingTrial, friction: LuGreParams | None, bevel_length_m:
             "friction_model_N_m": q_ref,
                 "plateau_velocity_m_s": plateau, "cutting_force_N": force, "window_std_N": spread,
                 "window_start_s": float(t[i0]), "window_end_s": float(t[i1 - 1]), "n_samples": int(i1 - i0),
-                "offset_N": offset, "offset_from_pre_contact": bool(pre.size >= 20)}
+                "offset_N": offset, "offset_from_pre_contact": from_pre}
 
 
 def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGreParams | None, *,
                               bevel_length_m: float = DEFAULT_BEVEL_LENGTH_M,
                               end_margin_m: float = 1e-3, min_window_s: float = 0.2,
                               velocity_tolerance: float = 0.05,
-                              friction_removal: str = "lugre") -> CuttingData:
+                              friction_removal: str = "intercept") -> CuttingData:
     """Axial cutting force per tested velocity from constant-velocity trials.
 
     Parameters
@@ -225,12 +218,14 @@ def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGrePar
         The trials; trials with the same velocity setting (to 1 um/s) are grouped.
     friction : LuGreParams or None
         Friction per unit length from :func:`~needle_id.identify.fit_lugre`; ``None``
-        removes friction by the intercept method (module docstring).
-    friction_removal : {"lugre", "intercept"}
-        ``"lugre"``: subtract ``L q_ss(V)`` of ``friction``; ``"intercept"``: each
-        trial's cutting force is the intercept at ``L = 0`` of its own force-length
-        line, independent of the friction test (``friction``, if given, is then only
-        the reference for each trial's ``friction_model_N_m``).
+        removes friction by the intercept method whatever ``friction_removal`` says.
+    friction_removal : {"intercept", "lugre"}
+        ``"intercept"`` (default, as the cutting stage's): each trial's cutting force is
+        the intercept at ``L = 0`` of its own force-length line, independent of the
+        friction test (``friction``, if given, is then only the reference for each
+        trial's ``friction_model_N_m``); it measured closer to each trial's own truth
+        than the subtraction (module docstring).  ``"lugre"``: subtract ``L q_ss(V)``
+        of ``friction``.
     bevel_length_m : float
         Bevel length ``l_b``; the window starts 0.5 mm deeper.
     end_margin_m : float
@@ -251,9 +246,9 @@ def cutting_force_from_trials(trials: Sequence[CuttingTrial], friction: LuGrePar
     """
     if len(trials) == 0:
         raise ParameterError("cutting_force_from_trials: no trials given")
-    if friction_removal not in ("lugre", "intercept"):
+    if friction_removal not in FRICTION_REMOVALS:
         raise ParameterError(f"cutting_force_from_trials: friction_removal {friction_removal!r} is not "
-                             "'lugre' or 'intercept'")
+                             f"one of {', '.join(map(repr, FRICTION_REMOVALS))}")
     subtract = friction_removal == "lugre" and friction is not None
     rows = [_trial_force(tr, friction, bevel_length_m, end_margin_m, min_window_s,
                          velocity_tolerance, subtract) for tr in trials]
@@ -348,17 +343,17 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
                 best = (sse, math.sqrt(k2), vl, m)
     pars = lmfit.Parameters()
     pars.add("K_I0_Pa_sqrt_m", value=best[1], min=0.0)
-    pars.add("u", value=math.log(best[2] / vmax - 1.0), min=-30.0, max=30.0)
+    pars.add("u", value=u_from_vl(best[2], vmax), min=-30.0, max=30.0)
     pars.add("crack_exponent_m", value=best[3], min=0.05, max=20.0)
 
     def res(p: lmfit.Parameters) -> NDArray:
-        vl = vmax * (1.0 + math.exp(p["u"].value))
+        vl = vl_from_u(p["u"].value, vmax)
         return (scale * p["K_I0_Pa_sqrt_m"].value**2 * kid2(vl, p["crack_exponent_m"].value) - Fm) * w
 
     mini = lmfit.Minimizer(res, pars)
     r = mini.minimize(method="leastsq")
     k0, u, m = (r.params[n].value for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m"))
-    vl = vmax * (1.0 + math.exp(u))
+    vl = vl_from_u(u, vmax)
     rmse = float(np.sqrt(np.mean((r.residual / w) ** 2)))
     # covariance in physical parameters: J = d(K, V_l, m)/d(K, u, m)
     order = [r.var_names.index(n) for n in ("K_I0_Pa_sqrt_m", "u", "crack_exponent_m")]
@@ -374,10 +369,9 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
         cov_int = np.asarray(r.covar[np.ix_(order, order)], float) * (s2 / float(r.redchi))
 
     def res_x(x: NDArray) -> NDArray:
-        vl_x = vmax * (1.0 + math.exp(min(float(x[1]), 700.0)))
-        return (scale * x[0] ** 2 * kid2(vl_x, float(x[2])) - Fm) * w
+        return (scale * x[0] ** 2 * kid2(vl_from_u(x[1], vmax), float(x[2])) - Fm) * w
 
-    u_top = math.log(PLAUSIBLE["limiting_crack_speed_m_s"][1] / vmax - 1.0) \
+    u_top = u_from_vl(PLAUSIBLE["limiting_crack_speed_m_s"][1], vmax) \
         if PLAUSIBLE["limiting_crack_speed_m_s"][1] > 2 * vmax else 30.0
     limits = [(0.0, 100.0 * k0), (-30.0, min(u_top, 30.0)), PLAUSIBLE["crack_exponent_m"]]
     bounds = (np.array([0.0, -30.0, 0.05]), np.array([np.inf, 30.0, 20.0]))
@@ -407,9 +401,7 @@ def fit_cutting(data: CuttingData, youngs_modulus_Pa: float, poisson_ratio: floa
     else:
         notes.append("covariance not available (singular Jacobian): stderr unknown")
 
-    def phys_u(z: float) -> float:
-        return vmax * (1.0 + math.exp(min(z, 700.0)))
-    to_phys = (lambda z: z, phys_u, lambda z: z)
+    to_phys = (lambda z: z, lambda z: vl_from_u(z, vmax), lambda z: z)
     limit_txt = (None, f"V_l = {PLAUSIBLE['limiting_crack_speed_m_s'][1]:g} m/s",
                  f"m = {PLAUSIBLE['crack_exponent_m'][0]:g}..{PLAUSIBLE['crack_exponent_m'][1]:g}")
     params = []
