@@ -33,7 +33,7 @@ from needle_id.model import InsertionProfile, RotationSchedule, SimulationSettin
 from needle_id.params import CarrierParams, tissue_preset
 
 __all__ = ["Case", "CASES", "Run", "CALIBRATION", "HELDOUT", "FREE", "FIT_MODES", "FIT_STEP_M", "DATA_CONSTANTS",
-           "NOTHING", "NOGAP", "UNEXPLAINED", "phantom_truth", "upstream_tissue", "generate", "detectability",
+           "NOTHING", "NOGAP", "UNEXPLAINED", "phantom_truth", "upstream_tissue", "upstream_stages", "generate", "detectability",
            "is_detectable", "counted_right", "StageCache", "code_hash"]
 
 FREE = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
@@ -146,6 +146,10 @@ CASES: tuple[Case, ...] = (
          options=dict(tip_force="follower")),
     Case("insertion_friction", "insertion_friction", ("insertion_friction",),
          "friction levels x2.5 during insertions only", False, 0, 22, friction_scale=2.5),
+    # a small one: 30 % more friction in full insertions than in the friction test (fresh tissue against the
+    # friction test's worked path), a few times the friction stage's uncertainty (3-8 % at these velocities)
+    Case("insertion_friction-1.3", "insertion_friction", ("insertion_friction",),
+         "friction levels x1.3 during insertions only", False, 0, 26, friction_scale=1.3),
     Case("sls_springs", "sls_springs", ("sls_springs",),
          "standard linear solid path springs: 30 % of K_s relaxes with tau 1 s", False, 0, 24,
          options=dict(sls_tau_s=1.0, sls_ratio=0.3)),
@@ -168,20 +172,33 @@ def phantom_truth(k: int) -> Truth:
 
 
 def upstream_tissue(truth: Truth, seed: int, mode: str, workdir: Path, cache: StageCache | None = None):
-    """Sub-model values the fit uses: identified from the rig's raw records, or the gelatin preset.
+    """Sub-model values the fit uses: identified from the rig's raw records, or the gelatin preset
+    (the tissue of :func:`upstream_stages`)."""
+    return upstream_stages(truth, seed, mode, workdir, cache)[0]
 
-    ``cache``: the identified values are kept under the hash of the truth, the seed and the
-    code of the rig, the identification runners and the simulator (several minutes per phantom).
+
+def upstream_stages(truth: Truth, seed: int, mode: str, workdir: Path, cache: StageCache | None = None):
+    """``(tissue, uncertainty)``: the sub-model values the fit uses and the upstream uncertainty the
+    diagnosis needs (``{"friction": FrictionLevel}``; empty for ``mode="nominal"``, taken as exact).
+
+    ``mode="identified"``: from the rig's raw records through the runners of ``needle-id fit`` (the
+    friction level's uncertainty includes the trial-to-trial scatter the cutting trials show, as the
+    fit report's friction interval does); ``"nominal"``: the gelatin preset.  ``cache``: the result
+    is kept under the hash of the truth, the seed and the code of the rig, the identification
+    runners, the simulator and the diagnosis' upstream module (several minutes per phantom).
     """
     if mode == "identified" and cache is not None and cache.folder is not None:
-        parts = (repr(truth), seed, code_hash("data", "identify", "model", "params", funcs=(upstream_tissue,)))
-        return cache.get_or_make("upstream", parts, lambda: upstream_tissue(truth, seed, mode, workdir))[0]
+        parts = (repr(truth), seed, code_hash("data", "identify", "model", "params", "diagnose/upstream.py",
+                                              funcs=(upstream_stages,)))
+        return cache.get_or_make("upstream", parts, lambda: upstream_stages(truth, seed, mode, workdir))[0]
     if mode == "nominal":
         t = tissue_preset("gelatin")
-        return dataclasses.replace(t, K_I0_Pa_sqrt_m=DEMO["K_I0_Pa_sqrt_m"])
+        return dataclasses.replace(t, K_I0_Pa_sqrt_m=DEMO["K_I0_Pa_sqrt_m"]), {}
     from needle_id.data import open_dataset
     from needle_id.data.rig import synthesize_from_truth
+    from needle_id.diagnose.upstream import FrictionLevel
     from needle_id.identify.runners import relaxation_long_time_modulus, run_cutting, run_friction, run_relaxation
+    from needle_id.identify.trial_friction import friction_between_trials
 
     root = workdir / f"upstream-{truth.name}-{seed}"
     ds = open_dataset(synthesize_from_truth(truth, root / "data", seed=seed))
@@ -193,11 +210,13 @@ def upstream_tissue(truth: Truth, seed: int, mode: str, workdir: Path, cache: St
         cut = run_cutting(ds, root / "cutting", friction=fr.lugre_params(), youngs_modulus_Pa=e_lt)
     bf = cut.best_fit
     base = tissue_preset("gelatin")
-    return dataclasses.replace(base, K_I0_Pa_sqrt_m=float(bf["K_I0_Pa_sqrt_m"]),
-                               limiting_crack_speed_m_s=float(bf["limiting_crack_speed_m_s"]),
-                               crack_exponent_m=float(bf["crack_exponent_m"]),
-                               youngs_modulus_Pa=float(e_lt) if e_lt else base.youngs_modulus_Pa,
-                               friction=fr.lugre_params())
+    tissue = dataclasses.replace(base, K_I0_Pa_sqrt_m=float(bf["K_I0_Pa_sqrt_m"]),
+                                 limiting_crack_speed_m_s=float(bf["limiting_crack_speed_m_s"]),
+                                 crack_exponent_m=float(bf["crack_exponent_m"]),
+                                 youngs_modulus_Pa=float(e_lt) if e_lt else base.youngs_modulus_Pa,
+                                 friction=fr.lugre_params())
+    lvl = FrictionLevel.from_stage(fr.to_dict(), friction_between_trials(cut.data, fr.lugre_params()))
+    return tissue, ({"friction": lvl} if lvl is not None else {})
 
 
 # ---- data --------------------------------------------------------------------------------------

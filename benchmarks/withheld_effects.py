@@ -83,7 +83,7 @@ from needle_id.model import SimulationSettings  # noqa: E402
 from withheld_data import (CALIBRATION, CASES, DATA_CONSTANTS, FIT_MODES, FIT_STEP_M, FREE, HELDOUT,  # noqa: E402
                            NOGAP, NOTHING, UNEXPLAINED, Case, Run, StageCache, _insertion, _null_case, _profile,
                            code_hash, counted_right, detectability, generate, is_detectable, phantom_truth,
-                           upstream_tissue)
+                           upstream_stages, upstream_tissue)
 
 __all__ = ["Case", "CASES", "Run", "CALIBRATION", "HELDOUT", "generate", "run_case", "confusion", "main",
            "phantom_truth", "upstream_tissue", "detectability", "NOTHING"]
@@ -107,7 +107,8 @@ def base_fit(spec: ModelSpec, cal) -> dict[str, float]:
 
 def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: Any = 2, effects=None,
              runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), n_second: int = 1,
-             streams: bool = True, detect: bool = True, cache: StageCache | None = None) -> dict[str, Any]:
+             streams: bool = True, detect: bool = True, cache: StageCache | None = None,
+             upstream: dict[str, Any] | None = None) -> dict[str, Any]:
     """Generate the case, fit K_s and C_s blind, run the diagnosis; the verdict against ``case.expect``.
 
     ``streams``: score the candidates jointly on the depth stream and the base forces as
@@ -115,7 +116,8 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     without the effect and report, per stream, whether the effect is detectable in
     principle (:func:`detectability`).  ``cache``: the data (with detectability) and the
     blind K_s/C_s fit are kept under the hash of their inputs and of the code that makes
-    them (rig, simulator, identification); the diagnosis always runs.
+    them (rig, simulator, identification); the diagnosis always runs.  ``upstream``: the upstream
+    stages' uncertainty (:func:`upstream_stages`) for the candidates that rescale them.
     """
     t0 = time.perf_counter()
     cache = cache or StageCache(None)
@@ -140,7 +142,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         d = run_diagnosis(spec, values, bounds, meas, roles, effects or implemented_effects(), workers=workers,
-                          name=case.name, n_second=n_second, streams=series if streams else ())
+                          name=case.name, n_second=n_second, streams=series if streams else (), upstream=upstream)
     a = d.attribution
     if os.environ.get("NEEDLE_ID_WITHHELD_DUMP"):  # development: every candidate's fit, to rescore offline
         import pickle
@@ -190,7 +192,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                 closed_pct=max(closed.values()) if closed else None,
                 first_closed_pct=100 * a.stats[ranked[0]]["gap_closed"] if ranked else None,
                 stats={n: {k: a.stats[n].get(k) for k in ("p", "lr_p", "replicate_p", "heldout_p", "replicate_t2", "delta_bic", "gap_closed", "joint_gap_closed",
-                                                           "closed_stream", "stream_gaps", "reason", "apart_p")}
+                                                           "closed_stream", "stream_gaps", "reason", "apart_p", "upstream")}
                        for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},
                 cost={c.name: (round(c.seconds, 1), c.n_calls) for c in (a.base, *a.singles, *a.pairs)},
@@ -274,16 +276,16 @@ DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
 def _case_task(name: str, upstream: tuple, cache_dir: str | None, streams: bool) -> dict[str, Any]:
     """One case in a Dask worker (candidates one after the other: the cases are the parallel work)."""
     warnings.simplefilter("ignore")
-    base_tissue = upstream[0]
+    base_tissue, unc = upstream[0]
     case = next(c for c in CASES if c.name == name)
     return run_case(case, base_tissue, phantom_truth(case.phantom), workers=1, streams=streams,
-                    cache=StageCache(Path(cache_dir) if cache_dir else None))
+                    cache=StageCache(Path(cache_dir) if cache_dir else None), upstream=unc)
 
 
 def _upstream_task(phantom: int, mode: str, workdir: str, cache_dir: str | None):
     warnings.simplefilter("ignore")
     t = time.perf_counter()
-    out = upstream_tissue(phantom_truth(phantom), 100 + phantom, mode, Path(workdir),
+    out = upstream_stages(phantom_truth(phantom), 100 + phantom, mode, Path(workdir),
                           StageCache(Path(cache_dir) if cache_dir else None))
     return out, time.perf_counter() - t
 
@@ -318,8 +320,9 @@ def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str 
             ups[k], sec = _upstream_task(k, mode, workdir, cache_dir)
             print(f"upstream of phantom {k} ({mode}): {sec:.0f} s", flush=True)
         for c in cases:
-            record(run_case(c, ups[c.phantom], phantom_truth(c.phantom), workers=2, streams=streams,
-                            cache=StageCache(Path(cache_dir) if cache_dir else None)))
+            tissue, unc = ups[c.phantom]
+            record(run_case(c, tissue, phantom_truth(c.phantom), workers=2, streams=streams,
+                            cache=StageCache(Path(cache_dir) if cache_dir else None), upstream=unc))
         return [done[c.name] for c in cases]
     from distributed import as_completed
 

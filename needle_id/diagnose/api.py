@@ -143,6 +143,12 @@ def diagnose(dataset: str | Path, fit: str | Path | None = None, effects: str | 
     if effects is not None and not eff and not msgs:
         raise ParameterError("no effect selected")
     fi = load_fit(dataset, fit_dir, pipeline)
+    attribute_kw.setdefault("upstream", fi.upstream)
+    for e in eff:
+        if e.upstream and e.upstream not in attribute_kw["upstream"]:
+            msgs = list(msgs) + [f"the {e.upstream} stage's uncertainty is not known (one {e.upstream} trial and no "
+                                 f"cutting trials to show its trial-to-trial scatter, or a stage without standard "
+                                 f"errors): {e.name!r} is tested against that stage's value as if it were exact"]
     if joint_streams and "streams" not in attribute_kw:
         from .evidence import recorded_streams
 

@@ -28,10 +28,11 @@ import numpy as np
 from ..identify.problem import DeflectionMeasurement
 from .effects import Effect
 from .localise import rms
-from .decision import compare
+from .decision import UpstreamCheck, compare
 from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
 from .model_adapter import ModelSpec, refit
 from .replicate import candidate_blocks, combined_p, heldout_test, replicate_test
+from .upstream import upstream_rel_sd
 
 __all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "held_at_bounds",
            "joint_gap", "joint_score", "IDENTIFY_HINTS"]
@@ -280,6 +281,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
               roles: Mapping[str, str], start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
               *, workers: int | cf.Executor = 2, alpha: float = 0.01, min_gap_fraction: float = 0.2, n_second: int = 3,
               max_nfev: int = 60, equivalent_gap: float = 0.1, streams: Sequence[Any] = (),
+              upstream: Mapping[str, Any] | None = None,
               progress: Callable[[str], None] | None = None) -> Attribution:
     """Refit the base and every candidate, rank them, then forward-select a second effect.
 
@@ -307,6 +309,11 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         own pooled repeat spread), the likelihood is the sum of the streams' likelihoods, and the
         held-out gap and the ranking are taken over all streams in units of their own noise floors
         (docs/diagnosis.md, section 3).  A stream without a repeat spread is left out.
+    upstream : mapping, optional
+        stage name -> its uncertainty (e.g. ``{"friction": FrictionLevel}``, :mod:`~needle_id.diagnose.upstream`),
+        for the candidates that rescale that stage's value (``Effect.upstream``): such a candidate explains
+        only when its scale differs from the stage's value beyond the combined uncertainty.  A stage
+        without an entry is taken as exact (as before), with a caveat when such a candidate is accepted.
     """
     msgs: list[str] = []
     by_name = {e.name: e for e in effects}
@@ -423,6 +430,22 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                                              weights=hw))
 
     n_units = sum(m.n_repeats for m in measurements if m.condition.name in cal_names)
+    cal_v = [m.condition.velocity_m_s for m in measurements if m.condition.name in cal_names]
+
+    def up_checks(c: CandidateResult, ref: CandidateResult) -> tuple[UpstreamCheck, ...]:
+        # the rescales of an upstream stage's value that c adds to ref: the scale is relative (null 1, or a
+        # relative error with null 0), so its upstream sd is the stage's relative sd at the calibration velocities
+        out = []
+        for en in c.effects:
+            e = by_name.get(en)
+            if e is None or not e.upstream or en in ref.effects:
+                continue
+            p = next(q for q in e.parameters if not q.discrete)
+            se = c.stderr.get(p.name)
+            sd_u, src = upstream_rel_sd(upstream, e.upstream, cal_v)
+            out.append(UpstreamCheck(p.name, e.upstream, float(c.values[p.name]), p.null,
+                                     inflate * se if se is not None and math.isfinite(se) else None, sd_u, src))
+        return tuple(out)
 
     def _apart_p(x: CandidateResult, y: CandidateResult) -> float | None:
         # one-sided: x fits (calibration, deviance of the likelihood's weights) and predicts (held out) better than y
@@ -437,7 +460,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
             continue
         stats_[c.name] = compare(c, base, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name), joint,
-                                 rep, hold, n_units)
+                                 rep, hold, n_units, up_checks(c, base))
         if c.at_bounds:
             pars = {p.name: p for p in by_name[c.name].parameters} if c.name in by_name else {}
             at_null = [n for n in c.at_bounds if n in pars
@@ -503,7 +526,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                 msgs.append(f"candidate {c.name!r} failed: {c.message.splitlines()[0]}")
                 continue
             stats_[c.name] = compare(c, b, n_eff, floors, min_gap_fraction, alpha, held_at_bounds(c, by_name),
-                                     joint, rep, hold, n_units)
+                                     joint, rep, hold, n_units, up_checks(c, b))
         pairs.sort(key=lambda c: (c.status != "ok", joint_score(c, floors, joint) if c.status == "ok" else 0))
         ok = [c for c in pairs if c.status == "ok" and stats_[c.name]["significant"]]
         best_pair = ok[0].name if ok else None

@@ -15,7 +15,12 @@ measured against the repeat-to-repeat noise in the candidate's own direction
 Their p-values are combined by Fisher's method; the candidate explains when the combined
 ``p < alpha``, it closes at least ``min_gap_fraction`` of the held-out gap beyond the noise
 (in one stream), the joint held-out misfit does not grow and no parameter is held at a
-bound other than its null.  The known-variance likelihood-ratio test and its AIC/BIC (white
+bound other than its null.  A candidate that rescales an upstream-identified sub-model
+(``Effect.upstream``: ``insertion_friction`` scales the friction stage's levels) must also
+differ from its null beyond the *combined* uncertainty, its own and the upstream stage's
+(:class:`UpstreamCheck`): within it, the candidate measures the upstream stage's error, not
+an unmodelled effect.  Every condition is necessary, so the rule stays a test of level
+``alpha`` (an intersection-union test).  The known-variance likelihood-ratio test and its AIC/BIC (white
 noise with AR(1) ``n_eff`` residuals, the repeat spread taken as known) are still reported
 (``lr_p``, ``delta_aic_known_variance``, ``delta_bic_known_variance``) but no longer decide:
 on smooth per-insertion scatter they are over-confident by an order of magnitude in a smooth
@@ -27,7 +32,8 @@ with ``log`` of the number of calibration insertions in BIC.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any, Callable, Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 from scipy import stats
 
@@ -37,7 +43,55 @@ from .replicate import combined_p
 if TYPE_CHECKING:
     from .attribution import CandidateResult
 
-__all__ = ["compare"]
+__all__ = ["compare", "UpstreamCheck"]
+
+
+@dataclass(frozen=True)
+class UpstreamCheck:
+    """A fitted rescale of an upstream stage's value against that stage's uncertainty.
+
+    Attributes
+    ----------
+    parameter : str
+        The candidate's scale parameter.
+    stage : str
+        The upstream stage whose value it rescales.
+    value, null : float
+        Fitted value and null (the upstream stage's value, in the parameter's units).
+    own_sd : float or None
+        The candidate's own standard deviation of ``value`` (its interval's, ``None``: not known).
+    upstream_sd : float or None
+        The upstream stage's standard deviation of the null in the parameter's units
+        (``None``: not known; the null is then taken as exact and a caveat says so).
+    source : str
+        What ``upstream_sd`` contains, or why it is not known.
+    """
+
+    parameter: str
+    stage: str
+    value: float
+    null: float
+    own_sd: float | None
+    upstream_sd: float | None
+    source: str = ""
+
+    @property
+    def sd(self) -> float | None:
+        """Combined sd ``sqrt(own^2 + upstream^2)`` (``None`` without the upstream sd)."""
+        if self.upstream_sd is None:
+            return None
+        own = self.own_sd if self.own_sd is not None and math.isfinite(self.own_sd) else 0.0
+        return math.hypot(own, self.upstream_sd)
+
+    @property
+    def p(self) -> float | None:
+        """Two-sided p of ``value == null`` with the combined sd (``None`` without the upstream sd)."""
+        sd = self.sd
+        if sd is None:
+            return None
+        if sd <= 0:
+            return 0.0 if self.value != self.null else 1.0
+        return float(2 * stats.norm.sf(abs(self.value - self.null) / sd))
 
 
 def _stream_fractions(c: CandidateResult, ref: CandidateResult, floors: Mapping[str, tuple[float, int]],
@@ -58,12 +112,14 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
             joint: _Joint | None = None,
             replicate: Callable[[CandidateResult, CandidateResult, int], Any] | None = None,
             heldout: Callable[[CandidateResult, CandidateResult], Any] | None = None,
-            n_units: int | None = None) -> dict:
+            n_units: int | None = None, upstream: Sequence[UpstreamCheck] = ()) -> dict:
     """Statistics of candidate ``c`` against ``ref`` and whether it explains the gap (``significant``).
 
     ``replicate(c, ref, q)`` and ``heldout(c, ref)`` give the two repeat-based tests (or None);
     without either, the known-variance likelihood-ratio p stands in for the calibration part.
     ``n_units``: number of calibration insertions (BIC of the repeat-based statistic).
+    ``upstream``: the rescales of upstream-identified values that ``c`` adds to ``ref``; each must
+    differ from its null beyond the combined uncertainty (:class:`UpstreamCheck`).
     """
     ll, ll0 = _joint_loglik(c, n_eff, joint), _joint_loglik(ref, n_eff, joint)
     n_tot = n_eff + (sum(joint.neff.values()) if joint else 0.0)
@@ -114,6 +170,14 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
     held = c.at_bounds if held is None else held
     if held:
         reasons.append(f"{', '.join(held)} at a bound")
+    up_notes = []
+    for u in upstream:
+        if u.p is None:
+            up_notes.append(f"{c.name}: {u.parameter} is tested against the {u.stage} stage's value as if it were "
+                            f"exact: {u.source}")
+        elif u.p >= alpha:
+            reasons.append(f"{u.parameter} = {u.value:.3g} is within the {u.stage} stage's uncertainty ({u.null:g} "
+                           f"+- {u.upstream_sd:.2g} upstream, +- {u.own_sd or 0.0:.2g} own: p = {u.p:.2g} >= {alpha})")
     caveat = ""
     if not reasons and rt is None:
         caveat = (f"{c.name}: the calibration evidence is the known-variance likelihood-ratio test "
@@ -121,6 +185,8 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
     elif not reasons and rt.p >= alpha:
         caveat = (f"{c.name}: accepted on the held-out evidence (p = {p_ho:.2g}); the calibration "
                   f"repeats alone do not back it (replicate test p = {rt.p:.2g})")
+    if not reasons and up_notes:
+        caveat = "; ".join([caveat, *up_notes] if caveat else up_notes)
     return dict(reference=ref.name, delta_aic=2 * dk - lr_rep, delta_bic=dk * math.log(n_bic) - lr_rep,
                 delta_aic_known_variance=2 * dk - lr, delta_bic_known_variance=dk * math.log(n_tot) - lr,
                 lr_stat=lr, lr_df=df, lr_p=p_known,
@@ -131,4 +197,6 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
                 reason="; ".join(reasons) if reasons else "significant", gap_ref=gap_ref, gap=gap_c,
                 joint_gap_closed=joint_closed, closed_stream=where,
                 score_reduction=joint_score(ref, floors, joint) - joint_score(c, floors, joint),
-                stream_gaps=per_stream)
+                stream_gaps=per_stream, upstream_p=max((u.p for u in upstream if u.p is not None), default=None),
+                upstream=[dict(parameter=u.parameter, stage=u.stage, value=u.value, null=u.null, own_sd=u.own_sd,
+                               upstream_sd=u.upstream_sd, sd=u.sd, p=u.p, source=u.source) for u in upstream])

@@ -128,6 +128,11 @@ class Effect:
         For pending effects, the planned model form.
     settings, tissue, observe : callable
         Hooks (module-level functions, so an effect pickles to worker processes).
+    upstream : str
+        The upstream stage (``"friction"``) whose identified value the effect's one continuous
+        parameter rescales: its null is that stage's estimate, not an exact value, so the decision
+        rule also tests the fitted value against the null with the stage's uncertainty added
+        (:mod:`~needle_id.diagnose.upstream`).  ``""``: the effect adds physics of its own.
     """
 
     name: str
@@ -143,10 +148,14 @@ class Effect:
     observe: Callable[[Mapping[str, float], float, Curve], Curve] = field(default=_same_curve, repr=False)
     depth_error: Callable[[Mapping[str, float], float, Curve], NDArray] = field(default=_no_depth_error,
                                                                                   repr=False)
+    upstream: str = ""
 
     def __post_init__(self) -> None:
         if not 1 <= len(self.parameters) <= 3:
             raise ParameterError(f"effect {self.name!r}: needs 1-3 parameters, has {len(self.parameters)}")
+        if self.upstream and len([p for p in self.parameters if not p.discrete]) != 1:
+            raise ParameterError(f"effect {self.name!r}: rescales the {self.upstream!r} stage, so it needs exactly "
+                                 f"one continuous parameter (the scale)")
         if self.status not in ("implemented", "pending"):
             raise ParameterError(f"effect {self.name!r}: status must be 'implemented' or 'pending'")
 
@@ -314,7 +323,7 @@ CATALOGUE: dict[str, Effect] = {e.name: e for e in (
            "LuGre force levels (Coulomb, static, viscous) during full insertions scaled by k against the "
            "friction test; bristle dynamics unchanged",
            (EffectParameter("friction_scale", "1", (0.2, 5.0), 1.0, "friction scale k", 0.5),),
-           f"{_DOC}#insertion_friction", tissue=_friction_tissue),
+           f"{_DOC}#insertion_friction", tissue=_friction_tissue, upstream="friction"),
     # kernel extensions (ModelOptions fields, docs/model.md "Model extensions")
     Effect("torsion_lag", "torsion of axial rotation",
            "the bevel turns late / over a finite depth span: its angle ramps from 0 to pi over the tip depths "

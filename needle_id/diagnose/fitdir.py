@@ -5,7 +5,8 @@ conditions), the tracked tip paths of every insertion (rebuilt into
 :class:`~needle_id.identify.problem.DeflectionMeasurement` exactly as the
 pipeline does, checked against ``final-fit/measured_deflection.csv``), the
 validation result (Tables III/IV, base-force RMSE) and the sub-model stages
-(friction, relaxation, cutting).
+(friction, relaxation, cutting), with the friction stage's uncertainty for the candidates that
+rescale it (:class:`~needle_id.diagnose.upstream.FrictionLevel`).
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ from ..pipeline.insertions import measurements as insertion_measurements
 from ..pipeline.results import decode_result
 from ..pipeline.stage_results import tissue_from_dict
 from .model_adapter import ModelSpec
+from .upstream import FrictionLevel
 
-__all__ = ["FitInputs", "load_fit"]
+__all__ = ["FitInputs", "load_fit", "upstream_uncertainty"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,6 +54,9 @@ class FitInputs:
         condition name -> ``"calibration"`` / ``"validation"``.
     stages : dict
         Stored results of the friction, relaxation, cutting, final-fit and validation stages.
+    upstream : dict
+        Uncertainty of the upstream values candidates rescale: ``{"friction": FrictionLevel}``
+        when the friction stage (with the cutting trials' friction) gives it, else empty.
     """
 
     dataset: Dataset
@@ -63,6 +68,7 @@ class FitInputs:
     measurements: tuple[DeflectionMeasurement, ...]
     roles: dict[str, str]
     stages: dict[str, Any] = field(repr=False)
+    upstream: dict[str, Any] = field(default_factory=dict)
 
     def of_role(self, role: str) -> tuple[DeflectionMeasurement, ...]:
         """Measurements with the given role."""
@@ -133,7 +139,18 @@ def load_fit(dataset: str | Path, fit_dir: str | Path, pipeline: str | Path | No
     cal = set(ff.calibration_conditions)
     roles = {m.condition.name: "calibration" if m.condition.name in cal else "validation" for m in meas}
     return FitInputs(dataset=ds, fit_dir=fit_dir, config=cfg, spec=spec, values=dict(ff.values),
-                     bounds=bounds, measurements=tuple(meas), roles=roles, stages=stages)
+                     bounds=bounds, measurements=tuple(meas), roles=roles, stages=stages,
+                     upstream=upstream_uncertainty(stages))
+
+
+def upstream_uncertainty(stages: dict[str, Any]) -> dict[str, Any]:
+    """``{"friction": FrictionLevel}`` from the stored friction and cutting stages (empty when not known)."""
+    fr, cu = stages.get("friction"), stages.get("cutting")
+    if not isinstance(fr, dict) or not isinstance(fr.get("table"), dict):
+        return {}
+    between = cu.get("friction_between_trials") if isinstance(cu, dict) else None
+    lvl = FrictionLevel.from_stage(fr["table"], between)
+    return {"friction": lvl} if lvl is not None else {}
 
 
 def with_values(spec: ModelSpec, values: dict[str, float]) -> ModelSpec:

@@ -17,8 +17,8 @@ from .structure import ResidualStructure
 __all__ = ["Diagnosis", "catalogue_table"]
 
 _RANK_COLS = ["candidate", "status", "k", "rmse_cal_mm", "heldout_rmse_mm", "heldout_reduction_mm",
-              "gap_closed_pct", "p", "replicate_p", "heldout_p", "lr_p", "delta_aic", "delta_bic", "significant",
-              "reason", "parameters"]
+              "gap_closed_pct", "p", "replicate_p", "heldout_p", "upstream_p", "lr_p", "delta_aic", "delta_bic",
+              "significant", "reason", "parameters"]
 
 
 def catalogue_table() -> pd.DataFrame:
@@ -98,6 +98,7 @@ class Diagnosis:
                 gap_closed_pct=100 * st["gap_closed"] if st else np.nan, p=st.get("p", np.nan),
                 replicate_p=st.get("replicate_p") if st.get("replicate_p") is not None else np.nan,
                 heldout_p=st.get("heldout_p") if st.get("heldout_p") is not None else np.nan,
+                upstream_p=st.get("upstream_p") if st.get("upstream_p") is not None else np.nan,
                 lr_p=st.get("lr_p", np.nan),
                 delta_aic=st.get("delta_aic", np.nan), delta_bic=st.get("delta_bic", np.nan),
                 significant=st.get("significant", False),
