@@ -132,3 +132,42 @@ def test_joint_streams_flag_reaches_the_diagnosis(monkeypatch, capsys):
         with pytest.raises(_Stop):
             main(["diagnose", str(DEMO), "--quiet", *argv])
         assert seen["joint_streams"] is want
+
+
+def test_diagnose_passes_the_friction_stage_uncertainty_to_the_decision_rule(tmp_path, monkeypatch):
+    """The fit folder's friction and cutting stages reach ``attribute(upstream=...)``; without them a message
+    says that insertion_friction is tested against the friction test's value as if it were exact."""
+    import json
+
+    import needle_id.diagnose.api as api
+    from needle_id.diagnose.upstream import FrictionLevel
+    from needle_id.identify.trial_friction import ONE_TRIAL_NOTE
+    from needle_id.params import tissue_preset
+    from needle_id.pipeline.results import encode_result
+    from needle_id.pipeline.stage_results import CuttingResult, FrictionResult
+
+    seen = []
+
+    def fake_attribute(*args, **kw):
+        seen.append(kw.get("upstream"))
+        raise RuntimeError("stop after the inputs")
+
+    monkeypatch.setattr(api, "attribute", fake_attribute)
+    fit = _fake_fit(tmp_path / "fit")
+    d = api.diagnose(DEMO, fit, "insertion_friction", workers=1)
+    assert seen == [{}]
+    assert any("as if it were exact" in m for m in d.messages)
+    note = ONE_TRIAL_NOTE
+    table = dict(parameters=dict(coulomb_N_m=dict(value=1.5, stderr=0.004, note=note),
+                                 viscous_Ns_m2=dict(value=30.0, stderr=0.5, note=note)),
+                 correlation=dict(names=["coulomb_N_m", "viscous_Ns_m2"], matrix=[[1.0, -0.6], [-0.6, 1.0]]))
+    for name, res in (("friction", FrictionResult(tissue_preset("gelatin").friction, 0.01, table)),
+                      ("cutting", CuttingResult({}, {}, 0.01, 6e4, "manifest",
+                                                friction_between_trials=dict(n=21.0, rel_sd=0.03)))):
+        (fit / "stages" / name).mkdir()
+        (fit / "stages" / name / "stage.json").write_text(json.dumps(dict(result=encode_result(res))))
+    d = api.diagnose(DEMO, fit, "insertion_friction", workers=1)
+    up = seen[-1]["friction"]
+    assert isinstance(up, FrictionLevel) and up.scatter_rel_sd == 0.03
+    assert 0.03 < up.rel_sd([0.01, 0.02, 0.05]) < 0.035
+    assert not any("as if it were exact" in m for m in d.messages)
