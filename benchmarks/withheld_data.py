@@ -33,8 +33,8 @@ from needle_id.model import InsertionProfile, RotationSchedule, SimulationSettin
 from needle_id.params import CarrierParams, tissue_preset
 
 __all__ = ["Case", "CASES", "Run", "CALIBRATION", "HELDOUT", "FREE", "FIT_MODES", "FIT_STEP_M", "DATA_CONSTANTS",
-           "NOTHING", "NOGAP", "UNEXPLAINED", "phantom_truth", "upstream_tissue", "upstream_stages", "generate", "detectability",
-           "is_detectable", "counted_right", "StageCache", "code_hash"]
+           "NOTHING", "NOGAP", "UNEXPLAINED", "phantom_truth", "upstream_tissue", "upstream_stages", "generate",
+           "detectability", "is_detectable", "counted_right", "StageCache", "code_hash"]
 
 FREE = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
 TRACKING_NOISE_M = 3e-5

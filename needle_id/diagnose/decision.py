@@ -20,8 +20,8 @@ bound other than its null.  A candidate that rescales an upstream-identified sub
 differ from its null beyond the *combined* uncertainty, its own and the upstream stage's
 (:class:`UpstreamCheck`): within it, the candidate measures the upstream stage's error, not
 an unmodelled effect.  Every condition is necessary, so the rule stays a test of level
-``alpha`` (an intersection-union test).  The known-variance likelihood-ratio test and its AIC/BIC (white
-noise with AR(1) ``n_eff`` residuals, the repeat spread taken as known) are still reported
+``alpha`` (an intersection-union test).  The known-variance likelihood-ratio test and its
+AIC/BIC (white noise with AR(1) ``n_eff`` residuals, the repeat spread taken as known) are still reported
 (``lr_p``, ``delta_aic_known_variance``, ``delta_bic_known_variance``) but no longer decide:
 on smooth per-insertion scatter they are over-confident by an order of magnitude in a smooth
 candidate's direction.  ``delta_aic`` / ``delta_bic`` are taken from the calibration statistic
