@@ -1,0 +1,61 @@
+"""Sub-command ``shape-check``: the model's needle shape against real stereo-camera shapes (AMIRo)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from ..errors import DatasetError
+
+__all__ = ["DEFAULT_OUT", "DEFAULT_ROOT", "ROOT_ENV", "shape_root", "add_parsers"]
+
+#: Environment variable naming the amiro-fbg-needle folder.
+ROOT_ENV = "NEEDLE_ID_SHAPE_ROOT"
+#: Tried (relative to the working directory) when neither ROOT nor the variable is given.
+DEFAULT_ROOT = Path("../shared/real/amiro-fbg-needle")
+DEFAULT_OUT = Path("reports/shape-check")
+
+
+def shape_root(root: str | os.PathLike | None = None) -> Path:
+    """The AMIRo folder: ``root``, else ``$NEEDLE_ID_SHAPE_ROOT``, else :data:`DEFAULT_ROOT`."""
+    if root is not None:
+        path, how = Path(root), "given"
+    elif os.environ.get(ROOT_ENV):
+        path, how = Path(os.environ[ROOT_ENV]), f"from ${ROOT_ENV}"
+    else:
+        path, how = DEFAULT_ROOT, f"default; pass ROOT or set ${ROOT_ENV}"
+    if not path.is_dir():
+        raise DatasetError(f"no such folder ({how})", path=path)
+    return path
+
+
+def _cmd_shape(args: argparse.Namespace) -> int:
+    import warnings
+
+    from ..errors import ImplausibleForceWarning
+    from ..identify.shape import analyse_shapes, write_shape_report
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ImplausibleForceWarning)   # F_c is a fitted parameter here
+        res = analyse_shapes(shape_root(args.root))
+    write_shape_report(res, args.out)
+    b = res.base
+    print(f"shape-check: 4 stops, null RMS {1e3 * res.null_rms_m:.3f} mm, model RMS {1e3 * b.rms_m:.3f} mm "
+          f"(K_s {b.params.K_s_N_m2:.3g} N/m^2, F_c {b.params.F_c_N:.3g} N), camera accuracy "
+          f"{1e3 * res.camera_sigma_m:.3f} mm; extensions beating it: "
+          f"{[n for n in res.extensions if res.beats_noise(n)] or 'none'}; {res.runtime_s:.0f} s; wrote {args.out}")
+    return 0
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Register ``shape-check [ROOT] --out DIR``."""
+    text = ("fit the model's settled needle shape to the AMIRo stereo-camera centrelines "
+            "(stepped insertion to 75-90 mm) and report the residual along the length")
+    p = sub.add_parser("shape-check", help=text, description=text + ". Results go to "
+                       f"{DEFAULT_OUT}/ unless --out is given; the dataset is only read.")
+    p.add_argument("root", metavar="ROOT", nargs="?", default=None,
+                   help=f"the amiro-fbg-needle folder (default: ${ROOT_ENV}, else {DEFAULT_ROOT})")
+    p.add_argument("--out", metavar="DIR", default=str(DEFAULT_OUT),
+                   help=f"result folder, written atomically (default {DEFAULT_OUT})")
+    p.set_defaults(func=_cmd_shape)
