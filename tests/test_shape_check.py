@@ -172,3 +172,30 @@ def test_synthetic_shapes_recover_Ks_and_Fc_and_real_fit_beats_null():
         null = np.sqrt(np.mean(np.concatenate([c.w_m for c in cams]) ** 2))
         real = ShapeFitter(cams, step_m=2e-4).fit(ShapeParams(3e4, 0.5))
         assert real.rms_m < 0.25 * null
+
+
+def test_cli_names_a_missing_root_and_reads_the_env_variable(tmp_path, monkeypatch, capsys):
+    from needle_id.cli import main
+    from needle_id.commands.shape import ROOT_ENV, shape_root
+
+    assert main(["shape-check", str(tmp_path / "nope"), "--out", str(tmp_path / "out")]) == 2
+    assert "nope: no such folder (given)" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    monkeypatch.setenv(ROOT_ENV, str(tmp_path))
+    assert shape_root() == tmp_path
+    with pytest.raises(DatasetError, match="needle_params.json"):   # an empty folder: the first file read
+        from needle_id.identify.shape import analyse_shapes
+        analyse_shapes(tmp_path)
+
+
+def test_guide_holds_the_entry_and_settings_are_checked():
+    with pytest.raises(ParameterError, match="guide_length_m"):
+        ShapeModel(guide_length_m=-0.01)
+    m = ShapeModel(guide_length_m=0.01)
+    assert m.model_length_m == pytest.approx(0.101) and m.template().length_m == 0.01
+    p = ShapeParams(3e4, 0.3)
+    x = (np.array([0.101 - 0.075, 0.101]),)
+    free = stepped_shapes(ShapeModel(), p, (0.075,), (np.array([0.015, 0.09]),), step_m=5e-4)[0]
+    held = stepped_shapes(m, p, (0.075,), x, step_m=5e-4)[0]
+    # the guide stops the 90 mm free needle swinging out as it enters: less deflection at the surface
+    assert abs(held[0]) < 0.5 * abs(free[0])

@@ -34,11 +34,12 @@ def _cmd_shape(args: argparse.Namespace) -> int:
     import warnings
 
     from ..errors import ImplausibleForceWarning
-    from ..identify.shape import analyse_shapes, write_shape_report
+    from ..identify.shape import ShapeCheckSettings, ShapeModel, analyse_shapes, write_shape_report
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ImplausibleForceWarning)   # F_c is a fitted parameter here
-        res = analyse_shapes(shape_root(args.root))
+        res = analyse_shapes(shape_root(args.root), ShapeCheckSettings(
+            model=ShapeModel(guide_length_m=1e-3 * args.guide_mm)))
     write_shape_report(res, args.out)
     b = res.base
     print(f"shape-check: 4 stops, null RMS {1e3 * res.null_rms_m:.3f} mm, model RMS {1e3 * b.rms_m:.3f} mm "
@@ -58,4 +59,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help=f"the amiro-fbg-needle folder (default: ${ROOT_ENV}, else {DEFAULT_ROOT})")
     p.add_argument("--out", metavar="DIR", default=str(DEFAULT_OUT),
                    help=f"result folder, written atomically (default {DEFAULT_OUT})")
+    p.add_argument("--guide-mm", metavar="MM", type=float, default=0.0,
+                   help="length of an entry guide at the phantom surface (default 0: the needle is held by "
+                        "the carrier only; the set-up is not documented)")
     p.set_defaults(func=_cmd_shape)

@@ -6,8 +6,11 @@ What is computed (:func:`analyse_shapes`)
 * **Base fit**: ``K_s`` and ``F_c`` fitted jointly to the four stops (:mod:`.compare`).
 * **Profile over K_s**: ``F_c`` re-fitted at each ``K_s`` of a log grid; the 95 %
   interval is where the profile SSE is within ``3.84 SSE / N_eff`` of its minimum
-  (``N_eff`` from the residual correlation length).  An interval that reaches the
-  grid's end is reported as open on that side (not identified there).
+  (``N_eff`` from the residual correlation length), reported conservatively as the
+  nearest grid points outside it.  An interval that reaches the grid's end is open on
+  that side (not identified there).  Each grid point also records the model's tip
+  deflection from the insertion axis at the last stop, which the chord frame cannot
+  see but which says whether the fitted point is physically plausible.
 * **Extensions** (the catalogue's pre-curvature and base misalignment angle, as the
   simulator's ``ModelOptions``): each fitted together with ``K_s`` and ``F_c``; it
   "beats the camera accuracy" when ``rms_0^2 - rms_1^2 > sigma^2`` with ``sigma`` the
@@ -76,11 +79,14 @@ class ShapeCheck:
     """Result of :func:`analyse_shapes` (SI units; :meth:`summary` is the report's record)."""
 
     shapes: tuple[CameraShape, ...]
+    model: ShapeModel
     null_rms_m: float
     camera_sigma_m: float
     base: ShapeFit
     profile_ks: tuple[float, ...]
     profile_sse_m2: tuple[float, ...]
+    profile_fc_N: tuple[float, ...]
+    profile_tip_m: tuple[float, ...]
     ks_interval: tuple[float | None, float | None]
     extensions: dict[str, ShapeFit]
     cs_times10_rms_m: float
@@ -113,6 +119,9 @@ class ShapeCheck:
         return {
             "data": [{"depth_m": s.depth_m, "visible_arc_m": s.arc_length_m, "max_chord_deviation_m": s.max_deflection_m,
                       "out_of_plane_rms_m": s.out_of_plane_rms_m, "file": s.path} for s in self.shapes],
+            "model": {"needle_length_m": self.model.length_m, "guide_length_m": self.model.guide_length_m,
+                      "C_s_Ns_m2": self.model.damping_Cs_Ns_m2, "speed_m_s": self.model.speed_m_s,
+                      "bevel_angle_deg": self.model.bevel_angle_deg, "n_modes": self.model.n_modes},
             "camera_sigma_m": self.camera_sigma_m,
             "null_rms_m": self.null_rms_m,
             "base_fit": {"K_s_N_m2": p.K_s_N_m2, "F_c_N": p.F_c_N, "rms_m": self.base.rms_m,
@@ -120,6 +129,8 @@ class ShapeCheck:
                          "n_eff": self.base.n_eff, "sign": self.base.sign,
                          "model_tip_deflection_from_axis_m": list(self.tip_deflection_m)},
             "profile_K_s": {"K_s_N_m2": list(self.profile_ks), "sse_m2": list(self.profile_sse_m2),
+                            "rms_m": [math.sqrt(x / self.base.n_points) for x in self.profile_sse_m2],
+                            "F_c_N": list(self.profile_fc_N), "tip_deflection_last_stop_m": list(self.profile_tip_m),
                             "threshold_m2": self.base.delta_sse_95_m2,
                             "interval_95_N_m2": list(self.ks_interval)},
             "extensions": {n: {"value": getattr(f.params, n), "K_s_N_m2": f.params.K_s_N_m2,
@@ -148,10 +159,10 @@ def kc_spread(kc: dict[int, dict[int, float]], depth_mm: int) -> dict:
 
 
 def _interval(ks: np.ndarray, sse: np.ndarray, thr: float) -> tuple[float | None, float | None]:
-    ok = sse <= sse.min() + thr
-    i = np.flatnonzero(ok)
-    lo = None if i[0] == 0 else float(ks[i[0]])
-    hi = None if i[-1] == ks.size - 1 else float(ks[i[-1]])
+    """Conservative grid interval: the nearest grid points *outside* the threshold (None: open)."""
+    i = np.flatnonzero(sse <= sse.min() + thr)
+    lo = None if i[0] == 0 else float(ks[i[0] - 1])
+    hi = None if i[-1] == ks.size - 1 else float(ks[i[-1] + 1])
     return lo, hi
 
 
@@ -170,10 +181,13 @@ def analyse_shapes(root: str | Path, settings: ShapeCheckSettings | None = None)
     sigma = float(np.sqrt(np.mean(np.concatenate([s.out_of_plane_m for s in shapes]) ** 2)))
 
     base = fitter.fit(st.start)
-    prof = []
+    prof, fcs, ptip = [], [], []
+    last = (np.array([model.model_length_m]),)
     for ks in st.ks_grid:
         f = fitter.fit(replace(base.params, K_s_N_m2=ks), ("F_c_N",))
         prof.append(f.sse_m2)
+        fcs.append(f.params.F_c_N)
+        ptip.append(float(stepped_shapes(model, f.params, fitter.depths_m[-1:], last, step_m=st.step_m)[0][0]))
     ks_arr, sse_arr = np.asarray(st.ks_grid), np.asarray(prof)
     if sse_arr.min() < base.sse_m2:           # the grid found a better point: restart there
         base = fitter.fit(replace(base.params, K_s_N_m2=float(ks_arr[np.argmin(sse_arr)])))
@@ -182,11 +196,12 @@ def analyse_shapes(root: str | Path, settings: ShapeCheckSettings | None = None)
     ext = {n: fitter.fit(base.params, ("K_s_N_m2", "F_c_N", n), max_nfev=30) for n in st.extensions}
     cs10 = ShapeFitter(shapes, replace(model, damping_Cs_Ns_m2=10 * model.damping_Cs_Ns_m2), st.step_m)
     cs10_rms = cs10.evaluate(base.params, (), base.sign).rms_m
-    tips = stepped_shapes(model, base.params, fitter.depths_m, tuple(np.array([model.length_m]) for _ in shapes),
+    tips = stepped_shapes(model, base.params, fitter.depths_m, tuple(np.array([model.model_length_m]) for _ in shapes),
                           step_m=st.step_m)
     kc = {i: {L: read_fbg_fit(root, i, L).kc_1_m for L in DEPTHS_MM} for i in range(1, st.n_insertions + 1)}
-    return ShapeCheck(shapes=shapes, null_rms_m=null_rms, camera_sigma_m=sigma, base=base,
+    return ShapeCheck(shapes=shapes, model=model, null_rms_m=null_rms, camera_sigma_m=sigma, base=base,
                       profile_ks=tuple(float(k) for k in ks_arr), profile_sse_m2=tuple(float(x) for x in sse_arr),
+                      profile_fc_N=tuple(fcs), profile_tip_m=tuple(ptip),
                       ks_interval=interval, extensions=ext, cs_times10_rms_m=float(cs10_rms),
                       tip_deflection_m=tuple(float(t[0]) for t in tips), kc=kc,
                       runtime_s=time.perf_counter() - t0)

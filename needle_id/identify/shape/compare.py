@@ -141,7 +141,7 @@ class ShapeFitter:
     @property
     def x_m(self) -> tuple[NDArray, ...]:
         """Needle coordinate of each camera point [m]."""
-        return tuple(self.model.length_m - s.u_m for s in self.shapes)
+        return tuple(self.model.model_length_m - s.u_m for s in self.shapes)
 
     def model_deviation(self, p: ShapeParams) -> tuple[NDArray, ...]:
         """Model chord-frame deviation at the camera points, per stop [m]."""

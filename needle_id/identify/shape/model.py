@@ -89,6 +89,13 @@ class ShapeModel:
         Adaptive step tolerance (None: the solver default).
     settle_tolerance_m : float
         Largest tip motion over the last 10 % of a hold that still counts as settled.
+    guide_length_m : float
+        0 (default): the carrier clamp is the only support, so a needle of ``length_m``
+        hangs free over ``length_m - X`` outside the tissue.  > 0: an entry guide of
+        this length (needle-id's template, 1e7 N/m, ending 0.5 mm above the surface)
+        holds the needle, and the model needle is lengthened by the guide plus 1 mm so
+        the carrier stays behind it (the lab's set-up is not documented; a guide at the
+        phantom is usual and is what the lab's own shape model assumes at the entry).
     """
 
     length_m: float = 0.09
@@ -99,6 +106,31 @@ class ShapeModel:
     n_modes: int = 6
     tolerance_m: float | None = None
     settle_tolerance_m: float = 2e-6
+    guide_length_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "damping_Cs_Ns_m2", "speed_m_s", "hold_tau", "settle_tolerance_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ParameterError(f"ShapeModel.{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.guide_length_m) and 0.0 <= self.guide_length_m < 0.05):
+            raise ParameterError(f"ShapeModel.guide_length_m must be in [0, 0.05) m, got {self.guide_length_m!r}")
+        if not (isinstance(self.n_modes, int) and self.n_modes >= 2):
+            raise ParameterError(f"ShapeModel.n_modes must be an integer >= 2, got {self.n_modes!r}")
+
+    @property
+    def model_length_m(self) -> float:
+        """Length of the simulated needle [m] (``length_m``, plus the guide and 1 mm with a guide)."""
+        return self.length_m + (self.guide_length_m + 1e-3 if self.guide_length_m > 0 else 0.0)
+
+    def template(self):
+        """The entry guide as a :class:`~needle_id.params.TemplateParams`, or None."""
+        from ...params import TemplateParams
+
+        if self.guide_length_m <= 0:
+            return None
+        return TemplateParams(stiffness_N_m=1e7, length_m=self.guide_length_m, distance_m=5e-4,
+                              source="entry guide assumed by the shape check")
 
     def hold_s(self, p: ShapeParams) -> float:
         """Hold at each stop [s]: ``hold_tau * C_s / K_s``, at least 5 s."""
@@ -107,7 +139,7 @@ class ShapeModel:
     def needle(self) -> NeedleParams:
         """The 0.9 mm solid steel needle."""
         return NeedleParams(name="amiro-3CH-3AA (0.9 mm, assumed solid)", youngs_modulus_Pa=NEEDLE_E_PA,
-                            length_m=self.length_m, density_kg_m3=8000.0,
+                            length_m=self.model_length_m, density_kg_m3=8000.0,
                             outer_radius_m=NEEDLE_RADIUS_M, bevel_angle_deg=self.bevel_angle_deg)
 
     def tissue(self, p: ShapeParams) -> TissueParams:
@@ -153,7 +185,7 @@ def stepped_shapes(model: ShapeModel, p: ShapeParams, depths_m: tuple[float, ...
 
     hold = model.hold_s(p)
     prof = stepped_profile(depths_m, model.speed_m_s, hold)
-    res = simulate(model.needle(), model.tissue(p), prof,
+    res = simulate(model.needle(), model.tissue(p), prof, template=model.template(),
                    options=ModelOptions(pre_curvature_1_m=p.pre_curvature_1_m, base_angle_rad=p.base_angle_rad,
                                         allow_implausible_force=True),
                    solver=(SolverSettings(n_modes=model.n_modes, tolerance_m=model.tolerance_m) if step_m is None
@@ -162,11 +194,11 @@ def stepped_shapes(model: ShapeModel, p: ShapeParams, depths_m: tuple[float, ...
     t_end = prof.time_s[2::2]
     for i, te in enumerate(t_end):
         t_late = te - 0.1 * hold
-        tip = model.length_m
+        tip = model.model_length_m
         move = abs(float(res.shape([tip], te)[0] - res.shape([tip], t_late)[0]))
         if move > model.settle_tolerance_m:
             raise ParameterError(f"stop {1e3 * depths_m[i]:g} mm did not settle: the tip moved {1e6 * move:.3g} um "
                                  f"over the last 10 % of the {hold:g} s hold (K_s = {p.K_s_N_m2:.3g}, "
                                  f"C_s = {model.damping_Cs_Ns_m2:.3g}); raise hold_tau")
-        out.append(np.asarray(res.shape(np.clip(x_m[i], 0.0, model.length_m), te)))
+        out.append(np.asarray(res.shape(np.clip(x_m[i], 0.0, model.model_length_m), te)))
     return tuple(out)

@@ -26,6 +26,10 @@ def markdown(check: ShapeCheck) -> str:
         "# Shape check: AMIRo stepped insertions (stereo-camera centrelines, insertion 1)", "",
         "Chord-frame deviation of the model's settled needle shape from the camera curves, "
         "four stops fitted jointly (see needle_id.identify.shape).", "",
+        f"- model: needle {1e3 * check.model.length_m:g} mm, "
+        + (f"entry guide {1e3 * check.model.guide_length_m:g} mm" if check.model.guide_length_m > 0
+           else "no entry guide (clamped at the carrier only)")
+        + f", C_s {check.model.damping_Cs_Ns_m2:.3g} Ns/m^2 and {1e3 * check.model.speed_m_s:g} mm/s assumed",
         f"- straight-needle null RMS: {1e3 * check.null_rms_m:.3f} mm",
         f"- camera accuracy (out-of-plane RMS): {1e3 * check.camera_sigma_m:.3f} mm",
         f"- base fit: K_s = {b['K_s_N_m2']:.3g} N/m^2, F_c = {b['F_c_N']:.3g} N; RMS {1e3 * b['rms_m']:.3f} mm, "
@@ -39,6 +43,11 @@ def markdown(check: ShapeCheck) -> str:
     for d, r in s["residual_structure"].items():
         lines.append(f"| {d} | {_mm(r['rms_m'])} | {_mm(r['max_abs_m'])} | {_mm(r['rms_base_third_m'])} | "
                      f"{_mm(r['rms_middle_third_m'])} | {_mm(r['rms_tip_third_m'])} | {_mm(r['u_of_max_from_tip_m'])} |")
+    pk = s["profile_K_s"]
+    lines += ["", "| K_s [N/m^2] | F_c re-fitted [N] | joint RMS [mm] | model tip from axis at last stop [mm] |",
+              "|---|---|---|---|"]
+    for k, f, r, t in zip(pk["K_s_N_m2"], pk["F_c_N"], pk["rms_m"], pk["tip_deflection_last_stop_m"]):
+        lines.append(f"| {k:.3g} | {f:.3g} | {1e3 * r:.3f} | {1e3 * t:.1f} |")
     lines += ["", "| extension | value | RMS [mm] | beats camera accuracy |", "|---|---|---|---|"]
     for n, e in s["extensions"].items():
         lines.append(f"| {n} | {e['value']:.4g} | {1e3 * e['rms_m']:.3f} | {e['beats_camera_accuracy']} |")
