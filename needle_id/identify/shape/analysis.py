@@ -4,7 +4,8 @@ What is computed (:func:`analyse_shapes`)
 -----------------------------------------
 * **Null**: a straight needle (zero deviation from the chord).
 * **Base fit**: ``K_s`` and ``F_c`` fitted jointly to the four stops (:mod:`.compare`).
-* **Profile over K_s**: ``F_c`` re-fitted at each ``K_s`` of a log grid; the 95 %
+* **Profile over K_s**: ``F_c`` re-fitted at each ``K_s`` of a log grid (from the best
+  of a coarse ``F_c`` scan, so a profile point is not a local minimum); the 95 %
   interval is where the profile SSE is within ``3.84 SSE / N_eff`` of its minimum
   (``N_eff`` from the residual correlation length), reported conservatively as the
   nearest grid points outside it.  An interval that reaches the grid's end is open on
@@ -56,6 +57,8 @@ class ShapeCheckSettings:
         Start of the base fit.
     ks_grid : tuple of float
         ``K_s`` values of the profile [N/m^2].
+    fc_scan : tuple of float
+        ``F_c`` values [N] scanned at each profile point to start its fit from the best.
     step_m : float
         Fixed insertion step of the fitted model [m].
     model : ShapeModel
@@ -68,6 +71,7 @@ class ShapeCheckSettings:
 
     start: ShapeParams = field(default_factory=lambda: ShapeParams(3e4, 0.5))
     ks_grid: tuple[float, ...] = (3e2, 1e3, 3e3, 1e4, 3e4, 1e5, 3e5)
+    fc_scan: tuple[float, ...] = (0.03, 0.1, 0.3, 1.0, 3.0, 5.0)
     step_m: float = 2e-4
     model: ShapeModel = field(default_factory=ShapeModel)
     extensions: tuple[str, ...] = ("pre_curvature_1_m", "base_angle_rad")
@@ -184,7 +188,9 @@ def analyse_shapes(root: str | Path, settings: ShapeCheckSettings | None = None)
     prof, fcs, ptip = [], [], []
     last = (np.array([model.model_length_m]),)
     for ks in st.ks_grid:
-        f = fitter.fit(replace(base.params, K_s_N_m2=ks), ("F_c_N",))
+        scan = [replace(base.params, K_s_N_m2=ks, F_c_N=fc) for fc in st.fc_scan]
+        begin = min(scan, key=lambda q: fitter.evaluate(q).sse_m2)   # a coarse scan first: no local minimum
+        f = fitter.fit(begin, ("F_c_N",))
         prof.append(f.sse_m2)
         fcs.append(f.params.F_c_N)
         ptip.append(float(stepped_shapes(model, f.params, fitter.depths_m[-1:], last, step_m=st.step_m)[0][0]))
