@@ -199,3 +199,29 @@ def test_guide_holds_the_entry_and_settings_are_checked():
     held = stepped_shapes(m, p, (0.075,), x, step_m=5e-4)[0]
     # the guide stops the 90 mm free needle swinging out as it enters: less deflection at the surface
     assert abs(held[0]) < 0.5 * abs(free[0])
+
+
+def test_caveats_flag_large_deflection_bounds_and_open_intervals():
+    """A fit whose model tip leaves the small-deflection range, or sits at a bound, is not backed."""
+    from types import SimpleNamespace
+
+    from needle_id.identify.shape.analysis import ShapeCheck
+    from needle_id.identify.shape.compare import ShapeFit
+
+    r = (np.zeros(10),)
+    inside = ShapeFit(ShapeParams(3e4, 0.4), ("K_s_N_m2", "F_c_N"), r, 1, 0.0, 10, 5.0)
+    at_bound = ShapeFit(ShapeParams(3e4, 5.0), ("K_s_N_m2", "F_c_N"), r, 1, 0.0, 10, 5.0)
+    assert inside.at_bounds == () and at_bound.at_bounds == ("F_c_N",)
+
+    def check(base, tip_m, interval):
+        return ShapeCheck(shapes=(SimpleNamespace(depth_m=0.09),), model=ShapeModel(), null_rms_m=1e-3,
+                          camera_sigma_m=2e-4, base=base, profile_ks=(), profile_sse_m2=(), profile_fc_N=(),
+                          profile_tip_m=(), ks_interval=interval, extensions={}, cs_times10_rms_m=0.0,
+                          tip_deflection_m=(tip_m,), kc={}, runtime_s=0.0)
+
+    assert check(inside, 3e-3, (1e4, 1e5)).caveats() == ()
+    c = check(at_bound, 27e-3, (None, 1e5)).caveats()
+    assert len(c) == 3
+    assert "27.0 mm off its insertion axis" in c[0] and "not phantom values" in c[0]
+    assert "F_c_N at a search bound" in c[1]
+    assert "open below" in c[2]

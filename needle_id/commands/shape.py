@@ -41,6 +41,10 @@ def _cmd_shape(args: argparse.Namespace) -> int:
         res = analyse_shapes(shape_root(args.root), ShapeCheckSettings(
             model=ShapeModel(guide_length_m=1e-3 * args.guide_mm)))
     write_shape_report(res, args.out)
+    import sys
+
+    for c in res.caveats():
+        print(f"shape-check: NOT BACKED: {c}", file=sys.stderr)
     b = res.base
     print(f"shape-check: 4 stops, null RMS {1e3 * res.null_rms_m:.3f} mm, model RMS {1e3 * b.rms_m:.3f} mm "
           f"(K_s {b.params.K_s_N_m2:.3g} N/m^2, F_c {b.params.F_c_N:.3g} N), camera accuracy "

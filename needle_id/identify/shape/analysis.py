@@ -103,6 +103,32 @@ class ShapeCheck:
         f = self.extensions[name]
         return self.base.rms_m ** 2 - f.rms_m ** 2 > self.camera_sigma_m ** 2
 
+    def caveats(self, small_deflection: float = 0.1) -> tuple[str, ...]:
+        """Why the fitted values cannot be read as phantom properties (empty: no objection found).
+
+        ``small_deflection``: the largest tip deflection from the insertion axis, as a fraction
+        of the inserted depth, for which the linear Euler-Bernoulli needle and the small-angle
+        tissue springs of the model hold.
+        """
+        out = []
+        worst = max(range(len(self.shapes)), key=lambda i: abs(self.tip_deflection_m[i]) / self.shapes[i].depth_m)
+        tip, depth = abs(self.tip_deflection_m[worst]), self.shapes[worst].depth_m
+        if tip > small_deflection * depth:
+            out.append(f"the fitted model's tip is {1e3 * tip:.1f} mm off its insertion axis at {1e3 * depth:g} mm "
+                       f"({100 * tip / depth:.0f} % of the depth, above {100 * small_deflection:.0f} %): outside the "
+                       "small-deflection range of the model, so K_s and F_c are fit coefficients, not phantom values")
+        if self.base.at_bounds:
+            out.append(f"base fit: {', '.join(self.base.at_bounds)} at a search bound")
+        lo, hi = self.ks_interval
+        if lo is None or hi is None:
+            out.append("the K_s profile interval is open "
+                       + ("below" if lo is None and hi is not None else "above" if hi is None and lo is not None
+                          else "on both sides") + ": K_s is not identified from these shapes")
+        for n, f in self.extensions.items():
+            if n in f.at_bounds:
+                out.append(f"extension {n} at its search bound")
+        return tuple(out)
+
     def structure(self) -> dict:
         """Residual RMS per stop and per third of the visible length (base, middle, tip) [m]."""
         per = {}
@@ -142,6 +168,7 @@ class ShapeCheck:
                                "beats_camera_accuracy": self.beats_noise(n)}
                            for n, f in self.extensions.items()},
             "residual_structure": self.structure(),
+            "caveats": list(self.caveats()),
             "not_identifiable": {
                 "C_s_times_speed": f"best fit re-evaluated with C_s x 10: RMS {1e3 * self.cs_times10_rms_m:.3f} mm "
                                    f"(was {1e3 * self.base.rms_m:.3f} mm)",

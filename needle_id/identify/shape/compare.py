@@ -104,6 +104,17 @@ class ShapeFit:
         return float(max(np.max(np.abs(r)) for r in self.residuals_m))
 
     @property
+    def at_bounds(self) -> tuple[str, ...]:
+        """Free parameters within 0.1 % (log-parametrised: relative) of a search bound."""
+        out = []
+        for n in self.free:
+            v, (lo, hi) = getattr(self.params, n), _BOUNDS[n]
+            tol = 1e-3 * (abs(v) if n in _LOG else hi - lo)
+            if abs(v - lo) <= tol or abs(hi - v) <= tol:
+                out.append(n)
+        return tuple(out)
+
+    @property
     def delta_sse_95_m2(self) -> float:
         """95 % profile-likelihood threshold ``3.84 SSE / N_eff`` [m^2]."""
         return 3.84 * self.sse_m2 / self.n_eff

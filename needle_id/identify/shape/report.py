@@ -26,6 +26,8 @@ def markdown(check: ShapeCheck) -> str:
         "# Shape check: AMIRo stepped insertions (stereo-camera centrelines, insertion 1)", "",
         "Chord-frame deviation of the model's settled needle shape from the camera curves, "
         "four stops fitted jointly (see needle_id.identify.shape).", "",
+        *(["**Not backed as phantom properties:**", *[f"- {c}" for c in check.caveats()], ""] if check.caveats()
+          else ["No objection found to reading K_s and F_c as phantom properties (within the assumptions below).", ""]),
         f"- model: needle {1e3 * check.model.length_m:g} mm, "
         + (f"entry guide {1e3 * check.model.guide_length_m:g} mm" if check.model.guide_length_m > 0
            else "no entry guide (clamped at the carrier only)")
