@@ -32,7 +32,7 @@ from needle_id.identify.problem import DeflectionMeasurement, InsertionCondition
 from needle_id.model import InsertionProfile, RotationSchedule, SimulationSettings, simulate
 from needle_id.params import CarrierParams, tissue_preset
 
-__all__ = ["Case", "CASES", "Run", "CALIBRATION", "HELDOUT", "FREE", "FIT_MODES", "FIT_STEP_M", "DATA_CONSTANTS",
+__all__ = ["Case", "CASES", "Run", "REPEATS", "CALIBRATION", "HELDOUT", "FREE", "FIT_MODES", "FIT_STEP_M", "DATA_CONSTANTS",
            "NOTHING", "NOGAP", "UNEXPLAINED", "phantom_truth", "upstream_tissue", "generate", "detectability",
            "is_detectable", "counted_right", "StageCache", "code_hash"]
 
@@ -43,12 +43,20 @@ DEPTH_MM = 100.0
 FIT_MODES = 8
 FIT_STEP_M = 4e-4   # fixed step of the fitted model: final tip 0.6 um off the 0.2 mm step's (noise 30 um)
 DATA_CONSTANTS = (TRACKING_NOISE_M, FRAME_STEP_M, DEPTH_MM)      # part of the data stage's cache key
+# repeats of every condition (the first 3 insertions of a condition are the same at any count: seeded by their
+# index).  4, was 3: with 3 the replicate test's Welch-Satterthwaite dof were ~3-5 (of 12) in a smooth candidate's
+# direction and a withheld effect at one standard error (torsion_lag) sat on alpha; 5 raised the decision test's
+# pure-noise level to 1.8 % at 1 % (the held-out half, see withheld_effects' docstring and docs/diagnosis.md)
+REPEATS = 4
 NOTHING, NOGAP, UNEXPLAINED = "nothing significant", "nothing: no gap", "nothing: not explained"
 
 
 @dataclass(frozen=True)
 class Run(InsertionRun):
-    """One insertion condition of the harness protocol (the rig's run, plus the fit's condition)."""
+    """One insertion condition of the harness protocol (the rig's run, plus the fit's condition), ``REPEATS``
+    repeats unless given."""
+
+    repeats: int = REPEATS
 
     @property
     def condition(self) -> InsertionCondition:

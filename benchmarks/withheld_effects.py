@@ -80,12 +80,12 @@ from needle_id.diagnose.evidence import FORCE_STREAMS, pooled_floor  # noqa: E40
 from needle_id.diagnose.model_adapter import ModelSpec, refit  # noqa: E402
 from needle_id.data.rig.truth import Truth  # noqa: E402
 from needle_id.model import SimulationSettings  # noqa: E402
-from withheld_data import (CALIBRATION, CASES, DATA_CONSTANTS, FIT_MODES, FIT_STEP_M, FREE, HELDOUT,  # noqa: E402
+from withheld_data import (CALIBRATION, CASES, DATA_CONSTANTS, FIT_MODES, FIT_STEP_M, FREE, HELDOUT, REPEATS,  # noqa: E402
                            NOGAP, NOTHING, UNEXPLAINED, Case, Run, StageCache, _insertion, _null_case, _profile,
                            code_hash, counted_right, detectability, generate, is_detectable, phantom_truth,
                            upstream_tissue)
 
-__all__ = ["Case", "CASES", "Run", "CALIBRATION", "HELDOUT", "generate", "run_case", "confusion", "main",
+__all__ = ["Case", "CASES", "Run", "REPEATS", "CALIBRATION", "HELDOUT", "protocol", "generate", "run_case", "confusion", "main",
            "phantom_truth", "upstream_tissue", "detectability", "NOTHING"]
 
 def case_data(case: Case, truth: Truth, runs, detect: bool = True):
@@ -169,7 +169,8 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     else:
         right = bool(answer) and all(n in case.expect for n in answer)
     tied_with_right = bool(a.tied) and not right and any(n in case.expect for n in answer)
-    detectable = is_detectable(det, min(r.repeats for g in runs for r in g)) if det else None
+    n_rep = min(r.repeats for g in runs for r in g)
+    detectable = is_detectable(det, n_rep) if det else None
     right_detectable = counted_right(right, detectable, a.best_single, case.expect)
     closed = {n: 100 * a.stats[n]["gap_closed"] for n in case.expect if n in a.stats}
     dw = d.slices["depth_window"]
@@ -180,7 +181,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     location_right = (float(worst_window.split("-")[0]) >= 20 * math.floor((case.slip_mm[0] - case.slip_mm[1]) / 20)
                       if case.slip_mm and worst_window else None)
     visible = bool(max(excess.values()) > 1.0 or a.best_single)
-    return dict(case=case.name, truth=case.truth, visible=visible, detectable=detectable, detect=det,
+    return dict(case=case.name, truth=case.truth, repeats=n_rep, visible=visible, detectable=detectable, detect=det,
                 right_detectable=bool(right_detectable),
                 excess=excess, stream_gaps=dict(a.stream_gaps),
                 expect=list(case.expect), form=case.form, differs=case.differs,
@@ -253,15 +254,26 @@ def detect_table(results: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def _worst_excess(r: dict[str, Any]) -> str:
+    ex = r.get("excess") or {}
+    if not ex:
+        return "-"
+    k = max(ex, key=ex.get)
+    return f"{ex[k]:.2f} ({k[:5]})"
+
+
 def table(results: list[dict[str, Any]]) -> str:
     """Per dataset: answer, first-ranked candidate, gap and gap closed."""
-    out = ["| dataset | form differs | visible | answer | right | first ranked | held-out deflection gap beyond "
-           "noise [mm] | joint gap per stream [noise units] | closed by the right effect | worst held-out depth "
-           "window | s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    # "visible" and "no gap" read the pooled held-out RMSE over the pooled repeat spread (worst stream shown);
+    # the gap columns are condition by condition (a condition inside its own spread adds nothing), so they can be
+    # > 0 where the pooled RMSE is inside the pooled spread (torsion_lag at 3 repeats: 0.254 mm, RMSE/floor 0.99)
+    out = ["| dataset | form differs | visible | answer | right | first ranked | held-out RMSE / floor (worst "
+           "stream) | held-out deflection gap beyond noise [mm] | joint gap per stream [noise units] | closed by the "
+           "right effect | worst held-out depth window | s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         cp = f"{r['closed_pct']:.0f} %" if r["closed_pct"] is not None else "-"
         out.append(f"| {r['case']} | {'yes' if r['differs'] else ''} | {'yes' if r['visible'] else 'no'} | {r['verdict']} | {'yes' if r['right'] else 'NO'}"
-                   f" | {r['first']} | {r['gap_mm']:.3f} (floor {r['floor_mm']:.3f}) | "
+                   f" | {r['first']} | {_worst_excess(r)} | {r['gap_mm']:.3f} (floor {r['floor_mm']:.3f}) | "
                    f"{', '.join(f'{k[:5]} {v:.2g}' for k, v in r.get('stream_gaps', {}).items() if v > 0) or '-'} | "
                    f"{cp} | {r['worst_window']} | "
                    f"{r['seconds']:.0f} |")
@@ -271,13 +283,23 @@ def table(results: list[dict[str, Any]]) -> str:
 DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "needle-id" / "withheld-effects"
 
 
-def _case_task(name: str, upstream: tuple, cache_dir: str | None, streams: bool) -> dict[str, Any]:
+def protocol(repeats: int | None = None) -> tuple[tuple[Run, ...], tuple[Run, ...]]:
+    """The harness protocol (calibration, held out), every condition with ``repeats`` repeats (None: as defined)."""
+    if repeats is None:
+        return CALIBRATION, HELDOUT
+    if repeats < 2:
+        raise ValueError(f"withheld-effects harness: at least 2 repeats per condition, got {repeats}")
+    return tuple(tuple(dataclasses.replace(r, repeats=repeats) for r in g) for g in (CALIBRATION, HELDOUT))
+
+
+def _case_task(name: str, upstream: tuple, cache_dir: str | None, streams: bool,
+               repeats: int | None = None) -> dict[str, Any]:
     """One case in a Dask worker (candidates one after the other: the cases are the parallel work)."""
     warnings.simplefilter("ignore")
     base_tissue = upstream[0]
     case = next(c for c in CASES if c.name == name)
     return run_case(case, base_tissue, phantom_truth(case.phantom), workers=1, streams=streams,
-                    cache=StageCache(Path(cache_dir) if cache_dir else None))
+                    runs=protocol(repeats), cache=StageCache(Path(cache_dir) if cache_dir else None))
 
 
 def _upstream_task(phantom: int, mode: str, workdir: str, cache_dir: str | None):
@@ -296,10 +318,11 @@ def _report(i: int, n: int, r: dict[str, Any]) -> None:
 
 
 def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str | None = None, workdir: str = ".",
-              streams: bool = True, json_path: str | None = None) -> list[dict[str, Any]]:
+              streams: bool = True, json_path: str | None = None, repeats: int | None = None) -> list[dict[str, Any]]:
     """Run ``cases``: on a Dask ``LocalCluster`` of ``workers`` processes (one case per worker at a time), or
     in this process for ``workers == 1``.  The upstream identification runs once per phantom, before its cases.
-    Results come back in the order of ``cases``; ``json_path`` is rewritten as each case finishes."""
+    Results come back in the order of ``cases``; ``json_path`` is rewritten as each case finishes.
+    ``repeats``: repeats of every condition (None: the protocol's, :func:`protocol`)."""
     done: dict[str, dict[str, Any]] = {}
 
     def record(r: dict[str, Any]) -> None:
@@ -319,7 +342,7 @@ def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str 
             print(f"upstream of phantom {k} ({mode}): {sec:.0f} s", flush=True)
         for c in cases:
             record(run_case(c, ups[c.phantom], phantom_truth(c.phantom), workers=2, streams=streams,
-                            cache=StageCache(Path(cache_dir) if cache_dir else None)))
+                            runs=protocol(repeats), cache=StageCache(Path(cache_dir) if cache_dir else None)))
         return [done[c.name] for c in cases]
     from distributed import as_completed
 
@@ -339,7 +362,7 @@ def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str 
         ups = {k: client.submit(harness._upstream_task, k, mode, workdir, cache_dir, pure=False, priority=100,
                                 key=f"upstream-{k}") for k in phantoms}
         futs = {client.submit(harness._case_task, c.name, ups[c.phantom],
-                              cache_dir, streams, pure=False, key=f"case-{c.name}", priority=len(cases) - i): c.name
+                              cache_dir, streams, repeats, pure=False, key=f"case-{c.name}", priority=len(cases) - i): c.name
                 for i, c in enumerate(cases)}
         for k, f in ups.items():
             print(f"upstream of phantom {k} ({mode}): {f.result()[1]:.0f} s", flush=True)
@@ -363,6 +386,8 @@ def main(argv: list[str] | None = None) -> int:
                          "process, the candidates in parallel processes instead)")
     ap.add_argument("--deflection-only", action="store_true",
                     help="score candidates on the tip deflection only (the method before the joint streams)")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="repeats of every condition (default: the protocol's, %d)" % CALIBRATION[0].repeats)
     ap.add_argument("--json", default=None, help="write every result here (after each dataset)")
     ap.add_argument("--workdir", default=None, help="folder for the upstream raw records (default: a temp dir)")
     ap.add_argument("--cache", default=str(DEFAULT_CACHE),
@@ -379,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
         for f in args.merge.split(","):
             for r in json.loads(Path(f).read_text()):
                 if r.get("detect"):
-                    r["detectable"] = is_detectable(r["detect"], min(x.repeats for x in CALIBRATION + HELDOUT))
+                    r["detectable"] = is_detectable(r["detect"], r.get("repeats") or 3)
                 r["right_detectable"] = counted_right(r["right"], r.get("detectable"), None if
                                                       r["verdict"].startswith("nothing") else r["verdict"],
                                                       tuple(r["expect"]))
@@ -407,11 +432,13 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         results = run_cases(cases, mode, workers=args.workers, cache_dir=cache_dir, workdir=tmp.name,
-                            streams=not args.deflection_only, json_path=args.json)
+                            streams=not args.deflection_only, json_path=args.json, repeats=args.repeats)
     finally:
         tmp.cleanup()
     print()
-    print(f"withheld-effects harness: {len(results)} datasets, upstream {mode}, {time.perf_counter() - t0:.0f} s")
+    n_rep = protocol(args.repeats)[0][0].repeats
+    print(f"withheld-effects harness: {len(results)} datasets, {n_rep} repeats per condition, upstream {mode}, "
+          f"{time.perf_counter() - t0:.0f} s")
     print(confusion(results))
     print()
     print(table(results))

@@ -20,8 +20,8 @@ from needle_id.diagnose.structure import effective_sample_size
 from needle_id.errors import ParameterError
 
 X = np.linspace(0.0, 1.0, 97)
-N_COND, N_REP = 6, 3
-N_HELD = 4      # held-out conditions (the harness: 6 calibration, 4 held out, 3 repeats)
+N_COND, N_REP = 6, 4
+N_HELD = 4      # held-out conditions (the harness: 6 calibration, 4 held out, 4 repeats; was 3)
 
 
 def _dataset(rng: np.random.Generator, effect: float = 0.0, n_cond: int = N_COND, first: int = 0):
@@ -78,10 +78,15 @@ def test_decision_rule_level_and_power_on_smooth_repeat_noise():
     rng = np.random.default_rng(13)
     p = np.array([_decision_p(rng) for _ in range(400)])
     # binomial sd over 400 trials: 1.1 % at 5 %, 0.5 % at 1 %; the held-out test is one-sided
-    # measured over 2000 trials: calibration 4.6 % (6.6 % with sum(m_c - 1) dof instead of Satterthwaite's),
-    # held out 7.8 %, combined 4.6 % at 5 %, 0.95 % at 1 % (held out: Satterthwaite dof on 4 x 2 repeat
-    # dof, and a candidate that corrects the base fit's own scale error does predict better); the two
-    # p-values are negatively dependent under the null (Spearman -0.27), so the combined level is empirical
+    # measured over 8000 trials (sd 0.24 % at 5 %, 0.11 % at 1 %), at 3 / 4 / 5 repeats: calibration 4.1 / 4.3 /
+    # 4.4 % at 5 %, 0.71 / 0.85 / 0.80 % at 1 % (6.6 % at 5 % at 3 repeats with sum(m_c - 1) dof instead of
+    # Satterthwaite's); held out 7.7 / 8.1 / 8.2 % and 2.3 / 3.0 / 3.4 %; combined 4.6 / 5.3 / 5.5 % at 5 %,
+    # 0.96 / 1.23 / 1.81 % at 1 %.  The held-out test is liberal: given the calibration insertions it treats
+    # the reference's prediction as exact, and in ~30 % of the draws the candidate's refit does predict the
+    # held-out conditions better by correcting the reference's own calibration error (on average it predicts
+    # worse); more repeats give it more dof, which unmasks that (5 repeats: 1.8 % at 1 %, hence 4 in the
+    # harness).  The two p-values are negatively dependent under the null (Spearman -0.27), so the combined
+    # level is empirical
     assert 0.02 <= np.mean(p[:, 1] < 0.05) <= 0.10, np.mean(p[:, 1] < 0.05)
     assert 0.02 <= np.mean(p[:, 2] < 0.05) <= 0.085, np.mean(p[:, 2] < 0.05)
     assert np.mean(p[:, 2] < 0.01) <= 0.025, np.mean(p[:, 2] < 0.01)

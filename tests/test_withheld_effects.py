@@ -7,14 +7,17 @@ depth-varying-tissue candidates; a bevel turn that lags in *time* (0.1 s late,
 0.4 s long, so its depth lag grows with velocity), explained by the constant
 depth-lag torsion candidate; an *anisotropic* camera scale (depth +8 %, deflection
 +6 %), explained by the isotropic one.  Each is ranked first, closes the gap and is
-accepted, except the layer: p = 0.066 (calibration 0.10, held out 0.12) since the replicate
-test uses Satterthwaite's degrees of freedom (0.003 with the over-counted sum(m_c - 1); 0.14
-while the fixed-step simulator had no grid node at the interface, so the refit could not
-move the layer depth), so it is checked for ranking first and closing the gap only.  The data are the rig's fine numerics with its
+accepted, except the layer: p = 0.027 at the harness' 4 repeats per condition (calibration 0.14,
+held out 0.029; torsion lag 0.0013), 0.066 at 3 since the replicate test uses Satterthwaite's
+degrees of freedom (0.003 with the over-counted sum(m_c - 1); 0.14 while the fixed-step
+simulator had no grid node at the interface, so the refit could not move the layer depth), so
+it is checked for ranking first and closing the gap only.  The data are the rig's fine numerics with its
 trapezoidal motion, per-trial tissue scatter and tracking noise; the fit sees
 the conditions with the stage's acceleration (was: constant velocity).  Small protocol and a five-candidate catalogue,
 scored jointly over every stream as the benchmark does (fixture 28 s for the four
-datasets on the shared machine; 15-18 s for three before); the full run is the benchmark.
+datasets on the shared machine at 3 repeats; 15-18 s for three before; at 4 repeats 82 s against
+76 s at 3 in one busy session, +8 %: the refits fit the means, only the data grow); the full
+run is the benchmark.
 """
 
 from __future__ import annotations
@@ -42,8 +45,10 @@ def harness():
 @pytest.fixture(scope="module")
 def results(harness):
     h = harness
-    runs = ((h.Run(10, repeats=3), h.Run(50, repeats=3), h.Run(5, (40,)), h.Run(20, (50,))),
-            (h.Run(30), h.Run(10, (60,)), h.Run(5, (40, 70))))
+    n_rep = h.REPEATS      # every condition with the harness protocol's repeats (4; was 3, and 3 for v10 and v50)
+    runs = ((h.Run(10, repeats=n_rep), h.Run(50, repeats=n_rep), h.Run(5, (40,), repeats=n_rep),
+             h.Run(20, (50,), repeats=n_rep)),
+            (h.Run(30, repeats=n_rep), h.Run(10, (60,), repeats=n_rep), h.Run(5, (40, 70), repeats=n_rep)))
     effects = [CATALOGUE[n] for n in ("camera_scale", "clock_offset", "tissue_layer", "tissue_gradient",
                                       "torsion_lag")]
     truth = h.phantom_truth(0)
@@ -69,9 +74,10 @@ def test_withheld_effect_of_another_form_is_ranked_first_and_closes_the_gap(resu
     r = results[name]
     assert r["differs"]
     if name != "tissue_layer":
-        # the layer at this small protocol: p = 0.066 (calibration 0.10, held out 0.12) with the
-        # replicate test's Satterthwaite dof (0.003 with sum(m_c - 1) dof, which over-counted them):
-        # ranked first and closing the gap, but not significant against 3 repeats
+        # the layer at this small protocol: p = 0.027 (calibration 0.14, held out 0.029) at 4 repeats, 0.066
+        # (0.10, 0.12) at 3, with the replicate test's Satterthwaite dof (0.003 at 3 with sum(m_c - 1) dof, which
+        # over-counted them): ranked first and closing the gap, but not significant (its interface depth is drawn
+        # per insertion, so part of the effect is repeat scatter in the layer candidate's own direction)
         assert r["right"], (r["verdict"], r["ranked"], r["stats"])
     assert r["first"] in r["expect"], r["ranked"]
     assert r["closed_pct"] is not None and r["closed_pct"] >= 20.0, r["stats"]   # the acceptance level itself
