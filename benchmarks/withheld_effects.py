@@ -1,7 +1,7 @@
 """Withheld-effects harness of the sim-to-real diagnosis (issue 11, section 4).
 
     nice -n 10 python benchmarks/withheld_effects.py [--cases a,b,...] [--quick] [--workers 2] [--json out.json]
-                                                     [--cache DIR | --no-cache]
+                                                     [--cache DIR | --no-cache] [--repeats N]
 
 (``NEEDLE_ID_WITHHELD_DUMP=DIR``: each case's attribution, measurements and streams are also pickled
 to ``DIR/<case>.pkl``, to rescore the candidate fits offline.)
@@ -13,7 +13,10 @@ not contain; the fit and the diagnosis then run **blind**: they get the tracked
 tip curves, the conditions and the sub-model (friction, cutting, relaxation)
 values identified from the rig's raw records, never the truth.  Printed: the
 confusion matrix (true effect x first-ranked accepted effect, or "nothing
-significant" split into "no gap" / "not explained"; a tie of candidates the
+significant" split into "no gap" (every stream's pooled held-out base RMSE
+inside its pooled repeat spread; the table prints the worst ratio: the gap
+columns beside it are condition by condition and can be > 0 when it is < 1) /
+"not explained"; a tie of candidates the
 data cannot tell apart as ``a ~ b``, right only when every tied effect is an
 accepted answer) and per dataset the held-out gap closed.
 
@@ -44,11 +47,23 @@ that do not depend on the diagnosis code are cached (``--cache``, default
 the code that makes them: the upstream values per phantom, each case's data with
 its detectability, the blind K_s/C_s fit.
 
-Protocol (100 mm, 1 mm grid, 3 repeats each): calibration v10, v20, v50,
-v05-rot40, v20-rot50, v10-tpl; held out v30, v10-rot60, v05-rot40-70, v20-tpl.
-(With 2 repeats the per-condition repeat spread, hence the noise floor, was
-too noisy an estimate: a held-out condition whose two repeats happened to agree
-looked like a gap.)  Rotation and template insertions calibrate too: the refit is on
+Protocol (100 mm, 1 mm grid, 4 repeats each, ``REPEATS``; ``--repeats N`` for
+another count): calibration v10, v20, v50, v05-rot40, v20-rot50, v10-tpl; held
+out v30, v10-rot60, v05-rot40-70, v20-tpl.  (With 2 repeats the per-condition
+repeat spread, hence the noise floor, was too noisy an estimate: a held-out
+condition whose two repeats happened to agree looked like a gap.  With 3 the
+replicate test's Welch-Satterthwaite dof in a smooth candidate's direction were
+3-5 of 12 -- one condition carries most of its variance -- and the withheld
+torsion lag, one standard error in the deflection, sat on alpha: combined p
+0.0104, calibration 0.016 at T^2 = 32.5 on 5.2 dof, 7e-4 on the over-counted 12.
+At 4 its calibration p is 0.0019, at 5 7e-5.  5 is not taken: on the pure-noise
+model of tests/test_diagnose_replicate.py the decision test's level at 1 % is
+0.96 / 1.23 / 1.81 % at 3 / 4 / 5 repeats, 8000 trials -- the held-out half
+treats the reference's prediction as exact, which more dof unmask; 5 repeats
+want that error in the held-out variance first, docs/diagnosis.md.  Cost: the
+refits fit the means, so only the data stage grows, ~linearly in the repeats.)
+The first 3 insertions of a condition are the same at any count (seeded by
+their index).  Rotation and template insertions calibrate too: the refit is on
 calibration insertions only, so an effect that acts only after rotations or in
 the template could not be fitted otherwise (the paper protocol's calibration
 has neither; docs/diagnosis.md says what that means for the demo).

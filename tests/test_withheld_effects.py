@@ -156,3 +156,24 @@ def test_the_fit_conditions_carry_the_stage_acceleration_of_the_rig(harness):
     with_acc = misfit(m.condition)
     without = misfit(dataclasses.replace(m.condition, acceleration_m_s2=float("inf")))
     assert with_acc < 0.5 * without, (with_acc, without)
+
+
+def test_protocol_repeats_and_the_table_shows_the_ratio_behind_no_gap(harness):
+    import dataclasses
+
+    h = harness
+    cal, held = h.protocol()
+    assert {r.repeats for r in cal + held} == {h.REPEATS}
+    cal5, held5 = h.protocol(5)
+    assert {r.repeats for r in cal5 + held5} == {5}
+    # the same conditions, only the count differs (their first insertions are the same: seeded by index)
+    assert [dataclasses.replace(r, repeats=5) for r in cal] == list(cal5)
+    with pytest.raises(ValueError):
+        h.protocol(1)
+    # "no gap" reads the pooled held-out RMSE / floor, the gap columns are condition by condition: the table
+    # prints both, so a "no gap" beside a gap > 0 (torsion_lag at 3 repeats) reads as what it is
+    row = dict(case="x", differs=True, visible=False, verdict="nothing: no gap", right=False, first="torsion_lag",
+               excess={"deflection": 0.99, "Fx_N": 0.71}, gap_mm=0.254, floor_mm=0.340,
+               stream_gaps={"deflection": 0.75}, closed_pct=100.0, worst_window="080-100 mm", seconds=67.0)
+    line = h.table([row]).splitlines()[-1]
+    assert "| 0.99 (defle) | 0.254 (floor 0.340) | defle 0.75 |" in line, line
