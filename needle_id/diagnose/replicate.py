@@ -156,6 +156,12 @@ def heldout_test(conditions: Sequence[Sequence[Block]]) -> HeldoutTest | None:
     freedom over the conditions.  Null hypothesis: the candidate does not predict better
     (``E[D] <= 0``); ``t = D / sqrt(Var D)`` against Student's t.
 
+    The test is conditional on the calibration insertions: it takes the reference's held-out
+    prediction as exact, though it carries the calibration noise, and a candidate whose refit
+    happens to correct that error does predict better.  So it is liberal, the more the more
+    repeat dof it has: 7.7 / 8.1 / 8.2 % at 5 % and 2.3 / 3.0 / 3.4 % at 1 % on the pure-noise
+    model of tests/test_diagnose_replicate.py at 3 / 4 / 5 repeats (docs/diagnosis.md, section 3).
+
     Returns None when no held-out condition has two repeats or the variance is 0.
     """
     gain, parts, dofs = 0.0, [], []
