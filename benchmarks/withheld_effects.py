@@ -61,7 +61,10 @@ model of tests/test_diagnose_replicate.py the decision test's level at 1 % is
 0.96 / 1.23 / 1.81 % at 3 / 4 / 5 repeats, 8000 trials -- the held-out half
 treats the reference's prediction as exact, which more dof unmask; 5 repeats
 want that error in the held-out variance first, docs/diagnosis.md.  Cost: the
-refits fit the means, so only the data stage grows, ~linearly in the repeats.)
+refits fit the means, so only the data stage grows, ~linearly in the repeats.
+More power also sees real model errors of the fit's upstream values: at 4,
+phantom 1's identified friction (7-15 % low) is claimed as insertion_friction
+on none-b2, none-b4 and none-b6, docs/diagnosis.md.)
 The first 3 insertions of a condition are the same at any count (seeded by
 their index).  Rotation and template insertions calibrate too: the refit is on
 calibration insertions only, so an effect that acts only after rotations or in
