@@ -1,7 +1,7 @@
 """Withheld-effects harness of the sim-to-real diagnosis (issue 11, section 4).
 
     nice -n 10 python benchmarks/withheld_effects.py [--cases a,b,...] [--quick] [--workers 2] [--json out.json]
-                                                     [--cache DIR | --no-cache]
+                                                     [--cache DIR | --no-cache] [--repeats N]
 
 (``NEEDLE_ID_WITHHELD_DUMP=DIR``: each case's attribution, measurements and streams are also pickled
 to ``DIR/<case>.pkl``, to rescore the candidate fits offline.)
@@ -13,7 +13,10 @@ not contain; the fit and the diagnosis then run **blind**: they get the tracked
 tip curves, the conditions and the sub-model (friction, cutting, relaxation)
 values identified from the rig's raw records, never the truth.  Printed: the
 confusion matrix (true effect x first-ranked accepted effect, or "nothing
-significant" split into "no gap" / "not explained"; a tie of candidates the
+significant" split into "no gap" (every stream's pooled held-out base RMSE
+inside its pooled repeat spread; the table prints the worst ratio: the gap
+columns beside it are condition by condition and can be > 0 when it is < 1) /
+"not explained"; a tie of candidates the
 data cannot tell apart as ``a ~ b``, right only when every tied effect is an
 accepted answer) and per dataset the held-out gap closed.
 
@@ -44,11 +47,26 @@ that do not depend on the diagnosis code are cached (``--cache``, default
 the code that makes them: the upstream values per phantom, each case's data with
 its detectability, the blind K_s/C_s fit.
 
-Protocol (100 mm, 1 mm grid, 3 repeats each): calibration v10, v20, v50,
-v05-rot40, v20-rot50, v10-tpl; held out v30, v10-rot60, v05-rot40-70, v20-tpl.
-(With 2 repeats the per-condition repeat spread, hence the noise floor, was
-too noisy an estimate: a held-out condition whose two repeats happened to agree
-looked like a gap.)  Rotation and template insertions calibrate too: the refit is on
+Protocol (100 mm, 1 mm grid, 4 repeats each, ``REPEATS``; ``--repeats N`` for
+another count): calibration v10, v20, v50, v05-rot40, v20-rot50, v10-tpl; held
+out v30, v10-rot60, v05-rot40-70, v20-tpl.  (With 2 repeats the per-condition
+repeat spread, hence the noise floor, was too noisy an estimate: a held-out
+condition whose two repeats happened to agree looked like a gap.  With 3 the
+replicate test's Welch-Satterthwaite dof in a smooth candidate's direction were
+3-5 of 12 -- one condition carries most of its variance -- and the withheld
+torsion lag, one standard error in the deflection, sat on alpha: combined p
+0.0104, calibration 0.016 at T^2 = 32.5 on 5.2 dof, 7e-4 on the over-counted 12.
+At 4 its calibration p is 0.0019, at 5 7e-5.  5 is not taken: on the pure-noise
+model of tests/test_diagnose_replicate.py the decision test's level at 1 % is
+0.96 / 1.23 / 1.81 % at 3 / 4 / 5 repeats, 8000 trials -- the held-out half
+treats the reference's prediction as exact, which more dof unmask; 5 repeats
+want that error in the held-out variance first, docs/diagnosis.md.  Cost: the
+refits fit the means, so only the data stage grows, ~linearly in the repeats.
+More power also sees real model errors of the fit's upstream values: at 4,
+phantom 1's identified friction (7-15 % low) is claimed as insertion_friction
+on none-b2, none-b4 and none-b6, docs/diagnosis.md.)
+The first 3 insertions of a condition are the same at any count (seeded by
+their index).  Rotation and template insertions calibrate too: the refit is on
 calibration insertions only, so an effect that acts only after rotations or in
 the template could not be fitted otherwise (the paper protocol's calibration
 has neither; docs/diagnosis.md says what that means for the demo).
@@ -80,12 +98,12 @@ from needle_id.diagnose.evidence import FORCE_STREAMS, pooled_floor  # noqa: E40
 from needle_id.diagnose.model_adapter import ModelSpec, refit  # noqa: E402
 from needle_id.data.rig.truth import Truth  # noqa: E402
 from needle_id.model import SimulationSettings  # noqa: E402
-from withheld_data import (CALIBRATION, CASES, DATA_CONSTANTS, FIT_MODES, FIT_STEP_M, FREE, HELDOUT,  # noqa: E402
+from withheld_data import (CALIBRATION, CASES, DATA_CONSTANTS, FIT_MODES, FIT_STEP_M, FREE, HELDOUT, REPEATS,  # noqa: E402
                            NOGAP, NOTHING, UNEXPLAINED, Case, Run, StageCache, _insertion, _null_case, _profile,
                            code_hash, counted_right, detectability, generate, is_detectable, phantom_truth,
                            upstream_stages, upstream_tissue)
 
-__all__ = ["Case", "CASES", "Run", "CALIBRATION", "HELDOUT", "generate", "run_case", "confusion", "main",
+__all__ = ["Case", "CASES", "Run", "REPEATS", "CALIBRATION", "HELDOUT", "protocol", "generate", "run_case", "confusion", "main",
            "phantom_truth", "upstream_tissue", "detectability", "NOTHING"]
 
 def case_data(case: Case, truth: Truth, runs, detect: bool = True):
@@ -171,7 +189,8 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     else:
         right = bool(answer) and all(n in case.expect for n in answer)
     tied_with_right = bool(a.tied) and not right and any(n in case.expect for n in answer)
-    detectable = is_detectable(det, min(r.repeats for g in runs for r in g)) if det else None
+    n_rep = min(r.repeats for g in runs for r in g)
+    detectable = is_detectable(det, n_rep) if det else None
     right_detectable = counted_right(right, detectable, a.best_single, case.expect)
     closed = {n: 100 * a.stats[n]["gap_closed"] for n in case.expect if n in a.stats}
     dw = d.slices["depth_window"]
@@ -182,7 +201,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     location_right = (float(worst_window.split("-")[0]) >= 20 * math.floor((case.slip_mm[0] - case.slip_mm[1]) / 20)
                       if case.slip_mm and worst_window else None)
     visible = bool(max(excess.values()) > 1.0 or a.best_single)
-    return dict(case=case.name, truth=case.truth, visible=visible, detectable=detectable, detect=det,
+    return dict(case=case.name, truth=case.truth, repeats=n_rep, visible=visible, detectable=detectable, detect=det,
                 right_detectable=bool(right_detectable),
                 excess=excess, stream_gaps=dict(a.stream_gaps),
                 expect=list(case.expect), form=case.form, differs=case.differs,
@@ -255,15 +274,26 @@ def detect_table(results: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def _worst_excess(r: dict[str, Any]) -> str:
+    ex = r.get("excess") or {}
+    if not ex:
+        return "-"
+    k = max(ex, key=ex.get)
+    return f"{ex[k]:.2f} ({k[:5]})"
+
+
 def table(results: list[dict[str, Any]]) -> str:
     """Per dataset: answer, first-ranked candidate, gap and gap closed."""
-    out = ["| dataset | form differs | visible | answer | right | first ranked | held-out deflection gap beyond "
-           "noise [mm] | joint gap per stream [noise units] | closed by the right effect | worst held-out depth "
-           "window | s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    # "visible" and "no gap" read the pooled held-out RMSE over the pooled repeat spread (worst stream shown);
+    # the gap columns are condition by condition (a condition inside its own spread adds nothing), so they can be
+    # > 0 where the pooled RMSE is inside the pooled spread (torsion_lag at 3 repeats: 0.254 mm, RMSE/floor 0.99)
+    out = ["| dataset | form differs | visible | answer | right | first ranked | held-out RMSE / floor (worst "
+           "stream) | held-out deflection gap beyond noise [mm] | joint gap per stream [noise units] | closed by the "
+           "right effect | worst held-out depth window | s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         cp = f"{r['closed_pct']:.0f} %" if r["closed_pct"] is not None else "-"
         out.append(f"| {r['case']} | {'yes' if r['differs'] else ''} | {'yes' if r['visible'] else 'no'} | {r['verdict']} | {'yes' if r['right'] else 'NO'}"
-                   f" | {r['first']} | {r['gap_mm']:.3f} (floor {r['floor_mm']:.3f}) | "
+                   f" | {r['first']} | {_worst_excess(r)} | {r['gap_mm']:.3f} (floor {r['floor_mm']:.3f}) | "
                    f"{', '.join(f'{k[:5]} {v:.2g}' for k, v in r.get('stream_gaps', {}).items() if v > 0) or '-'} | "
                    f"{cp} | {r['worst_window']} | "
                    f"{r['seconds']:.0f} |")
@@ -273,13 +303,23 @@ def table(results: list[dict[str, Any]]) -> str:
 DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "needle-id" / "withheld-effects"
 
 
-def _case_task(name: str, upstream: tuple, cache_dir: str | None, streams: bool) -> dict[str, Any]:
+def protocol(repeats: int | None = None) -> tuple[tuple[Run, ...], tuple[Run, ...]]:
+    """The harness protocol (calibration, held out), every condition with ``repeats`` repeats (None: as defined)."""
+    if repeats is None:
+        return CALIBRATION, HELDOUT
+    if repeats < 2:
+        raise ValueError(f"withheld-effects harness: at least 2 repeats per condition, got {repeats}")
+    return tuple(tuple(dataclasses.replace(r, repeats=repeats) for r in g) for g in (CALIBRATION, HELDOUT))
+
+
+def _case_task(name: str, upstream: tuple, cache_dir: str | None, streams: bool,
+               repeats: int | None = None) -> dict[str, Any]:
     """One case in a Dask worker (candidates one after the other: the cases are the parallel work)."""
     warnings.simplefilter("ignore")
     base_tissue, unc = upstream[0]
     case = next(c for c in CASES if c.name == name)
     return run_case(case, base_tissue, phantom_truth(case.phantom), workers=1, streams=streams,
-                    cache=StageCache(Path(cache_dir) if cache_dir else None), upstream=unc)
+                    runs=protocol(repeats), cache=StageCache(Path(cache_dir) if cache_dir else None), upstream=unc)
 
 
 def _upstream_task(phantom: int, mode: str, workdir: str, cache_dir: str | None):
@@ -298,10 +338,11 @@ def _report(i: int, n: int, r: dict[str, Any]) -> None:
 
 
 def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str | None = None, workdir: str = ".",
-              streams: bool = True, json_path: str | None = None) -> list[dict[str, Any]]:
+              streams: bool = True, json_path: str | None = None, repeats: int | None = None) -> list[dict[str, Any]]:
     """Run ``cases``: on a Dask ``LocalCluster`` of ``workers`` processes (one case per worker at a time), or
     in this process for ``workers == 1``.  The upstream identification runs once per phantom, before its cases.
-    Results come back in the order of ``cases``; ``json_path`` is rewritten as each case finishes."""
+    Results come back in the order of ``cases``; ``json_path`` is rewritten as each case finishes.
+    ``repeats``: repeats of every condition (None: the protocol's, :func:`protocol`)."""
     done: dict[str, dict[str, Any]] = {}
 
     def record(r: dict[str, Any]) -> None:
@@ -322,7 +363,8 @@ def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str 
         for c in cases:
             tissue, unc = ups[c.phantom]
             record(run_case(c, tissue, phantom_truth(c.phantom), workers=2, streams=streams,
-                            cache=StageCache(Path(cache_dir) if cache_dir else None), upstream=unc))
+                            runs=protocol(repeats), cache=StageCache(Path(cache_dir) if cache_dir else None),
+                            upstream=unc))
         return [done[c.name] for c in cases]
     from distributed import as_completed
 
@@ -342,7 +384,7 @@ def run_cases(cases: list[Case], mode: str, *, workers: int = 2, cache_dir: str 
         ups = {k: client.submit(harness._upstream_task, k, mode, workdir, cache_dir, pure=False, priority=100,
                                 key=f"upstream-{k}") for k in phantoms}
         futs = {client.submit(harness._case_task, c.name, ups[c.phantom],
-                              cache_dir, streams, pure=False, key=f"case-{c.name}", priority=len(cases) - i): c.name
+                              cache_dir, streams, repeats, pure=False, key=f"case-{c.name}", priority=len(cases) - i): c.name
                 for i, c in enumerate(cases)}
         for k, f in ups.items():
             print(f"upstream of phantom {k} ({mode}): {f.result()[1]:.0f} s", flush=True)
@@ -366,6 +408,8 @@ def main(argv: list[str] | None = None) -> int:
                          "process, the candidates in parallel processes instead)")
     ap.add_argument("--deflection-only", action="store_true",
                     help="score candidates on the tip deflection only (the method before the joint streams)")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="repeats of every condition (default: the protocol's, %d)" % CALIBRATION[0].repeats)
     ap.add_argument("--json", default=None, help="write every result here (after each dataset)")
     ap.add_argument("--workdir", default=None, help="folder for the upstream raw records (default: a temp dir)")
     ap.add_argument("--cache", default=str(DEFAULT_CACHE),
@@ -382,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
         for f in args.merge.split(","):
             for r in json.loads(Path(f).read_text()):
                 if r.get("detect"):
-                    r["detectable"] = is_detectable(r["detect"], min(x.repeats for x in CALIBRATION + HELDOUT))
+                    r["detectable"] = is_detectable(r["detect"], r.get("repeats") or 3)
                 r["right_detectable"] = counted_right(r["right"], r.get("detectable"), None if
                                                       r["verdict"].startswith("nothing") else r["verdict"],
                                                       tuple(r["expect"]))
@@ -410,11 +454,13 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         results = run_cases(cases, mode, workers=args.workers, cache_dir=cache_dir, workdir=tmp.name,
-                            streams=not args.deflection_only, json_path=args.json)
+                            streams=not args.deflection_only, json_path=args.json, repeats=args.repeats)
     finally:
         tmp.cleanup()
     print()
-    print(f"withheld-effects harness: {len(results)} datasets, upstream {mode}, {time.perf_counter() - t0:.0f} s")
+    n_rep = protocol(args.repeats)[0][0].repeats
+    print(f"withheld-effects harness: {len(results)} datasets, {n_rep} repeats per condition, upstream {mode}, "
+          f"{time.perf_counter() - t0:.0f} s")
     print(confusion(results))
     print()
     print(table(results))
