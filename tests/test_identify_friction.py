@@ -43,7 +43,10 @@ def test_recovers_coulomb_viscous_and_bristle_stiffness():
     assert fit["offset_N"].value == pytest.approx(0.05, abs=1e-3)
     assert 0.009 < fit.rmse < 0.012          # the time-series fit is at the noise level
     assert fit.n_reversal_windows > 40
-    assert not fit["bristle_damping_Ns_m2"].identifiable   # 50 N s/m^2 is below the noise
+    # the joint fit of the whole record (issue 11g) identifies the bristle damping, which the
+    # separate pre-sliding windows could not (50 N s/m^2 was below their noise)
+    assert fit["bristle_damping_Ns_m2"].identifiable and fit["bristle_damping_Ns_m2"].covers(50.0)
+    assert fit["static_N_m"].covers(2.0)
     json.dumps(fit.to_dict())
     assert set(fit.to_pandas()["parameter"]) >= {"coulomb_N_m", "viscous_Ns_m2", "bristle_stiffness_N_m2"}
     assert fit.plot() is not None
@@ -85,3 +88,42 @@ def test_uncertainty_covers_truth_in_most_seeds():
         covered["viscous_Ns_m2"] += fit["viscous_Ns_m2"].covers(30.0)
     print(f"friction 2-sigma coverage over 10 seeds: {covered}")
     assert all(c >= 7 for c in covered.values()), covered
+
+
+def fine_friction_test(seed: int, truth: LuGreParams, fs: float = 500.0, duration: float = 60.0,
+                       fine: int = 10):
+    """The friction test of the rig's small protocol (10 mm about 50 mm, 0.05 -> 0.2 Hz over
+    ``duration``), its LuGre force integrated on a ``fine`` times finer grid than the record's
+    samples (finer numerics than the fit's piecewise-linear record)."""
+    rng = np.random.default_rng(seed)
+    tf = np.arange(0.0, duration, 1.0 / (fine * fs))
+    f0, f1 = 0.05, 0.2
+    xf = 0.05 + 0.01 * np.cos(2 * np.pi * (f0 * tf + (f1 - f0) * tf**2 / (2 * duration)))
+    t = tf[::fine]
+    q = lugre_response(t, tf, np.diff(xf) / np.diff(tf), truth)
+    x = xf[::fine]
+    acc = np.gradient(np.gradient(x, t), t)
+    force = 0.02 + x * q + MASS * acc + rng.normal(0.0, 0.01, t.size)   # F/T noise 0.01 N
+    xq = np.round(x / 1e-6) * 1e-6                                        # 1 um encoder
+    return t, xq, force, xq
+
+
+@pytest.mark.parametrize("truth", [TRUTH, LuGreParams(coulomb_N_m=2.3, static_N_m=3.4, stribeck_velocity_m_s=3e-3,
+                                                      viscous_Ns_m2=15.0, bristle_stiffness_N_m2=1.2e4,
+                                                      bristle_damping_Ns_m2=30.0)],
+                         ids=["gelatin", "stiff-stribeck"])
+def test_static_level_is_not_biased_by_the_bristle_lag(truth):
+    """Issue 11g: near every reversal the bristle state lags the Stribeck curve (its relaxation
+    length g / sigma0 is ~0.1 mm, the Stribeck range is crossed within a few of them at 0.2 Hz);
+    the steady map took those samples for steady friction and read the static level 5-10 % low,
+    outside its interval. The joint fit with the bristle ODE recovers it."""
+    rec = fine_friction_test(7, truth)
+    fit = fit_lugre(*rec, carrier_mass_kg=MASS)
+    st = fit["static_N_m"]
+    assert st.value == pytest.approx(truth.static_N_m, rel=0.02)
+    assert abs(st.value - truth.static_N_m) <= 1.96 * st.stderr
+    assert fit["coulomb_N_m"].value == pytest.approx(truth.coulomb_N_m, rel=0.01)
+    assert fit["viscous_Ns_m2"].value == pytest.approx(truth.viscous_Ns_m2, rel=0.05)
+    # the separate steady / pre-sliding stages (the start values) carry the bias
+    old = fit_lugre(*rec, carrier_mass_kg=MASS, dynamic=False)
+    assert old["static_N_m"].value < 0.97 * truth.static_N_m

@@ -46,6 +46,7 @@ from ._fitresult import (
     _uniform_dt,
     correlation_from_covariance,
 )
+from ._lugre_record import lugre_record
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
@@ -171,7 +172,7 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
               offset_N: float | None = None, velocity_window_s: float = 0.1,
               exclude_m: float = 1.0e-3, presliding_pre_m: float = 0.5e-3,
               presliding_post_m: float = 1.5e-3, min_inserted_m: float = 5e-3,
-              n_bins: int = 40, max_points: int = 20000) -> FrictionFit:
+              n_bins: int = 40, max_points: int = 20000, dynamic: bool = True) -> FrictionFit:
     """Identify LuGre friction per unit inserted length from a friction test.
 
     Parameters
@@ -195,7 +196,11 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
     n_bins : int
         Velocity bins of the friction-velocity map (plot only).
     max_points : int
-        The steady fit uses at most this many (evenly strided) samples.
+        The steady fit (stage 1, start values) uses at most this many (evenly strided) samples.
+    dynamic : bool
+        Refit all parameters together against the whole record with the bristle ODE
+        (stage 3, default). ``False`` keeps the two separate stages' values, whose
+        static level is biased low by the bristle lag near the reversals (issue 11g).
 
     Returns
     -------
@@ -298,20 +303,53 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
     pars2.add("bristle_stiffness_N_m2", value=s0_start, min=1e-6)
     pars2.add("bristle_damping_Ns_m2", value=1e-3 * s0_start, min=0.0)
     r2 = lmfit.Minimizer(pre_res, pars2).minimize(method="leastsq")
+    use = L >= min_inserted_m
 
-    params = _estimates(r1, _STEADY, offset_N is None) + _estimates(r2, _PRESLIDING, True)
+    if dynamic:
+        # 3. all parameters together against the whole record, the bristle ODE integrated
+        # along it: near every reversal the bristle state lags the Stribeck curve, which
+        # the steady map of stage 1 takes for steady friction (its static level reads low)
+        moved = np.abs(xs - xs[0]) >= exclude_m
+        fit_mask = use & (np.maximum.accumulate(moved) if moved.any() else moved)
+        s0_2 = r2.params["bristle_stiffness_N_m2"].value
+        pars3 = lmfit.Parameters()
+        # never start on a bound (stage 1 may end on one)
+        floor = {"coulomb_N_m": 1e-3, "dstatic_N_m": 0.01 * max(fc, 1e-3),
+                 "viscous_Ns_m2": 0.01 * max(fc, 1e-3) / vmax}
+        for name in ("coulomb_N_m", "dstatic_N_m", "stribeck_velocity_m_s", "viscous_Ns_m2", "offset_N"):
+            q0 = P[name]
+            pars3.add(name, value=max(q0.value, floor[name]) if name in floor else q0.value,
+                      min=q0.min, max=q0.max, vary=q0.vary)
+        pars3.add("static_N_m", expr="coulomb_N_m + dstatic_N_m")
+        pars3.add("bristle_stiffness_N_m2", value=s0_2, min=1e-6)
+        pars3.add("bristle_damping_Ns_m2", value=max(r2.params["bristle_damping_Ns_m2"].value, 1e-3 * s0_2),
+                  min=0.0)
+        Lm, ym = L[fit_mask], y[fit_mask]
+
+        def dyn_res(p: lmfit.Parameters) -> NDArray:
+            q = lugre_record(xs, v, dt, p["coulomb_N_m"].value, p["static_N_m"].value,
+                             p["stribeck_velocity_m_s"].value, p["viscous_Ns_m2"].value,
+                             p["bristle_stiffness_N_m2"].value, p["bristle_damping_Ns_m2"].value)
+            return p["offset_N"].value + Lm * q[fit_mask] - ym
+
+        r3 = lmfit.Minimizer(dyn_res, pars3).minimize(method="leastsq")
+        params = _estimates(r3, _STEADY + _PRESLIDING, offset_N is None)
+        results = (r3,)
+    else:
+        params = _estimates(r1, _STEADY, offset_N is None) + _estimates(r2, _PRESLIDING, True)
+        results = (r1, r2)
     names = [p.name for p in params if p.vary]
     corr = np.full((len(names), len(names)), np.nan)
-    for res in (r1, r2):
+    for res in results:
         c = correlation_from_covariance(res.covar, len(res.var_names))
         vn = ["static_N_m" if s == "dstatic_N_m" else s for s in res.var_names]
         ix = [names.index(s) for s in vn]
         corr[np.ix_(ix, ix)] = c
     lp = _to_lugre({p.name: p.value for p in params})
-    q_all = _simulate_windows(xs[None, :], v[None, :], dt, lp.coulomb_N_m, lp.static_N_m,
-                              lp.stribeck_velocity_m_s, lp.viscous_Ns_m2,
-                              lp.bristle_stiffness_N_m2, lp.bristle_damping_Ns_m2)[0]
-    use = L >= min_inserted_m
+    off = next(p.value for p in params if p.name == "offset_N")
+    yo = y - off
+    q_all = lugre_record(xs, v, dt, lp.coulomb_N_m, lp.static_N_m, lp.stribeck_velocity_m_s,
+                         lp.viscous_Ns_m2, lp.bristle_stiffness_N_m2, lp.bristle_damping_Ns_m2)
     rmse = float(np.sqrt(np.mean((L * q_all - yo)[use] ** 2)))
     # friction-velocity map of the steady samples
     qs = yo[steady] / L[steady]
@@ -327,12 +365,17 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
              f"{int(steady.sum())} samples (travel >= {1e3 * exclude_m:g} mm after a reversal)"),
              (f"stage RMSE: steady {np.sqrt(np.mean(r1.residual ** 2)):.3g} N, "
              f"pre-sliding {np.sqrt(np.mean(r2.residual ** 2)):.3g} N")]
+    if dynamic:
+        notes.append(f"values from the joint fit of the whole record with the bristle ODE "
+                     f"({int(fit_mask.sum())} samples, RMSE {np.sqrt(np.mean(r3.residual ** 2)):.3g} N); "
+                     f"the steady and pre-sliding stages give its start values")
     notes += [f"{p.name} is poorly identified ({p.note})" for p in params if not p.identifiable]
     return FrictionFit(model="LuGre (per unit inserted length)", parameters=tuple(params),
                        correlation_names=tuple(names), correlation=corr, rmse=rmse,
                        rmse_unit="N", n_points=int(use.sum()),
-                       success=bool(r1.success and r2.success),
-                       message=f"steady: {r1.message}; pre-sliding: {r2.message}",
+                       success=bool(r1.success and r2.success and (r3.success if dynamic else True)),
+                       message=f"steady: {r1.message}; pre-sliding: {r2.message}"
+                               + (f"; joint: {r3.message}" if dynamic else ""),
                        notes=tuple(notes), map_velocity_m_s=vc, map_friction_N_m=mean,
                        map_std_N_m=np.sqrt(np.clip(var, 0, None)),
                        steady_rmse_N=float(np.sqrt(np.mean(r1.residual ** 2))),
