@@ -58,7 +58,8 @@ def measure(phantom: int, seed: int) -> dict:
     out = dict(phantom=phantom, seed=seed, trial_scale=trial, between=between)
     for k in LEVELS:
         p, t = est[k], getattr(tp.friction, k)
-        sd = friction_interval_sd(p.value, p.stderr, between, k)
+        c = est["coulomb_N_m"]
+        sd = friction_interval_sd(p.value, p.stderr, between, k, coulomb=(c.value, c.stderr))
         out[k] = dict(truth=t, value=p.value, stderr=p.stderr, sd=sd, ratio=p.value / t,
                       ratio_to_trial=p.value / (t * trial), z=(p.value - t) / sd if sd else None,
                       z_noise_only=(p.value - t) / p.stderr if p.stderr else None)

@@ -46,6 +46,9 @@ def test_cutting_trials_scatter_widens_the_friction_errors():
     assert c["stderr"] == pytest.approx(friction_interval_sd(1.0, 0.005, between, "coulomb_N_m"))
     assert c["ci95"][0] < 1.0 - 1.9 * expect and c["ci95"][1] > 1.1        # covers the cutting trials' line
     assert "30 cutting trials" in c["note"] and "one friction trial" not in c["note"]
-    assert rows["static_N_m"]["stderr"] == pytest.approx(math.hypot(0.005 * 1.4, 0.08 * 1.4))
+    # the static level has no line of its own: it takes the Coulomb level's relative excess (one
+    # friction trial's draw is a common factor of all its levels; issue 11g)
+    excess_rel2 = 0.1**2 - 0.005**2 - 0.08**2 - 0.02**2
+    assert rows["static_N_m"]["stderr"] == pytest.approx(1.4 * math.sqrt(0.005**2 + 0.08**2 + excess_rel2))
     # parameters the cutting trials do not see keep the friction test's own error
     assert rows["stribeck_velocity_m_s"]["stderr"] == pytest.approx(0.005 * 0.002)

@@ -21,10 +21,21 @@ Method
    smoothed position and started in steady sliding, is fitted for
    ``sigma0, sigma1`` over short windows around every reversal, with the steady
    part held fixed.
-5. RMSE [N]: the whole record simulated with the identified model.
+5. Joint fit (``dynamic=True``, default): all parameters together against the
+   whole record, the bristle ODE integrated along it (compiled,
+   :mod:`._lugre_record`), started from stages 3 and 4. The steady map alone is
+   biased: near every reversal the bristle state lags the Stribeck curve (its
+   relaxation length ``g / sigma0`` is ~0.1 mm and the Stribeck range is crossed
+   within a few of them), and those samples are not steady; the steady map read the
+   static level 5-10 % low on the virtual rig (issue 11g).
+6. RMSE [N]: the whole record simulated with the identified model.
 
-Standard errors assume white force noise; the steady and pre-sliding stages are
-fitted separately, so correlations between the two groups are not available (NaN).
+Standard errors: the joint fit's covariance with Newey-West (Bartlett) weights over
+``hac_lag_s`` of residual autocorrelation, never below the white-noise errors (the
+encoder's jitter and quantisation enter through the bristle ODE, the sensor drifts).
+With ``dynamic=False`` the steady and pre-sliding stages are fitted separately,
+their white-noise errors are reported, and correlations between the two groups are
+not available (NaN).
 """
 
 from __future__ import annotations
@@ -172,7 +183,8 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
               offset_N: float | None = None, velocity_window_s: float = 0.1,
               exclude_m: float = 1.0e-3, presliding_pre_m: float = 0.5e-3,
               presliding_post_m: float = 1.5e-3, min_inserted_m: float = 5e-3,
-              n_bins: int = 40, max_points: int = 20000, dynamic: bool = True) -> FrictionFit:
+              n_bins: int = 40, max_points: int = 20000, dynamic: bool = True,
+              hac_lag_s: float = 1.0) -> FrictionFit:
     """Identify LuGre friction per unit inserted length from a friction test.
 
     Parameters
@@ -201,6 +213,11 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
         Refit all parameters together against the whole record with the bristle ODE
         (stage 3, default). ``False`` keeps the two separate stages' values, whose
         static level is biased low by the bristle lag near the reversals (issue 11g).
+    hac_lag_s : float
+        Correlation length [s] of the Newey-West standard errors of the joint fit (the
+        residuals carry the encoder's jitter and quantisation through the bristle ODE and
+        the sensor's drift; the white-noise errors of the static level were half its
+        scatter on the rig). ``0`` keeps the white-noise errors.
 
     Returns
     -------
@@ -333,6 +350,7 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
             return p["offset_N"].value + Lm * q[fit_mask] - ym
 
         r3 = lmfit.Minimizer(dyn_res, pars3).minimize(method="leastsq")
+        hac_note = _hac_covariance(r3, dyn_res, int(round(hac_lag_s / dt)))
         params = _estimates(r3, _STEADY + _PRESLIDING, offset_N is None)
         results = (r3,)
     else:
@@ -369,6 +387,8 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
         notes.append(f"values from the joint fit of the whole record with the bristle ODE "
                      f"({int(fit_mask.sum())} samples, RMSE {np.sqrt(np.mean(r3.residual ** 2)):.3g} N); "
                      f"the steady and pre-sliding stages give its start values")
+        if hac_note:
+            notes.append(hac_note)
     notes += [f"{p.name} is poorly identified ({p.note})" for p in params if not p.identifiable]
     return FrictionFit(model="LuGre (per unit inserted length)", parameters=tuple(params),
                        correlation_names=tuple(names), correlation=corr, rmse=rmse,
@@ -381,6 +401,63 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
                        steady_rmse_N=float(np.sqrt(np.mean(r1.residual ** 2))),
                        presliding_rmse_N=float(np.sqrt(np.mean(r2.residual ** 2))),
                        n_reversal_windows=W)
+
+
+def _hac_covariance(res: lmfit.minimizer.MinimizerResult, fun, lag: int) -> str:
+    """Replace ``res``'s covariance and standard errors by a Newey-West (Bartlett) sandwich.
+
+    The force residuals of a friction record are not white: the encoder's quantisation
+    and servo jitter enter the bristle ODE through the position, and the sensor drifts.
+    ``Cov = A^-1 Omega A^-1`` with ``A = J'J``, ``Omega = sum_|l|<=lag w_l sum_t s_t s_{t+l}'``,
+    ``s_t = J_t r_t``, ``w_l = 1 - |l| / (lag + 1)``; per parameter the larger of it and the
+    white-noise variance is kept (a correlation never makes a parameter better known).
+    Returns a note (the largest inflation of a standard error).
+    """
+    if res.covar is None or lag < 1:
+        return ""
+    names = list(res.var_names)
+    pv = res.params
+    r0 = fun(pv)
+    J = np.empty((r0.size, len(names)))
+    for j, n in enumerate(names):
+        q = pv.copy()
+        h = 1e-6 * max(abs(q[n].value), 1e-9)
+        q[n].set(value=q[n].value + h)
+        q.update_constraints()
+        J[:, j] = (fun(q) - r0) / h
+    S = J * r0[:, None]
+    n_s, p = S.shape
+    lag = min(lag, n_s - 1)
+    m = 1 << int(np.ceil(np.log2(2 * n_s)))
+    Fs = np.fft.rfft(S, m, axis=0)
+    w = 1.0 - np.arange(lag + 1) / (lag + 1.0)
+    omega = np.empty((p, p))
+    for a in range(p):
+        for b in range(a, p):
+            c = np.fft.irfft(Fs[:, a] * np.conj(Fs[:, b]), m)   # c[l] = sum_t S_{t+l,a} S_{t,b}
+            o = w[0] * c[0] + np.sum(w[1:] * (c[1:lag + 1] + c[m - lag:][::-1]))
+            omega[a, b] = omega[b, a] = o
+    Ainv = np.linalg.pinv(J.T @ J)
+    hac = Ainv @ omega @ Ainv
+    white = np.asarray(res.covar, dtype=float)
+    sd_w, sd_h = np.sqrt(np.clip(np.diag(white), 0, None)), np.sqrt(np.clip(np.diag(hac), 0, None))
+    scale = np.where(sd_w > 0, np.maximum(sd_h / np.where(sd_w > 0, sd_w, 1.0), 1.0), 1.0)
+    cov = white * np.outer(scale, scale)
+    # the sandwich's correlations, the white-noise fit's where it has none
+    corr_h = hac / np.outer(np.where(sd_h > 0, sd_h, 1.0), np.where(sd_h > 0, sd_h, 1.0))
+    ok = np.outer(sd_h > 0, sd_h > 0)
+    sd = np.sqrt(np.diag(cov))
+    cov = np.where(ok, corr_h * np.outer(sd, sd), cov)
+    res.covar = cov
+    for j, n in enumerate(names):
+        pv[n].stderr = float(sd[j])
+    for n, par in pv.items():
+        if par.expr and n == "static_N_m":
+            ia, ib = names.index("coulomb_N_m"), names.index("dstatic_N_m")
+            par.stderr = float(np.sqrt(max(cov[ia, ia] + cov[ib, ib] + 2 * cov[ia, ib], 0.0)))
+    k = int(np.argmax(scale))
+    return (f"standard errors from the residuals' autocorrelation over {lag} samples (Newey-West); "
+            f"largest inflation x{scale[k]:.2f} ({names[k]})")
 
 
 def _estimates(res: lmfit.minimizer.MinimizerResult, spec: tuple[tuple[str, str], ...],

@@ -75,7 +75,7 @@ def friction_between_trials(data: CuttingData, friction: LuGreParams | None = No
 
 
 def friction_interval_sd(value: float | None, stderr: float | None, between: dict[str, float] | None,
-                         key: str) -> float | None:
+                         key: str, *, coulomb: tuple[float, float | None] | None = None) -> float | None:
     """Standard deviation of a friction-test parameter against the phantom's mean friction.
 
     ``sqrt(se^2 + (rel_sd value)^2 + excess^2)``: the friction fit's noise standard
@@ -83,7 +83,10 @@ def friction_interval_sd(value: float | None, stderr: float | None, between: dic
     test is one trial), and, for ``coulomb_N_m`` / ``viscous_Ns_m2``, the part of
     the disagreement with the cutting trials' line ``d`` that the two
     standard errors do not explain, ``excess^2 = max(0, d^2 - se_a^2 - se_b^2)``
-    (a model-discrepancy term, as in a Birge-ratio combination). ``None``
+    (a model-discrepancy term, as in a Birge-ratio combination). ``static_N_m`` has
+    no line to check it against; with ``coulomb`` (the friction test's Coulomb value
+    and standard error) it takes the Coulomb level's relative excess: one friction
+    trial's draw is a common factor of all its levels (issue 11g). ``None``
     without a value.
     """
     if value is None:
@@ -96,4 +99,12 @@ def friction_interval_sd(value: float | None, stderr: float | None, between: dic
     if between and key in between and se_key in between:
         b, se_b = between[key], between[se_key]
         var += max(0.0, (value - b) ** 2 - se_a2 - se_b**2)
+    elif key == "static_N_m" and coulomb is not None and coulomb[0]:
+        fc = float(coulomb[0])
+        ex = friction_interval_sd(fc, coulomb[1], between, "coulomb_N_m")
+        base = friction_interval_sd(fc, coulomb[1], {k: v for k, v in (between or {}).items()
+                                                     if k not in ("coulomb_N_m", "coulomb_se_N_m")},
+                                    "coulomb_N_m")
+        excess2 = max(0.0, (ex or 0.0) ** 2 - (base or 0.0) ** 2)
+        var += excess2 * (value / fc) ** 2
     return math.sqrt(var) if var > 0 else None

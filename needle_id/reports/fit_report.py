@@ -75,7 +75,9 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
             if between and t.get("identifiable", True) and k in ("coulomb_N_m", "static_N_m", "viscous_Ns_m2"):
                 # the friction test's noise error, widened by the trial-to-trial scatter and the
                 # disagreement with the cutting trials' own friction (docs/identification.md)
-                sd = friction_interval_sd(v, se, between, k)
+                ct = tab.get("coulomb_N_m", {})
+                sd = friction_interval_sd(v, se, between, k,
+                                          coulomb=(fr.lugre.coulomb_N_m, ct.get("stderr")))
                 if sd is not None and (se is None or sd > se):
                     se, ci = sd, [v - 1.96 * sd, v + 1.96 * sd]
                     kept = [x for x in note.split("; ") if x and x != ONE_TRIAL_NOTE]
@@ -83,7 +85,7 @@ def parameter_records(outcomes: Mapping[str, Any]) -> list[dict]:
                                              f"friction scatter of the {int(between['n'])} cutting trials"])
             recs.append(dict(parameter=k, value=v, stderr=se, ci95=ci, unit=units.get(k, ""),
                              identifiable=t.get("identifiable", True), note=note,
-                             obtained="LuGre fit of the friction experiment (steady map + pre-sliding)"))
+                             obtained="LuGre fit of the friction experiment (whole record, bristle ODE)"))
     if cu:
         ffr = _res(outcomes, "final-fit")
         design = ((getattr(ffr, "extra", None) or {}).get("design") or {}) if ffr else {}
