@@ -208,10 +208,10 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
     n_bins : int
         Velocity bins of the friction-velocity map (plot only).
     max_points : int
-        The steady fit (stage 1, start values) uses at most this many (evenly strided) samples.
+        The steady fit (stage 3, start values) uses at most this many (evenly strided) samples.
     dynamic : bool
         Refit all parameters together against the whole record with the bristle ODE
-        (stage 3, default). ``False`` keeps the two separate stages' values, whose
+        (stage 5, default). ``False`` keeps the two separate stages' values, whose
         static level is biased low by the bristle lag near the reversals (issue 11g).
     hac_lag_s : float
         Correlation length [s] of the Newey-West standard errors of the joint fit (the
@@ -323,9 +323,9 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
     use = L >= min_inserted_m
 
     if dynamic:
-        # 3. all parameters together against the whole record, the bristle ODE integrated
+        # 5. all parameters together against the whole record, the bristle ODE integrated
         # along it: near every reversal the bristle state lags the Stribeck curve, which
-        # the steady map of stage 1 takes for steady friction (its static level reads low)
+        # the steady map of stage 3 takes for steady friction (its static level reads low)
         moved = np.abs(xs - xs[0]) >= exclude_m
         fit_mask = use & (np.maximum.accumulate(moved) if moved.any() else moved)
         s0_2 = r2.params["bristle_stiffness_N_m2"].value
