@@ -81,11 +81,12 @@ def test_bad_inputs(case):
 
 @pytest.mark.slow
 def test_uncertainty_covers_truth_in_most_seeds():
-    covered = {"coulomb_N_m": 0, "viscous_Ns_m2": 0}
+    covered = {"coulomb_N_m": 0, "viscous_Ns_m2": 0, "static_N_m": 0}
     for seed in range(10):
         fit = fit_lugre(*friction_test(100 + seed, fs=250.0, duration=125.0), carrier_mass_kg=MASS)
         covered["coulomb_N_m"] += fit["coulomb_N_m"].covers(1.5)
         covered["viscous_Ns_m2"] += fit["viscous_Ns_m2"].covers(30.0)
+        covered["static_N_m"] += fit["static_N_m"].covers(2.0)       # issue 11g: was biased low
     print(f"friction 2-sigma coverage over 10 seeds: {covered}")
     assert all(c >= 7 for c in covered.values()), covered
 
