@@ -57,6 +57,13 @@ def test_scale_within_the_upstream_uncertainty_is_not_an_effect():
     assert not _decide((_check(1.2, 0.05, own_sd=0.06),))["significant"]
 
 
+def test_unknown_own_uncertainty_is_not_taken_as_zero():
+    # 1.2 +- 0.05 upstream would be significant with an exact own value; an unknown own sd refuses instead
+    for own in (None, math.inf, math.nan):
+        d = _decide((_check(1.2, 0.05, own_sd=own),))
+        assert not d["significant"] and "no finite own uncertainty" in d["reason"]
+
+
 def test_unknown_upstream_uncertainty_keeps_the_rule_with_a_caveat():
     d = _decide((_check(1.07, None),))
     assert d["significant"] and d["upstream_p"] is None
@@ -77,6 +84,10 @@ def test_friction_level_uncertainty_limits():
     # only the common trial-to-trial factor: the relative sd of q(V) is that factor at every velocity
     lvl = FrictionLevel.from_stage(_table(se_c=0.0, se_v=0.0), between)
     assert lvl.rel_sd([0.005, 0.05]) == pytest.approx(0.03, rel=1e-12)
+    # a between-trial sd truncated to 0 (the slopes' noise explains the whole spread) is not a proven 0:
+    # the raw spread bounds it
+    lvl0 = FrictionLevel.from_stage(_table(se_c=0.0, se_v=0.0), dict(n=4.0, rel_sd=0.0, raw_rel_sd=0.02))
+    assert lvl0.rel_sd([0.005, 0.05]) == pytest.approx(0.02, rel=1e-12)
     # at V = 0 the level is F_C: the same sd as the fit report's Coulomb interval (friction_interval_sd),
     # with the excess of a disagreeing cutting-trial line included
     between_line = dict(between, coulomb_N_m=3.9, coulomb_se_N_m=0.06, viscous_Ns_m2=14.0, viscous_se_Ns_m2=1.5)

@@ -66,9 +66,15 @@ def test_chord_deviation_is_the_parabola_sag_and_ignores_rigid_rotation():
 
 def test_correlation_length_of_white_and_smooth_residuals():
     rng = np.random.default_rng(1)
-    assert correlation_length(rng.normal(size=2000)) == 1.0
-    smooth = np.convolve(rng.normal(size=2100), np.ones(50) / 50, "valid")
-    assert 15 < correlation_length(smooth) < 50
+    assert correlation_length(rng.normal(size=2000)) < 1.3
+    smooth = np.convolve(rng.normal(size=20050), np.ones(50) / 50, "valid")
+    assert 40 < correlation_length(smooth) < 65          # a 50-point moving average: tau_int = 50
+    e = rng.normal(size=20000)                            # AR(1), phi 0.9: tau_int = (1 + phi) / (1 - phi) = 19
+    ar = np.empty_like(e)
+    ar[0] = e[0]
+    for i in range(1, e.size):
+        ar[i] = 0.9 * ar[i - 1] + e[i]
+    assert 14 < correlation_length(ar) < 24              # the windowed estimate is biased low by a few %
 
 
 def test_bad_files_name_the_file(tmp_path):

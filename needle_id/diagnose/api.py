@@ -143,7 +143,8 @@ def diagnose(dataset: str | Path, fit: str | Path | None = None, effects: str | 
     if effects is not None and not eff and not msgs:
         raise ParameterError("no effect selected")
     fi = load_fit(dataset, fit_dir, pipeline)
-    attribute_kw.setdefault("upstream", fi.upstream)
+    if attribute_kw.get("upstream") is None:
+        attribute_kw["upstream"] = fi.upstream
     for e in eff:
         if e.upstream and e.upstream not in attribute_kw["upstream"]:
             msgs = list(msgs) + [f"the {e.upstream} stage's uncertainty is not known (one {e.upstream} trial and no "

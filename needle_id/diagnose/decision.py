@@ -77,11 +77,10 @@ class UpstreamCheck:
 
     @property
     def sd(self) -> float | None:
-        """Combined sd ``sqrt(own^2 + upstream^2)`` (``None`` without the upstream sd)."""
-        if self.upstream_sd is None:
+        """Combined sd ``sqrt(own^2 + upstream^2)`` (``None`` without either: an unknown own sd is not 0)."""
+        if self.upstream_sd is None or self.own_sd is None or not math.isfinite(self.own_sd):
             return None
-        own = self.own_sd if self.own_sd is not None and math.isfinite(self.own_sd) else 0.0
-        return math.hypot(own, self.upstream_sd)
+        return math.hypot(self.own_sd, self.upstream_sd)
 
     @property
     def p(self) -> float | None:
@@ -172,7 +171,11 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
         reasons.append(f"{', '.join(held)} at a bound")
     up_notes = []
     for u in upstream:
-        if u.p is None:
+        if u.upstream_sd is not None and (u.own_sd is None or not math.isfinite(u.own_sd)):
+            # a rescale whose own uncertainty is unknown cannot be told from the upstream stage's error
+            reasons.append(f"{u.parameter} = {u.value:.3g} has no finite own uncertainty to test against the "
+                           f"{u.stage} stage's")
+        elif u.p is None:
             up_notes.append(f"{c.name}: {u.parameter} is tested against the {u.stage} stage's value as if it were "
                             f"exact: {u.source}")
         elif u.p >= alpha:

@@ -97,6 +97,10 @@ class FrictionLevel:
         if mat is not None and "coulomb_N_m" in names and "viscous_Ns_m2" in names:
             r_ = mat[names.index("coulomb_N_m")][names.index("viscous_Ns_m2")]
             rho = float(r_) if r_ is not None and math.isfinite(r_) else 0.0
+        if between and one_trial and not float(between.get("rel_sd", 0.0)) > 0 and between.get("raw_rel_sd"):
+            # the slopes' own noise explained the whole between-trial spread (the estimate truncated to 0,
+            # easily so from a few trials): the scatter is not shown to be 0, and the raw spread bounds it
+            between = {**between, "rel_sd": float(between["raw_rel_sd"])}
         scatter = float(between.get("rel_sd", 0.0)) if between and one_trial else 0.0
         excess = []
         for k, v, se in zip(("coulomb_N_m", "viscous_Ns_m2"), vals, ses):

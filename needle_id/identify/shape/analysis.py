@@ -127,6 +127,16 @@ class ShapeCheck:
         for n, f in self.extensions.items():
             if n in f.at_bounds:
                 out.append(f"extension {n} at its search bound")
+        excess2 = self.base.rms_m ** 2 - self.camera_sigma_m ** 2
+        if excess2 > self.camera_sigma_m ** 2:
+            out.append(f"the model misses the shapes by {1e3 * math.sqrt(excess2):.3f} mm RMS beyond the camera "
+                       f"accuracy ({1e3 * self.camera_sigma_m:.3f} mm): the interval is set by the misfit")
+        if self.kc:
+            cvs = [kc_spread(self.kc, L)["cv"] for L in DEPTHS_MM if all(L in v for v in self.kc.values())]
+            if cvs:
+                out.append(f"one insertion hole only: the lab's FBG curvature varies by {100 * min(cvs):.0f}-"
+                           f"{100 * max(cvs):.0f} % (CV) across the {len(self.kc)} holes, so these values describe "
+                           "this hole, not the phantom")
         return tuple(out)
 
     def structure(self) -> dict:
@@ -224,7 +234,7 @@ def analyse_shapes(root: str | Path, settings: ShapeCheckSettings | None = None)
     ks_arr, sse_arr = np.asarray(st.ks_grid), np.asarray(prof)
     if sse_arr.min() < base.sse_m2:           # the grid found a better point: restart there
         base = fitter.fit(replace(base.params, K_s_N_m2=float(ks_arr[np.argmin(sse_arr)])))
-    interval = _interval(ks_arr, np.minimum(sse_arr, np.inf), base.delta_sse_95_m2)
+    interval = _interval(ks_arr, sse_arr, base.delta_sse_95_m2)
 
     ext = {n: fitter.fit(base.params, ("K_s_N_m2", "F_c_N", n), max_nfev=30) for n in st.extensions}
     cs10 = ShapeFitter(shapes, replace(model, damping_Cs_Ns_m2=10 * model.damping_Cs_Ns_m2), st.step_m)

@@ -7,22 +7,24 @@ the model deflection ``w(x)`` is sampled at the camera points' needle coordinate
 ``x = l - u`` (``u`` = distance from the tip along the needle; inextensible needle,
 tips aligned as the authors align camera and FBG), and its signed distance from the
 chord between the first visible point and the tip is taken.  The camera's sign is
-arbitrary: one sign for all four stops is chosen (the better of the two).
+arbitrary: one sign for all four stops is chosen (the better of the two); each
+curve's own sign is set by :mod:`.camera` from its largest deviation, which is
+unambiguous for the single-bend shapes of this experiment (an S-shaped curve could
+flip between stops unnoticed).
 
 Fit
 ---
 Least squares over all points of all stops in ``log K_s`` and ``log F_c`` (plus any
 extension switched on), with the model on a fixed insertion grid so the residual is
-a smooth function of the parameters.  The camera noise ``sigma`` is estimated from
-the data alone: the RMS of each curve about a local cubic (Savitzky-Golay, about
-8 mm window) times the small-window variance correction.  Intervals are profile
+a smooth function of the parameters.  The camera accuracy ``sigma`` is the
+out-of-plane RMS of the curves (:mod:`.analysis`; their point scatter about a local
+cubic is only ~0.5 um: the published curves are smooth fits).  Intervals are profile
 likelihood intervals with the residual variance and an **effective** number of
-independent points ``N_eff = N / tau`` (``tau`` = residual correlation length in
-points, from the lag where the residual autocorrelation first drops below
-``1/e``), i.e. a Delta SSE threshold of ``3.84 * SSE / N_eff`` (95 %).  An
-extension "beats the camera noise" when it lowers the joint residual RMS by more
-than ``sigma`` (in quadrature: ``rms_0^2 - rms_1^2 > sigma^2``) and its Delta SSE is
-significant at that ``N_eff``.
+independent points ``N_eff = N / tau`` (``tau``: the residuals' integrated
+autocorrelation time, :func:`correlation_length`), i.e. a Delta SSE threshold of
+``3.84 * SSE / N_eff`` (95 %).  An extension "beats the camera accuracy" when it
+lowers the joint residual RMS by more than ``sigma`` in quadrature
+(``rms_0^2 - rms_1^2 > sigma^2``).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from numpy.typing import NDArray
 from .camera import CameraShape
 from .model import ShapeModel, ShapeParams, stepped_shapes
 
-__all__ = ["chord_deviation", "camera_noise_m", "ShapeFit", "ShapeFitter", "correlation_length"]
+__all__ = ["chord_deviation", "ShapeFit", "ShapeFitter", "correlation_length"]
 
 
 def chord_deviation(x: NDArray, w: NDArray) -> NDArray:
@@ -47,22 +49,24 @@ def chord_deviation(x: NDArray, w: NDArray) -> NDArray:
     return -(x - x[0]) * d[1] + (w - w[0]) * d[0]
 
 
-def camera_noise_m(shape: CameraShape, window: int = 21) -> float:
-    """Point noise of a camera curve [m]: RMS about a local cubic, corrected for the fit's dof."""
-    from scipy.signal import savgol_filter
+def correlation_length(r: NDArray, c: float = 5.0) -> float:
+    """Integrated autocorrelation time of the residuals ``r`` in points (>= 1).
 
-    r = shape.w_m - savgol_filter(shape.w_m, window, 3)
-    return float(np.sqrt(np.mean(r ** 2) / (1.0 - 4.0 / window)))
-
-
-def correlation_length(r: NDArray) -> float:
-    """Lag (points) at which the autocorrelation of ``r`` first drops below 1/e (>= 1)."""
+    ``tau = 1 + 2 sum_{k=1}^{M} rho_k`` with Sokal's automatic window, the smallest
+    ``M >= c tau(M)``: the factor by which correlated residuals inflate the variance
+    of a mean (or of a least-squares estimate) over white ones, so ``N_eff = N / tau``
+    (AR(1): ``(1 + phi) / (1 - phi)``; a moving average over ``L`` points: about ``L``).
+    """
     r = np.asarray(r, float) - np.mean(r)
-    if not np.any(r):
+    if r.size < 2 or not np.any(r):
         return 1.0
     ac = np.correlate(r, r, "full")[r.size - 1:] / np.dot(r, r)
-    below = np.flatnonzero(ac < math.exp(-1.0))
-    return float(max(1, below[0] if below.size else r.size))
+    tau = 1.0
+    for m in range(1, r.size):
+        tau += 2.0 * ac[m]
+        if m >= c * tau:
+            break
+    return float(max(1.0, tau))
 
 
 @dataclass(frozen=True)
