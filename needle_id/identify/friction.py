@@ -350,7 +350,8 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
             return p["offset_N"].value + Lm * q[fit_mask] - ym
 
         r3 = lmfit.Minimizer(dyn_res, pars3).minimize(method="leastsq")
-        hac_note = _hac_covariance(r3, dyn_res, int(round(hac_lag_s / dt)))
+        runs = np.flatnonzero(np.diff(np.flatnonzero(fit_mask)) > 1) + 1   # where a contiguous run starts
+        hac_note = _hac_covariance(r3, dyn_res, int(round(hac_lag_s / dt)), runs)
         params = _estimates(r3, _STEADY + _PRESLIDING, offset_N is None)
         results = (r3,)
     else:
@@ -403,7 +404,8 @@ def fit_lugre(time_s: ArrayLike, position_m: ArrayLike, axial_force_N: ArrayLike
                        n_reversal_windows=W)
 
 
-def _hac_covariance(res: lmfit.minimizer.MinimizerResult, fun, lag: int) -> str:
+def _hac_covariance(res: lmfit.minimizer.MinimizerResult, fun, lag: int,
+                    breaks: np.ndarray | None = None) -> str:
     """Replace ``res``'s covariance and standard errors by a Newey-West (Bartlett) sandwich.
 
     The force residuals of a friction record are not white: the encoder's quantisation
@@ -411,7 +413,9 @@ def _hac_covariance(res: lmfit.minimizer.MinimizerResult, fun, lag: int) -> str:
     ``Cov = A^-1 Omega A^-1`` with ``A = J'J``, ``Omega = sum_|l|<=lag w_l sum_t s_t s_{t+l}'``,
     ``s_t = J_t r_t``, ``w_l = 1 - |l| / (lag + 1)``; per parameter the larger of it and the
     white-noise variance is kept (a correlation never makes a parameter better known).
-    Returns a note (the largest inflation of a standard error).
+    ``breaks``: indices of the residual vector where a new contiguous run of samples starts
+    (lags never pair samples across a gap). Returns a note (the largest inflation of a
+    standard error).
     """
     if res.covar is None or lag < 1:
         return ""
@@ -419,24 +423,33 @@ def _hac_covariance(res: lmfit.minimizer.MinimizerResult, fun, lag: int) -> str:
     pv = res.params
     r0 = fun(pv)
     J = np.empty((r0.size, len(names)))
+    white_sd = np.sqrt(np.clip(np.diag(np.asarray(res.covar, dtype=float)), 0, None))
     for j, n in enumerate(names):
         q = pv.copy()
-        h = 1e-6 * max(abs(q[n].value), 1e-9)
+        # relative step, floored at a fraction of the parameter's own error (a value near 0: the offset)
+        h = max(1e-6 * abs(q[n].value), 1e-3 * float(white_sd[j]), 1e-12)
         q[n].set(value=q[n].value + h)
         q.update_constraints()
         J[:, j] = (fun(q) - r0) / h
-    S = J * r0[:, None]
-    n_s, p = S.shape
-    lag = min(lag, n_s - 1)
-    m = 1 << int(np.ceil(np.log2(2 * n_s)))
-    Fs = np.fft.rfft(S, m, axis=0)
-    w = 1.0 - np.arange(lag + 1) / (lag + 1.0)
-    omega = np.empty((p, p))
-    for a in range(p):
-        for b in range(a, p):
-            c = np.fft.irfft(Fs[:, a] * np.conj(Fs[:, b]), m)   # c[l] = sum_t S_{t+l,a} S_{t,b}
-            o = w[0] * c[0] + np.sum(w[1:] * (c[1:lag + 1] + c[m - lag:][::-1]))
-            omega[a, b] = omega[b, a] = o
+    S_all = J * r0[:, None]
+    p = S_all.shape[1]
+    w_all = 1.0 - np.arange(lag + 1) / (lag + 1.0)
+    omega = np.zeros((p, p))
+    for S in np.split(S_all, np.asarray(breaks if breaks is not None else [], dtype=int)):
+        n_s = S.shape[0]
+        if n_s == 0:
+            continue
+        lg = min(lag, n_s - 1)
+        w = w_all[:lg + 1]
+        m = 1 << int(np.ceil(np.log2(2 * n_s)))
+        Fs = np.fft.rfft(S, m, axis=0)
+        for a in range(p):
+            for b in range(a, p):
+                c = np.fft.irfft(Fs[:, a] * np.conj(Fs[:, b]), m)   # c[l] = sum_t S_{t+l,a} S_{t,b}
+                o = w[0] * c[0] + (np.sum(w[1:] * (c[1:lg + 1] + c[m - lg:][::-1])) if lg else 0.0)
+                omega[a, b] += o
+                if b != a:
+                    omega[b, a] += o
     Ainv = np.linalg.pinv(J.T @ J)
     hac = Ainv @ omega @ Ainv
     white = np.asarray(res.covar, dtype=float)
@@ -452,7 +465,7 @@ def _hac_covariance(res: lmfit.minimizer.MinimizerResult, fun, lag: int) -> str:
     for j, n in enumerate(names):
         pv[n].stderr = float(sd[j])
     for n, par in pv.items():
-        if par.expr and n == "static_N_m":
+        if par.expr and n == "static_N_m" and {"coulomb_N_m", "dstatic_N_m"} <= set(names):
             ia, ib = names.index("coulomb_N_m"), names.index("dstatic_N_m")
             par.stderr = float(np.sqrt(max(cov[ia, ia] + cov[ib, ib] + 2 * cov[ia, ib], 0.0)))
     k = int(np.argmax(scale))
