@@ -10,13 +10,13 @@ Fisher combination (the decision test) at 5 % and 1 %, and the decision test's p
 for a candidate of 0.2 and 0.5 in the truth.  The binomial sd of a rate ``a`` over ``n``
 trials is ``sqrt(a (1 - a) / n)`` (0.11 % at 1 % over 8000).
 
-Each row also shows the held-out test with the *reference's prediction error* in its
-variance (``reference error``): ``needle_id.diagnose.replicate.heldout_test`` takes the
-reference's held-out prediction as exact given the calibration insertions, which makes it
-liberal the more repeat dof it has; here the exact linear Jacobian of the base fit carries
-the calibration repeats' deviations to the held-out prediction, ``D = 2 u.(e - delta) - u.u``
-(docs/diagnosis.md, section 3).  The diagnosis does not do this yet (it would need the
-reference refit's Jacobian on every condition).  About 1 minute for 3 counts x 8000 trials.
+The held-out test is run twice: as the diagnosis runs it, with the *reference's prediction
+error* in its variance (``needle_id.diagnose.replicate.heldout_test`` with the calibration
+blocks and the reference's Jacobian, here exact: the base fit's one regressor), and, for
+comparison, without (``reference exact``: the reference's held-out prediction taken as exact
+given the calibration insertions, liberal the more repeat dof it has; what the diagnosis did
+before, and still does where the Jacobian is not available).  docs/diagnosis.md, section 3.
+About 1 minute for 3 counts x 8000 trials.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from needle_id.diagnose.replicate import Block, combined_p, heldout_test, replic
 
 
 def trial(rng: np.random.Generator, effect: float = 0.0) -> tuple[float, float, float, float, float]:
-    """(calibration p, held-out p, decision p, held-out p with the reference error, its decision p)."""
+    """(calibration p, held-out p as exact reference, its decision p, held-out p with the reference error, its decision p)."""
     cal = model._dataset(rng, effect)
     held = model._dataset(rng, effect, model.N_HELD, first=model.N_COND)
     y = np.concatenate([r.mean(axis=0) for _, r in cal])
@@ -47,32 +47,16 @@ def trial(rng: np.random.Generator, effect: float = 0.0) -> tuple[float, float, 
     a1 = np.hstack([a0, np.tile(model.X ** 2, model.N_COND)[:, None]])
     b0, b1 = np.linalg.lstsq(a0, y, rcond=None)[0], np.linalg.lstsq(a1, y, rcond=None)[0]
     r0, r1 = (y - a0 @ b0).reshape(model.N_COND, -1), (y - a1 @ b1).reshape(model.N_COND, -1)
-    p_cal = replicate_test([[Block(1.0, r0[c], r0[c] - r1[c], rep - rep.mean(axis=0))]
-                            for c, (_, rep) in enumerate(cal)], 1).p
-    hb, g = [], 0.0
+    # the reference's (base) sensitivity to its one free parameter, the scale b0: its regressor x0 per condition
+    cb = [[Block(1.0, r0[c], r0[c] - r1[c], rep - rep.mean(axis=0), x0[:, None])] for c, (x0, rep) in enumerate(cal)]
+    p_cal = replicate_test(cb, 1).p
+    hb = []
     for x0, rep in held:
         p0, p1 = b0[0] * x0, b1[0] * x0 + b1[1] * model.X ** 2
-        hb.append([Block(1.0, rep.mean(axis=0) - p0, p1 - p0, rep - rep.mean(axis=0))])
-        g += float(x0 @ (p1 - p0))                       # d(sum_h u.p0_h) / d b0
-    ht = heldout_test(hb)
-    # the reference's held-out prediction error delta = x0_h db0, db0 = (a0'a0)^-1 a0' e_cal: its part of Var D,
-    # 4 Var(g db0), from the calibration repeats' deviations, beside the held-out repeats' own part
-    ata = float(a0[:, 0] @ a0[:, 0])
-    parts, dofs = [], []
-    for x0, rep in cal:
-        d = rep - rep.mean(axis=0)
-        proj = (g / ata) * (d @ x0)
-        parts.append(4.0 * float(proj @ proj) / (d.shape[0] * (d.shape[0] - 1)))
-        dofs.append(d.shape[0] - 1)
-    for (b,) in hb:
-        d = np.asarray(b.deviations)
-        proj = d @ np.asarray(b.u)
-        parts.append(4.0 * float(proj @ proj) / (d.shape[0] * (d.shape[0] - 1)))
-        dofs.append(d.shape[0] - 1)
-    var = sum(parts)
-    nu = var * var / sum(v * v / k for v, k in zip(parts, dofs) if v > 0)
-    p_ref = float(stats.t.sf(ht.gain / math.sqrt(var), nu))
-    return p_cal, ht.p, combined_p(p_cal, ht.p), p_ref, combined_p(p_cal, p_ref)
+        hb.append([Block(1.0, rep.mean(axis=0) - p0, p1 - p0, rep - rep.mean(axis=0), x0[:, None])])
+    ht, hr = heldout_test(hb), heldout_test(hb, cb)
+    assert hr.reference_variance is not None
+    return p_cal, ht.p, combined_p(p_cal, ht.p), hr.p, combined_p(p_cal, hr.p)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", default="3,4,5", help="comma-separated repeats per condition")
     ap.add_argument("--trials", type=int, default=8000, help="pure-noise trials per count")
     args = ap.parse_args(argv)
-    print("| repeats | calibration 5 % / 1 % | held out | decision | power 0.2 / 0.5 at 1 % "
-          "| held out, reference error | decision, reference error | its power 0.2 at 1 % |")
+    print("| repeats | calibration 5 % / 1 % | held out, reference exact | decision, reference exact "
+          "| its power 0.2 / 0.5 at 1 % | held out | decision | power 0.2 / 0.5 at 1 % |")
     print("|---|---|---|---|---|---|---|---|")
     for n_rep in (int(x) for x in args.repeats.split(",")):
         model.N_REP = n_rep
@@ -97,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"| {n_rep} | {rate(0, .05)} / {rate(0, .01)} | {rate(1, .05)} / {rate(1, .01)} | "
               f"{rate(2, .05)} / {rate(2, .01)} | {rate(2, .01, pw)} / {rate(2, .01, pe)} | "
-              f"{rate(3, .05)} / {rate(3, .01)} | {rate(4, .05)} / {rate(4, .01)} | {rate(4, .01, pw)} |", flush=True)
+              f"{rate(3, .05)} / {rate(3, .01)} | {rate(4, .05)} / {rate(4, .01)} | {rate(4, .01, pw)} / "
+              f"{rate(4, .01, pe)} |", flush=True)
     return 0
 
 

@@ -30,7 +30,7 @@ from .effects import Effect
 from .localise import rms
 from .decision import UpstreamCheck, compare
 from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
-from .model_adapter import ModelSpec, refit
+from .model_adapter import ModelSpec, prediction_jacobian, refit
 from .replicate import candidate_blocks, combined_p, heldout_test, replicate_test
 from .upstream import upstream_rel_sd
 
@@ -86,6 +86,10 @@ class CandidateResult:
     stream_residuals : dict
         (stream, condition) -> residuals of that stream (every condition; the depth stream after
         the calibration offset).
+    jacobian, stream_jacobian : dict
+        condition -> (n, p) and (stream, condition) -> (n, p): sensitivities of the predictions to the
+        fitted free parameters (:func:`~needle_id.diagnose.model_adapter.prediction_jacobian`); only for a
+        reference of the decision rule (the base, the best single), else empty.
     """
 
     name: str
@@ -111,6 +115,8 @@ class CandidateResult:
     stream_n: dict[str, int] = field(default_factory=dict)
     stream_rmse: dict[str, dict[str, float]] = field(default_factory=dict)
     stream_residuals: dict[tuple[str, str], np.ndarray] = field(default_factory=dict, repr=False)
+    jacobian: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    stream_jacobian: dict[tuple[str, str], np.ndarray] = field(default_factory=dict, repr=False)
 
 
 def _choices(effects: Sequence[Effect]) -> list[dict[str, float]]:
@@ -425,9 +431,23 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             if ns and joint.phi[s_] > 0:
                 hw[s_] = 1.0 / (ns * joint.phi[s_] ** 2)
 
+    def with_jacobian(ref: CandidateResult) -> CandidateResult:
+        # the reference's sensitivities on every condition, for the held-out test's reference-error part
+        # (docs/diagnosis.md, section 3): one simulation per free parameter and condition
+        try:
+            jd, js = prediction_jacobian(spec, [by_name[n] for n in ref.effects], ref.values, measurements, use,
+                                         depth_offset=True)
+        except Exception as exc:  # noqa: BLE001 -- a failed simulation: the test falls back, and says so
+            msgs.append(f"the held-out test against {ref.name!r} takes its prediction as exact (liberal): its "
+                        f"Jacobian failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})")
+            return ref
+        return replace(ref, jacobian=jd, stream_jacobian=js)
+
     def hold(c: CandidateResult, ref: CandidateResult) -> Any:
+        # the held-out blocks weighted as the score, the calibration ones as the reference refit (its likelihood)
         return heldout_test(candidate_blocks(c, ref, measurements, roles, use, n_eff, joint, role="validation",
-                                             weights=hw))
+                                             weights=hw),
+                            candidate_blocks(c, ref, measurements, roles, use, n_eff, joint))
 
     n_units = sum(m.n_repeats for m in measurements if m.condition.name in cal_names)
     cal_v = [m.condition.velocity_m_s for m in measurements if m.condition.name in cal_names]
@@ -454,6 +474,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         return combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None)
 
     tied: list[str] = []
+    base = with_jacobian(base)
 
     for c in singles:
         if c.status != "ok":
@@ -512,7 +533,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     pairs: list[CandidateResult] = []
     best_pair = None
     if sig:
-        b = sig[0]
+        b = with_jacobian(sig[0])
         others = [c for c in ranked if c.status == "ok" and c.name != b.name][:n_second]
         groups = [(by_name[b.name], by_name[o.name]) for o in others]
         # warm start from the best single's refit: its tissue fields and effect parameters (the second effect

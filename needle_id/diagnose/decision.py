@@ -9,8 +9,10 @@ measured against the repeat-to-repeat noise in the candidate's own direction
   (:func:`~needle_id.diagnose.replicate.replicate_test`);
 - *held out*: the one-sided test that the candidate's predictions of the held-out
   conditions are better than the reference's (:func:`~needle_id.diagnose.replicate.heldout_test`;
-  the prediction change is a function of the calibration insertions only, so this test is
-  independent of the first under the null).
+  the prediction change is a function of the calibration insertions only; its variance holds
+  the held-out repeats' noise and the reference's own prediction error, the calibration
+  repeats carried through the reference refit's Jacobian; without that Jacobian the reference
+  is taken as exact, the test is liberal and a caveat says so).
 
 Their p-values are combined by Fisher's method; the candidate explains when the combined
 ``p < alpha``, it closes at least ``min_gap_fraction`` of the held-out gap beyond the noise
@@ -185,6 +187,10 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
     elif not reasons and rt.p >= alpha:
         caveat = (f"{c.name}: accepted on the held-out evidence (p = {p_ho:.2g}); the calibration "
                   f"repeats alone do not back it (replicate test p = {rt.p:.2g})")
+    if not reasons and ht is not None and getattr(ht, "reference_variance", 0.0) is None:
+        note = (f"{c.name}: the held-out test takes {ref.name}'s prediction as exact (its Jacobian is not "
+                f"available): liberal (docs/diagnosis.md, section 3)")
+        caveat = f"{caveat}; {note}" if caveat else note
     if not reasons and up_notes:
         caveat = "; ".join([caveat, *up_notes] if caveat else up_notes)
     return dict(reference=ref.name, delta_aic=2 * dk - lr_rep, delta_bic=dk * math.log(n_bic) - lr_rep,
@@ -193,6 +199,7 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
                 replicate_t2=rt.t2 if rt else None, replicate_dof=rt.dof if rt else None,
                 replicate_p=rt.p if rt else None, heldout_t=ht.t if ht else None,
                 heldout_dof=ht.dof if ht else None, heldout_p=p_ho, p=p, caveat=caveat,
+                heldout_reference_variance=getattr(ht, "reference_variance", None) if ht else None,
                 heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
                 reason="; ".join(reasons) if reasons else "significant", gap_ref=gap_ref, gap=gap_c,
                 joint_gap_closed=joint_closed, closed_stream=where,

@@ -25,7 +25,7 @@ from ..model import SimulationSettings
 from ..params import NeedleParams, TemplateParams, TissueParams
 from .effects import Effect
 
-__all__ = ["ModelSpec", "ExtendedModel", "JointFit", "refit"]
+__all__ = ["ModelSpec", "ExtendedModel", "JointFit", "refit", "prediction_jacobian"]
 
 
 @dataclass(frozen=True)
@@ -304,3 +304,58 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
                     n_calls=model.n_calls, success=bool(res.success), message=str(res.message),
                     residuals_m=r, stream_rss=srss, stream_n=sn, depth_offset_m=offset), model
 
+
+
+def prediction_jacobian(spec: ModelSpec, effects: Sequence[Effect], values: Mapping[str, float],
+                        measurements: Sequence[DeflectionMeasurement], streams: Sequence[Any] = (),
+                        depth_offset: bool = False, step: float = 1e-3
+                        ) -> tuple[dict[str, NDArray], dict[tuple[str, str], NDArray]]:
+    """Sensitivities of a fitted model's predictions to its free parameters, by forward differences.
+
+    The parameters are those :func:`refit` fits: the free tissue fields (in log) and the
+    effects' continuous parameters (in units of their ``typical``; switches stay at ``values``),
+    plus, with ``depth_offset``, the depth stream's nuisance offset (a column of -1 on that stream:
+    the prediction is taken up to the offset).  The step is ``refit``'s (``step`` relative, at
+    least ``step`` absolute in these coordinates): one simulation per parameter and condition.
+
+    Returns
+    -------
+    (dict, dict)
+        condition name -> (n, p) of the deflection on ``depth_m``; (stream, condition name) -> (n, p)
+        of each stream on its grid.
+    """
+    model = ExtendedModel(spec, effects)
+    cont = [p for e in effects for p in e.parameters if not p.discrete]
+    nt = len(spec.free)
+    x0 = np.array([math.log(values[f]) for f in spec.free] + [values[p.name] / p.typical for p in cont], float)
+    ev0 = {p.name: values[p.name] for e in effects for p in e.parameters}
+
+    def unpack(x: NDArray) -> tuple[list[float], dict[str, float]]:
+        ev = dict(ev0)
+        ev.update({p.name: float(x[nt + i]) * p.typical for i, p in enumerate(cont)})
+        return [math.exp(v) for v in x[:nt]], ev
+
+    def predict_all(x: NDArray) -> tuple[dict[str, NDArray], dict[tuple[str, str], NDArray]]:
+        vals, ev = unpack(x)
+        d = {m.condition.name: model.predict(vals, ev, m.condition, m.depth_m) for m in measurements}
+        st = {(s.stream, s.condition.name): model.predict_stream(vals, ev, s.condition, s.stream, s.grid_m)
+              for s in streams}
+        return d, st
+
+    base_d, base_s = predict_all(x0)
+    cols_d: dict[str, list[NDArray]] = {k: [] for k in base_d}
+    cols_s: dict[tuple[str, str], list[NDArray]] = {k: [] for k in base_s}
+    for i in range(x0.size):
+        h = step * max(1.0, abs(x0[i]))
+        x = x0.copy()
+        x[i] += h
+        pd_, ps_ = predict_all(x)
+        for k in base_d:
+            cols_d[k].append((pd_[k] - base_d[k]) / h)
+        for k in base_s:
+            cols_s[k].append((ps_[k] - base_s[k]) / h)
+    extra = bool(depth_offset and any(k[0] == "depth_error_m" for k in base_s))
+    jd = {k: np.column_stack(v + ([np.zeros_like(base_d[k])] if extra else [])) for k, v in cols_d.items()}
+    js = {k: np.column_stack(v + ([(-1.0 if k[0] == "depth_error_m" else 0.0) * np.ones_like(base_s[k])]
+                                  if extra else [])) for k, v in cols_s.items()}
+    return jd, js

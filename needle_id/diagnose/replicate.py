@@ -50,12 +50,17 @@ class Block:
         Change of the prediction by the candidate, ``r0 - r1``, shape (n,).
     deviations : ndarray
         Every repeat minus the mean over repeats, shape (m, n), rows in the insertion order of the condition.
+    jacobian : ndarray or None
+        The reference's sensitivity of this prediction to its free parameters, shape (n, p) (the
+        same parameters, in the same order, in every block); None: not known.  Used by
+        :func:`heldout_test` for the reference's own prediction error.
     """
 
     weight: float
     r0: ArrayLike
     u: ArrayLike
     deviations: ArrayLike
+    jacobian: ArrayLike | None = None
 
 
 @dataclass(frozen=True)
@@ -117,13 +122,19 @@ def replicate_test(conditions: Sequence[Sequence[Block]], df: int) -> ReplicateT
 
 @dataclass(frozen=True)
 class HeldoutTest:
-    """Result of :func:`heldout_test`: held-out deviance gain ``D``, its repeat variance, ``t``, dof, p."""
+    """Result of :func:`heldout_test`: held-out deviance gain ``D``, its repeat variance, ``t``, dof, p.
+
+    ``reference_variance``: the part of ``variance`` from the reference's own prediction error
+    (the calibration repeats carried through the reference refit's Jacobian); None when the
+    Jacobian was not available and the test took the reference's prediction as exact (liberal).
+    """
 
     gain: float
     variance: float
     t: float
     dof: float
     p: float
+    reference_variance: float | None = None
 
 
 def _projections(blocks: Sequence[Block]) -> tuple[float, float, np.ndarray | None]:
@@ -144,23 +155,75 @@ def _projections(blocks: Sequence[Block]) -> tuple[float, float, np.ndarray | No
     return g, uu, proj
 
 
-def heldout_test(conditions: Sequence[Sequence[Block]]) -> HeldoutTest | None:
+def _reference_parts(conditions: Sequence[Sequence[Block]], calibration: Sequence[Sequence[Block]]
+                     ) -> tuple[list[float], list[int]] | None:
+    """Per calibration condition ``4 sum_i (g' A^-1 sum w J' d_i)^2 / (m (m - 1))`` and ``m - 1`` (None: no Jacobian)."""
+    blocks_h = [b for bl in conditions for b in bl]
+    blocks_c = [b for bl in calibration for b in bl]
+    if not blocks_h or not blocks_c or any(b.jacobian is None for b in blocks_h + blocks_c):
+        return None
+    jac = {id(b): np.atleast_2d(np.asarray(b.jacobian, float)) for b in blocks_h + blocks_c}
+    npar = {j.shape[1] for j in jac.values()}
+    if len(npar) != 1:
+        raise ParameterError(f"held-out test: the reference's Jacobians differ in their parameters {sorted(npar)}")
+    for b in blocks_h + blocks_c:
+        if jac[id(b)].shape[0] != np.asarray(b.u).size:
+            raise ParameterError(f"held-out test: Jacobian {jac[id(b)].shape} and change {np.shape(b.u)} differ "
+                                 f"in length")
+    # the reference refit's linearised response to its calibration noise: delta = A^-1 sum w J' e_cal, with
+    # A = sum w J'J over the calibration blocks; the held-out gain moves by -2 g'delta, g = sum w J_ho' u
+    a = sum(b.weight * jac[id(b)].T @ jac[id(b)] for b in blocks_c)
+    g = sum(b.weight * jac[id(b)].T @ np.asarray(b.u, float) for b in blocks_h)
+    # a flat direction of the reference (a parameter its data do not move) carries no noise: pseudo-inverse
+    v = np.linalg.pinv(a, rcond=1e-10) @ g
+    parts, dofs = [], []
+    for bl in calibration:
+        proj = None
+        for b in bl:
+            d = np.atleast_2d(np.asarray(b.deviations, float))
+            p_ = b.weight * (d @ (jac[id(b)] @ v))
+            if proj is not None and proj.shape != p_.shape:
+                return None
+            proj = p_ if proj is None else proj + p_
+        if proj is None or proj.size < 2:
+            continue
+        m = proj.size
+        parts.append(4.0 * float(proj @ proj) / (m * (m - 1)))
+        dofs.append(m - 1)
+    return parts, dofs
+
+
+def heldout_test(conditions: Sequence[Sequence[Block]],
+                 calibration: Sequence[Sequence[Block]] | None = None) -> HeldoutTest | None:
     """One-sided test that a candidate predicts the held-out conditions better than its reference.
 
-    The prediction change ``u = r0 - r1`` on a held-out condition is a function of the
-    calibration insertions only, so against the held-out insertions' noise it is a fixed
-    direction.  The held-out deviance gain ``D = sum w (|r0|^2 - |r1|^2) = sum w (2 r0.u - u.u)``
-    has, given ``u``, the noise ``2 sum w u.e`` (``e``: the noise of the held-out means); its
-    variance is estimated from the held-out repeats as in :func:`replicate_test`,
-    ``Var D = 4 sum_c sum_i (sum w u.d_i)^2 / (m_c (m_c - 1))``, with Satterthwaite's degrees of
-    freedom over the conditions.  Null hypothesis: the candidate does not predict better
-    (``E[D] <= 0``); ``t = D / sqrt(Var D)`` against Student's t.
+    The held-out deviance gain ``D = sum w (|r0|^2 - |r1|^2) = sum w (2 r0.u - u.u)`` (``u = r0 - r1``,
+    the candidate's change of the held-out prediction, a function of the calibration insertions
+    only) has two noises.  The held-out means' own, ``2 sum w u.e``: its variance is estimated
+    from the held-out repeats as in :func:`replicate_test`,
+    ``4 sum_c sum_i (sum w u.d_i)^2 / (m_c (m_c - 1))``.  And the reference's prediction error:
+    its held-out prediction carries the calibration noise through its own refit of its free
+    parameters (K_s, C_s; a pair's reference, the best single, its effect parameters too),
+    ``r0 = e - J_ho delta`` with ``delta = A^-1 sum_cal w J_cal' e_cal``, ``A = sum_cal w J_cal' J_cal``,
+    so ``D`` moves by ``-2 g' delta``, ``g = sum_ho w J_ho' u``, with the variance
+    ``4 g' Cov(delta) g``, ``Cov(delta)`` from the calibration repeats' deviations as in
+    :func:`replicate_test`: ``4 sum_c sum_i (g' A^-1 sum w J_c' d_i)^2 / (m_c (m_c - 1))``.  Without it
+    a candidate whose refit happens to correct the reference's calibration error "predicts better"
+    under the null: the test was liberal, the more the more repeat dof it has (2.3 / 3.0 / 3.4 %
+    at 1 % on the pure-noise model of tests/test_diagnose_replicate.py at 3 / 4 / 5 repeats;
+    docs/diagnosis.md, section 3).  Degrees of freedom: Satterthwaite's over all parts.  Null
+    hypothesis: the candidate does not predict better (``E[D] <= 0``); ``t = D / sqrt(Var D)``
+    against Student's t.
 
-    The test is conditional on the calibration insertions: it takes the reference's held-out
-    prediction as exact, though it carries the calibration noise, and a candidate whose refit
-    happens to correct that error does predict better.  So it is liberal, the more the more
-    repeat dof it has: 7.7 / 8.1 / 8.2 % at 5 % and 2.3 / 3.0 / 3.4 % at 1 % on the pure-noise
-    model of tests/test_diagnose_replicate.py at 3 / 4 / 5 repeats (docs/diagnosis.md, section 3).
+    Parameters
+    ----------
+    conditions : sequence of sequence of Block
+        Per held-out condition its streams, weighted as the held-out score.
+    calibration : sequence of sequence of Block, optional
+        Per calibration condition its streams, weighted as the reference refit (only the weights,
+        ``deviations`` and ``jacobian`` are used).  The reference-error part needs a ``jacobian`` in
+        every block of both; without (``calibration`` None, or a Jacobian missing) the reference's
+        held-out prediction is taken as exact, ``reference_variance`` is None and the test is liberal.
 
     Returns None when no held-out condition has two repeats or the variance is 0.
     """
@@ -175,13 +238,21 @@ def heldout_test(conditions: Sequence[Sequence[Block]]) -> HeldoutTest | None:
         gain += 2.0 * g - uu
         parts.append(4.0 * float(proj @ proj) / (m * (m - 1)))
         dofs.append(m - 1)
+    if not parts:
+        return None
+    ref = _reference_parts(conditions, calibration) if calibration is not None else None
+    ref_var = None
+    if ref is not None:
+        ref_var = float(sum(ref[0]))
+        parts, dofs = parts + ref[0], dofs + ref[1]
     var = float(sum(parts))
-    if not parts or not var > 0:
+    if not var > 0:
         return None
     nu = var * var / sum(v * v / d for v, d in zip(parts, dofs) if v > 0)
     t = gain / math.sqrt(var)
     p = float(stats.t.sf(t, nu))
-    return HeldoutTest(gain=gain, variance=var, t=t, dof=nu, p=p if math.isfinite(p) else 1.0)
+    return HeldoutTest(gain=gain, variance=var, t=t, dof=nu, p=p if math.isfinite(p) else 1.0,
+                       reference_variance=ref_var)
 
 
 def combined_p(*ps: float | None) -> float | None:
@@ -220,7 +291,8 @@ def candidate_blocks(c: Any, ref: Any, measurements: Sequence[Any], roles: Mappi
             w = weights.get("deflection", 0.0)
         else:
             w = n_eff / ref.n_points / joint.sigma["deflection"] ** 2 if joint is not None else 1.0
-        blocks = [Block(w, r0, r0 - (m.deflection_m - c.predictions[nm]), m.repeats_m - m.deflection_m)]
+        blocks = [Block(w, r0, r0 - (m.deflection_m - c.predictions[nm]), m.repeats_m - m.deflection_m,
+                        getattr(ref, "jacobian", {}).get(nm))]
         for x in streams:
             key = (x.stream, nm)
             if (x.condition.name != nm or joint is None or x.stream not in joint.neff
@@ -230,6 +302,7 @@ def candidate_blocks(c: Any, ref: Any, measurements: Sequence[Any], roles: Mappi
             r0s = ref.stream_residuals[key]
             ws = (weights[x.stream] if weights is not None
                   else joint.neff[x.stream] / ref.stream_n[x.stream] / joint.sigma[x.stream] ** 2)
-            blocks.append(Block(ws, r0s, r0s - c.stream_residuals[key], x.repeats - x.mean))
+            blocks.append(Block(ws, r0s, r0s - c.stream_residuals[key], x.repeats - x.mean,
+                                getattr(ref, "stream_jacobian", {}).get(key)))
         out.append(blocks)
     return out
