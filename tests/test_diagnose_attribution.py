@@ -99,6 +99,39 @@ def test_no_effect_reports_nothing_significant():
                       workers=1, n_second=1)
     assert d.attribution.best_single is None, d.to_pandas()
     assert "Not explained by the catalogue" in d.summary
+    # the held-out test carried the base's prediction error (its Jacobian on every condition) in its variance
+    for n in ("camera_scale", "clock_offset"):
+        assert d.attribution.stats[n]["heldout_reference_variance"] > 0, d.attribution.stats[n]
+
+
+def test_prediction_jacobian_matches_central_differences():
+    # the forward differences of the reference's predictions (K_s, C_s in log, an effect parameter in units of
+    # its typical value) against central differences at a 4x smaller step: the same sensitivities
+    from needle_id.diagnose.model_adapter import prediction_jacobian
+
+    spec, values, bounds, meas, roles = synth({}, seed=2)
+    eff = [CATALOGUE["clock_offset"]]
+    vals = {**values, "clock_offset_s": 0.004}
+    ms = [m for m in meas if m.condition.name in ("v10", "v05-rot30")]
+    jd, js = prediction_jacobian(spec, eff, vals, ms)
+    assert js == {}
+    model = ExtendedModel(spec, eff)
+    p_ = eff[0].parameters[0]
+    for m in ms:
+        j = jd[m.condition.name]
+        assert j.shape == (m.depth_m.size, 3)
+        for i in range(3):
+            h = 2.5e-4
+            col = []
+            for sgn in (1, -1):
+                v = dict(vals)
+                if i < 2:
+                    v[FREE[i]] = vals[FREE[i]] * np.exp(sgn * h)
+                else:
+                    v[p_.name] = vals[p_.name] + sgn * h * p_.typical
+                col.append(model.predict([v[f] for f in FREE], v, m.condition, m.depth_m))
+            c = (col[0] - col[1]) / (2 * h)
+            assert np.max(np.abs(j[:, i] - c)) < 0.05 * np.max(np.abs(c)) + 1e-9, (m.condition.name, i)
 
 
 def _boom(values, velocity, curve):
