@@ -39,7 +39,7 @@ from needle_id.diagnose.replicate import Block, combined_p, heldout_test, replic
 
 
 def trial(rng: np.random.Generator, effect: float = 0.0) -> tuple[float, float, float, float, float]:
-    """(calibration p, held-out p as exact reference, its decision p, held-out p with the reference error, its decision p)."""
+    """(calibration p, held-out p and decision p with the reference taken as exact, the same with its error)."""
     cal = model._dataset(rng, effect)
     held = model._dataset(rng, effect, model.N_HELD, first=model.N_COND)
     y = np.concatenate([r.mean(axis=0) for _, r in cal])

@@ -157,7 +157,9 @@ def _projections(blocks: Sequence[Block]) -> tuple[float, float, np.ndarray | No
 
 def _reference_parts(conditions: Sequence[Sequence[Block]], calibration: Sequence[Sequence[Block]]
                      ) -> tuple[list[float], list[int]] | None:
-    """Per calibration condition ``4 sum_i (g' A^-1 sum w J' d_i)^2 / (m (m - 1))`` and ``m - 1`` (None: no Jacobian)."""
+    """Per calibration condition ``4 sum_i (g' A^-1 sum w J' d_i)^2 / (m (m - 1))`` and ``m - 1``.
+
+    None when a block has no Jacobian."""
     blocks_h = [b for bl in conditions for b in bl]
     blocks_c = [b for bl in calibration for b in bl]
     if not blocks_h or not blocks_c or any(b.jacobian is None for b in blocks_h + blocks_c):
