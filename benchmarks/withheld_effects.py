@@ -210,8 +210,10 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                 best_pair=a.best_pair, gap_mm=1e3 * a.heldout_gap_m, floor_mm=1e3 * a.noise_floor_m,
                 closed_pct=max(closed.values()) if closed else None,
                 first_closed_pct=100 * a.stats[ranked[0]]["gap_closed"] if ranked else None,
-                stats={n: {k: a.stats[n].get(k) for k in ("p", "lr_p", "replicate_p", "heldout_p", "replicate_t2", "delta_bic", "gap_closed", "joint_gap_closed",
-                                                           "closed_stream", "stream_gaps", "reason", "apart_p", "upstream")}
+                stats={n: {k: a.stats[n].get(k) for k in ("p", "lr_p", "replicate_p", "heldout_p", "heldout_variance",
+                                                           "heldout_reference_variance", "replicate_t2", "delta_bic",
+                                                           "gap_closed", "joint_gap_closed", "closed_stream",
+                                                           "stream_gaps", "reason", "apart_p", "upstream")}
                        for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},
                 cost={c.name: (round(c.seconds, 1), c.n_calls) for c in (a.base, *a.singles, *a.pairs)},

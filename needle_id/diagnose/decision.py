@@ -199,6 +199,7 @@ def compare(c: CandidateResult, ref: CandidateResult, n_eff: float, floors: Mapp
                 replicate_t2=rt.t2 if rt else None, replicate_dof=rt.dof if rt else None,
                 replicate_p=rt.p if rt else None, heldout_t=ht.t if ht else None,
                 heldout_dof=ht.dof if ht else None, heldout_p=p_ho, p=p, caveat=caveat,
+                heldout_variance=ht.variance if ht else None,
                 heldout_reference_variance=getattr(ht, "reference_variance", None) if ht else None,
                 heldout_reduction_m=red, gap_closed=closed, significant=not reasons,
                 reason="; ".join(reasons) if reasons else "significant", gap_ref=gap_ref, gap=gap_c,
