@@ -35,7 +35,7 @@ def _decide(upstream: tuple[UpstreamCheck, ...]) -> dict:
     cand = _cand("insertion_friction", ("insertion_friction",), 1.1e-5, 200 * (1.1e-5) ** 2, 3)
     # both repeat-based tests strongly for the candidate: without the upstream check it explains the gap
     rep = lambda c, r, q: SimpleNamespace(p=1e-8, t2=60.0, dof=10.0)   # noqa: E731
-    hold = lambda c, r: SimpleNamespace(p=1e-6, t=8.0, dof=10.0)       # noqa: E731
+    hold = lambda c, r: SimpleNamespace(p=1e-6, t=8.0, dof=10.0, variance=1.0)       # noqa: E731
     return compare(cand, base, 20.0, FLOORS, 0.2, 0.01, (), None, rep, hold, 9, upstream)
 
 
