@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from ..errors import DatasetError
+from ._roots import resolve_root
 
 __all__ = ["DEFAULT_OUT", "DEFAULT_ROOT", "ROOT_ENV", "liver_root", "add_parsers"]
 
@@ -22,15 +22,7 @@ def liver_root(root: str | os.PathLike | None = None) -> Path:
 
     Independent of where needle-id is installed; a missing folder is a clear error.
     """
-    if root is not None:
-        path, how = Path(root), "given"
-    elif os.environ.get(ROOT_ENV):
-        path, how = Path(os.environ[ROOT_ENV]), f"from ${ROOT_ENV}"
-    else:
-        path, how = DEFAULT_ROOT, f"default; pass ROOT or set ${ROOT_ENV}"
-    if not path.is_dir():
-        raise DatasetError(f"no such folder ({how})", path=path)
-    return path
+    return resolve_root(root, ROOT_ENV, DEFAULT_ROOT)
 
 
 def _cmd_liver(args: argparse.Namespace) -> int:

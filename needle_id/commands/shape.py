@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from ..errors import DatasetError
+from ._roots import resolve_root
 
 __all__ = ["DEFAULT_OUT", "DEFAULT_ROOT", "ROOT_ENV", "shape_root", "add_parsers"]
 
@@ -19,15 +19,7 @@ DEFAULT_OUT = Path("reports/shape-check")
 
 def shape_root(root: str | os.PathLike | None = None) -> Path:
     """The AMIRo folder: ``root``, else ``$NEEDLE_ID_SHAPE_ROOT``, else :data:`DEFAULT_ROOT`."""
-    if root is not None:
-        path, how = Path(root), "given"
-    elif os.environ.get(ROOT_ENV):
-        path, how = Path(os.environ[ROOT_ENV]), f"from ${ROOT_ENV}"
-    else:
-        path, how = DEFAULT_ROOT, f"default; pass ROOT or set ${ROOT_ENV}"
-    if not path.is_dir():
-        raise DatasetError(f"no such folder ({how})", path=path)
-    return path
+    return resolve_root(root, ROOT_ENV, DEFAULT_ROOT)
 
 
 def _cmd_shape(args: argparse.Namespace) -> int:
