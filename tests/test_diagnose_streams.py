@@ -156,3 +156,40 @@ def test_sls_refit_leaves_its_flat_null_through_the_second_start():
         j2, _ = refit(spec, [e], cal, values, bounds, streams=cs, weights=w)
     assert j2.stream_rss["Mz_Nm"] < 0.7 * j0.stream_rss["Mz_Nm"]
     assert abs(j2.values["sls_tau_s"] - 1.0) < 0.3 and abs(j2.values["sls_ratio"] - 0.3) < 0.08, j2.values
+
+
+def test_a_refit_started_on_its_null_bound_also_starts_inside(monkeypatch):
+    """The trust-region-reflective method cannot leave a bound it starts on when the gradient
+    points out of the box there (strain stiffening at b = 0, its lower bound): the refit also
+    starts one typical step inside. Here the solver is made to stay wherever it starts on the
+    bound (the worst case), and the withheld stiffening is still found from the inside start."""
+    from needle_id.diagnose import model_adapter
+    from needle_id.diagnose.model_adapter import refit
+
+    real = model_adapter.least_squares
+    starts = []
+
+    def stuck_on_bounds(fun, x0, bounds, **kw):
+        x0 = np.asarray(x0, float)
+        starts.append(x0.copy())
+        lo = np.asarray(bounds[0], float)
+        if abs(x0[-1] - lo[-1]) < 1e-12:      # the effect parameter on its bound: the solver does not move it
+            def fun_k(z):
+                return fun(np.concatenate([z, x0[-1:]]))
+            r = real(fun_k, x0[:-1], bounds=(bounds[0][:-1], bounds[1][:-1]), **kw)
+            r.x = np.concatenate([r.x, x0[-1:]])
+            return r
+        return real(fun, x0, bounds=bounds, **kw)
+
+    monkeypatch.setattr(model_adapter, "least_squares", stuck_on_bounds)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        spec, values, bounds, meas, roles, _ = synth({"strain_stiffening": {"stiffening_1_m2": 3e5}}, seed=2)
+        cal = [m for m in meas if roles[m.condition.name] == "calibration"]
+        e = CATALOGUE["strain_stiffening"]
+        assert e.parameters[0].null == e.parameters[0].bounds[0] and e.parameters[0].second_start is None
+        fit, _ = refit(spec, [e], cal, values, bounds)
+    assert len(starts) >= 2 and starts[-1][-1] > 0.5          # a second start, inside the bound
+    # off the bound (this weak synthetic stiffening, 1 % of the deflection, is not pinned down: only that
+    # the refit can leave its null is checked; the harness's strain_stiffening case checks the recovery)
+    assert fit.values["stiffening_1_m2"] > 0, fit.values
