@@ -272,13 +272,15 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     # trust-region-reflective method when the gradient there points out of the box (Coleman-Li scaling
     # x - lb = 0), even where a joint move with K_s would lower the misfit: such a refit also starts one
     # typical step inside, and the better is kept (else "stays at the null" would be the start, not the data)
+    # (the solver keeps its iterates strictly feasible, so "still there" is within 1e-6 of a typical step)
     on_bound = [i for i, p in enumerate(cont) if p in cold and p.second_start is None
-                and (abs(res.x[nt + i] - lo[nt + i]) < 1e-12 or abs(res.x[nt + i] - hi[nt + i]) < 1e-12)]
+                and any(abs(x0[nt + i] - b[nt + i]) < 1e-12 and abs(res.x[nt + i] - b[nt + i]) < 1e-6
+                        for b in (lo, hi))]
     if on_bound:
         x2 = np.array(res.x, float)
         for i in on_bound:
             j = nt + i
-            x2[j] = x2[j] + 1.0 if x2[j] - lo[j] < 1e-12 else x2[j] - 1.0
+            x2[j] = lo[j] + 1.0 if abs(x0[j] - lo[j]) < 1e-12 else hi[j] - 1.0
         res2 = solve(np.clip(x2, lo, hi))
         if res2.cost < res.cost:
             res = res2
