@@ -154,8 +154,12 @@ def test_sls_refit_leaves_its_flat_null_through_the_second_start():
         null_only = dc.replace(e, parameters=tuple(dc.replace(p, second_start=None) for p in e.parameters))
         j0, _ = refit(spec, [null_only], cal, values, bounds, streams=cs, weights=w)
         j2, _ = refit(spec, [e], cal, values, bounds, streams=cs, weights=w)
-    assert j2.stream_rss["Mz_Nm"] < 0.7 * j0.stream_rss["Mz_Nm"]
-    assert abs(j2.values["sls_tau_s"] - 1.0) < 0.3 and abs(j2.values["sls_ratio"] - 0.3) < 0.08, j2.values
+    # both leave the null: the second start, or (without one) the restart one typical step inside the bounds
+    # both parameters start on (sixth session); the null alone fits the torque far worse
+    j00, _ = refit(spec, [null_only], cal, values, bounds, streams=cs, weights=w, max_nfev=1)
+    for j in (j0, j2):
+        assert j.stream_rss["Mz_Nm"] < 0.7 * j00.stream_rss["Mz_Nm"]
+        assert abs(j.values["sls_tau_s"] - 1.0) < 0.3 and abs(j.values["sls_ratio"] - 0.3) < 0.08, j.values
 
 
 def test_a_refit_started_on_its_null_bound_also_starts_inside(monkeypatch):
