@@ -164,6 +164,15 @@ class JointFit:
     depth_offset_m: float = 0.0
 
 
+def _unpack(x: NDArray, nt: int, cont: Sequence[Any], fixed: Mapping[str, float]
+            ) -> tuple[list[float], dict[str, float]]:
+    """The refit coordinates ``x`` (log tissue fields, effect parameters in ``typical`` units) as
+    (tissue values, effect values over ``fixed``)."""
+    ev = dict(fixed)
+    ev.update({p.name: float(x[nt + i]) * p.typical for i, p in enumerate(cont)})
+    return [math.exp(v) for v in x[:nt]], ev
+
+
 def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[DeflectionMeasurement],
           start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
           fixed: Mapping[str, float] | None = None, max_nfev: int = 60, streams: Sequence[Any] = (),
@@ -218,9 +227,7 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     x0 = np.clip(x0, lo, hi)
 
     def unpack(x: NDArray) -> tuple[list[float], dict[str, float]]:
-        ev = dict(fixed)
-        ev.update({p.name: float(x[nt + i]) * p.typical for i, p in enumerate(cont)})
-        return [math.exp(v) for v in x[:nt]], ev
+        return _unpack(x, nt, cont, fixed)
 
     weights = dict(weights or {})
     n_defl = int(sum(m.depth_m.size for m in calibration))
@@ -321,7 +328,6 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
                     residuals_m=r, stream_rss=srss, stream_n=sn, depth_offset_m=offset), model
 
 
-
 def prediction_jacobian(spec: ModelSpec, effects: Sequence[Effect], values: Mapping[str, float],
                         measurements: Sequence[DeflectionMeasurement], streams: Sequence[Any] = (),
                         depth_offset: bool = False, step: float = 1e-3
@@ -347,9 +353,7 @@ def prediction_jacobian(spec: ModelSpec, effects: Sequence[Effect], values: Mapp
     ev0 = {p.name: values[p.name] for e in effects for p in e.parameters}
 
     def unpack(x: NDArray) -> tuple[list[float], dict[str, float]]:
-        ev = dict(ev0)
-        ev.update({p.name: float(x[nt + i]) * p.typical for i, p in enumerate(cont)})
-        return [math.exp(v) for v in x[:nt]], ev
+        return _unpack(x, nt, cont, ev0)
 
     def predict_all(x: NDArray) -> tuple[dict[str, NDArray], dict[tuple[str, str], NDArray]]:
         vals, ev = unpack(x)
