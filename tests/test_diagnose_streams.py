@@ -181,7 +181,9 @@ def test_a_refit_started_on_its_null_bound_also_starts_inside(monkeypatch):
             def fun_k(z):
                 return fun(np.concatenate([z, x0[-1:]]))
             r = real(fun_k, x0[:-1], bounds=(bounds[0][:-1], bounds[1][:-1]), **kw)
-            r.x = np.concatenate([r.x, x0[-1:] + 1e-10])     # strictly feasible, as the real solver keeps it
+            # strictly feasible and creeping off the bound, as the real solver does (5e-5 of a typical step
+            # in the harness's strain-stiffening case)
+            r.x = np.concatenate([r.x, x0[-1:] + 5e-5])
             return r
         return real(fun, x0, bounds=bounds, **kw)
 

@@ -279,9 +279,11 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     # trust-region-reflective method when the gradient there points out of the box (Coleman-Li scaling
     # x - lb = 0), even where a joint move with K_s would lower the misfit: such a refit also starts one
     # typical step inside, and the better is kept (else "stays at the null" would be the start, not the data)
-    # (the solver keeps its iterates strictly feasible, so "still there" is within 1e-6 of a typical step)
+    # "still there" is closer to the bound than half that typical step: the solver keeps its iterates strictly
+    # feasible and may creep off a bound it cannot really leave (the harness's strain stiffening ended at
+    # 5e-5 of a typical step with the joint optimum at 38 typical steps; the first test, 1e-6, missed it)
     on_bound = [i for i, p in enumerate(cont) if p in cold and p.second_start is None
-                and any(abs(x0[nt + i] - b[nt + i]) < 1e-12 and abs(res.x[nt + i] - b[nt + i]) < 1e-6
+                and any(abs(x0[nt + i] - b[nt + i]) < 1e-12 and abs(res.x[nt + i] - b[nt + i]) < 0.5
                         for b in (lo, hi))]
     if on_bound:
         x2 = np.array(res.x, float)
