@@ -468,7 +468,9 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         return tuple(out)
 
     def _apart_p(x: CandidateResult, y: CandidateResult) -> float | None:
-        # one-sided: x fits (calibration, deviance of the likelihood's weights) and predicts (held out) better than y
+        # one-sided: x fits (calibration, deviance of the likelihood's weights) and predicts (held out) better than
+        # y; y comes with its Jacobian, so the held-out half counts y's own prediction error (the calibration half
+        # still takes y's in-sample fit as exact)
         ct = heldout_test(candidate_blocks(x, y, measurements, roles, use, n_eff, joint))
         ht = hold(x, y)
         return combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None)
@@ -518,7 +520,9 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         for c in near:
             if c is chosen:
                 continue
-            pa = _apart_p(chosen, c)
+            # the other's held-out prediction carries its calibration noise too (its Jacobian: the held-out
+            # half of the apart test is then the same honest test as the decision rule's, not liberal)
+            pa = _apart_p(chosen, with_jacobian(c))
             stats_[c.name]["apart_from"] = chosen.name
             stats_[c.name]["apart_p"] = pa
             if pa is None or pa >= alpha:
