@@ -199,3 +199,34 @@ def test_a_refit_started_on_its_null_bound_also_starts_inside(monkeypatch):
     # off the bound (this weak synthetic stiffening, 1 % of the deflection, is not pinned down: only that
     # the refit can leave its null is checked; the harness's strain_stiffening case checks the recovery)
     assert fit.values["stiffening_1_m2"] > 0, fit.values
+
+
+def test_at_bounds_is_measured_in_the_parameters_typical_step_too(monkeypatch):
+    """A parameter is "at a bound" within 1 % of its range *and* of its typical step: strain
+    stiffening (range 0-1e6 /m^2, typical 1e4) ending at 7.5e3 is an effect, not its null (1 % of
+    the range alone, 1e4, flagged it, as a 0.75 s SLS relaxation time was flagged in its 0-100 s
+    range); at 50 /m^2 it is at the bound."""
+    from needle_id.diagnose import model_adapter
+    from needle_id.diagnose.model_adapter import refit
+
+    real = model_adapter.least_squares
+    e = CATALOGUE["strain_stiffening"]
+    typ = e.parameters[0].typical
+    flagged = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        spec, values, bounds, meas, roles, _ = synth({}, seed=4)
+        cal = [m for m in meas if roles[m.condition.name] == "calibration"][:2]
+        for b in (7.5e3, 50.0):
+            def ends_at(fun, x0, bounds, b=b, **kw):
+                r = real(fun, x0, bounds=bounds, **{**kw, "max_nfev": 1})
+                r.x = np.concatenate([np.asarray(x0, float)[:-1], [b / typ]])
+                r.fun = fun(r.x)
+                r.cost = 0.5 * float(r.fun @ r.fun)
+                return r
+
+            monkeypatch.setattr(model_adapter, "least_squares", ends_at)
+            fit, _ = refit(spec, [e], cal, values, bounds)
+            assert fit.values["stiffening_1_m2"] == pytest.approx(b)
+            flagged[b] = "stiffening_1_m2" in fit.at_bounds
+    assert flagged == {7.5e3: False, 50.0: True}
