@@ -42,6 +42,8 @@ FRAME_STEP_M = 6e-4
 DEPTH_MM = 100.0
 FIT_MODES = 8
 FIT_STEP_M = 4e-4   # fixed step of the fitted model: final tip 0.6 um off the 0.2 mm step's (noise 30 um)
+# robot depths of the base-force streams: the grid of generate() (written out there: its source keys the data cache)
+FORCE_WINDOW_M = (3e-3, 1e-3 * DEPTH_MM - 3e-3)
 DATA_CONSTANTS = (TRACKING_NOISE_M, FRAME_STEP_M, DEPTH_MM)      # part of the data stage's cache key
 # repeats of every condition (the first 3 insertions of a condition are the same at any count: seeded by their
 # index).  4, was 3: with 3 the replicate test's Welch-Satterthwaite dof were ~3-5 (of 12) in a smooth candidate's
@@ -204,7 +206,7 @@ def upstream_stages(truth: Truth, seed: int, mode: str, workdir: Path, cache: St
         return dataclasses.replace(t, K_I0_Pa_sqrt_m=DEMO["K_I0_Pa_sqrt_m"]), {}
     from needle_id.data import open_dataset
     from needle_id.data.rig import synthesize_from_truth
-    from needle_id.diagnose.upstream import FrictionLevel
+    from needle_id.diagnose.upstream import CuttingLevel, FrictionLevel, model_axial_at_rest_N
     from needle_id.identify.runners import relaxation_long_time_modulus, run_cutting, run_friction, run_relaxation
     from needle_id.identify.trial_friction import friction_between_trials
 
@@ -224,6 +226,11 @@ def upstream_stages(truth: Truth, seed: int, mode: str, workdir: Path, cache: St
                                  youngs_modulus_Pa=float(e_lt) if e_lt else base.youngs_modulus_Pa,
                                  friction=fr.lugre_params())
     lvl = FrictionLevel.from_stage(fr.to_dict(), friction_between_trials(cut.data, fr.lugre_params()))
+    if lvl is not None:
+        # the cutting law's error, which k absorbs in Fx: the refit's Fx window is generate()'s force grid
+        cl = CuttingLevel.from_stage(dict(best_fit=bf, covariance_internal=cut.covariance_internal,
+                                          vmax_m_s=cut.vmax_m_s), model_axial_at_rest_N(tissue, truth.needle_params()))
+        lvl = lvl.with_cutting(cl, FORCE_WINDOW_M)
     return tissue, ({"friction": lvl} if lvl is not None else {})
 
 

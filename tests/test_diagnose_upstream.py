@@ -7,7 +7,9 @@ combined uncertainty is (docs/diagnosis.md, section 3, "Decision rule").  No sim
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -16,10 +18,18 @@ import pytest
 from needle_id.diagnose import CATALOGUE, Effect, EffectParameter
 from needle_id.diagnose.attribution import CandidateResult
 from needle_id.diagnose.decision import UpstreamCheck, compare
+from needle_id.diagnose.fitdir import fx_window as upstream_fx_window
 from needle_id.diagnose.fitdir import upstream_uncertainty
-from needle_id.diagnose.upstream import FrictionLevel, upstream_rel_sd
+from needle_id.diagnose.model_adapter import ExtendedModel, ModelSpec
+from needle_id.diagnose.upstream import (CuttingLevel, FrictionLevel, excess_covariance, model_axial_at_rest_N,
+                                         upstream_rel_sd)
 from needle_id.errors import ParameterError
+from needle_id.identify.cutting import axial_cutting_force_N
+from needle_id.identify.chain import vl_from_u
+from needle_id.identify.problem import InsertionCondition
 from needle_id.identify.trial_friction import ONE_TRIAL_NOTE, friction_interval_sd
+from needle_id.model import SimulationSettings
+from needle_id.params import needle_preset, tissue_preset
 
 FLOORS = {"h1": (1e-5, 50), "h2": (1e-5, 50)}
 
@@ -101,9 +111,12 @@ def test_friction_level_uncertainty_limits():
     var = 0.006**2 + v**2 * 0.8**2 + 2 * v * (-0.5) * 0.006 * 0.8
     assert lvl.rel_sd(v) == pytest.approx(math.sqrt(var) / (3.5 + 15.0 * v), rel=1e-9)
     assert lvl.scatter_rel_sd == 0.0 and lvl.excess_sd == (0.0, 0.0)
-    # RMS over the velocities
-    assert lvl.rel_sd([0.01, 0.03]) == pytest.approx(math.sqrt(np.mean([lvl.rel_sd(0.01) ** 2,
-                                                                        lvl.rel_sd(0.03) ** 2])), rel=1e-12)
+    # over several velocities: the sd of the least-squares scale of q (weights q^2), not above their RMS
+    q = np.array([3.5 + 15.0 * 0.01, 3.5 + 15.0 * 0.03])
+    a = q / (q @ q)
+    g = np.array([[1.0, 0.01], [1.0, 0.03]])
+    assert lvl.rel_sd([0.01, 0.03]) == pytest.approx(math.sqrt(a @ g @ lvl.level_cov() @ g.T @ a), rel=1e-12)
+    assert lvl.rel_sd([0.01, 0.03]) <= math.sqrt(np.mean([lvl.rel_sd(0.01) ** 2, lvl.rel_sd(0.03) ** 2]))
 
 
 def test_fit_folder_stages_give_the_friction_uncertainty():
@@ -113,6 +126,30 @@ def test_fit_folder_stages_give_the_friction_uncertainty():
     assert isinstance(up["friction"], FrictionLevel)
     sd, src = upstream_rel_sd(up, "friction", [0.01, 0.02])
     assert 0.03 < sd < 0.04 and "cutting trials" in src
+    assert "cutting law's uncertainty" in src and "not known" in src
+    # with the base model and the Fx window the cutting stage's law and covariance come along
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        needle = needle_preset("brachytherapy-18G")
+    t = tissue_preset("gelatin")
+    spec = ModelSpec(needle, t, ("stiffness_Ks_N_m2",), SimulationSettings())
+    cut = dict(best_fit=dict(K_I0_Pa_sqrt_m=t.K_I0_Pa_sqrt_m, limiting_crack_speed_m_s=t.limiting_crack_speed_m_s,
+                             crack_exponent_m=t.crack_exponent_m),
+               covariance_internal=np.diag([(0.01 * t.K_I0_Pa_sqrt_m) ** 2, 0.04, 0.01]).tolist(), vmax_m_s=0.05,
+               friction_between_trials=dict(n=21.0, rel_sd=0.03))
+    window = upstream_fx_window([0.1, 0.1, 0.12])              # the median depth, 3 mm from either end
+    assert window == (3e-3, pytest.approx(0.097))
+    up2 = upstream_uncertainty(dict(stages, cutting=cut), spec, window)["friction"]
+    assert up2.cutting is not None and up2.cutting.axial_N_at_rest == pytest.approx(
+        model_axial_at_rest_N(t, needle)) and up2.fx_window_m == window
+    sd2, src2 = upstream_rel_sd({"friction": up2}, "friction", [0.01, 0.02])
+    assert sd2 > sd and sd2 == pytest.approx(math.hypot(up2.friction_sd([0.01, 0.02]), up2.cutting_sd([0.01, 0.02])))
+    assert "cutting law's standard error" in src2 and "3-97 mm" in src2
+    # no covariance (a fallback cutting fit) or no window: left out, and said so
+    nocov = upstream_uncertainty(dict(stages, cutting=dict(cut, covariance_internal=None)), spec, window)
+    assert nocov["friction"].cutting is None and "not known" in nocov["friction"].source
+    assert upstream_uncertainty(dict(stages, cutting=cut), spec, None)["friction"].cutting is None
+    assert upstream_fx_window([]) is None
     assert upstream_uncertainty({"friction": stages["friction"], "cutting": None}) == {}
     assert upstream_uncertainty({}) == {}
     assert upstream_rel_sd({}, "friction", [0.01]) == (None, "the friction stage's uncertainty is not known")
@@ -124,3 +161,179 @@ def test_insertion_friction_declares_its_upstream_stage():
     two = (EffectParameter("a", "1", (0.0, 2.0), 1.0, "a"), EffectParameter("b", "1", (0.0, 2.0), 1.0, "b"))
     with pytest.raises(ParameterError, match="exactly one continuous parameter"):
         Effect("x", "test", "two scales", two, "docs", upstream="friction")
+
+
+# ---- the excess as one covariance; the projection onto k; the cutting law's part ---------------------------
+
+LINE = dict(n=21.0, rel_sd=0.03, coulomb_N_m=3.9, coulomb_se_N_m=0.06, viscous_Ns_m2=14.0, viscous_se_Ns_m2=1.5,
+            line_corr=-0.9)
+
+
+def _old_rel_sd(lvl: FrictionLevel, v: float) -> float:
+    """The independent-excess formula of the last session, at one velocity."""
+    (c00, c01), (_, c11) = lvl.noise_cov
+    q = lvl.coulomb_N_m + lvl.viscous_Ns_m2 * v
+    ex_c, ex_v = lvl.excess_sd
+    var = c00 + 2 * v * c01 + v**2 * c11 + (lvl.scatter_rel_sd * q) ** 2 + ex_c**2 + (v * ex_v) ** 2
+    return math.sqrt(var) / q
+
+
+def test_excess_covariance_is_positive_semidefinite():
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        d = rng.normal(0, 1, 2) * rng.choice([0.01, 1.0, 100.0], 2)
+        ex = np.abs(d) * rng.uniform(0, 1, 2)                    # an excess never exceeds its disagreement
+        noise = ((0.0, float(rng.normal(0, 1) * abs(d[0] * d[1]))), (0.0, 0.0))
+        c = np.array(excess_covariance(tuple(d), noise, tuple(ex)))
+        assert np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() >= -1e-12 * max(1.0, c.max())
+        assert np.allclose(np.diag(c), ex**2)                    # the diagonal is the per-level excess
+    # one excess zero: nothing to correlate
+    assert excess_covariance((1.0, 2.0), ((0, 0.0), (0, 0)), (0.5, 0.0)) == ((0.25, 0.0), (0.0, 0.0))
+    # the moment estimate d_C d_v - noise_Cv over ex_C ex_v, inside [-1, 1]: kept
+    c = excess_covariance((1.0, -1.0), ((0, -0.5), (0, 0)), (0.8, 0.9))
+    assert c[0][1] == pytest.approx(-0.5) and c[0][1] / (0.8 * 0.9) == pytest.approx(-0.5 / 0.72)
+
+
+def test_uncorrelated_excess_reduces_to_the_independent_result():
+    lvl = FrictionLevel.from_stage(_table(), LINE)
+    assert lvl.excess_sd[0] > 0.3 and lvl.excess_sd[1] == 0.0    # viscous: inside the errors, no excess
+    # make the viscous disagreement large too, with d_C d_v equal to the off-diagonal noise: correlation 0
+    se_c, se_v, rho = 0.006, 0.8, -0.5
+    noise_cv = rho * se_c * se_v + 0.03**2 * 3.5 * 15.0 + LINE["line_corr"] * LINE["coulomb_se_N_m"] * LINE[
+        "viscous_se_Ns_m2"]
+    d_c = 3.5 - LINE["coulomb_N_m"]
+    line0 = dict(LINE, viscous_Ns_m2=15.0 - noise_cv / d_c)
+    assert abs(15.0 - line0["viscous_Ns_m2"]) < 1.0               # a real, but small, viscous disagreement
+    line0 = dict(line0, viscous_Ns_m2=15.0 - 5.0)               # d_v = 5 with d_C d_v != noise: correlated
+    lvl_c = FrictionLevel.from_stage(_table(), line0)
+    assert lvl_c.excess_sd[1] > 4.0 and lvl_c.excess_cov[0][1] != 0.0
+    # zero the correlation in that same level: every velocity gives the old independent formula back
+    lvl_0 = dataclasses.replace(lvl_c, excess_cov=((lvl_c.excess_cov[0][0], 0.0), (0.0, lvl_c.excess_cov[1][1])))
+    for v in (0.0, 0.005, 0.02, 0.05):
+        assert lvl_0.rel_sd(v) == pytest.approx(_old_rel_sd(lvl_0, v), rel=1e-12)
+    # and from_stage itself returns correlation 0 when d_C d_v equals the noise's off-diagonal
+    line_z = dict(LINE, viscous_Ns_m2=15.0 - noise_cv / d_c, viscous_se_Ns_m2=1e-3)
+    lvl_z = FrictionLevel.from_stage(_table(), line_z)
+    assert lvl_z.excess_cov[0][1] == pytest.approx(0.0, abs=1e-12)
+    assert lvl_z.rel_sd(0.02) == pytest.approx(_old_rel_sd(lvl_z, 0.02), rel=1e-12)
+
+
+def test_crossing_lines_disagree_little_where_they_cross():
+    # the cutting trials' line: higher Coulomb, lower viscous (a tilt of the same data): d_C < 0 < d_v
+    line = dict(LINE, coulomb_N_m=4.1, viscous_Ns_m2=-5.0, coulomb_se_N_m=0.01, viscous_se_Ns_m2=0.2,
+                line_corr=0.0)
+    lvl = FrictionLevel.from_stage(_table(), line)
+    ex_c, ex_v = lvl.excess_sd
+    assert lvl.excess_cov[0][1] == pytest.approx(-ex_c * ex_v, rel=1e-12)       # one disagreement: rho = -1
+    v_cross = ex_c / ex_v                                    # the excess (ex_C - V ex_v)^2 vanishes there
+    assert 0.02 < v_cross < 0.04
+    no_ex = dataclasses.replace(lvl, excess_cov=((0.0, 0.0), (0.0, 0.0)))
+    assert lvl.q_cov(v_cross)[0, 0] == pytest.approx(no_ex.q_cov(v_cross)[0, 0], rel=1e-9)
+    # where the independent excesses claimed ex_C^2 + V^2 ex_v^2
+    indep = dataclasses.replace(lvl, excess_cov=((ex_c**2, 0.0), (0.0, ex_v**2)))
+    assert indep.rel_sd(v_cross) > 3 * lvl.rel_sd(v_cross)
+    assert lvl.rel_sd(0.0) == pytest.approx(indep.rel_sd(0.0), rel=1e-12)      # at V = 0 only F_C's
+
+
+def _fx_lstsq_k(lvl: FrictionLevel, v: np.ndarray, grid: np.ndarray, e_q: np.ndarray, df: np.ndarray) -> float:
+    """k of the least-squares fit of Fx = F + k q L to data made with q - e_q and F + dF (all conditions
+    on one grid, one weight)."""
+    q = lvl.q_N_m(v)
+    A = np.concatenate([q_i * grid for q_i in q])
+    y = np.concatenate([df_i + (q_i - e_i) * grid for q_i, e_i, df_i in zip(q, e_q, df)])
+    return float(A @ y / (A @ A))
+
+
+def test_projection_onto_k_is_the_refits_least_squares_scale():
+    lvl = FrictionLevel.from_stage(_table(), LINE)
+    v = np.array([0.01, 0.02, 0.05, 0.005, 0.02, 0.01])     # the harness' calibration velocities
+    grid = np.arange(3e-3, 0.097 + 1e-12, 1e-3)
+    q = lvl.q_N_m(v)
+    # friction part: the k the least squares fits, linear in the level errors; its sd through the covariance
+    basis = np.array([[_fx_lstsq_k(lvl, v, grid, e_c + e_v * v, 0 * v) - 1.0 for e_c, e_v in ((1e-3, 0), (0, 1e-2))]])
+    J = basis / np.array([1e-3, 1e-2])
+    assert lvl.friction_sd(v) == pytest.approx(math.sqrt((J @ lvl.level_cov() @ J.T).item()), rel=1e-9)
+    # one velocity: the relative sd of q(V) itself (the old figure); several: at most the RMS of those
+    assert lvl.friction_sd(0.02) == pytest.approx(math.sqrt(lvl.q_cov(0.02)[0, 0]) / q[1], rel=1e-12)
+    assert lvl.friction_sd(v) <= math.sqrt(np.mean([lvl.friction_sd(x) ** 2 for x in v])) + 1e-15
+    # cutting part: a cutting force low by dF at every velocity moves k by lever * sum q dF / sum q^2
+    cl = CuttingLevel(2000.0, 0.3, 1.2, ((100.0**2, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), 0.05, 0.2)
+    lvc = lvl.with_cutting(cl, (3e-3, 0.097))
+    df = 0.01 * cl.axial_N(v)
+    k_ls = _fx_lstsq_k(lvc, v, grid, 0 * v, df)
+    lever = lvc.window_lever_1_m()
+    assert k_ls - 1 == pytest.approx(lever * float(q @ df) / float(q @ q), rel=1e-2)   # grid vs continuous L
+    # K_I0 alone: dF/F = 2 dK/K at every velocity, so sd(k) = lever sum q F 2 sd_K/K / sum q^2
+    want = lever * float(q @ cl.axial_N(v)) * 2 * 100.0 / 2000.0 / float(q @ q)
+    assert lvc.cutting_sd(v) == pytest.approx(want, rel=1e-12)
+    assert lvc.rel_sd(v) == pytest.approx(math.hypot(lvc.friction_sd(v), want), rel=1e-12)
+    sd, src = upstream_rel_sd({"friction": lvc}, "friction", v)
+    assert sd == lvc.rel_sd(v) and "cutting law" in src and "0.0" in src
+    assert "not known: left out" in upstream_rel_sd({"friction": lvl}, "friction", v)[1]
+
+
+def test_cutting_log_gradient_against_finite_differences():
+    geom = dict(youngs_modulus_Pa=5e4, poisson_ratio=0.45, cutting_width_m=1e-3, bevel_angle_deg=25.0)
+    k0, vmax, u, m = 2500.0, 0.05, 0.7, 1.4
+    cl = CuttingLevel(k0, vl_from_u(u, vmax), m, ((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)), vmax,
+                      float(axial_cutting_force_N(0.0, k0, 1.0, 1.0, **geom)))
+    v = np.array([0.005, 0.02, 0.05])
+    assert np.allclose(cl.axial_N(v), axial_cutting_force_N(v, k0, cl.limiting_crack_speed_m_s, m, **geom),
+                       rtol=1e-12)
+    x0 = np.array([k0, u, m])
+    for j, h in enumerate((1e-3 * k0, 1e-6, 1e-6)):
+        xp, xm = x0.copy(), x0.copy()
+        xp[j] += h
+        xm[j] -= h
+        lf = [np.log(axial_cutting_force_N(v, x[0], vl_from_u(x[1], vmax), x[2], **geom)) for x in (xp, xm)]
+        assert np.allclose(cl.log_gradient(v)[:, j], (lf[0] - lf[1]) / (2 * h), rtol=1e-6, atol=1e-12)
+
+
+def _dk_through_the_simulator(bevel_deg: float) -> tuple[float, float]:
+    """``(dk simulated, dk projected)`` for a cutting force 2 % higher in the data than in the model."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        needle = dataclasses.replace(needle_preset("brachytherapy-18G"), bevel_angle_deg=bevel_deg)
+    tissue = tissue_preset("gelatin")
+    settings = SimulationSettings(n_modes=2, step_m=1e-3, stepping="fixed")
+    spec = ModelSpec(needle, tissue, ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2"), settings)
+    true = dataclasses.replace(spec, tissue=dataclasses.replace(tissue, K_I0_Pa_sqrt_m=tissue.K_I0_Pa_sqrt_m * 1.01))
+    vals = [tissue.stiffness_Ks_N_m2, tissue.damping_Cs_Ns_m2]
+    fx_model = ExtendedModel(spec, (CATALOGUE["insertion_friction"],))
+    fx_true = ExtendedModel(true, (CATALOGUE["insertion_friction"],))
+    depth, velocities = 0.04, (0.005, 0.02)
+    grid = np.arange(3e-3, depth - 3e-3 + 1e-12, 1e-3)
+    h = 0.05
+    a, r = [], []
+    for v in velocities:
+        c = InsertionCondition(f"v{v}", v, depth)
+        f0 = fx_model.predict_stream(vals, {"friction_scale": 1.0}, c, "Fx_N", grid)
+        a.append((fx_model.predict_stream(vals, {"friction_scale": 1.0 + h}, c, "Fx_N", grid) - f0) / h)
+        r.append(fx_true.predict_stream(vals, {"friction_scale": 1.0}, c, "Fx_N", grid) - f0)
+    a, r = np.concatenate(a), np.concatenate(r)
+    dk_sim = float(a @ r / (a @ a))         # the least-squares k of the model's Fx (finite differences in k)
+    # the same through the projection: F_ax of the model, K_I0 one internal coordinate, dF/F = 2 dK/K
+    cl = CuttingLevel(tissue.K_I0_Pa_sqrt_m, tissue.limiting_crack_speed_m_s, tissue.crack_exponent_m,
+                      (((0.01 * tissue.K_I0_Pa_sqrt_m) ** 2, 0, 0), (0, 0, 0), (0, 0, 0)), 0.05,
+                      model_axial_at_rest_N(tissue, needle))
+    lvl = FrictionLevel(tissue.friction.coulomb_N_m, tissue.friction.viscous_Ns_m2, ((0, 0), (0, 0)), 0.0,
+                        ((0, 0), (0, 0)), "test", cl, (3e-3, depth - 3e-3))
+    v = np.array(velocities)
+    q = lvl.q_N_m(v)
+    dk_proj = lvl.window_lever_1_m() * float(q @ (cl.axial_N(v) * (1.01**2 - 1))) / float(q @ q)
+    # the sd of the projection at sd(K_I0) = 1 %: that dk over 2.01 / 2 (linear in the coordinates)
+    assert lvl.cutting_sd(v) == pytest.approx(dk_proj * 0.02 / (1.01**2 - 1), rel=1e-9)
+    return dk_sim, dk_proj
+
+
+def test_cutting_error_projects_onto_k_through_the_simulator():
+    """A cutting force 2 % higher in the data than in the model: the friction scale the least squares fits
+    on the simulated Fx is the projected dk (K_s held: the refit's Fx alone)."""
+    # a steep bevel: the transverse cutting force's share of the base's axial force (F_eta w'(l)) is small
+    dk_sim, dk_proj = _dk_through_the_simulator(70.0)
+    assert dk_sim > 0.003                                      # the data's larger cutting force raises k
+    assert dk_sim == pytest.approx(dk_proj, rel=0.02)
+    # the 20 degree bevel: F_eta w'(l) = cot(alpha) w'(l) F_ax adds up to ~15 % of F_ax to the base's axial
+    # force and grows with the cutting force (twice over with K_s held); the projection leaves it out
+    dk_sim, dk_proj = _dk_through_the_simulator(20.0)
+    assert dk_proj < dk_sim < 1.08 * dk_proj

@@ -168,6 +168,10 @@ def test_friction_between_trials_sees_the_trial_scatter_and_the_steady_law():
     assert 0.5 * rel < s["rel_sd"] < 1.6 * rel
     assert s["viscous_Ns_m2"] == pytest.approx(30.0, abs=3 * s["viscous_se_Ns_m2"] + 1.0)
     assert s["coulomb_N_m"] == pytest.approx(1.5, abs=3 * s["coulomb_se_N_m"] + 0.05)
+    # intercept and slope of a line fitted at positive velocities: correlation -mean(V) / sqrt(mean(V^2))
+    vp = np.array([t["plateau_velocity_m_s"] for t in data.trials])
+    assert s["line_corr"] == pytest.approx(-vp.mean() / math.sqrt(np.mean(vp**2)), rel=1e-9)
+    assert -1.0 < s["line_corr"] < -0.8
     # interval sd: noise se, then the between-trial scatter, then an unexplained disagreement
     assert friction_interval_sd(1.5, 0.01, None, "coulomb_N_m") == pytest.approx(0.01)
     sd = friction_interval_sd(1.5, 0.01, s, "coulomb_N_m")

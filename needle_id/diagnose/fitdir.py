@@ -29,9 +29,9 @@ from ..pipeline.insertions import measurements as insertion_measurements
 from ..pipeline.results import decode_result
 from ..pipeline.stage_results import tissue_from_dict
 from .model_adapter import ModelSpec
-from .upstream import FrictionLevel
+from .upstream import CuttingLevel, FrictionLevel, model_axial_at_rest_N
 
-__all__ = ["FitInputs", "load_fit", "upstream_uncertainty"]
+__all__ = ["FitInputs", "fx_window", "load_fit", "upstream_uncertainty"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,17 +140,44 @@ def load_fit(dataset: str | Path, fit_dir: str | Path, pipeline: str | Path | No
     roles = {m.condition.name: "calibration" if m.condition.name in cal else "validation" for m in meas}
     return FitInputs(dataset=ds, fit_dir=fit_dir, config=cfg, spec=spec, values=dict(ff.values),
                      bounds=bounds, measurements=tuple(meas), roles=roles, stages=stages,
-                     upstream=upstream_uncertainty(stages))
+                     upstream=upstream_uncertainty(stages, spec, fx_window(m.condition.depth_m for m in meas
+                                                                          if m.condition.name in cal)))
 
 
-def upstream_uncertainty(stages: dict[str, Any]) -> dict[str, Any]:
-    """``{"friction": FrictionLevel}`` from the stored friction and cutting stages (empty when not known)."""
+def fx_window(depths_m: Any) -> tuple[float, float] | None:
+    """Inserted lengths of the calibration insertions' Fx streams (``recorded_streams``' grid, 3 mm from
+    either end) at the median of their final depths ``depths_m``; ``None`` without one."""
+    d = [float(x) for x in depths_m]
+    if not d:
+        return None
+    hi = float(np.median(d)) - 3e-3
+    return (3e-3, hi) if hi > 3e-3 else None
+
+
+def upstream_uncertainty(stages: dict[str, Any], spec: ModelSpec | None = None,
+                         fx_window_m: tuple[float, float] | None = None) -> dict[str, Any]:
+    """``{"friction": FrictionLevel}`` from the stored friction and cutting stages (empty when not known).
+
+    With the base model ``spec`` and the calibration insertions' Fx window the level also carries the
+    cutting stage's law and covariance (:class:`~needle_id.diagnose.upstream.CuttingLevel`), whose error
+    the friction scale absorbs in Fx; without them (or without the cutting covariance) that part is
+    left out and the level's ``source`` says so.
+    """
     fr, cu = stages.get("friction"), stages.get("cutting")
     if not isinstance(fr, dict) or not isinstance(fr.get("table"), dict):
         return {}
     between = cu.get("friction_between_trials") if isinstance(cu, dict) else None
     lvl = FrictionLevel.from_stage(fr["table"], between)
-    return {"friction": lvl} if lvl is not None else {}
+    if lvl is None:
+        return {}
+    cl = None
+    if spec is not None and isinstance(cu, dict):
+        try:
+            f0 = model_axial_at_rest_N(spec.tissue, spec.needle)
+        except (ValueError, AttributeError, ZeroDivisionError):
+            f0 = None
+        cl = CuttingLevel.from_stage(cu, f0)
+    return {"friction": lvl.with_cutting(cl, fx_window_m)}
 
 
 def with_values(spec: ModelSpec, values: dict[str, float]) -> ModelSpec:

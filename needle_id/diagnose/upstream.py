@@ -11,25 +11,150 @@ stage's (docs/diagnosis.md, section 3, "Decision rule").
 
 :class:`FrictionLevel` is the friction stage's steady friction per unit length at the
 insertion velocities, ``q(V) = F_C + sigma_2 V`` (beyond the Stribeck velocity), with the
-honest standard deviation of :func:`~needle_id.identify.trial_friction.friction_interval_sd`:
-the friction fit's noise error (with its F_C-sigma_2 correlation), the trial-to-trial scatter
-of the phantom's friction seen in the cutting trials (one friction trial cannot show how far
-its own level is from the phantom's mean; a common factor of every level) and the
-disagreement with the cutting trials' own friction line that the standard errors do not
-explain.
+honest covariance of its two levels: the friction fit's noise error (with its F_C-sigma_2
+correlation), the trial-to-trial scatter of the phantom's friction seen in the cutting
+trials (one friction trial cannot show how far its own level is from the phantom's mean; a
+common factor of every level) and the disagreement with the cutting trials' own friction line
+that the standard errors do not explain (one disagreement of two lines: the Coulomb and viscous
+parts are correlated, :func:`excess_covariance`).
+
+What the check needs is the sd of the ``k`` the refit would fit with no effect present.  The
+refit fits ``k`` mainly in the insertions' base force, ``Fx(L) = F_ax(V) + k q(V) L`` over the
+inserted lengths ``L`` of the Fx window at each calibration velocity, by least squares with one
+weight per stream, so an error ``e_i`` of the friction stage's ``q(V_i)`` and an error ``dF_i``
+of the cutting stage's axial cutting force ``F_ax(V_i)`` move it by (first order)
+
+``dk = (sum_i q_i (dF_i S1 - e_i S2)) / (sum_i q_i^2 S2)``,  ``S1 = mean(L)``, ``S2 = mean(L^2)``.
+
+:meth:`FrictionLevel.rel_sd` is the sd of that ``dk``: the friction part (a weighted mean of the
+relative errors ``e_i / q_i``, weights ``q_i^2``) and, with a :class:`CuttingLevel` and the Fx
+window, the cutting part (the cutting law's covariance carried to ``F_ax(V_i)``), taken as
+independent (the friction test and the cutting trials are separate records).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..identify.trial_friction import ONE_TRIAL_NOTE, friction_interval_sd
 
-__all__ = ["FrictionLevel", "upstream_rel_sd"]
+__all__ = ["CuttingLevel", "FrictionLevel", "excess_covariance", "model_axial_at_rest_N", "upstream_rel_sd"]
+
+Matrix2 = tuple[tuple[float, float], tuple[float, float]]
+
+
+def _mat(a: Any) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(x) for x in row) for row in np.asarray(a, float))
+
+
+def excess_covariance(diff: tuple[float, float], noise: Matrix2, excess_sd: tuple[float, float]) -> Matrix2:
+    """Covariance of the (Coulomb, viscous) model discrepancy from one disagreement of two friction lines.
+
+    ``diff = (d_C, d_v)`` is the friction test's line minus the cutting trials' line, ``noise`` the
+    covariance of ``diff`` the standard errors explain (both fits' noise, the trial-to-trial scatter),
+    ``excess_sd`` the per-level excess ``sqrt(max(0, d^2 - noise_kk))`` (Birge-type, as
+    :func:`~needle_id.identify.trial_friction.friction_interval_sd`).  The off-diagonal term is the
+    same moment estimate, ``d_C d_v - noise_Cv`` (``E[d d^T] = Delta Delta^T + noise`` for a fixed
+    discrepancy ``Delta``), as a correlation clipped to [-1, 1] so that the matrix is positive
+    semi-definite; 0 when either excess is 0.  A single discrepancy is one direction, so the
+    correlation is typically near +-1: two lines that cross inside the velocity range disagree
+    little there, which independent excesses would not see.
+    """
+    ec, ev = (float(x) for x in excess_sd)
+    rho = 0.0
+    if ec > 0 and ev > 0:
+        rho = min(1.0, max(-1.0, (float(diff[0]) * float(diff[1]) - float(noise[0][1])) / (ec * ev)))
+    c = rho * ec * ev
+    return ((ec * ec, c), (c, ev * ev))
+
+
+def model_axial_at_rest_N(tissue: Any, needle: Any) -> float:
+    """``F_0``: the insertion model's axial cutting force ``sin(alpha) F_c(V -> 0)`` of ``tissue`` and
+    ``needle`` [N] (:func:`~needle_id.model.forces.cutting_force_N`)."""
+    from ..model.forces import cutting_force_N
+
+    return float(cutting_force_N(0.0, tissue, needle)) * math.sin(needle.bevel_angle_rad)
+
+
+@dataclass(frozen=True)
+class CuttingLevel:
+    """The cutting stage's axial cutting force law and the covariance of its coordinates.
+
+    ``F_ax(V) = F_0 / (1 - (V / V_l)^m)^2`` (paper eqs. 20-22, axial component), with the
+    cutting fit's covariance of ``(K_I0, u, m)``, ``V_l = v_max (1 + e^u)``
+    (:class:`~needle_id.identify.cutting.CuttingFit`, ``covariance_internal``: the mean force's
+    error, widened to the profile intervals).
+
+    Attributes
+    ----------
+    K_I0_Pa_sqrt_m, limiting_crack_speed_m_s, crack_exponent_m : float
+        The cutting fit's best values.
+    covariance_internal : 3 x 3 tuple
+        Covariance of ``(K_I0, u, m)``.
+    vmax_m_s : float
+        Fastest cutting-trial velocity (``v_max`` of ``u``).
+    axial_N_at_rest : float
+        ``F_0``: the insertion model's axial cutting force as ``V -> 0`` [N] (``sin(alpha) w_c K_I0^2 / E'``
+        of the tissue and needle the refit simulates).
+    """
+
+    K_I0_Pa_sqrt_m: float
+    limiting_crack_speed_m_s: float
+    crack_exponent_m: float
+    covariance_internal: tuple[tuple[float, ...], ...]
+    vmax_m_s: float
+    axial_N_at_rest: float
+
+    def axial_N(self, velocity_m_s: float | Sequence[float]) -> NDArray:
+        """Axial cutting force ``F_ax(V)`` [N]."""
+        v = np.abs(np.atleast_1d(np.asarray(velocity_m_s, float)))
+        r = (v / self.limiting_crack_speed_m_s) ** self.crack_exponent_m
+        return self.axial_N_at_rest / (1.0 - r) ** 2
+
+    def log_gradient(self, velocity_m_s: float | Sequence[float]) -> NDArray:
+        """``d ln F_ax(V) / d(K_I0, u, m)``, one row per velocity.
+
+        ``2 / K_I0``; ``-2 m r (1 - v_max / V_l) / (1 - r)``; ``2 r ln(V / V_l) / (1 - r)``, ``r = (V / V_l)^m``.
+        """
+        v = np.abs(np.atleast_1d(np.asarray(velocity_m_s, float)))
+        vl, m = self.limiting_crack_speed_m_s, self.crack_exponent_m
+        r = (v / vl) ** m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dm = np.where(v > 0, 2.0 * r * np.log(np.where(v > 0, v, 1.0) / vl) / (1.0 - r), 0.0)
+        du = -2.0 * m * r * (1.0 - self.vmax_m_s / vl) / (1.0 - r)
+        return np.column_stack([np.full_like(v, 2.0 / self.K_I0_Pa_sqrt_m), du, dm])
+
+    def rel_cov(self, velocity_m_s: float | Sequence[float]) -> NDArray:
+        """Covariance of the relative errors ``dF_ax(V_i) / F_ax(V_i)`` (linear in the coordinates)."""
+        g = self.log_gradient(velocity_m_s)
+        return g @ np.asarray(self.covariance_internal, float) @ g.T
+
+    @classmethod
+    def from_stage(cls, cutting: Mapping[str, Any] | None, axial_N_at_rest: float | None) -> CuttingLevel | None:
+        """From the cutting stage's result (``best_fit``, ``covariance_internal``, ``vmax_m_s``; the
+        ``cutting`` stage's stored result or a :class:`~needle_id.identify.cutting.CuttingFit`'s fields) and
+        the insertion model's ``F_0``.  ``None`` when any is missing or not finite (a fit without a
+        velocity-dependent law: ``V_l`` infinite, or no covariance)."""
+        if not cutting or axial_N_at_rest is None or not math.isfinite(axial_N_at_rest) or axial_N_at_rest <= 0:
+            return None
+        bf, cov, vmax = cutting.get("best_fit") or {}, cutting.get("covariance_internal"), cutting.get("vmax_m_s")
+        try:
+            k0, vl, m = (float(bf[k]) for k in ("K_I0_Pa_sqrt_m", "limiting_crack_speed_m_s", "crack_exponent_m"))
+        except (KeyError, TypeError, ValueError):
+            return None
+        if cov is None or vmax is None:
+            return None
+        c = np.asarray(cov, float)
+        if c.shape != (3, 3) or not np.all(np.isfinite(c)) or not all(math.isfinite(x) and x > 0
+                                                                       for x in (k0, vl, m, float(vmax))):
+            return None
+        return cls(k0, vl, m, _mat(c), float(vmax), float(axial_N_at_rest))
 
 
 @dataclass(frozen=True)
@@ -45,33 +170,103 @@ class FrictionLevel:
     scatter_rel_sd : float
         Trial-to-trial relative sd of the friction levels (a common factor of all of them);
         0 when the friction stage already averages several trials (their spread is in its errors).
-    excess_sd : (float, float)
-        Model-discrepancy sd of ``F_C`` and ``sigma_2`` (their disagreement with the cutting
-        trials' line beyond both standard errors).
+    excess_cov : ((float, float), (float, float))
+        Model-discrepancy covariance of ``(F_C, sigma_2)``: their disagreement with the cutting trials'
+        line beyond both standard errors (:func:`excess_covariance`).
     source : str
         What the uncertainty contains (for the report).
+    cutting : CuttingLevel or None
+        The cutting stage's law and covariance: its error is absorbed by ``k`` in ``Fx`` (``None``: not
+        known, the part is left out and ``source`` says so).
+    fx_window_m : (float, float) or None
+        Inserted lengths ``[L_0, L_1]`` over which the refit fits the calibration insertions' ``Fx``
+        (needed for the cutting part).
     """
 
     coulomb_N_m: float
     viscous_Ns_m2: float
-    noise_cov: tuple[tuple[float, float], tuple[float, float]]
+    noise_cov: Matrix2
     scatter_rel_sd: float
-    excess_sd: tuple[float, float]
+    excess_cov: Matrix2
     source: str
+    cutting: CuttingLevel | None = None
+    fx_window_m: tuple[float, float] | None = None
+
+    @property
+    def excess_sd(self) -> tuple[float, float]:
+        """Model-discrepancy sd of ``F_C`` and ``sigma_2`` (the diagonal of ``excess_cov``)."""
+        return math.sqrt(self.excess_cov[0][0]), math.sqrt(self.excess_cov[1][1])
+
+    def level_cov(self) -> NDArray:
+        """Covariance of ``(F_C, sigma_2)``: noise + common scatter factor + excess."""
+        th = np.array([self.coulomb_N_m, self.viscous_Ns_m2])
+        return (np.asarray(self.noise_cov, float) + self.scatter_rel_sd**2 * np.outer(th, th)
+                + np.asarray(self.excess_cov, float))
+
+    def q_N_m(self, velocity_m_s: float | Sequence[float]) -> NDArray:
+        """Steady friction per unit length ``q(V) = F_C + sigma_2 V`` [N/m]."""
+        return self.coulomb_N_m + self.viscous_Ns_m2 * np.atleast_1d(np.asarray(velocity_m_s, float))
+
+    def q_cov(self, velocity_m_s: float | Sequence[float]) -> NDArray:
+        """Covariance of ``q(V_i)`` between the velocities [N^2/m^2]."""
+        v = np.atleast_1d(np.asarray(velocity_m_s, float))
+        g = np.column_stack([np.ones_like(v), v])
+        return g @ self.level_cov() @ g.T
+
+    def _weights(self, velocity_m_s: float | Sequence[float]) -> NDArray | None:
+        q = self.q_N_m(velocity_m_s)
+        return None if np.any(q <= 0) else q / float(q @ q)
+
+    def friction_sd(self, velocity_m_s: float | Sequence[float]) -> float:
+        """Sd of the ``k`` a refit fits from the friction stage's error alone (``inf`` when ``q <= 0``).
+
+        ``sum_i a_i e_i / q_i`` with weights ``a_i = q_i^2 / sum q^2``: the least-squares scale of
+        ``q`` over equal Fx windows (one velocity: the relative sd of ``q(V)``; a common factor: itself).
+        """
+        a = self._weights(velocity_m_s)
+        if a is None:
+            return math.inf
+        return float(math.sqrt(max(float(a @ self.q_cov(velocity_m_s) @ a), 0.0)))
+
+    def window_lever_1_m(self) -> float | None:
+        """``S1 / S2 = mean(L) / mean(L^2)`` of the Fx window (uniform in ``L``) [1/m]; ``None`` without one."""
+        if self.fx_window_m is None:
+            return None
+        a, b = (float(x) for x in self.fx_window_m)
+        if not (0 <= a < b):
+            return None
+        return 0.5 * (a + b) / ((a * a + a * b + b * b) / 3.0)
+
+    def cutting_sd(self, velocity_m_s: float | Sequence[float]) -> float | None:
+        """Sd of the ``k`` a refit fits from the cutting stage's error of ``F_ax`` alone.
+
+        ``dk = (S1 / S2) sum_i q_i dF_i / sum q^2`` (module docstring); ``None`` without the cutting
+        level or the Fx window.
+        """
+        lever, a = self.window_lever_1_m(), self._weights(velocity_m_s)
+        if self.cutting is None or lever is None or a is None:
+            return None
+        b = lever * a * self.cutting.axial_N(velocity_m_s)          # dk = b . (dF / F)
+        return float(math.sqrt(max(float(b @ self.cutting.rel_cov(velocity_m_s) @ b), 0.0)))
 
     def rel_sd(self, velocity_m_s: float | Sequence[float]) -> float:
-        """Relative sd of ``q(V)``, RMS over the velocities ``velocity_m_s`` [m/s].
+        """Sd of the friction scale ``k`` the refit fits at the calibration velocities ``velocity_m_s`` [m/s]
+        with no effect present: the friction and (when known) the cutting parts in quadrature."""
+        f = self.friction_sd(velocity_m_s)
+        c = self.cutting_sd(velocity_m_s)
+        return math.hypot(f, c) if c is not None else f
 
-        ``var q = noise (with correlation) + (scatter_rel_sd q)^2 + excess_C^2 + V^2 excess_v^2``.
-        """
-        v = np.atleast_1d(np.asarray(velocity_m_s, float))
-        q = self.coulomb_N_m + self.viscous_Ns_m2 * v
-        (c00, c01), (_, c11) = self.noise_cov
-        var = (c00 + 2 * v * c01 + v**2 * c11 + (self.scatter_rel_sd * q) ** 2
-               + self.excess_sd[0] ** 2 + (v * self.excess_sd[1]) ** 2)
-        if np.any(q <= 0):
-            return math.inf
-        return float(np.sqrt(np.mean(var / q**2)))
+    def with_cutting(self, cutting: CuttingLevel | None, fx_window_m: tuple[float, float] | None) -> FrictionLevel:
+        """This level with the cutting stage's law and the Fx window (the ``source`` text updated)."""
+        base = self.source.split(_SEP)[0]
+        if cutting is None or fx_window_m is None:
+            return dataclasses.replace(self, cutting=None, fx_window_m=None,
+                                       source=base + _SEP + _NO_CUTTING)
+        lo, hi = (1e3 * float(x) for x in fx_window_m)
+        src = (base + _SEP + f"and the cutting law's standard error, which k absorbs in Fx "
+               f"(projected through the refit's Fx fit over {lo:.3g}-{hi:.3g} mm inserted)")
+        return dataclasses.replace(self, cutting=cutting, fx_window_m=(float(fx_window_m[0]), float(fx_window_m[1])),
+                                   source=src)
 
     @classmethod
     def from_stage(cls, table: Mapping[str, Any], between: Mapping[str, float] | None) -> FrictionLevel | None:
@@ -81,6 +276,7 @@ class FrictionLevel:
         ``None`` when the uncertainty is not known: a parameter without a value or standard
         error, or a single friction trial without cutting trials to show its trial-to-trial
         scatter (its own noise error is then far too small: one trial's level is one draw of it).
+        Without the cutting stage's law (:meth:`with_cutting`).
         """
         pars = table.get("parameters") or {}
         rows = [pars.get(k) or {} for k in ("coulomb_N_m", "viscous_Ns_m2")]
@@ -109,20 +305,37 @@ class FrictionLevel:
             ex2 = sd**2 - se**2 - (scatter * v) ** 2 if one_trial else 0.0
             excess.append(math.sqrt(max(ex2, 0.0)))
         cov = ((ses[0] ** 2, rho * ses[0] * ses[1]), (rho * ses[0] * ses[1], ses[1] ** 2))
+        ex_cov: Matrix2 = ((0.0, 0.0), (0.0, 0.0))
+        if one_trial and between and all(k in between for k in ("coulomb_N_m", "coulomb_se_N_m", "viscous_Ns_m2",
+                                                                 "viscous_se_Ns_m2")):
+            # the noise the standard errors explain in the difference of the two lines (its off-diagonal):
+            # the test's noise (with its correlation), the common scatter factor and the line's own errors
+            line_c = float(between.get("line_corr", 0.0)) * between["coulomb_se_N_m"] * between["viscous_se_Ns_m2"]
+            noise: Matrix2 = ((0.0, cov[0][1] + scatter**2 * vals[0] * vals[1] + line_c), (0.0, 0.0))
+            ex_cov = excess_covariance((vals[0] - between["coulomb_N_m"], vals[1] - between["viscous_Ns_m2"]),
+                                       noise, (excess[0], excess[1]))
         src = ("the friction fit's noise error, the trial-to-trial friction scatter and the disagreement with "
-               f"the friction of the {int(between['n'])} cutting trials" if one_trial else
-               "the friction fit's standard errors (mean of several friction trials)")
-        return cls(float(vals[0]), float(vals[1]), cov, scatter, (excess[0], excess[1]), src)
+               f"the friction of the {int(between['n'])} cutting trials (Coulomb and viscous parts correlated)"
+               if one_trial else "the friction fit's standard errors (mean of several friction trials)")
+        return cls(float(vals[0]), float(vals[1]), cov, scatter, ex_cov, src + _SEP + _NO_CUTTING)
+
+
+_SEP = "; "     # between the friction stage's part of ``source`` and the cutting stage's
+_NO_CUTTING = "the cutting law's uncertainty (absorbed by k in Fx) is not known: left out"
 
 
 def upstream_rel_sd(upstream: Mapping[str, Any] | None, stage: str,
                     velocities_m_s: Sequence[float]) -> tuple[float | None, str]:
-    """``(relative sd, source)`` of upstream stage ``stage`` at the insertion velocities; ``(None, why)``
-    when it is not known."""
+    """``(relative sd, source)`` of upstream stage ``stage`` at the calibration velocities (one per
+    calibration condition); ``(None, why)`` when it is not known.  With a cutting part the source
+    names the two parts' sds."""
     u = (upstream or {}).get(stage)
     if u is None:
         return None, f"the {stage} stage's uncertainty is not known"
     sd = u.rel_sd(velocities_m_s)
     if not math.isfinite(sd):
         return None, f"the {stage} stage's uncertainty is not finite"
+    cut = u.cutting_sd(velocities_m_s) if hasattr(u, "cutting_sd") else None
+    if cut is not None:
+        return sd, f"{u.source} (sd {u.friction_sd(velocities_m_s):.3g} friction, {cut:.3g} cutting)"
     return sd, u.source

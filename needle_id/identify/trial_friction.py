@@ -41,7 +41,8 @@ def friction_between_trials(data: CuttingData, friction: LuGreParams | None = No
       static excess there): ``coulomb_N_m``, ``viscous_Ns_m2`` with standard errors
       from the residual scatter (which contains the between-trial variation),
       an independent estimate over the cutting velocities, typically far beyond
-      the friction test's.
+      the friction test's; ``line_corr`` is the correlation of the line's two
+      estimates (intercept and slope: ``-mean(V) / sqrt(mean(V^2))``).
 
     ``None`` with fewer than 3 usable trials; the ratio entries are absent
     without a friction fit, the line entries with fewer than 3 distinct velocities.
@@ -70,6 +71,8 @@ def friction_between_trials(data: CuttingData, friction: LuGreParams | None = No
         cov = s2 * np.linalg.inv(A.T @ A)
         out.update(coulomb_N_m=float(coef[0]), coulomb_se_N_m=float(math.sqrt(cov[0, 0])),
                    viscous_Ns_m2=float(coef[1]), viscous_se_Ns_m2=float(math.sqrt(cov[1, 1])),
+                   line_corr=float(cov[0, 1] / math.sqrt(cov[0, 0] * cov[1, 1])) if cov[0, 0] * cov[1, 1] > 0
+                   else 0.0,
                    line_dof=float(V.size - 2), line_v_min_m_s=float(V.min()), line_v_max_m_s=float(V.max()))
     return out
 
