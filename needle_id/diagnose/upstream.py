@@ -310,8 +310,11 @@ class FrictionLevel:
                                                                  "viscous_se_Ns_m2")):
             # the noise the standard errors explain in the difference of the two lines (its off-diagonal):
             # the test's noise (with its correlation), the common scatter factor and the line's own errors
-            line_c = float(between.get("line_corr", 0.0)) * between["coulomb_se_N_m"] * between["viscous_se_Ns_m2"]
-            noise: Matrix2 = ((0.0, cov[0][1] + scatter**2 * vals[0] * vals[1] + line_c), (0.0, 0.0))
+            se_b = (float(between["coulomb_se_N_m"]), float(between["viscous_se_Ns_m2"]))
+            line_c = float(between.get("line_corr", 0.0)) * se_b[0] * se_b[1]
+            n01 = cov[0][1] + scatter**2 * vals[0] * vals[1] + line_c
+            noise: Matrix2 = ((ses[0] ** 2 + (scatter * vals[0]) ** 2 + se_b[0] ** 2, n01),
+                              (n01, ses[1] ** 2 + (scatter * vals[1]) ** 2 + se_b[1] ** 2))
             ex_cov = excess_covariance((vals[0] - between["coulomb_N_m"], vals[1] - between["viscous_Ns_m2"]),
                                        noise, (excess[0], excess[1]))
         src = ("the friction fit's noise error, the trial-to-trial friction scatter and the disagreement with "
