@@ -270,6 +270,10 @@ def test_projection_onto_k_is_the_refits_least_squares_scale():
     sd, src = upstream_rel_sd({"friction": lvc}, "friction", v)
     assert sd == lvc.rel_sd(v) and "cutting law" in src and "0.0" in src
     assert "not known: left out" in upstream_rel_sd({"friction": lvl}, "friction", v)[1]
+    # at the law's limiting crack speed the cutting force is singular: not a finite sd, and the check says so
+    assert lvc.cutting_sd([0.01, 0.3]) == math.inf
+    assert upstream_rel_sd({"friction": lvc}, "friction", [0.01, 0.3]) == (
+        None, "the friction stage's uncertainty is not finite")
 
 
 def test_cutting_log_gradient_against_finite_differences():

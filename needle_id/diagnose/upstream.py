@@ -241,11 +241,13 @@ class FrictionLevel:
         """Sd of the ``k`` a refit fits from the cutting stage's error of ``F_ax`` alone.
 
         ``dk = (S1 / S2) sum_i q_i dF_i / sum q^2`` (module docstring); ``None`` without the cutting
-        level or the Fx window.
+        level or the Fx window; ``inf`` at a velocity at or beyond the law's ``V_l``.
         """
         lever, a = self.window_lever_1_m(), self._weights(velocity_m_s)
         if self.cutting is None or lever is None or a is None:
             return None
+        if np.any(np.abs(np.atleast_1d(velocity_m_s)) >= self.cutting.limiting_crack_speed_m_s):
+            return math.inf                                      # the law is singular there
         b = lever * a * self.cutting.axial_N(velocity_m_s)          # dk = b . (dF / F)
         return float(math.sqrt(max(float(b @ self.cutting.rel_cov(velocity_m_s) @ b), 0.0)))
 
