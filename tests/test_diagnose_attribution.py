@@ -215,7 +215,20 @@ def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie():
     assert a.stats[other]["apart_p"] is None or a.stats[other]["apart_p"] >= 0.01
     assert "cannot tell it apart from" in d.summary
     assert any("the data cannot tell" in m for m in d.messages)
-    # a clear winner is not tied: the clock offset does not explain a pure scale error as well
+    # the separating experiment of the tie: the twins predict the same everywhere, so no condition of the menu
+    # (recorded ones, velocities, rotation depths) separates them; the report, the summary and the json say so
+    assert len(a.designs) == 1 and (a.designs[0].chosen, a.designs[0].other) == (a.best_single, other)
+    assert a.designs[0].best is None and len(a.designs[0].scored) >= len(meas)
+    assert all(x.max_difference_m == 0.0 for x in a.designs[0].scored)
+    assert any("no condition of the menu" in m for m in d.messages)
+    assert f"no condition of the menu tells {other} from it" in d.summary
+    js = json.loads(json.dumps(d.to_dict(), default=float))
+    sd = js["which"]["separating_designs"]
+    assert len(sd) == 1 and sd[0]["other"] == other and sd[0]["best"] is None and sd[0]["scored"]
+    # a clear winner is not tied: the clock offset does not explain a pure scale error as well, and there is no
+    # separating experiment to suggest
     d2 = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], CATALOGUE["clock_offset"]],
                        workers=1, n_second=0)
     assert d2.attribution.best_single == "camera_scale" and d2.attribution.tied == (), d2.to_pandas()
+    assert d2.attribution.designs == () and d2.to_dict()["which"]["separating_designs"] == []
+    assert not any("to tell" in m or "no condition of the menu" in m for m in d2.messages)

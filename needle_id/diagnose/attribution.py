@@ -29,6 +29,7 @@ from ..identify.problem import DeflectionMeasurement
 from .effects import Effect
 from .localise import rms
 from .decision import UpstreamCheck, compare
+from .design import SeparatingDesign, design_menu, noise_model, separating_design
 from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
 from .model_adapter import ModelSpec, prediction_jacobian, refit
 from .replicate import candidate_blocks, combined_p, heldout_test, replicate_test
@@ -214,6 +215,10 @@ class Attribution:
         Significant candidates the data cannot tell apart from ``best_single`` (held-out equivalent,
         and ``best_single`` neither fits nor predicts them significantly better; ``stats[name]["apart_p"]``):
         the answer is then all of them, not ``best_single`` alone.
+    designs : tuple of SeparatingDesign
+        Per tied candidate, the experiment that would tell it from ``best_single``: the menu condition
+        (:func:`~needle_id.diagnose.design.design_menu`) whose insertions separate the two fits best, the
+        predicted difference and the insertions the apart test needs (:mod:`~needle_id.diagnose.design`).
     stream_floors, stream_gaps, stream_neff : dict
         Per stream (``"deflection"`` included when streams are used): pooled held-out
         repeat spread (SI), the base's held-out gap beyond the noise in units of that
@@ -235,6 +240,7 @@ class Attribution:
     stream_gaps: dict[str, float] = field(default_factory=dict)
     stream_neff: dict[str, float] = field(default_factory=dict)
     tied: tuple[str, ...] = ()
+    designs: tuple[SeparatingDesign, ...] = ()
 
     def get(self, name: str | None) -> CandidateResult | None:
         """The candidate called ``name``."""
@@ -287,7 +293,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
               roles: Mapping[str, str], start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
               *, workers: int | cf.Executor = 2, alpha: float = 0.01, min_gap_fraction: float = 0.2, n_second: int = 3,
               max_nfev: int = 60, equivalent_gap: float = 0.1, streams: Sequence[Any] = (),
-              upstream: Mapping[str, Any] | None = None,
+              upstream: Mapping[str, Any] | None = None, design_ties: bool = True,
               progress: Callable[[str], None] | None = None) -> Attribution:
     """Refit the base and every candidate, rank them, then forward-select a second effect.
 
@@ -320,6 +326,10 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         for the candidates that rescale that stage's value (``Effect.upstream``): such a candidate explains
         only when its scale differs from the stage's value beyond the combined uncertainty.  A stage
         without an entry is taken as exact (as before), with a caveat when such a candidate is accepted.
+    design_ties : bool
+        For every tie, score the separating experiment (:mod:`~needle_id.diagnose.design`: one
+        simulation per menu condition and tied candidate, a few dozen) into ``Attribution.designs``
+        and the tie's message.
     """
     msgs: list[str] = []
     by_name = {e.name: e for e in effects}
@@ -474,6 +484,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         return combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None)
 
     tied: list[str] = []
+    designs: list[SeparatingDesign] = []
     base = with_jacobian(base)
 
     for c in singles:
@@ -529,6 +540,10 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                         f"predicts no better than "
                         + ", ".join(f"{n!r} (p = {_fmt_p(stats_[n]['apart_p'])})" for n in tied)
                         + f" against the repeats' noise (alpha {alpha})")
+            if design_ties:
+                designs = _tie_designs(spec, by_name, chosen, [c for c in near if c.name in tied], measurements,
+                                       roles, use, hw, n_eff / base.n_points,
+                                       {s_: ne[s_] / max(base0.stream_n.get(s_, 1), 1) for s_ in ne}, alpha, msgs)
     best_single = sig[0].name if sig else None
     pairs: list[CandidateResult] = []
     best_pair = None
@@ -561,10 +576,41 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         sg.update({s_: _stream_gap(base, s_, joint.floors[s_]) / joint.phi[s_] for s_ in joint.streams})
     return Attribution(base=base, singles=tuple(ranked), pairs=tuple(pairs), stats=stats_,
                        best_single=best_single, best_pair=best_pair, n_eff=n_eff, noise_floor_m=floor,
-                       tied=tuple(tied),
+                       tied=tuple(tied), designs=tuple(designs),
                        heldout_gap_m=gap, messages=msgs, streams=joint.streams if joint else (),
                        stream_floors=dict(joint.phi) if joint else {}, stream_gaps=sg,
                        stream_neff=dict(joint.neff) if joint else {})
+
+
+def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], chosen: CandidateResult,
+                 tied: Sequence[CandidateResult], measurements: Sequence[DeflectionMeasurement],
+                 roles: Mapping[str, str], streams: Sequence[Any], weights: Mapping[str, float],
+                 defl_ratio: float, stream_ratio: Mapping[str, float], alpha: float,
+                 msgs: list[str]) -> list[SeparatingDesign]:
+    """The separating experiment of each tied candidate against ``chosen`` (its sentence into ``msgs``).
+
+    The noise is the diagnosis': the pooled repeat spreads and the repeats' deviations of every recorded
+    condition, each stream weighted as the held-out test weighs it (``weights``), the effective sample-size
+    ratios of the likelihood for the white fallback."""
+    try:
+        w = dict(weights) if weights else {"deflection": 1.0}
+        noise = noise_model(measurements, streams, w, {"deflection": defl_ratio, **stream_ratio})
+        grids = {("deflection", m.condition.name): np.asarray(m.depth_m, float) for m in measurements}
+        grids.update({(x.stream, x.condition.name): np.asarray(x.grid_m, float) for x in streams})
+        menu = design_menu([m.condition for m in measurements], roles, template=spec.template is not None)
+    except Exception as exc:  # noqa: BLE001 -- the tie stands; only its design is missing
+        msgs.append(f"no separating experiment for the tie: {type(exc).__name__}: {exc}")
+        return []
+    out, models = [], {}
+    for c in tied:
+        try:
+            d = separating_design(spec, by_name, chosen, c, noise, menu, alpha=alpha, grids=grids, models=models)
+        except Exception as exc:  # noqa: BLE001
+            msgs.append(f"no separating experiment for {chosen.name!r} ~ {c.name!r}: {type(exc).__name__}: {exc}")
+            continue
+        out.append(d)
+        msgs.append(d.sentence())
+    return out
 
 
 def _fmt_p(p: float | None) -> str:

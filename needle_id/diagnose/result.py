@@ -169,7 +169,8 @@ class Diagnosis:
                                   per_condition=c.per_condition, stats=a.stats.get(c.name),
                                   identifiability=c.identifiability, n_calls=c.n_calls,
                                   seconds=c.seconds, stream_rmse=c.stream_rmse))
-            d["which"] = dict(candidates=cands, best_single=a.best_single, tied=list(a.tied), best_pair=a.best_pair,
+            d["which"] = dict(candidates=cands, best_single=a.best_single, tied=list(a.tied),
+                              separating_designs=[z.to_dict() for z in a.designs], best_pair=a.best_pair,
                               n_eff=a.n_eff,
                               noise_floor_m=a.noise_floor_m, heldout_gap_m=a.heldout_gap_m,
                               streams=list(a.streams), stream_floors=a.stream_floors,

@@ -113,6 +113,12 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
             txt += (f"; but the data cannot tell it apart from {', '.join(att.tied)}: "
                     f"{' and '.join(att.tied)} also explain{'s' if len(att.tied) == 1 else ''} the gap significantly, "
                     f"and {att.best_single} neither fits nor predicts significantly better")
+            for dz in att.designs:
+                b = dz.best
+                txt += (f"; {b.repeats} insertions of {b.condition.label} would tell {dz.other} from it (the fits "
+                        f"differ there by up to {_mm(b.max_difference_m)}, {b.noncentrality:.2g} noise units per "
+                        f"insertion)" if b is not None else
+                        f"; no condition of the menu tells {dz.other} from it (the fits predict nearly the same)")
         if att.best_pair:
             txt += f"; adding a second effect, {att.best_pair}, closes {100 * att.stats[att.best_pair]['gap_closed']:.0f} % of what is left"
         s.append(txt + ".")

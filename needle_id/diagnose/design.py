@@ -1,0 +1,496 @@
+"""The separating experiment of a tie: which extra insertions would tell two candidates apart.
+
+When the attribution cannot tell the chosen candidate from another one
+(:attr:`~needle_id.diagnose.attribution.Attribution.tied`), both fits explain the
+recorded conditions about equally.  They still differ elsewhere: this module
+predicts a menu of insertion conditions a rig can run (:func:`design_menu`: the
+dataset's own conditions and variants of velocity, rotation depth and template)
+with both fitted candidates, and scores how well one insertion of each would
+separate them against the repeat-to-repeat noise the diagnosis measures.
+
+Score of one condition (docs/diagnosis.md, "The separating experiment").  With
+``Delta_s`` the difference of the two fits' predictions of stream ``s`` on the
+condition's grid and ``w_s`` the weight of a squared residual of that stream (the
+held-out test's), the apart test's held-out deviance gain over ``N`` insertions of
+the condition, when one of the two candidates is the truth, has the mean
+``S = sum_s w_s |Delta_s|^2`` and the standard deviation ``2 sqrt(V1 / N)``, with
+``V1`` the variance of ``sum_s w_s Delta_s . d`` for one insertion's deviation ``d``
+from the condition's mean (:func:`~needle_id.diagnose.replicate.heldout_test`).  The
+noncentrality per insertion is ``delta1 = S / (2 sqrt(V1))``, and ``N`` insertions
+reach level ``alpha`` with power ``1 - beta`` when
+``sqrt(N) delta1 >= z_{1-alpha} + z_{1-beta}`` (normal approximation, one-sided):
+``N = ceil(((z_{1-alpha} + z_{1-beta}) / delta1)^2)``, at least 2 (the test
+estimates its variance from the repeats).
+
+The noise ``V1``: the repeats of the smooth, depth-correlated scatter (a whole
+curve bends with its insertion's tissue) are not white, so ``V1`` is not
+``sigma^2 |Delta|^2``.  It is estimated as the replicate test does
+(:mod:`~needle_id.diagnose.replicate`): every recorded insertion's deviation from
+its condition's mean (all streams of one insertion together), interpolated onto
+the design condition's grid and projected on ``w Delta``, pooled
+``sum_c sum_i p_ci^2 / sum_c (m_c - 1)`` over the dataset's conditions of the same
+kind (with or without template, with or without rotations; all conditions when
+none is of that kind).  That is the assumption: a new condition's repeat noise
+is that of the recorded conditions of its kind.  Without repeats (or when their
+projection vanishes) the white AR(1) model of the likelihood stands in:
+``V1 = sum_s w_s^2 sigma_s^2 |Delta_s|^2 n_s / n_eff,s`` with the pooled repeat
+spread ``sigma_s`` and the diagnosis' effective sample-size ratio
+(:func:`~needle_id.diagnose.structure.effective_sample_size`); it is reported
+beside the first in every case (``white_noncentrality``).
+
+Further assumptions: both fits are held at their values (a refit with the new
+insertions in the calibration moves the wrong candidate towards them, so the
+difference shrinks and ``N`` is a lower bound); the new insertions are scored
+alone (the recorded evidence of the tie, ``apart_p``, only adds); the depth
+stream's difference is taken up to a constant (its tracker offset, a nuisance
+of every fit).  Cost: one simulation per menu condition and candidate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import stats
+
+from ..identify.problem import DeflectionMeasurement, InsertionCondition
+from .effects import Effect
+from .model_adapter import ExtendedModel, ModelSpec
+
+__all__ = ["NoiseModel", "DesignCondition", "SeparatingDesign", "noise_model", "design_menu",
+           "repeats_needed", "separating_design"]
+
+DEFLECTION = "deflection"
+
+
+@dataclass(frozen=True, eq=False)
+class _Recorded:
+    """One recorded condition's repeat deviations: stream -> (grid, (m, n) deviations); its deflection mean."""
+
+    condition: InsertionCondition
+    streams: dict[str, tuple[NDArray, NDArray]]
+    deflection_m: NDArray | None = None
+
+    @property
+    def n_repeats(self) -> int:
+        return int(next(iter(self.streams.values()))[1].shape[0]) if self.streams else 0
+
+
+@dataclass(frozen=True, eq=False)
+class NoiseModel:
+    """The repeat noise the separating design is scored against.
+
+    Attributes
+    ----------
+    sigma : dict
+        stream -> pooled repeat spread (SI; ``"deflection"`` in metres).
+    neff_ratio : dict
+        stream -> effective number of independent residuals per point, ``n_eff,s / n_s``
+        (the white AR(1) fallback).
+    weights : dict
+        stream -> weight of one squared residual point (only ratios between streams matter).
+    recorded : tuple
+        Per recorded condition with >= 2 repeats, the repeats' deviations from their mean per stream.
+    grids : dict
+        stream -> depth grid [m] of the deepest recorded condition (the grid of a menu variant).
+    """
+
+    sigma: dict[str, float]
+    neff_ratio: dict[str, float]
+    weights: dict[str, float]
+    recorded: tuple[_Recorded, ...] = field(default=(), repr=False)
+    grids: dict[str, NDArray] = field(default_factory=dict, repr=False)
+
+    @property
+    def streams(self) -> tuple[str, ...]:
+        """The scored streams (``"deflection"`` first)."""
+        return tuple(s for s in self.weights if self.weights[s] > 0)
+
+
+def noise_model(measurements: Sequence[DeflectionMeasurement], streams: Sequence[Any] = (),
+                weights: Mapping[str, float] | None = None, neff_ratio: Mapping[str, float] | None = None
+                ) -> NoiseModel:
+    """The repeat noise of a dataset: pooled spreads, per-insertion deviations, grids.
+
+    Parameters
+    ----------
+    measurements : sequence of DeflectionMeasurement
+        Every recorded condition (calibration and held out).
+    streams : sequence of StreamSeries, optional
+        The other streams scored jointly (only those named in ``weights`` are kept).
+    weights : mapping, optional
+        stream -> weight of one squared residual point (``"deflection"`` included); default
+        deflection only, weight 1.
+    neff_ratio : mapping, optional
+        stream -> ``n_eff,s / n_s`` (default 1: white).
+    """
+    weights = {DEFLECTION: 1.0} if weights is None else {k: float(v) for k, v in weights.items() if v > 0}
+    neff_ratio = dict(neff_ratio or {})
+    sig: dict[str, float] = {}
+    stds = [m.std_m for m in measurements if m.n_repeats >= 2]
+    sig[DEFLECTION] = float(np.sqrt(np.mean(np.concatenate(stds) ** 2))) if stds else 0.0
+    use = [x for x in streams if x.stream in weights and x.stream != DEFLECTION]
+    for s_ in {x.stream for x in use}:
+        st = [x.std for x in use if x.stream == s_ and x.n_repeats >= 2]
+        sig[s_] = float(np.sqrt(np.mean(np.concatenate(st) ** 2))) if st else 0.0
+    weights = {k: v for k, v in weights.items() if k == DEFLECTION or k in sig}
+    rec = []
+    for m in measurements:
+        if m.n_repeats < 2:
+            continue
+        d: dict[str, tuple[NDArray, NDArray]] = {
+            DEFLECTION: (np.asarray(m.depth_m, float), np.atleast_2d(m.repeats_m - m.deflection_m))}
+        for x in use:
+            dev = np.atleast_2d(np.asarray(x.repeats, float) - x.mean) if np.size(x.repeats) else None
+            # the streams of one insertion are projected together: only with the deflection's repeats, in order
+            if x.condition.name == m.condition.name and dev is not None and dev.shape[0] == m.n_repeats:
+                d[x.stream] = (np.asarray(x.grid_m, float), dev)
+        rec.append(_Recorded(m.condition, d, np.asarray(m.deflection_m, float)))
+    deep = max(measurements, key=lambda m: m.condition.depth_m) if measurements else None
+    grids: dict[str, NDArray] = {}
+    if deep is not None:
+        grids[DEFLECTION] = np.asarray(deep.depth_m, float)
+        for x in use:
+            if x.condition.name == deep.condition.name:
+                grids[x.stream] = np.asarray(x.grid_m, float)
+        for x in use:   # a stream the deepest condition lacks: the deepest condition that has it
+            if x.stream not in grids or x.condition.depth_m > grids[x.stream][-1]:
+                grids.setdefault(x.stream, np.asarray(x.grid_m, float))
+    return NoiseModel(sigma=sig, neff_ratio={s_: float(neff_ratio.get(s_, 1.0)) for s_ in weights},
+                      weights=weights, recorded=tuple(rec), grids=grids)
+
+
+def _kind(c: InsertionCondition) -> tuple[bool, bool]:
+    return bool(c.template), bool(c.rotation_depths_m)
+
+
+def _signature(c: InsertionCondition) -> tuple:
+    return (round(c.velocity_m_s, 6), round(c.depth_m, 6), tuple(round(r, 6) for r in c.rotation_depths_m),
+            bool(c.template))
+
+
+def design_menu(conditions: Sequence[InsertionCondition], roles: Mapping[str, str] | None = None, *,
+                velocities_mm_s: Sequence[float] = (5.0, 10.0, 20.0, 30.0, 50.0),
+                rotation_velocities_mm_s: Sequence[float] = (5.0, 50.0),
+                rotation_fractions: Sequence[float] = (0.3, 0.5, 0.7),
+                template_velocities_mm_s: Sequence[float] = (5.0, 20.0, 50.0),
+                template: bool = True) -> list[tuple[InsertionCondition, str]]:
+    """Insertion conditions a rig can run, to score a separating experiment on.
+
+    The dataset's own ``conditions`` (origin: their role), then variants at the deepest
+    recorded depth (never deeper): straight insertions at ``velocities_mm_s``; one 180-degree
+    rotation at ``rotation_fractions`` of the depth (rounded to 1 mm) at
+    ``rotation_velocities_mm_s``; with the template (when ``template``) at
+    ``template_velocities_mm_s``.  Variants take the recorded conditions' stage acceleration
+    (the most common one) and, where a recorded condition has the same velocity, its measured
+    cutting force.  Duplicates of a recorded condition are left out.
+
+    Returns
+    -------
+    list of (InsertionCondition, str)
+        Condition and origin (``"calibration"``, ``"validation"`` or ``"variant"``).
+    """
+    roles = roles or {}
+    out = [(c, roles.get(c.name, "recorded")) for c in conditions]
+    if not conditions:
+        return out
+    seen = {_signature(c) for c in conditions}
+    depth = max(c.depth_m for c in conditions)
+    accs = [c.acceleration_m_s2 for c in conditions]
+    acc = max(set(accs), key=accs.count)
+    force = {round(c.velocity_m_s, 6): c.cutting_force_N for c in conditions if c.cutting_force_N is not None}
+
+    def add(v_mm: float, rot_mm: tuple[float, ...] = (), tpl: bool = False) -> None:
+        v = 1e-3 * v_mm
+        name = (f"v{v_mm:02g}" + ("-rot" + "-".join(f"{r:g}" for r in rot_mm) if rot_mm else "")
+                + ("-tpl" if tpl else ""))
+        c = InsertionCondition(name, v, depth, tuple(1e-3 * r for r in rot_mm), tpl, acceleration_m_s2=acc,
+                               cutting_force_N=force.get(round(v, 6)))
+        if _signature(c) not in seen:
+            seen.add(_signature(c))
+            out.append((c, "variant"))
+
+    for v in velocities_mm_s:
+        add(v)
+    for v in rotation_velocities_mm_s:
+        for f in rotation_fractions:
+            add(v, (float(round(1e3 * f * depth)),))
+    if template:
+        for v in template_velocities_mm_s:
+            add(v, (), True)
+    return out
+
+
+def repeats_needed(noncentrality: float, alpha: float, power: float = 0.8) -> int | None:
+    """Insertions for a one-sided test of level ``alpha`` to reach ``power`` (normal approximation).
+
+    ``N = ceil(((z_{1-alpha} + z_power) / delta1)^2)``, at least 2; ``None`` when ``delta1 <= 0``
+    (no number of insertions separates).
+    """
+    if not (noncentrality > 0) or not math.isfinite(noncentrality):
+        return None
+    z = stats.norm.isf(alpha) + stats.norm.ppf(power)
+    return max(2, math.ceil((z / noncentrality) ** 2 - 1e-9))
+
+
+@dataclass(frozen=True)
+class DesignCondition:
+    """One menu condition scored for a tied pair.
+
+    Attributes
+    ----------
+    condition : InsertionCondition
+    origin : str
+        ``"calibration"``, ``"validation"`` (recorded) or ``"variant"``.
+    max_difference_m, rms_difference_m : float
+        Largest and RMS difference of the two fits' predicted tip deflection over depth [m].
+    difference_noise_units : float
+        ``rms_difference_m`` over the pooled repeat spread of the deflection.
+    noncentrality : float
+        Per insertion, all scored streams (``delta1``, module docstring).
+    white_noncentrality : float
+        The same with the white AR(1) ``n_eff`` noise model instead of the repeats' projection.
+    noise : str
+        What ``noncentrality`` is measured against: ``"repeats"`` or ``"white n_eff"`` (no repeats).
+    stream : str
+        The stream carrying most of the difference (largest share of ``S``).
+    repeats : int or None
+        Insertions of this condition for the apart test to reach alpha with the power asked
+        (``None``: the fits do not differ there).
+    recorded_z, expected_z : float or None
+        A recorded condition only: the held-out deviance gain of its recorded mean, the chosen
+        candidate against the other (> 0 favours the chosen one), over the design's noise of its ``m``
+        insertions, ``2 sqrt(V1 / m)``; and the ``+-sqrt(m) delta1`` it has when one of the two fits is the
+        truth.  A calibration condition was fitted by both (its gain is not independent of the fits);
+        on a held-out one, ``|recorded_z|`` far below ``expected_z`` says neither fit predicts it as
+        the design assumes (the truth is a third form): the design is then optimistic.
+    """
+
+    condition: InsertionCondition
+    origin: str
+    max_difference_m: float
+    rms_difference_m: float
+    difference_noise_units: float
+    noncentrality: float
+    white_noncentrality: float
+    noise: str
+    stream: str
+    repeats: int | None
+    recorded_z: float | None = None
+    expected_z: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (SI)."""
+        c = self.condition
+        return dict(condition=c.name, label=c.label, origin=self.origin, velocity_m_s=c.velocity_m_s,
+                    depth_m=c.depth_m, rotation_depths_m=list(c.rotation_depths_m), template=c.template,
+                    max_difference_m=self.max_difference_m, rms_difference_m=self.rms_difference_m,
+                    difference_noise_units=self.difference_noise_units, noncentrality=self.noncentrality,
+                    white_noncentrality=self.white_noncentrality, noise=self.noise, stream=self.stream,
+                    repeats=self.repeats, recorded_z=self.recorded_z, expected_z=self.expected_z)
+
+
+@dataclass(frozen=True)
+class SeparatingDesign:
+    """The experiment that would tell a tied pair apart.
+
+    Attributes
+    ----------
+    chosen, other : str
+        The chosen candidate and the one tied with it.
+    alpha, power : float
+        Level of the apart test and the power asked for.
+    best : DesignCondition or None
+        The menu condition needing the fewest insertions (``None``: no condition of the menu
+        separates the two fits).
+    scored : tuple of DesignCondition
+        Every menu condition, best first.
+    n_calls : int
+        Simulations run.
+    message : str
+        Conditions that failed to simulate, or why there is no design.
+    max_repeats : int
+        More insertions than this are not a design (``best`` is then ``None``).
+    """
+
+    chosen: str
+    other: str
+    alpha: float
+    power: float
+    best: DesignCondition | None
+    scored: tuple[DesignCondition, ...] = ()
+    n_calls: int = 0
+    message: str = ""
+    max_repeats: int = 200
+
+    def sentence(self) -> str:
+        """One line for the report: the condition, the predicted difference and the repeats."""
+        b = self.best
+        if b is None:
+            return (f"no condition of the menu ({len(self.scored)} tried: velocities, rotation depths, template) "
+                    f"tells {self.chosen!r} from {self.other!r} within {self.max_repeats} insertions: their fits "
+                    f"predict nearly the same"
+                    + (f" ({self.message})" if self.message else ""))
+        where = {"variant": "a new condition", "validation": "a held-out condition"}.get(b.origin,
+                                                                                    f"a {b.origin} condition")
+        return (f"to tell {self.chosen!r} from {self.other!r}: {b.repeats} insertions of {b.condition.label} "
+                f"({where}): the fits differ there by up to {1e3 * b.max_difference_m:.3f} mm in the deflection "
+                f"({b.difference_noise_units:.2g}x the repeat spread RMS), {b.noncentrality:.2g} noise units per "
+                f"insertion in the apart test's direction ({b.noise}, most in {b.stream}); alpha {self.alpha:g}, "
+                f"{100 * self.power:.0f} % power, normal approximation, fits held at their values"
+                + (f"; its {b.origin} insertions show z = {b.recorded_z:.2g} where either fit as the truth gives "
+                   f"+-{b.expected_z:.2g}" + (": neither fit predicts it as assumed, the design is optimistic"
+                                              if b.origin == "validation" and abs(b.recorded_z) < 0.5 * b.expected_z
+                                              else "")
+                   if b.recorded_z is not None and b.expected_z else ""))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (SI)."""
+        return dict(chosen=self.chosen, other=self.other, alpha=self.alpha, power=self.power,
+                    best=self.best.to_dict() if self.best else None, sentence=self.sentence(),
+                    scored=[d.to_dict() for d in self.scored], n_calls=self.n_calls, message=self.message,
+                    max_repeats=self.max_repeats)
+
+
+def _grid_for(noise: NoiseModel, stream: str, condition: InsertionCondition,
+              grids: Mapping[tuple[str, str], NDArray]) -> NDArray | None:
+    g = grids.get((stream, condition.name))
+    if g is not None:
+        return g
+    g = noise.grids.get(stream)
+    return None if g is None else g[g <= condition.depth_m + 1e-12]
+
+
+def _score(noise: NoiseModel, condition: InsertionCondition, diff: Mapping[str, NDArray],
+           grids: Mapping[str, NDArray]) -> tuple[float, float, str, str, float]:
+    """(delta1, white delta1, noise used, stream of the largest share, V1) of one condition's differences."""
+    w = noise.weights
+    parts = {s_: w[s_] * float(diff[s_] @ diff[s_]) for s_ in diff}
+    s_tot = sum(parts.values())
+    top = max(parts, key=parts.get) if parts else DEFLECTION
+    if not s_tot > 0:
+        return 0.0, 0.0, "repeats", top, 0.0
+    v_white = sum(w[s_] ** 2 * noise.sigma.get(s_, 0.0) ** 2 * float(diff[s_] @ diff[s_])
+                  / max(noise.neff_ratio.get(s_, 1.0), 1e-12) for s_ in diff)
+    white = s_tot / (2.0 * math.sqrt(v_white)) if v_white > 0 else math.inf
+    same = [r for r in noise.recorded if _kind(r.condition) == _kind(condition)] or list(noise.recorded)
+    num, dof = 0.0, 0
+    for r in same:
+        proj = None
+        for s_, dv in diff.items():
+            if s_ not in r.streams:
+                continue
+            g_r, dev = r.streams[s_]
+            # the recorded repeats' deviations on the design grid (constant beyond their own range)
+            di = np.array([np.interp(grids[s_], g_r, row) for row in dev])
+            p_ = w[s_] * (di @ dv)
+            proj = p_ if proj is None else proj + p_
+        if proj is not None and proj.size >= 2:
+            num += float(proj @ proj)
+            dof += proj.size - 1
+    if dof and num > 0:
+        return s_tot / (2.0 * math.sqrt(num / dof)), white, "repeats", top, num / dof
+    return white, white, "white n_eff", top, v_white
+
+
+def _recorded_gain(noise: NoiseModel, condition: InsertionCondition, chosen: Any, other: Any
+                   ) -> tuple[float | None, int]:
+    """The held-out deviance gain ``sum w (|r_other|^2 - |r_chosen|^2)`` of the recorded mean of ``condition``
+    (the candidates' stored predictions and residuals) and its number of insertions (``None``, 0: not recorded)."""
+    nm = condition.name
+    rec = next((r for r in noise.recorded if r.condition.name == nm), None)
+    if rec is None or rec.deflection_m is None:
+        return None, 0
+    pc, po = getattr(chosen, "predictions", {}).get(nm), getattr(other, "predictions", {}).get(nm)
+    if pc is None or po is None:
+        return None, 0
+    gain = noise.weights[DEFLECTION] * float(np.sum((rec.deflection_m - po) ** 2) - np.sum((rec.deflection_m - pc) ** 2))
+    for s_ in noise.streams:
+        if s_ == DEFLECTION or s_ not in rec.streams:
+            continue
+        rc, ro = chosen.stream_residuals.get((s_, nm)), other.stream_residuals.get((s_, nm))
+        if rc is None or ro is None:
+            return None, 0
+        gain += noise.weights[s_] * float(ro @ ro - rc @ rc)
+    return gain, rec.n_repeats
+
+
+def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Any, other: Any,
+                      noise: NoiseModel, menu: Sequence[tuple[InsertionCondition, str]], *, alpha: float = 0.01,
+                      power: float = 0.8, grids: Mapping[tuple[str, str], NDArray] | None = None,
+                      max_repeats: int = 200, models: dict[str, ExtendedModel] | None = None) -> SeparatingDesign:
+    """Score every menu condition for telling two fitted candidates apart (module docstring).
+
+    Parameters
+    ----------
+    spec : ModelSpec
+        The base model both candidates extend.
+    effects : mapping
+        Effect name -> Effect, for every effect of ``chosen`` and ``other``.
+    chosen, other : CandidateResult
+        The two fits (their ``effects`` and fitted ``values``).
+    noise : NoiseModel
+        The repeat noise (:func:`noise_model`).
+    menu : sequence of (InsertionCondition, str)
+        Conditions and their origin (:func:`design_menu`).
+    alpha, power : float
+        Level of the apart test and the power asked for.
+    grids : mapping, optional
+        (stream, condition name) -> grid of a recorded condition (default: the noise model's grid,
+        cut at the condition's depth).
+    max_repeats : int
+        The best condition needing more insertions than this is no design (``best`` None).
+    models : dict, optional
+        candidate name -> its ExtendedModel, shared between calls (the chosen candidate's
+        simulations of the menu are then reused for its every tied pair); filled in as needed.
+
+    Never raises for a condition that fails to simulate: it is left out and named in ``message``.
+    """
+    grids = dict(grids or {})
+    shared = {} if models is None else models
+    models_ = [(shared.setdefault(c.name, ExtendedModel(spec, [effects[n] for n in c.effects])), c)
+               for c in (chosen, other)]
+    calls0 = sum(m.n_calls for m, _ in models_)
+    failed: list[str] = []
+    scored: list[DesignCondition] = []
+    sig_d = noise.sigma.get(DEFLECTION, 0.0)
+    for cond, origin in menu:
+        g = {s_: _grid_for(noise, s_, cond, grids) for s_ in noise.streams}
+        g = {s_: v for s_, v in g.items() if v is not None and v.size >= 2}
+        if DEFLECTION not in g:
+            continue
+        try:
+            pred = []
+            for model, c in models_:
+                vals = [c.values[f] for f in spec.free]
+                p = {DEFLECTION: model.predict(vals, c.values, cond, g[DEFLECTION])}
+                for s_ in g:
+                    if s_ != DEFLECTION:
+                        p[s_] = model.predict_stream(vals, c.values, cond, s_, g[s_])
+                pred.append(p)
+        except Exception as exc:  # noqa: BLE001 -- one condition the simulator refuses: the others still count
+            failed.append(f"{cond.name}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+            continue
+        diff = {s_: np.asarray(pred[0][s_] - pred[1][s_], float) for s_ in g}
+        if "depth_error_m" in diff:   # the tracker's depth offset is a nuisance of every fit
+            diff["depth_error_m"] = diff["depth_error_m"] - float(np.mean(diff["depth_error_m"]))
+        dd = diff[DEFLECTION]
+        d1, white, how, top, v1 = _score(noise, cond, diff, g)
+        rms_d = float(np.sqrt(np.mean(dd ** 2)))
+        g_rec, m_rec = _recorded_gain(noise, cond, chosen, other) if origin != "variant" else (None, 0)
+        z_rec = g_rec / (2.0 * math.sqrt(v1 / m_rec)) if g_rec is not None and m_rec and v1 > 0 else None
+        scored.append(DesignCondition(condition=cond, origin=origin, max_difference_m=float(np.max(np.abs(dd))),
+                                      rms_difference_m=rms_d,
+                                      difference_noise_units=rms_d / sig_d if sig_d > 0 else float("nan"),
+                                      noncentrality=d1, white_noncentrality=white, noise=how, stream=top,
+                                      repeats=repeats_needed(d1, alpha, power), recorded_z=z_rec,
+                                      expected_z=math.sqrt(m_rec) * d1 if z_rec is not None else None))
+    scored.sort(key=lambda d: -d.noncentrality)
+    best = scored[0] if scored and scored[0].repeats is not None and scored[0].repeats <= max_repeats else None
+    msg = ("condition(s) not simulated: " + "; ".join(failed)) if failed else ""
+    return SeparatingDesign(chosen=chosen.name, other=other.name, alpha=alpha, power=power, best=best,
+                            scored=tuple(scored), n_calls=sum(m.n_calls for m, _ in models_) - calls0, message=msg,
+                            max_repeats=max_repeats)

@@ -1,0 +1,150 @@
+"""The separating experiment of a tie (needle_id.diagnose.design).
+
+A design must pick the condition where the two fits differ (cases with a known
+answer: an effect acting only in the template, one acting only after rotations),
+its noncentrality must be the held-out deviance gain's over its noise (checked
+against the analytic value for a known noise covariance and by the rejection rate
+of the real held-out test at the predicted number of insertions), and the repeats
+formula must give the power it promises.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from needle_id.diagnose import CATALOGUE
+from needle_id.diagnose.attribution import CandidateResult
+from needle_id.diagnose.design import (_score, design_menu, noise_model, repeats_needed, separating_design)
+from needle_id.diagnose.model_adapter import ExtendedModel, ModelSpec
+from needle_id.diagnose.replicate import Block, heldout_test
+from needle_id.identify.problem import DeflectionMeasurement, InsertionCondition
+from needle_id.model import SimulationSettings
+from needle_id.params import needle_preset, template_preset, tissue_preset
+
+FREE = ("stiffness_Ks_N_m2", "damping_Cs_Ns_m2")
+
+
+def _spec() -> ModelSpec:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        needle = needle_preset("brachytherapy-18G")
+    return ModelSpec(needle, tissue_preset("gelatin"), FREE,
+                     SimulationSettings(n_modes=4, step_m=5e-4, stepping="fixed"), template_preset())
+
+
+def _recorded(spec: ModelSpec, conds, seed: int = 0, noise_m: float = 2e-5):
+    rng = np.random.default_rng(seed)
+    grid = np.arange(3e-3, 0.059, 1e-3)
+    model = ExtendedModel(spec)
+    vals = [getattr(spec.tissue, f) for f in FREE]
+    out = []
+    for c in conds:
+        w = model.predict(vals, {}, c, grid)
+        # smooth per-insertion scatter (a whole curve bends) plus white tracking noise
+        reps = [(grid, w * (1 + 0.03 * rng.standard_normal()) + noise_m * rng.standard_normal(grid.size))
+                for _ in range(4)]
+        out.append(DeflectionMeasurement.from_repeats(c, reps, 1e-3, 3e-3))
+    return out
+
+
+@pytest.mark.parametrize("effect, params, kind", [
+    ("template_clearance", {"template_clearance_m": 3e-4}, "template"),
+    ("torsion_lag", {"rotation_span_m": 0.004, "rotation_delay_m": 0.008}, "rotation"),
+])
+def test_the_design_picks_the_condition_where_the_fits_differ(effect, params, kind):
+    spec = _spec()
+    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06),
+           InsertionCondition("v05-rot30", 0.005, 0.06, (0.03,)), InsertionCondition("v10-tpl", 0.010, 0.06, (), True))
+    meas = _recorded(spec, rec)
+    values = {f: getattr(spec.tissue, f) for f in FREE}
+    x = CandidateResult(effect, (effect,), "ok", values={**values, **params})
+    y = CandidateResult("base", (), "ok", values=dict(values))
+    noise = noise_model(meas)
+    menu = design_menu([m.condition for m in meas], {c.name: "calibration" for c in rec})
+    assert any(c.template for c, o in menu if o == "variant") and any(c.rotation_depths_m for c, o in menu
+                                                                      if o == "variant")
+    assert all(c.depth_m <= 0.06 for c, _ in menu)       # never deeper than recorded
+    d = separating_design(spec, {effect: CATALOGUE[effect]}, x, y, noise, menu, alpha=0.01)
+    assert d.best is not None and d.message == ""
+    assert len(d.scored) == len(menu)
+    if kind == "template":
+        assert d.best.condition.template
+    else:
+        assert d.best.condition.rotation_depths_m
+    # where the effect cannot act, the two fits predict the same: no number of insertions separates them
+    blind = [s for s in d.scored if not (s.condition.template if kind == "template" else s.condition.rotation_depths_m)]
+    assert blind and all(s.max_difference_m < 1e-9 and s.repeats is None for s in blind)
+    assert d.best.max_difference_m > 1e-5 and d.best.repeats >= 2
+    assert d.best.noise == "repeats"
+    txt = d.sentence()
+    assert d.best.condition.label in txt and f"{d.best.repeats} insertions" in txt
+    js = d.to_dict()
+    assert js["best"]["repeats"] == d.best.repeats and js["best"]["label"] == d.best.condition.label
+
+
+def test_repeats_needed_gives_the_power_it_promises():
+    for delta in (0.05, 0.3, 1.0, 2.5):
+        for alpha in (0.01, 0.05):
+            n = repeats_needed(delta, alpha, 0.8)
+            power = lambda k: stats.norm.sf(stats.norm.isf(alpha) - math.sqrt(k) * delta)  # noqa: E731
+            assert power(n) >= 0.8 - 1e-12
+            if n > 2:
+                assert power(n - 1) < 0.8
+    assert repeats_needed(0.0, 0.01) is None and repeats_needed(10.0, 0.01) == 2
+
+
+def test_noncentrality_is_the_heldout_gain_over_its_repeat_noise():
+    # a known noise covariance: two smooth shapes scattered per insertion plus white noise
+    rng = np.random.default_rng(4)
+    grid = np.linspace(0.0, 0.1, 60)
+    f1, f2 = np.sin(np.pi * grid / 0.1), grid / 0.1
+    s1, s2, sw = 4e-5, 3e-5, 2e-5
+    delta = 6e-5 * (grid / 0.1) ** 2          # the two fits' difference, smooth as the scatter
+
+    def draw(m: int) -> np.ndarray:
+        return (s1 * rng.standard_normal((m, 1)) * f1 + s2 * rng.standard_normal((m, 1)) * f2
+                + sw * rng.standard_normal((m, grid.size)))
+
+    cond = InsertionCondition("c", 0.01, 0.1)
+    reps = draw(2000)
+    meas = DeflectionMeasurement(cond, grid, reps.mean(0), reps.std(0, ddof=1), reps.shape[0], reps)
+    noise = noise_model([meas], neff_ratio={"deflection": 0.1})
+    d1, white, how, top, v1_est = _score(noise, cond, {"deflection": delta}, {"deflection": grid})
+    v1 = s1 ** 2 * (f1 @ delta) ** 2 + s2 ** 2 * (f2 @ delta) ** 2 + sw ** 2 * (delta @ delta)
+    assert how == "repeats" and top == "deflection"
+    assert v1_est == pytest.approx(v1, rel=0.12)
+    assert d1 == pytest.approx((delta @ delta) / (2 * math.sqrt(v1)), rel=0.06)
+    # the white model, even with n_eff = n / 10, over-counts the information in a smooth difference (the
+    # replicate test's reason, needle_id.diagnose.replicate): it would promise too few insertions
+    assert white > 1.3 * d1
+    # the real held-out test at the predicted number of insertions rejects "Y predicts no worse" about 80 % of
+    # the time (a little less: it uses Student's t on its estimated variance, the design the normal law)
+    n = repeats_needed(d1, 0.01)
+    assert 8 <= n <= 60, n
+    hits = 0
+    trials = 400
+    for _ in range(trials):
+        e = draw(n)
+        r0 = delta + e.mean(0)                    # the other fit's residual when the chosen one is the truth
+        ht = heldout_test([[Block(1.0, r0, delta, e - e.mean(0))]])
+        hits += ht.p < 0.01
+    assert 0.68 <= hits / trials <= 0.88, hits / trials
+
+
+def test_no_repeats_falls_back_on_the_white_neff_model():
+    grid = np.linspace(0.0, 0.1, 40)
+    cond = InsertionCondition("c", 0.01, 0.1)
+    one = DeflectionMeasurement(cond, grid, np.zeros_like(grid), np.zeros_like(grid), 1, np.zeros((1, grid.size)))
+    two = DeflectionMeasurement(InsertionCondition("d", 0.02, 0.1), grid, np.zeros_like(grid),
+                                np.full(grid.size, 1e-4), 2, np.zeros((2, grid.size)))
+    noise = noise_model([one, two], neff_ratio={"deflection": 0.25})
+    delta = np.full(grid.size, 5e-5)
+    d1, white, how, _, _ = _score(noise, cond, {"deflection": delta}, {"deflection": grid})
+    # sigma 1e-4 pooled over the repeated condition; V1 = sigma^2 |Delta|^2 / (n_eff / n)
+    assert how == "white n_eff"
+    assert d1 == white == pytest.approx((delta @ delta) / (2 * 1e-4 * math.sqrt(delta @ delta / 0.25)))
