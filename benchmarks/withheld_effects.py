@@ -98,7 +98,7 @@ from needle_id.diagnose.evidence import FORCE_STREAMS, pooled_floor  # noqa: E40
 from needle_id.diagnose.model_adapter import ModelSpec, refit  # noqa: E402
 from needle_id.data.rig.truth import Truth  # noqa: E402
 from needle_id.model import SimulationSettings  # noqa: E402
-from withheld_data import (CALIBRATION, CASES, DATA_CONSTANTS, FIT_MODES, FIT_STEP_M, FREE, HELDOUT, REPEATS,  # noqa: E402
+from withheld_data import (CALIBRATION, CASES, DATA_CONSTANTS, DEPTH_MM, FIT_MODES, FIT_STEP_M, FREE, HELDOUT, REPEATS,  # noqa: E402
                            NOGAP, NOTHING, UNEXPLAINED, Case, Run, StageCache, _insertion, _null_case, _profile,
                            code_hash, counted_right, detectability, generate, is_detectable, phantom_truth,
                            upstream_stages, upstream_tissue)
@@ -126,7 +126,7 @@ def base_fit(spec: ModelSpec, cal) -> dict[str, float]:
 def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: Any = 2, effects=None,
              runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), n_second: int = 1,
              streams: bool = True, detect: bool = True, cache: StageCache | None = None,
-             upstream: dict[str, Any] | None = None) -> dict[str, Any]:
+             upstream: dict[str, Any] | None = None, extra: tuple = ()) -> dict[str, Any]:
     """Generate the case, fit K_s and C_s blind, run the diagnosis; the verdict against ``case.expect``.
 
     ``streams``: score the candidates jointly on the depth stream and the base forces as
@@ -135,7 +135,9 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     principle (:func:`detectability`).  ``cache``: the data (with detectability) and the
     blind K_s/C_s fit are kept under the hash of their inputs and of the code that makes
     them (rig, simulator, identification); the diagnosis always runs.  ``upstream``: the upstream
-    stages' uncertainty (:func:`upstream_stages`) for the candidates that rescale them.
+    stages' uncertainty (:func:`upstream_stages`) for the candidates that rescale them.  ``extra``:
+    (DeflectionMeasurement, [StreamSeries]) of further conditions added to the calibration insertions
+    (``--resolve-ties``, :func:`extra_condition`); the blind K_s/C_s of the recorded data only start the refits.
     """
     t0 = time.perf_counter()
     cache = cache or StageCache(None)
@@ -145,11 +147,17 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
     (meas, roles, series, det), hit_data = cache.get_or_make(
         "data", (repr(case), repr(truth), repr(runs), detect, DATA_CONSTANTS, data_code),
         lambda: case_data(case, truth, runs, detect))
+    if extra:
+        meas, roles, series = list(meas), dict(roles), list(series)
+        for m_, ss_ in extra:
+            meas.append(m_)
+            roles[m_.condition.name] = "calibration"
+            series.extend(ss_)
     t_data = time.perf_counter() - t0
     spec = ModelSpec(truth.needle_params(), base_tissue, FREE,
                      SimulationSettings(n_modes=FIT_MODES, step_m=FIT_STEP_M, stepping="fixed"),
                      truth.template_params())
-    cal = [m for m in meas if roles[m.condition.name] == "calibration"]
+    cal = [m for m in meas if roles[m.condition.name] == "calibration" and all(m is not e[0] for e in extra)]
     fit_code = code_hash("model", "params", "identify", "diagnose/model_adapter.py", funcs=(base_fit,))
     values, hit_fit = cache.get_or_make("basefit", (repr(case), repr(truth), repr(runs), repr(base_tissue),
                                                     repr(spec), data_code, fit_code),
@@ -217,6 +225,17 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                        for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},
                 cost={c.name: (round(c.seconds, 1), c.n_calls) for c in (a.base, *a.singles, *a.pairs)},
+                # the separating experiment of each tied pair (needle_id.diagnose.design): reported, not scored
+                designs=[dict(pair=f"{z.chosen} ~ {z.other}", sentence=z.sentence(),
+                              condition=z.best.condition.name if z.best else None,
+                              label=z.best.condition.label if z.best else None,
+                              rotations_mm=[1e3 * r for r in z.best.condition.rotation_depths_m] if z.best else [],
+                              velocity_mm_s=1e3 * z.best.condition.velocity_m_s if z.best else None,
+                              template=z.best.condition.template if z.best else None,
+                              repeats=z.best.repeats if z.best else None,
+                              max_difference_mm=1e3 * z.best.max_difference_m if z.best else None,
+                              noncentrality=z.best.noncentrality if z.best else None, n_calls=z.n_calls)
+                         for z in a.designs],
                 worst_window=worst_window, location_right=location_right, summary=d.summary, messages=d.messages,
                 n_calls=d.n_calls, seconds=time.perf_counter() - t0, data_seconds=t_data, fit_seconds=t_fit,
                 cached=[n for n, h in (("data", hit_data), ("fit", hit_fit)) if h])
@@ -299,6 +318,68 @@ def table(results: list[dict[str, Any]]) -> str:
                    f"{', '.join(f'{k[:5]} {v:.2g}' for k, v in r.get('stream_gaps', {}).items() if v > 0) or '-'} | "
                    f"{cp} | {r['worst_window']} | "
                    f"{r['seconds']:.0f} |")
+    return "\n".join(out)
+
+
+def extra_condition(case: Case, truth: Truth, design: dict[str, Any], names: set[str], k0: int = 100):
+    """The suggested condition of a tied pair's design rendered from the truth: (DeflectionMeasurement, streams).
+
+    As :func:`generate` makes a condition (same rig, same effect, same streams and grids), with the design's
+    repeats; its insertions are seeded by their index from ``k0 + 1`` on (the scheme of :func:`generate`,
+    ``<condition>-r<k>``), so they are new insertions even where the condition was recorded; the condition is
+    renamed ``<name>-extra`` when ``names`` (the recorded conditions) already hold its name."""
+    from needle_id.diagnose.evidence import StreamSeries
+    from needle_id.identify.problem import DeflectionMeasurement
+
+    run = Run(float(design["velocity_mm_s"]), tuple(float(r) for r in design["rotations_mm"]),
+              bool(design["template"]), repeats=int(design["repeats"]))
+    cond = dataclasses.replace(run.condition, acceleration_m_s2=1e-3 * truth.encoder.acceleration_mm_s2)
+    if cond.name in names:
+        cond = dataclasses.replace(cond, name=cond.name + "-extra")
+    reps = [_insertion(truth, case, run, k) for k in range(k0 + 1, k0 + 1 + run.repeats)]
+    m = DeflectionMeasurement.from_repeats(cond, [(r["d"], r["w"]) for r in reps], 1e-3, 3e-3)
+    force_grid = np.arange(3e-3, 1e-3 * DEPTH_MM - 3e-3 + 1e-12, 1e-3)
+    ss = [StreamSeries.from_repeats("depth_error_m", cond, [(r["d"], r["depth_error_m"]) for r in reps], m.depth_m)]
+    ss += [StreamSeries.from_repeats(c, cond, [(r["robot_m"], r[c]) for r in reps], force_grid)
+           for c in FORCE_STREAMS]
+    return m, ss
+
+
+def resolve_ties(case: Case, base_tissue, truth: Truth, result: dict[str, Any], *, upstream=None,
+                 cache: StageCache | None = None, runs=(CALIBRATION, HELDOUT), streams: bool = True
+                 ) -> dict[str, Any] | None:
+    """Add every suggested separating condition of a tied case to its calibration insertions, rerun.
+
+    Returns the rerun's result (:func:`run_case`) with ``added`` (the conditions and their insertions),
+    or None when the case has no tie with a suggested condition.  Does not change the harness's scoring."""
+    ds = [z for z in result.get("designs") or [] if z.get("condition")]
+    if not ds:
+        return None
+    names = {r.condition.name for g in runs for r in g}
+    extra, seen = [], set()
+    for z in ds:
+        key = (z["velocity_mm_s"], tuple(z["rotations_mm"]), z["template"])
+        if key in seen:        # one condition for two pairs: the larger repeat count
+            continue
+        seen.add(key)
+        same = [y for y in ds if (y["velocity_mm_s"], tuple(y["rotations_mm"]), y["template"]) == key]
+        extra.append(extra_condition(case, truth, max(same, key=lambda y: y["repeats"]), names))
+    r = run_case(case, base_tissue, truth, workers=2, runs=runs, streams=streams, cache=cache, upstream=upstream,
+                 extra=tuple(extra))
+    r["added"] = [f"{m.condition.name} x {m.n_repeats}" for m, _ in extra]
+    return r
+
+
+def designs_table(results: list[dict[str, Any]]) -> str:
+    """Per tied pair of a dataset: the suggested separating experiment (empty when no dataset ends in a tie)."""
+    rows = [(r["case"], z) for r in results for z in r.get("designs") or []]
+    if not rows:
+        return ""
+    out = ["| dataset | tied pair | suggested experiment | insertions for alpha at 80 % power | fits differ by "
+           "up to [mm] | noise units per insertion |", "|---|---|---|---|---|---|"]
+    for case, z in rows:
+        out.append(f"| {case} | {z['pair']} | {z['label'] or 'none on the menu'} | {z['repeats'] or '-'} | "
+                   + (f"{z['max_difference_mm']:.3f} | {z['noncentrality']:.2g} |" if z["label"] else "- | - |"))
     return "\n".join(out)
 
 
@@ -418,6 +499,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="folder of cached stages (upstream per phantom, each case's data and blind fit), keyed by "
                          "their inputs and the code that makes them (default: %(default)s)")
     ap.add_argument("--no-cache", action="store_true", help="compute every stage")
+    ap.add_argument("--resolve-ties", action="store_true",
+                    help="for each tied case, render the suggested separating condition(s) from the truth (the "
+                         "suggested repeats), add them to the calibration insertions, rerun the diagnosis and "
+                         "print whether the tie resolves to the right effect (the scoring above is unchanged)")
     ap.add_argument("--merge", default=None,
                     help="comma-separated --json files of earlier runs: print their tables (later files win per "
                          "case; detectability re-evaluated with this script's rule), run nothing")
@@ -435,8 +520,9 @@ def main(argv: list[str] | None = None) -> int:
                 merged[r["case"]] = r
         order = [c.name for c in CASES]
         res = sorted(merged.values(), key=lambda r: order.index(r["case"]) if r["case"] in order else 99)
-        print(confusion(res), "", table(res), "", detect_table(res), "", "targets: " + json.dumps(scores(res),
-              default=float), sep="\n")
+        dz = designs_table(res)
+        print(confusion(res), "", table(res), "", *(["separating experiments of the ties:", dz, ""] if dz else []),
+              detect_table(res), "", "targets: " + json.dumps(scores(res), default=float), sep="\n")
         return 0
     cases = list(CASES)
     if args.quick:
@@ -457,6 +543,21 @@ def main(argv: list[str] | None = None) -> int:
     try:
         results = run_cases(cases, mode, workers=args.workers, cache_dir=cache_dir, workdir=tmp.name,
                             streams=not args.deflection_only, json_path=args.json, repeats=args.repeats)
+        resolved = []
+        if args.resolve_ties:
+            for r in results:
+                c = next(x for x in CASES if x.name == r["case"])
+                if not any(z.get("condition") for z in r.get("designs") or []):
+                    continue
+                truth = phantom_truth(c.phantom)
+                tissue, unc = upstream_stages(truth, 100 + c.phantom, mode, Path(tmp.name),
+                                              StageCache(Path(cache_dir) if cache_dir else None))
+                rr = resolve_ties(c, tissue, truth, r, upstream=unc, runs=protocol(args.repeats),
+                                  cache=StageCache(Path(cache_dir) if cache_dir else None),
+                                  streams=not args.deflection_only)
+                resolved.append((r, rr))
+                print(f"resolve {c.name}: + {', '.join(rr['added'])} -> {rr['verdict']} "
+                      f"({'right' if rr['right'] else 'wrong'}; was {r['verdict']}) {rr['seconds']:.0f} s", flush=True)
     finally:
         tmp.cleanup()
     print()
@@ -467,10 +568,22 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(table(results))
     print()
+    dz = designs_table(results)
+    if dz:
+        print("separating experiments of the ties (needle_id.diagnose.design; not scored):")
+        print(dz)
+        print()
     print("detectability (RMS of effect-on minus effect-off truth / pooled repeat spread, per stream):")
     print(detect_table(results))
     print()
     print("targets:", json.dumps(scores(results), default=float))
+    if resolved:
+        print()
+        print("ties with the suggested experiment added to the calibration insertions (not scored above):")
+        print("| dataset | was | added | answer | right |\n|---|---|---|---|---|")
+        for r, rr in resolved:
+            print(f"| {r['case']} | {r['verdict']} | {', '.join(rr['added'])} | {rr['verdict']} | "
+                  f"{'yes' if rr['right'] else 'no'} |")
     return 0
 
 

@@ -37,14 +37,14 @@ def _spec() -> ModelSpec:
                      SimulationSettings(n_modes=4, step_m=5e-4, stepping="fixed"), template_preset())
 
 
-def _recorded(spec: ModelSpec, conds, seed: int = 0, noise_m: float = 2e-5):
+def _recorded(spec: ModelSpec, conds, seed: int = 0, noise_m: float = 2e-5, effects=(), ev=None):
     rng = np.random.default_rng(seed)
     grid = np.arange(3e-3, 0.059, 1e-3)
-    model = ExtendedModel(spec)
+    model = ExtendedModel(spec, effects)
     vals = [getattr(spec.tissue, f) for f in FREE]
     out = []
     for c in conds:
-        w = model.predict(vals, {}, c, grid)
+        w = model.predict(vals, ev or {}, c, grid)
         # smooth per-insertion scatter (a whole curve bends) plus white tracking noise
         reps = [(grid, w * (1 + 0.03 * rng.standard_normal()) + noise_m * rng.standard_normal(grid.size))
                 for _ in range(4)]
@@ -60,10 +60,13 @@ def test_the_design_picks_the_condition_where_the_fits_differ(effect, params, ki
     spec = _spec()
     rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06),
            InsertionCondition("v05-rot30", 0.005, 0.06, (0.03,)), InsertionCondition("v10-tpl", 0.010, 0.06, (), True))
-    meas = _recorded(spec, rec)
     values = {f: getattr(spec.tissue, f) for f in FREE}
-    x = CandidateResult(effect, (effect,), "ok", values={**values, **params})
-    y = CandidateResult("base", (), "ok", values=dict(values))
+    # the recorded insertions are made by x (the truth): their held-out gain favours x where the two differ
+    meas = _recorded(spec, rec, effects=(CATALOGUE[effect],), ev=params)
+    pred = {n: {m.condition.name: ExtendedModel(spec, e).predict(list(values.values()), ev, m.condition, m.depth_m)
+                for m in meas} for n, e, ev in ((effect, (CATALOGUE[effect],), params), ("base", (), {}))}
+    x = CandidateResult(effect, (effect,), "ok", values={**values, **params}, predictions=pred[effect])
+    y = CandidateResult("base", (), "ok", values=dict(values), predictions=pred["base"])
     noise = noise_model(meas)
     menu = design_menu([m.condition for m in meas], {c.name: "calibration" for c in rec})
     assert any(c.template for c, o in menu if o == "variant") and any(c.rotation_depths_m for c, o in menu
@@ -81,6 +84,12 @@ def test_the_design_picks_the_condition_where_the_fits_differ(effect, params, ki
     assert blind and all(s.max_difference_m < 1e-9 and s.repeats is None for s in blind)
     assert d.best.max_difference_m > 1e-5 and d.best.repeats >= 2
     assert d.best.noise == "repeats"
+    # the recorded conditions where they differ: the recorded gain favours the truth, within its noise (sd 1) of
+    # what the design expects of the truth; variants have no recorded insertions
+    acting = [s for s in d.scored if s.origin != "variant" and s not in blind]
+    assert acting and all(s.recorded_z is not None and s.recorded_z > 0
+                          and abs(s.recorded_z - s.expected_z) < 4.0 for s in acting), acting
+    assert all(s.recorded_z is None for s in d.scored if s.origin == "variant")
     txt = d.sentence()
     assert d.best.condition.label in txt and f"{d.best.repeats} insertions" in txt
     js = d.to_dict()
