@@ -177,3 +177,23 @@ def test_protocol_repeats_and_the_table_shows_the_ratio_behind_no_gap(harness):
                stream_gaps={"deflection": 0.75}, closed_pct=100.0, worst_window="080-100 mm", seconds=67.0)
     line = h.table([row]).splitlines()[-1]
     assert "| 0.99 (defle) | 0.254 (floor 0.340) | defle 0.75 |" in line, line
+
+
+def test_the_suggested_experiment_of_a_tie_is_listed_and_rendered_with_new_seeds(harness):
+    h = harness
+    z = dict(pair="strain_stiffening ~ tissue_gradient", sentence="...", condition="v30", label="V=30 mm/s",
+             rotations_mm=[], velocity_mm_s=30.0, template=False, repeats=2, max_difference_mm=0.09,
+             noncentrality=1.7, n_calls=38)
+    tab = h.designs_table([dict(case="strain_stiffening", designs=[z]), dict(case="none-a1", designs=[])])
+    assert tab.splitlines()[-1] == "| strain_stiffening | strain_stiffening ~ tissue_gradient | V=30 mm/s | 2 | 0.090 | 1.7 |"
+    assert h.designs_table([dict(case="none-a1", designs=[])]) == ""     # no tie: nothing added
+    # --resolve-ties: the suggested condition rendered as generate() makes one, its insertions seeded from index
+    # 101 on, so a recorded condition's name (v30 is held out) gets new insertions under a new name
+    case = next(c for c in h.CASES if c.name == "none-a1")
+    truth = h.phantom_truth(0)
+    m, ss = h.extra_condition(case, truth, z, {"v30"})
+    assert m.condition.name == "v30-extra" and m.n_repeats == 2 and m.condition.velocity_m_s == pytest.approx(0.03)
+    assert {s.stream for s in ss} == {"depth_error_m", "Fx_N", "Fy_N", "Mz_Nm"}
+    meas, _ = h.generate(case, truth, ((h.Run(30, repeats=2),), ()))
+    assert m.repeats_m.shape == meas[0].repeats_m.shape
+    assert not (abs(m.repeats_m - meas[0].repeats_m) < 1e-12).all()       # new insertions, not the recorded ones

@@ -156,9 +156,9 @@ def noise_model(measurements: Sequence[DeflectionMeasurement], streams: Sequence
         for x in use:
             if x.condition.name == deep.condition.name:
                 grids[x.stream] = np.asarray(x.grid_m, float)
-        for x in use:   # a stream the deepest condition lacks: the deepest condition that has it
-            if x.stream not in grids or x.condition.depth_m > grids[x.stream][-1]:
-                grids.setdefault(x.stream, np.asarray(x.grid_m, float))
+        for s_ in sorted({x.stream for x in use} - set(grids)):  # a stream the deepest lacks: the deepest with it
+            grids[s_] = np.asarray(max((x for x in use if x.stream == s_), key=lambda x: x.condition.depth_m).grid_m,
+                                   float)
     return NoiseModel(sigma=sig, neff_ratio={s_: float(neff_ratio.get(s_, 1.0)) for s_ in weights},
                       weights=weights, recorded=tuple(rec), grids=grids)
 
