@@ -1,7 +1,7 @@
 """Withheld-effects harness of the sim-to-real diagnosis (issue 11, section 4).
 
     nice -n 10 python benchmarks/withheld_effects.py [--cases a,b,...] [--quick] [--workers 2] [--json out.json]
-                                                     [--cache DIR | --no-cache] [--repeats N]
+                                                     [--cache DIR | --no-cache] [--repeats N] [--resolve-ties]
 
 (``NEEDLE_ID_WITHHELD_DUMP=DIR``: each case's attribution, measurements and streams are also pickled
 to ``DIR/<case>.pkl``, to rescore the candidate fits offline.)
@@ -18,7 +18,11 @@ inside its pooled repeat spread; the table prints the worst ratio: the gap
 columns beside it are condition by condition and can be > 0 when it is < 1) /
 "not explained"; a tie of candidates the
 data cannot tell apart as ``a ~ b``, right only when every tied effect is an
-accepted answer) and per dataset the held-out gap closed.
+accepted answer) and per dataset the held-out gap closed; for every tie, the
+suggested separating experiment (``needle_id.diagnose.design``; not scored).
+``--resolve-ties`` renders that condition from the truth (new insertions, the
+suggested repeats), adds it to the calibration insertions, reruns the
+diagnosis and prints whether the tie resolves to the right effect.
 
 Data (what is and is not in the loop):
 

@@ -157,3 +157,32 @@ def test_no_repeats_falls_back_on_the_white_neff_model():
     # sigma 1e-4 pooled over the repeated condition; V1 = sigma^2 |Delta|^2 / (n_eff / n)
     assert how == "white n_eff"
     assert d1 == white == pytest.approx((delta @ delta) / (2 * 1e-4 * math.sqrt(delta @ delta / 0.25)))
+
+
+def test_a_difference_the_wrong_fit_can_refit_away_needs_the_calibration_anchor():
+    # two fits that differ only in K_s (5 %): held at their values any straight condition separates them; when
+    # the wrong one may refit K_s and C_s on the new insertions (linearised) with nothing holding it (a zero
+    # anchor) the difference is refitted away; the calibration insertions' anchor keeps part of it
+    from needle_id.diagnose.design import anchor_matrix
+    from needle_id.diagnose.model_adapter import prediction_jacobian
+
+    spec = _spec()
+    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06))
+    meas = _recorded(spec, rec)
+    values = {f: getattr(spec.tissue, f) for f in FREE}
+    x = CandidateResult("base", (), "ok", values=dict(values))
+    y = CandidateResult("stiffer", (), "ok", values={**values, FREE[0]: 1.05 * values[FREE[0]]})
+    noise = noise_model(meas)
+    menu = [(c, "variant") for c in (InsertionCondition("v05", 0.005, 0.06), InsertionCondition("v50", 0.05, 0.06))]
+    held = separating_design(spec, {}, x, y, noise, menu)
+    assert held.best is not None and all(s.refit_noncentrality is None for s in held.scored)
+    free = separating_design(spec, {}, x, y, noise, menu, anchor=np.zeros((2, 2)))
+    assert free.best is None and all(s.repeats is None and s.repeats_held is not None for s in free.scored)
+    jd, _ = prediction_jacobian(spec, [], values, meas)
+    anchored = separating_design(spec, {}, x, y, noise, menu,
+                                 anchor=anchor_matrix(noise, [(m.n_repeats, {"deflection": jd[m.condition.name]})
+                                                              for m in meas]))
+    assert anchored.best is not None
+    for a, h in zip(sorted(anchored.scored, key=lambda s: s.condition.name),
+                    sorted(held.scored, key=lambda s: s.condition.name)):
+        assert a.repeats is None or a.repeats >= h.repeats        # the refit only takes difference away here

@@ -29,7 +29,7 @@ from ..identify.problem import DeflectionMeasurement
 from .effects import Effect
 from .localise import rms
 from .decision import UpstreamCheck, compare
-from .design import SeparatingDesign, design_menu, noise_model, separating_design
+from .design import SeparatingDesign, anchor_matrix, design_menu, noise_model, separating_design
 from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
 from .model_adapter import ModelSpec, prediction_jacobian, refit
 from .replicate import candidate_blocks, combined_p, heldout_test, replicate_test
@@ -541,7 +541,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                         + ", ".join(f"{n!r} (p = {_fmt_p(stats_[n]['apart_p'])})" for n in tied)
                         + f" against the repeats' noise (alpha {alpha})")
             if design_ties:
-                designs = _tie_designs(spec, by_name, chosen, [c for c in near if c.name in tied], measurements,
+                designs = _tie_designs(spec, by_name, base, chosen, [c for c in near if c.name in tied], measurements,
                                        roles, use, hw, n_eff / base.n_points,
                                        {s_: ne[s_] / max(base0.stream_n.get(s_, 1), 1) for s_ in ne}, alpha, msgs)
     best_single = sig[0].name if sig else None
@@ -582,7 +582,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                        stream_neff=dict(joint.neff) if joint else {})
 
 
-def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], chosen: CandidateResult,
+def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: CandidateResult, chosen: CandidateResult,
                  tied: Sequence[CandidateResult], measurements: Sequence[DeflectionMeasurement],
                  roles: Mapping[str, str], streams: Sequence[Any], weights: Mapping[str, float],
                  defl_ratio: float, stream_ratio: Mapping[str, float], alpha: float,
@@ -591,7 +591,8 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], chosen: Candida
 
     The noise is the diagnosis': the pooled repeat spreads and the repeats' deviations of every recorded
     condition, each stream weighted as the held-out test weighs it (``weights``), the effective sample-size
-    ratios of the likelihood for the white fallback."""
+    ratios of the likelihood for the white fallback; the calibration insertions anchor the wrong fit's refit
+    of its tissue fields on the new ones through the base's sensitivities (``base.jacobian``)."""
     try:
         w = dict(weights) if weights else {"deflection": 1.0}
         noise = noise_model(measurements, streams, w, {"deflection": defl_ratio, **stream_ratio})
@@ -601,10 +602,23 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], chosen: Candida
     except Exception as exc:  # noqa: BLE001 -- the tie stands; only its design is missing
         msgs.append(f"no separating experiment for the tie: {type(exc).__name__}: {exc}")
         return []
+    nt = len(spec.free)
+    anchor = None
+    if base.jacobian:
+        # the calibration insertions' hold on a refit of K_s, C_s: the base's sensitivities (effects held)
+        js = [(m.n_repeats, {"deflection": base.jacobian[m.condition.name][:, :nt],
+                             **{s_: j[:, :nt] for (s_, cn), j in base.stream_jacobian.items()
+                                if cn == m.condition.name}})
+              for m in measurements if roles[m.condition.name] == "calibration" and m.condition.name in base.jacobian]
+        try:
+            anchor = anchor_matrix(noise, js)
+        except ValueError:
+            anchor = None
     out, models = [], {}
     for c in tied:
         try:
-            d = separating_design(spec, by_name, chosen, c, noise, menu, alpha=alpha, grids=grids, models=models)
+            d = separating_design(spec, by_name, chosen, c, noise, menu, alpha=alpha, grids=grids, models=models,
+                                  anchor=anchor)
         except Exception as exc:  # noqa: BLE001
             msgs.append(f"no separating experiment for {chosen.name!r} ~ {c.name!r}: {type(exc).__name__}: {exc}")
             continue

@@ -61,7 +61,7 @@ from .effects import Effect
 from .model_adapter import ExtendedModel, ModelSpec
 
 __all__ = ["NoiseModel", "DesignCondition", "SeparatingDesign", "noise_model", "design_menu",
-           "repeats_needed", "separating_design"]
+           "repeats_needed", "anchor_matrix", "separating_design"]
 
 DEFLECTION = "deflection"
 
@@ -259,7 +259,13 @@ class DesignCondition:
         The stream carrying most of the difference (largest share of ``S``).
     repeats : int or None
         Insertions of this condition for the apart test to reach alpha with the power asked
-        (``None``: the fits do not differ there).
+        (``None``: the fits do not differ there, or not within ``max_repeats``); with the other
+        fit's tissue fields refitted on them when an anchor is given (:func:`separating_design`),
+        else ``repeats_held``.
+    repeats_held : int or None
+        The same with both fits held at their values (from ``noncentrality``).
+    refit_noncentrality : float or None
+        ``delta1`` of the difference left after that refit, at ``repeats`` insertions (``None``: no anchor).
     recorded_z, expected_z : float or None
         A recorded condition only: the held-out deviance gain of its recorded mean, the chosen
         candidate against the other (> 0 favours the chosen one), over the design's noise of its ``m``
@@ -281,6 +287,8 @@ class DesignCondition:
     repeats: int | None
     recorded_z: float | None = None
     expected_z: float | None = None
+    repeats_held: int | None = None
+    refit_noncentrality: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (SI)."""
@@ -290,7 +298,8 @@ class DesignCondition:
                     max_difference_m=self.max_difference_m, rms_difference_m=self.rms_difference_m,
                     difference_noise_units=self.difference_noise_units, noncentrality=self.noncentrality,
                     white_noncentrality=self.white_noncentrality, noise=self.noise, stream=self.stream,
-                    repeats=self.repeats, recorded_z=self.recorded_z, expected_z=self.expected_z)
+                    repeats=self.repeats, recorded_z=self.recorded_z, expected_z=self.expected_z,
+                    repeats_held=self.repeats_held, refit_noncentrality=self.refit_noncentrality)
 
 
 @dataclass(frozen=True)
@@ -336,11 +345,18 @@ class SeparatingDesign:
                     + (f" ({self.message})" if self.message else ""))
         where = {"variant": "a new condition", "validation": "a held-out condition"}.get(b.origin,
                                                                                     f"a {b.origin} condition")
+        if b.refit_noncentrality is not None:
+            per = (f"{b.refit_noncentrality:.2g} noise units per insertion in the apart test's direction once the "
+                   f"other fit's tissue fields refit on them ({b.noncentrality:.2g} and "
+                   f"{b.repeats_held if b.repeats_held is not None else 'no number of'} insertions with both fits "
+                   f"held at their values)")
+        else:
+            per = (f"{b.noncentrality:.2g} noise units per insertion in the apart test's direction (both fits held "
+                   f"at their values)")
         return (f"to tell {self.chosen!r} from {self.other!r}: {b.repeats} insertions of {b.condition.label} "
                 f"({where}): the fits differ there by up to {1e3 * b.max_difference_m:.3f} mm in the deflection "
-                f"({b.difference_noise_units:.2g}x the repeat spread RMS), {b.noncentrality:.2g} noise units per "
-                f"insertion in the apart test's direction ({b.noise}, most in {b.stream}); alpha {self.alpha:g}, "
-                f"{100 * self.power:.0f} % power, normal approximation, fits held at their values"
+                f"({b.difference_noise_units:.2g}x the repeat spread RMS), {per}; noise: {b.noise}, most in "
+                f"{b.stream}; alpha {self.alpha:g}, {100 * self.power:.0f} % power, normal approximation"
                 + (f"; its {b.origin} insertions show z = {b.recorded_z:.2g} where either fit as the truth gives "
                    f"+-{b.expected_z:.2g}" + (": neither fit predicts it as assumed, the design is optimistic"
                                               if b.origin == "validation" and abs(b.recorded_z) < 0.5 * b.expected_z
@@ -396,6 +412,66 @@ def _score(noise: NoiseModel, condition: InsertionCondition, diff: Mapping[str, 
     return white, white, "white n_eff", top, v_white
 
 
+def _noise_matrix(noise: NoiseModel, condition: InsertionCondition, order: Sequence[str],
+                  grids: Mapping[str, NDArray], how: str) -> NDArray:
+    """``D`` with ``|D x|^2 = V1`` for the stacked difference ``x`` (streams in ``order``): the weighted
+    recorded deviations of :func:`_score` over ``sqrt(dof)``, or the white model's diagonal."""
+    w = noise.weights
+    if how == "repeats":
+        same = [r for r in noise.recorded if _kind(r.condition) == _kind(condition)] or list(noise.recorded)
+        rows, dof = [], 0
+        for r in same:
+            if r.n_repeats < 2 or not any(s_ in r.streams for s_ in order):
+                continue
+            rows.append(np.hstack([w[s_] * np.array([np.interp(grids[s_], r.streams[s_][0], row)
+                                                     for row in r.streams[s_][1]])
+                                   if s_ in r.streams else np.zeros((r.n_repeats, grids[s_].size)) for s_ in order]))
+            dof += r.n_repeats - 1
+        if dof:
+            return np.vstack(rows) / math.sqrt(dof)
+    return np.diag(np.concatenate([np.full(grids[s_].size, w[s_] * noise.sigma.get(s_, 0.0)
+                                           / math.sqrt(max(noise.neff_ratio.get(s_, 1.0), 1e-12))) for s_ in order]))
+
+
+def anchor_matrix(noise: NoiseModel, jacobians: Sequence[tuple[int, Mapping[str, NDArray]]]) -> NDArray:
+    """The calibration insertions' hold on a refit of the tissue fields, ``sum_c m_c sum_s wL_s J_cs' J_cs``.
+
+    ``jacobians``: per calibration condition its repeats ``m_c`` and stream -> (n, p) sensitivities of the
+    prediction to the free tissue fields (log); ``wL_s = (n_eff,s / n_s) / sigma_s^2``, the likelihood's
+    weight of a point (the refit's).
+    """
+    out = None
+    for m_c, js in jacobians:
+        for s_, j in js.items():
+            sg = noise.sigma.get(s_, 0.0)
+            if s_ not in noise.weights or not sg > 0:
+                continue
+            j = np.asarray(j, float)
+            a = m_c * noise.neff_ratio.get(s_, 1.0) / sg ** 2 * (j.T @ j)
+            out = a if out is None else out + a
+    if out is None:
+        raise ValueError("anchor_matrix: no calibration sensitivities of a scored stream")
+    return out
+
+
+def _refit_repeats(x0: NDArray, jn: NDArray, wl: NDArray, anchor: NDArray, dmat: NDArray, wvec: NDArray,
+                   z: float, max_repeats: int) -> tuple[int | None, float]:
+    """Smallest ``N`` with ``sqrt(N) delta1(N) >= z`` when the other fit's tissue fields refit on the ``N``
+    new insertions (linearised, anchored by the calibration: ``(anchor + N J'WJ) dtheta = N J'W x0``), and
+    ``delta1`` of the difference left at that ``N`` (at ``max_repeats`` when none reaches it)."""
+    jw = jn.T * wl
+    b, g = jw @ jn, jw @ x0
+    d1 = 0.0
+    for n in range(2, max_repeats + 1):
+        dth = np.linalg.lstsq(anchor + n * b, n * g, rcond=None)[0]
+        x = x0 - jn @ dth
+        v = float(np.sum((dmat @ x) ** 2))
+        d1 = float(x @ (wvec * x)) / (2.0 * math.sqrt(v)) if v > 0 else 0.0
+        if math.sqrt(n) * d1 >= z:
+            return n, d1
+    return None, d1
+
+
 def _recorded_gain(noise: NoiseModel, condition: InsertionCondition, chosen: Any, other: Any
                    ) -> tuple[float | None, int]:
     """The held-out deviance gain ``sum w (|r_other|^2 - |r_chosen|^2)`` of the recorded mean of ``condition``
@@ -418,10 +494,34 @@ def _recorded_gain(noise: NoiseModel, condition: InsertionCondition, chosen: Any
     return gain, rec.n_repeats
 
 
+def _tissue_jacobian(model: ExtendedModel, c: Any, spec: ModelSpec, cond: InsertionCondition,
+                     g: Mapping[str, NDArray], p0: Mapping[str, NDArray]) -> NDArray:
+    """Stacked (streams in ``g``'s order) sensitivities of ``c``'s predictions of ``cond`` to its free tissue
+    fields in log, forward differences at the refit's step (:func:`~needle_id.diagnose.model_adapter.prediction_jacobian`)."""
+    x = np.array([math.log(c.values[f]) for f in spec.free])
+    cols = []
+    for i in range(x.size):
+        h = 1e-3 * max(1.0, abs(x[i]))
+        xi = x.copy()
+        xi[i] += h
+        vals = [math.exp(v) for v in xi]
+        parts = []
+        for s_, gg in g.items():
+            p = (model.predict(vals, c.values, cond, gg) if s_ == DEFLECTION
+                 else model.predict_stream(vals, c.values, cond, s_, gg))
+            col = (p - p0[s_]) / h
+            if s_ == "depth_error_m":
+                col = col - float(np.mean(col))
+            parts.append(col)
+        cols.append(np.concatenate(parts))
+    return np.column_stack(cols)
+
+
 def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Any, other: Any,
                       noise: NoiseModel, menu: Sequence[tuple[InsertionCondition, str]], *, alpha: float = 0.01,
                       power: float = 0.8, grids: Mapping[tuple[str, str], NDArray] | None = None,
-                      max_repeats: int = 200, models: dict[str, ExtendedModel] | None = None) -> SeparatingDesign:
+                      max_repeats: int = 200, models: dict[str, ExtendedModel] | None = None,
+                      anchor: NDArray | None = None) -> SeparatingDesign:
     """Score every menu condition for telling two fitted candidates apart (module docstring).
 
     Parameters
@@ -446,6 +546,12 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: An
     models : dict, optional
         candidate name -> its ExtendedModel, shared between calls (the chosen candidate's
         simulations of the menu are then reused for its every tied pair); filled in as needed.
+    anchor : ndarray, optional
+        :func:`anchor_matrix` of the calibration insertions.  Given, ``repeats`` lets the wrong fit
+        answer the new insertions: its free tissue fields refit on them (linearised, with the
+        chosen fit's sensitivities on the menu condition, one more simulation per field and
+        condition; the effects' own parameters are held), anchored by the calibration insertions,
+        and only the difference left counts.
 
     Never raises for a condition that fails to simulate: it is left out and named in ``message``.
     """
@@ -477,18 +583,36 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: An
         diff = {s_: np.asarray(pred[0][s_] - pred[1][s_], float) for s_ in g}
         if "depth_error_m" in diff:   # the tracker's depth offset is a nuisance of every fit
             diff["depth_error_m"] = diff["depth_error_m"] - float(np.mean(diff["depth_error_m"]))
+        jn = None
+        if anchor is not None and any(float(v @ v) > 0 for v in diff.values()):
+            try:
+                jn = _tissue_jacobian(models_[0][0], chosen, spec, cond, g, pred[0])
+            except Exception as exc:  # noqa: BLE001 -- the held score still stands
+                failed.append(f"{cond.name} (sensitivities): {type(exc).__name__}")
         dd = diff[DEFLECTION]
         d1, white, how, top, v1 = _score(noise, cond, diff, g)
         rms_d = float(np.sqrt(np.mean(dd ** 2)))
+        n_held = repeats_needed(d1, alpha, power)
+        n_req, d1_refit = n_held, None
+        if jn is not None:
+            order = list(g)
+            x0 = np.concatenate([diff[s_] for s_ in order])
+            wl = np.concatenate([np.full(g[s_].size, noise.neff_ratio.get(s_, 1.0) / noise.sigma[s_] ** 2
+                                         if noise.sigma.get(s_, 0.0) > 0 else 0.0) for s_ in order])
+            wvec = np.concatenate([np.full(g[s_].size, noise.weights[s_]) for s_ in order])
+            z = stats.norm.isf(alpha) + stats.norm.ppf(power)
+            n_req, d1_refit = _refit_repeats(x0, jn, wl, anchor, _noise_matrix(noise, cond, order, g, how), wvec,
+                                             z, max_repeats)
         g_rec, m_rec = _recorded_gain(noise, cond, chosen, other) if origin != "variant" else (None, 0)
         z_rec = g_rec / (2.0 * math.sqrt(v1 / m_rec)) if g_rec is not None and m_rec and v1 > 0 else None
         scored.append(DesignCondition(condition=cond, origin=origin, max_difference_m=float(np.max(np.abs(dd))),
                                       rms_difference_m=rms_d,
                                       difference_noise_units=rms_d / sig_d if sig_d > 0 else float("nan"),
                                       noncentrality=d1, white_noncentrality=white, noise=how, stream=top,
-                                      repeats=repeats_needed(d1, alpha, power), recorded_z=z_rec,
-                                      expected_z=math.sqrt(m_rec) * d1 if z_rec is not None else None))
-    scored.sort(key=lambda d: -d.noncentrality)
+                                      repeats=n_req, recorded_z=z_rec,
+                                      expected_z=math.sqrt(m_rec) * d1 if z_rec is not None else None,
+                                      repeats_held=n_held, refit_noncentrality=d1_refit))
+    scored.sort(key=lambda d: (d.repeats is None, d.repeats or 0, -d.noncentrality))
     best = scored[0] if scored and scored[0].repeats is not None and scored[0].repeats <= max_repeats else None
     msg = ("condition(s) not simulated: " + "; ".join(failed)) if failed else ""
     return SeparatingDesign(chosen=chosen.name, other=other.name, alpha=alpha, power=power, best=best,
