@@ -201,7 +201,7 @@ def test_candidates_on_a_dask_executor_give_the_in_process_answer():
         assert c.values == pytest.approx(r.values, rel=1e-12)
 
 
-def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie():
+def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie(tmp_path):
     # two names for the same effect: both explain the withheld camera scale, fit and predict identically, so the
     # tie-break on calibration BIC is a coin flip; the answer must name both ("the data cannot tell them apart")
     spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=3)
@@ -225,6 +225,10 @@ def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie():
     js = json.loads(json.dumps(d.to_dict(), default=float))
     sd = js["which"]["separating_designs"]
     assert len(sd) == 1 and sd[0]["other"] == other and sd[0]["best"] is None and sd[0]["scored"]
+    files = write_diagnosis(d, tmp_path / "diag")
+    md = files["md"].read_text()
+    assert "## Separating experiment for the tie" in md and "no condition of the menu" in md
+    assert json.loads(files["json"].read_text())["which"]["separating_designs"][0]["other"] == other
     # a clear winner is not tied: the clock offset does not explain a pure scale error as well, and there is no
     # separating experiment to suggest
     d2 = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], CATALOGUE["clock_offset"]],

@@ -38,12 +38,20 @@ spread ``sigma_s`` and the diagnosis' effective sample-size ratio
 (:func:`~needle_id.diagnose.structure.effective_sample_size`); it is reported
 beside the first in every case (``white_noncentrality``).
 
-Further assumptions: both fits are held at their values (a refit with the new
-insertions in the calibration moves the wrong candidate towards them, so the
-difference shrinks and ``N`` is a lower bound); the new insertions are scored
-alone (the recorded evidence of the tie, ``apart_p``, only adds); the depth
-stream's difference is taken up to a constant (its tracker offset, a nuisance
-of every fit).  Cost: one simulation per menu condition and candidate.
+The wrong fit answers: given the calibration insertions' hold on a refit
+(``anchor``, :func:`anchor_matrix`), the wrong candidate's free tissue fields
+refit on the ``N`` new insertions, linearised,
+``(A_cal + N J'W J) dtheta = N J'W Delta`` (``J`` the chosen fit's sensitivities
+on the condition, ``W`` the likelihood's point weights), and only
+``Delta - J dtheta`` counts: ``N`` is the smallest count with
+``sqrt(N) delta1(N) >= z_{1-alpha} + z_{1-beta}`` (``repeats_held``: both fits
+held at their values).  Further assumptions: the refit moves the tissue fields
+only (the effects' parameters are held) and its new misfit of the calibration
+insertions is not counted; the new insertions are scored alone (the recorded
+evidence of the tie, ``apart_p``, only adds); the depth stream's difference is
+taken up to a constant (its tracker offset, a nuisance of every fit).  Cost:
+one simulation per menu condition and candidate, and one per free tissue field
+and condition for the sensitivities (shared by the chosen fit's pairs).
 """
 
 from __future__ import annotations
@@ -483,7 +491,8 @@ def _recorded_gain(noise: NoiseModel, condition: InsertionCondition, chosen: Any
     pc, po = getattr(chosen, "predictions", {}).get(nm), getattr(other, "predictions", {}).get(nm)
     if pc is None or po is None:
         return None, 0
-    gain = noise.weights[DEFLECTION] * float(np.sum((rec.deflection_m - po) ** 2) - np.sum((rec.deflection_m - pc) ** 2))
+    gain = noise.weights[DEFLECTION] * float(np.sum((rec.deflection_m - po) ** 2)
+                                             - np.sum((rec.deflection_m - pc) ** 2))
     for s_ in noise.streams:
         if s_ == DEFLECTION or s_ not in rec.streams:
             continue
@@ -497,7 +506,8 @@ def _recorded_gain(noise: NoiseModel, condition: InsertionCondition, chosen: Any
 def _tissue_jacobian(model: ExtendedModel, c: Any, spec: ModelSpec, cond: InsertionCondition,
                      g: Mapping[str, NDArray], p0: Mapping[str, NDArray]) -> NDArray:
     """Stacked (streams in ``g``'s order) sensitivities of ``c``'s predictions of ``cond`` to its free tissue
-    fields in log, forward differences at the refit's step (:func:`~needle_id.diagnose.model_adapter.prediction_jacobian`)."""
+    fields in log, forward differences at the refit's step
+    (:func:`~needle_id.diagnose.model_adapter.prediction_jacobian`)."""
     x = np.array([math.log(c.values[f]) for f in spec.free])
     cols = []
     for i in range(x.size):

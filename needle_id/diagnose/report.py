@@ -117,15 +117,19 @@ def _sections(d: Diagnosis) -> list[tuple[str, str, pd.DataFrame | None]]:
             rows = [dict(pair=f"{z.chosen} ~ {z.other}", condition=x.condition.label, origin=x.origin,
                          max_difference_mm=1e3 * x.max_difference_m, rms_difference_mm=1e3 * x.rms_difference_m,
                          rms_difference_noise_units=x.difference_noise_units,
-                         noncentrality_per_insertion=x.noncentrality, white_neff_noncentrality=x.white_noncentrality,
-                         noise=x.noise, stream=x.stream, repeats_needed=x.repeats)
+                         noncentrality_held=x.noncentrality, white_neff_noncentrality=x.white_noncentrality,
+                         noncentrality_refit=x.refit_noncentrality, noise=x.noise, stream=x.stream,
+                         repeats_needed=x.repeats, repeats_held=x.repeats_held, recorded_z=x.recorded_z,
+                         expected_z=x.expected_z)
                     for z in a.designs for x in z.scored[:5]]
             out.append(("Separating experiment for the tie",
                         "\n".join(f"- {z.sentence()}" for z in a.designs)
                         + "\n\nthe five best conditions of the menu per tied pair: the two fits' predicted difference, "
-                          "its noncentrality per insertion against the repeats' noise in its direction (and against "
-                          "the white n_eff model), the insertions for the apart test to reach alpha with 80 % power "
-                          "(docs/diagnosis.md, \"The separating experiment\")",
+                          "its noncentrality per insertion against the repeats' noise in its direction with both fits "
+                          "held (and against the white n_eff model) and once the wrong fit's K_s, C_s refit on the "
+                          "new insertions, the insertions for the apart test to reach alpha with 80 % power (refit "
+                          "and held), and for a recorded condition its recorded gain in the same units beside what "
+                          "either fit as the truth gives (docs/diagnosis.md, \"The separating experiment of a tie\")",
                         pd.DataFrame(rows)))
         notes = [f"{c.name}: {k}: {v}" for c in (*a.singles, *a.pairs) for k, v in c.identifiability.items()]
         if notes:
