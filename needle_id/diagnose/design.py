@@ -364,7 +364,9 @@ class SeparatingDesign:
         return (f"to tell {self.chosen!r} from {self.other!r}: {b.repeats} insertions of {b.condition.label} "
                 f"({where}): the fits differ there by up to {1e3 * b.max_difference_m:.3f} mm in the deflection "
                 f"({b.difference_noise_units:.2g}x the repeat spread RMS), {per}; noise: {b.noise}, most in "
-                f"{b.stream}; alpha {self.alpha:g}, {100 * self.power:.0f} % power, normal approximation"
+                f"{b.stream}; alpha {self.alpha:g}, {100 * self.power:.0f} % power, normal approximation; a lower "
+                f"bound: the other fit's effect parameters are held and the chosen fit is not refitted (on the "
+                f"withheld-effects harness one draw of the suggested insertions did not break either tie)"
                 + (f"; its {b.origin} insertions show z = {b.recorded_z:.2g} where either fit as the truth gives "
                    f"+-{b.expected_z:.2g}" + (": neither fit predicts it as assumed, the design is optimistic"
                                               if b.origin == "validation" and abs(b.recorded_z) < 0.5 * b.expected_z
