@@ -238,7 +238,8 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                               template=z.best.condition.template if z.best else None,
                               repeats=z.best.repeats if z.best else None,
                               max_difference_mm=1e3 * z.best.max_difference_m if z.best else None,
-                              noncentrality=z.best.noncentrality if z.best else None, n_calls=z.n_calls)
+                              noncentrality=z.best.noncentrality if z.best else None,
+                              refit_noncentrality=z.best.refit_noncentrality if z.best else None, n_calls=z.n_calls)
                          for z in a.designs],
                 worst_window=worst_window, location_right=location_right, summary=d.summary, messages=d.messages,
                 n_calls=d.n_calls, seconds=time.perf_counter() - t0, data_seconds=t_data, fit_seconds=t_fit,
@@ -380,10 +381,11 @@ def designs_table(results: list[dict[str, Any]]) -> str:
     if not rows:
         return ""
     out = ["| dataset | tied pair | suggested experiment | insertions for alpha at 80 % power | fits differ by "
-           "up to [mm] | noise units per insertion |", "|---|---|---|---|---|---|"]
+           "up to [mm] | noise units per insertion (other fit refitted) |", "|---|---|---|---|---|---|"]
     for case, z in rows:
         out.append(f"| {case} | {z['pair']} | {z['label'] or 'none on the menu'} | {z['repeats'] or '-'} | "
-                   + (f"{z['max_difference_mm']:.3f} | {z['noncentrality']:.2g} |" if z["label"] else "- | - |"))
+                   + (f"{z['max_difference_mm']:.3f} | "
+                      f"{z.get('refit_noncentrality') or z['noncentrality']:.2g} |" if z["label"] else "- | - |"))
     return "\n".join(out)
 
 

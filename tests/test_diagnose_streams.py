@@ -205,7 +205,7 @@ def test_at_bounds_is_measured_in_the_parameters_typical_step_too(monkeypatch):
     """A parameter is "at a bound" within 1 % of its range *and* of its typical step: strain
     stiffening (range 0-1e6 /m^2, typical 1e4) ending at 7.5e3 is an effect, not its null (1 % of
     the range alone, 1e4, flagged it, as a 0.75 s SLS relaxation time was flagged in its 0-100 s
-    range); at 50 /m^2 it is at the bound."""
+    range); at 50 /m^2 it is at the bound, and 7.5e3 below the upper (non-null) bound too."""
     from needle_id.diagnose import model_adapter
     from needle_id.diagnose.model_adapter import refit
 
@@ -217,7 +217,7 @@ def test_at_bounds_is_measured_in_the_parameters_typical_step_too(monkeypatch):
         warnings.simplefilter("ignore")
         spec, values, bounds, meas, roles, _ = synth({}, seed=4)
         cal = [m for m in meas if roles[m.condition.name] == "calibration"][:2]
-        for b in (7.5e3, 50.0):
+        for b in (7.5e3, 50.0, 1e6 - 7.5e3):
             def ends_at(fun, x0, bounds, b=b, **kw):
                 r = real(fun, x0, bounds=bounds, **{**kw, "max_nfev": 1})
                 r.x = np.concatenate([np.asarray(x0, float)[:-1], [b / typ]])
@@ -229,4 +229,5 @@ def test_at_bounds_is_measured_in_the_parameters_typical_step_too(monkeypatch):
             fit, _ = refit(spec, [e], cal, values, bounds)
             assert fit.values["stiffening_1_m2"] == pytest.approx(b)
             flagged[b] = "stiffening_1_m2" in fit.at_bounds
-    assert flagged == {7.5e3: False, 50.0: True}
+    # the upper bound is not the null: held there within 1 % of the range (it disqualifies), as before
+    assert flagged == {7.5e3: False, 50.0: True, 1e6 - 7.5e3: True}

@@ -267,6 +267,18 @@ def test_projection_onto_k_is_the_refits_least_squares_scale():
     want = lever * float(q @ cl.axial_N(v)) * 2 * 100.0 / 2000.0 / float(q @ q)
     assert lvc.cutting_sd(v) == pytest.approx(want, rel=1e-12)
     assert lvc.rel_sd(v) == pytest.approx(math.hypot(lvc.friction_sd(v), want), rel=1e-12)
+    # the law's error reaches k only through Fx and only where the law sets the force: not fitted in Fx, no
+    # cutting part; a condition with a measured force drops out of the sum (the others keep their weights)
+    assert lvc.rel_sd(v, False) == lvc.friction_sd(v)
+    assert lvc.cutting_sd(v, [False] * v.size) == 0.0 and lvc.rel_sd(v, [True] * v.size) == lvc.rel_sd(v)
+    law = np.array([True, False, True, True, False, True])
+    a = q / float(q @ q)
+    want_m = lever * float((a * law) @ cl.axial_N(v)) * 2 * 100.0 / 2000.0
+    assert lvc.cutting_sd(v, law) == pytest.approx(want_m, rel=1e-12) and want_m < want
+    assert lvc.cutting_sd([0.01, 0.3], [True, False]) < math.inf       # the singular one is measured
+    sd_off, src_off = upstream_rel_sd({"friction": lvc}, "friction", v, False)
+    assert sd_off == lvc.friction_sd(v) and "not fitted in Fx" in src_off
+    assert "measured cutting force" in upstream_rel_sd({"friction": lvc}, "friction", v, list(law))[1]
     sd, src = upstream_rel_sd({"friction": lvc}, "friction", v)
     assert sd == lvc.rel_sd(v) and "cutting law" in src and "0.0" in src
     assert "not known: left out" in upstream_rel_sd({"friction": lvl}, "friction", v)[1]

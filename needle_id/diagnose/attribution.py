@@ -461,6 +461,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 
     n_units = sum(m.n_repeats for m in measurements if m.condition.name in cal_names)
     cal_v = [m.condition.velocity_m_s for m in measurements if m.condition.name in cal_names]
+    cal_law = [m.condition.cutting_force_N is None for m in measurements if m.condition.name in cal_names]
 
     def up_checks(c: CandidateResult, ref: CandidateResult) -> tuple[UpstreamCheck, ...]:
         # the rescales of an upstream stage's value that c adds to ref: the scale is relative (null 1, or a
@@ -472,7 +473,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                 continue
             p = next(q for q in e.parameters if not q.discrete)
             se = c.stderr.get(p.name)
-            sd_u, src = upstream_rel_sd(upstream, e.upstream, cal_v)
+            # the cutting law's error reaches the scale only through Fx, and only where the law sets the force
+            sd_u, src = upstream_rel_sd(upstream, e.upstream, cal_v, cal_law if "Fx_N" in weights else False)
             out.append(UpstreamCheck(p.name, e.upstream, float(c.values[p.name]), p.null,
                                      inflate * se if se is not None and math.isfinite(se) else None, sd_u, src))
         return tuple(out)

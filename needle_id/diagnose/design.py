@@ -349,7 +349,7 @@ class SeparatingDesign:
         if b is None:
             return (f"no condition of the menu ({len(self.scored)} tried: velocities, rotation depths, template) "
                     f"tells {self.chosen!r} from {self.other!r} within {self.max_repeats} insertions: their fits "
-                    f"predict nearly the same"
+                    f"differ by less than the repeats' noise resolves there (or the noise is not known)"
                     + (f" ({self.message})" if self.message else ""))
         where = {"variant": "a new condition", "validation": "a held-out condition"}.get(b.origin,
                                                                                     f"a {b.origin} condition")
@@ -364,9 +364,9 @@ class SeparatingDesign:
         return (f"to tell {self.chosen!r} from {self.other!r}: {b.repeats} insertions of {b.condition.label} "
                 f"({where}): the fits differ there by up to {1e3 * b.max_difference_m:.3f} mm in the deflection "
                 f"({b.difference_noise_units:.2g}x the repeat spread RMS), {per}; noise: {b.noise}, most in "
-                f"{b.stream}; alpha {self.alpha:g}, {100 * self.power:.0f} % power, normal approximation; a lower "
-                f"bound: the other fit's effect parameters are held and the chosen fit is not refitted (on the "
-                f"withheld-effects harness one draw of the suggested insertions did not break either tie)"
+                f"{b.stream}; alpha {self.alpha:g}, {100 * self.power:.0f} % power; approximate and likely "
+                f"optimistic (linearised, normal approximation, the other fit's effect parameters held and the "
+                f"chosen fit not refitted): plan for more"
                 + (f"; its {b.origin} insertions show z = {b.recorded_z:.2g} where either fit as the truth gives "
                    f"+-{b.expected_z:.2g}" + (": neither fit predicts it as assumed, the design is optimistic"
                                               if b.origin == "validation" and abs(b.recorded_z) < 0.5 * b.expected_z

@@ -324,10 +324,18 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
     except np.linalg.LinAlgError:
         pass
     names = list(spec.free) + [p.name for p in cont]
-    # at a bound: within 1 % of the range, and for an effect parameter also within 1 % of its typical step
-    # (coordinates in typical steps), so a 0.75 s SLS relaxation time is not "at" the 0 bound of its 0-100 s range
-    near = [0.01 * (hi[i] - lo[i]) if i < nt else 0.01 * min(hi[i] - lo[i], 1.0) for i in range(len(names))]
-    at = tuple(n for i, n in enumerate(names) if min(res.x[i] - lo[i], hi[i] - res.x[i]) < near[i])
+    # at a bound: within 1 % of the range; at an effect parameter's null bound also within 1 % of its typical
+    # step (coordinates in typical steps), so a 0.75 s SLS relaxation time is not "at" the 0 bound of its
+    # 0-100 s range ("no effect"); a non-null bound keeps 1 % of the range (held there: disqualifies)
+    def _near(i: int, b: float) -> float:
+        if i < nt:
+            return 0.01 * (hi[i] - lo[i])
+        p = cont[i - nt]
+        at_null = abs(b - p.null / p.typical) < 1e-12
+        return 0.01 * (min(hi[i] - lo[i], 1.0) if at_null else hi[i] - lo[i])
+
+    at = tuple(n for i, n in enumerate(names)
+               if res.x[i] - lo[i] < _near(i, lo[i]) or hi[i] - res.x[i] < _near(i, hi[i]))
     return JointFit(values=values, stderr=stderr, rss_m2=float(r @ r), n_points=int(n), at_bounds=at,
                     n_calls=model.n_calls, success=bool(res.success), message=str(res.message),
                     residuals_m=r, stream_rss=srss, stream_n=sn, depth_offset_m=offset), model

@@ -118,8 +118,8 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
                 txt += (f"; {b.repeats} insertions of {b.condition.label} would tell {dz.other} from it (the fits "
                         f"differ there by up to {_mm(b.max_difference_m)}, "
                         f"{b.noncentrality if b.refit_noncentrality is None else b.refit_noncentrality:.2g} noise "
-                        f"units per insertion)" if b is not None else
-                        f"; no condition of the menu tells {dz.other} from it (the fits predict nearly the same)")
+                        f"units per insertion; approximate and likely optimistic)" if b is not None else
+                        f"; no condition of the menu tells {dz.other} from it within {dz.max_repeats} insertions")
         if att.best_pair:
             txt += f"; adding a second effect, {att.best_pair}, closes {100 * att.stats[att.best_pair]['gap_closed']:.0f} % of what is left"
         s.append(txt + ".")

@@ -24,12 +24,17 @@ inserted lengths ``L`` of the Fx window at each calibration velocity, by least s
 weight per stream, so an error ``e_i`` of the friction stage's ``q(V_i)`` and an error ``dF_i``
 of the cutting stage's axial cutting force ``F_ax(V_i)`` move it by (first order)
 
-``dk = (sum_i q_i (dF_i S1 - e_i S2)) / (sum_i q_i^2 S2)``,  ``S1 = mean(L)``, ``S2 = mean(L^2)``.
+``dk = (sum_i q_i (dF_i S1 - e_i S2)) / (sum_i q_i^2 S2)``,  ``S1 = mean(L)``, ``S2 = mean(L^2)``,
+
+with ``e_i`` the stage's ``q`` minus the truth and ``dF_i`` the truth minus the stage's ``F_ax``
+(a cutting force read low raises ``k``; a friction level read high lowers it; only the sd is used).
 
 :meth:`FrictionLevel.rel_sd` is the sd of that ``dk``: the friction part (a weighted mean of the
 relative errors ``e_i / q_i``, weights ``q_i^2``) and, with a :class:`CuttingLevel` and the Fx
 window, the cutting part (the cutting law's covariance carried to ``F_ax(V_i)``), taken as
-independent (the friction test and the cutting trials are separate records).
+independent (the friction test and the cutting trials are separate records; with the cutting
+stage's ``friction_removal = "lugre"`` the cutting force is the trials' force minus the friction
+stage's ``L q``, so the two errors are correlated and that independence is an approximation).
 """
 
 from __future__ import annotations
@@ -237,25 +242,42 @@ class FrictionLevel:
             return None
         return 0.5 * (a + b) / ((a * a + a * b + b * b) / 3.0)
 
-    def cutting_sd(self, velocity_m_s: float | Sequence[float]) -> float | None:
+    def cutting_sd(self, velocity_m_s: float | Sequence[float],
+                   from_law: Sequence[bool] | None = None) -> float | None:
         """Sd of the ``k`` a refit fits from the cutting stage's error of ``F_ax`` alone.
 
         ``dk = (S1 / S2) sum_i q_i dF_i / sum q^2`` (module docstring); ``None`` without the cutting
-        level or the Fx window; ``inf`` at a velocity at or beyond the law's ``V_l``.
+        level or the Fx window; ``inf`` at a velocity at or beyond the law's ``V_l``.  ``from_law``:
+        per velocity, whether that condition's cutting force comes from the law (default all); a
+        condition with a measured cutting force carries none of the law's error (its own measurement
+        error is left out).
         """
         lever, a = self.window_lever_1_m(), self._weights(velocity_m_s)
         if self.cutting is None or lever is None or a is None:
             return None
-        if np.any(np.abs(np.atleast_1d(velocity_m_s)) >= self.cutting.limiting_crack_speed_m_s):
+        v = np.atleast_1d(np.asarray(velocity_m_s, float))
+        mask = np.ones(v.size, bool) if from_law is None else np.asarray(from_law, bool).reshape(-1)
+        if mask.size != v.size:
+            raise ValueError(f"cutting_sd: {mask.size} from_law flags for {v.size} velocities")
+        if not mask.any():
+            return 0.0
+        if np.any(np.abs(v[mask]) >= self.cutting.limiting_crack_speed_m_s):
             return math.inf                                      # the law is singular there
-        b = lever * a * self.cutting.axial_N(velocity_m_s)          # dk = b . (dF / F)
-        return float(math.sqrt(max(float(b @ self.cutting.rel_cov(velocity_m_s) @ b), 0.0)))
+        vl = np.where(mask, v, 0.0)                              # masked entries: any valid velocity (zeroed below)
+        b = lever * a * self.cutting.axial_N(vl) * mask         # dk = b . (dF / F)
+        return float(math.sqrt(max(float(b @ self.cutting.rel_cov(vl) @ b), 0.0)))
 
-    def rel_sd(self, velocity_m_s: float | Sequence[float]) -> float:
+    def rel_sd(self, velocity_m_s: float | Sequence[float], cutting: bool | Sequence[bool] = True) -> float:
         """Sd of the friction scale ``k`` the refit fits at the calibration velocities ``velocity_m_s`` [m/s]
-        with no effect present: the friction and (when known) the cutting parts in quadrature."""
+        with no effect present: the friction and (when known) the cutting parts in quadrature.
+
+        ``cutting``: ``False`` leaves the cutting part out (``k`` is not fitted in Fx, so the law's
+        error does not reach it); a sequence gives, per velocity, whether that condition's cutting
+        force comes from the law (:meth:`cutting_sd`)."""
         f = self.friction_sd(velocity_m_s)
-        c = self.cutting_sd(velocity_m_s)
+        if cutting is False:
+            return f
+        c = self.cutting_sd(velocity_m_s, None if cutting is True else cutting)
         return math.hypot(f, c) if c is not None else f
 
     def with_cutting(self, cutting: CuttingLevel | None, fx_window_m: tuple[float, float] | None) -> FrictionLevel:
@@ -329,18 +351,28 @@ _SEP = "; "     # between the friction stage's part of ``source`` and the cuttin
 _NO_CUTTING = "the cutting law's uncertainty (absorbed by k in Fx) is not known: left out"
 
 
-def upstream_rel_sd(upstream: Mapping[str, Any] | None, stage: str,
-                    velocities_m_s: Sequence[float]) -> tuple[float | None, str]:
+def upstream_rel_sd(upstream: Mapping[str, Any] | None, stage: str, velocities_m_s: Sequence[float],
+                    cutting: bool | Sequence[bool] = True) -> tuple[float | None, str]:
     """``(relative sd, source)`` of upstream stage ``stage`` at the calibration velocities (one per
     calibration condition); ``(None, why)`` when it is not known.  With a cutting part the source
-    names the two parts' sds."""
+    names the two parts' sds.  ``cutting`` (the friction stage): whether the refit fits the scale in
+    Fx (``False``: the cutting law's error does not reach it) or, per condition, whether its
+    cutting force comes from the law (:meth:`FrictionLevel.rel_sd`)."""
     u = (upstream or {}).get(stage)
     if u is None:
         return None, f"the {stage} stage's uncertainty is not known"
-    sd = u.rel_sd(velocities_m_s)
+    if not hasattr(u, "cutting_sd"):
+        sd = u.rel_sd(velocities_m_s)
+        return (sd, u.source) if math.isfinite(sd) else (None, f"the {stage} stage's uncertainty is not finite")
+    sd = u.rel_sd(velocities_m_s, cutting)
     if not math.isfinite(sd):
         return None, f"the {stage} stage's uncertainty is not finite"
-    cut = u.cutting_sd(velocities_m_s) if hasattr(u, "cutting_sd") else None
+    if cutting is False:
+        return sd, (f"{u.source.split(_SEP)[0]}{_SEP}the cutting law's error left out: the scale is not fitted "
+                    f"in Fx (no Fx stream scored)")
+    cut = u.cutting_sd(velocities_m_s, None if cutting is True else cutting)
     if cut is not None:
-        return sd, f"{u.source} (sd {u.friction_sd(velocities_m_s):.3g} friction, {cut:.3g} cutting)"
+        note = ("" if cutting is True or all(cutting) else
+                "; conditions with a measured cutting force carry none of the law's error")
+        return sd, f"{u.source} (sd {u.friction_sd(velocities_m_s):.3g} friction, {cut:.3g} cutting{note})"
     return sd, u.source
