@@ -21,8 +21,9 @@ data cannot tell apart as ``a ~ b``, right only when every tied effect is an
 accepted answer) and per dataset the held-out gap closed; for every tie, the
 suggested separating experiment (``needle_id.diagnose.design``; not scored).
 ``--resolve-ties`` renders that condition from the truth (new insertions, the
-suggested repeats), adds it to the calibration insertions, reruns the
-diagnosis and prints whether the tie resolves to the right effect.
+suggested repeats), adds it to the calibration insertions (``--resolve-role
+validation``: to the held-out ones, what the design's count predicts), reruns
+the diagnosis and prints whether the tie resolves to the right effect.
 
 Data (what is and is not in the loop):
 
@@ -130,7 +131,8 @@ def base_fit(spec: ModelSpec, cal) -> dict[str, float]:
 def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: Any = 2, effects=None,
              runs: tuple[tuple[Run, ...], tuple[Run, ...]] = (CALIBRATION, HELDOUT), n_second: int = 1,
              streams: bool = True, detect: bool = True, cache: StageCache | None = None,
-             upstream: dict[str, Any] | None = None, extra: tuple = ()) -> dict[str, Any]:
+             upstream: dict[str, Any] | None = None, extra: tuple = (),
+             extra_role: str = "calibration") -> dict[str, Any]:
     """Generate the case, fit K_s and C_s blind, run the diagnosis; the verdict against ``case.expect``.
 
     ``streams``: score the candidates jointly on the depth stream and the base forces as
@@ -155,7 +157,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
         meas, roles, series = list(meas), dict(roles), list(series)
         for m_, ss_ in extra:
             meas.append(m_)
-            roles[m_.condition.name] = "calibration"
+            roles[m_.condition.name] = extra_role
             series.extend(ss_)
     t_data = time.perf_counter() - t0
     spec = ModelSpec(truth.needle_params(), base_tissue, FREE,
@@ -350,10 +352,15 @@ def extra_condition(case: Case, truth: Truth, design: dict[str, Any], names: set
     return m, ss
 
 
-def resolve_ties(case: Case, base_tissue, truth: Truth, result: dict[str, Any], *, upstream=None,
+def resolve_ties(case: Case, base_tissue, truth: Truth, result: dict[str, Any], *, role: str = "calibration",
+                 upstream=None,
                  cache: StageCache | None = None, runs=(CALIBRATION, HELDOUT), streams: bool = True
                  ) -> dict[str, Any] | None:
-    """Add every suggested separating condition of a tied case to its calibration insertions, rerun.
+    """Add every suggested separating condition of a tied case to its insertions of ``role``, rerun.
+
+    ``role``: ``"calibration"`` (the extra insertions are fitted: they enter the apart test's calibration
+    half and move every refit) or ``"validation"`` (held out: what the design predicts, the held-out half's
+    gain).
 
     Returns the rerun's result (:func:`run_case`) with ``added`` (the conditions and their insertions),
     or None when the case has no tie with a suggested condition.  Does not change the harness's scoring."""
@@ -370,8 +377,8 @@ def resolve_ties(case: Case, base_tissue, truth: Truth, result: dict[str, Any], 
         same = [y for y in ds if (y["velocity_mm_s"], tuple(y["rotations_mm"]), y["template"]) == key]
         extra.append(extra_condition(case, truth, max(same, key=lambda y: y["repeats"]), names))
     r = run_case(case, base_tissue, truth, workers=2, runs=runs, streams=streams, cache=cache, upstream=upstream,
-                 extra=tuple(extra))
-    r["added"] = [f"{m.condition.name} x {m.n_repeats}" for m, _ in extra]
+                 extra=tuple(extra), extra_role=role)
+    r["added"] = [f"{m.condition.name} x {m.n_repeats} ({role})" for m, _ in extra]
     return r
 
 
@@ -509,6 +516,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="for each tied case, render the suggested separating condition(s) from the truth (the "
                          "suggested repeats), add them to the calibration insertions, rerun the diagnosis and "
                          "print whether the tie resolves to the right effect (the scoring above is unchanged)")
+    ap.add_argument("--resolve-role", choices=("calibration", "validation"), default="calibration",
+                    help="where --resolve-ties adds the insertions: fitted (calibration) or held out (validation, "
+                         "what the design's count predicts) (default: %(default)s)")
     ap.add_argument("--merge", default=None,
                     help="comma-separated --json files of earlier runs: print their tables (later files win per "
                          "case; detectability re-evaluated with this script's rule), run nothing")
@@ -558,7 +568,8 @@ def main(argv: list[str] | None = None) -> int:
                 truth = phantom_truth(c.phantom)
                 tissue, unc = upstream_stages(truth, 100 + c.phantom, mode, Path(tmp.name),
                                               StageCache(Path(cache_dir) if cache_dir else None))
-                rr = resolve_ties(c, tissue, truth, r, upstream=unc, runs=protocol(args.repeats),
+                rr = resolve_ties(c, tissue, truth, r, role=args.resolve_role, upstream=unc,
+                                  runs=protocol(args.repeats),
                                   cache=StageCache(Path(cache_dir) if cache_dir else None),
                                   streams=not args.deflection_only)
                 resolved.append((r, rr))
