@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,6 +67,9 @@ from scipy import stats
 from ..identify.problem import DeflectionMeasurement, InsertionCondition
 from .effects import Effect
 from .model_adapter import ExtendedModel, ModelSpec
+
+if TYPE_CHECKING:  # attribution imports this module
+    from .attribution import CandidateResult
 
 __all__ = ["NoiseModel", "DesignCondition", "SeparatingDesign", "noise_model", "design_menu",
            "repeats_needed", "anchor_matrix", "separating_design"]
@@ -134,6 +137,11 @@ def noise_model(measurements: Sequence[DeflectionMeasurement], streams: Sequence
         deflection only, weight 1.
     neff_ratio : mapping, optional
         stream -> ``n_eff,s / n_s`` (default 1: white).
+
+    Returns
+    -------
+    NoiseModel
+        Pooled spreads, weights and the recorded insertions' deviations per stream.
     """
     weights = {DEFLECTION: 1.0} if weights is None else {k: float(v) for k, v in weights.items() if v > 0}
     neff_ratio = dict(neff_ratio or {})
@@ -195,6 +203,19 @@ def design_menu(conditions: Sequence[InsertionCondition], roles: Mapping[str, st
     ``template_velocities_mm_s``.  Variants take the recorded conditions' stage acceleration
     (the most common one) and, where a recorded condition has the same velocity, its measured
     cutting force.  Duplicates of a recorded condition are left out.
+
+    Parameters
+    ----------
+    conditions : sequence of InsertionCondition
+        The recorded conditions (calibration and held out).
+    roles : mapping, optional
+        condition name -> ``"calibration"`` or ``"validation"`` (default: ``"recorded"``).
+    velocities_mm_s, rotation_velocities_mm_s, template_velocities_mm_s : sequence of float
+        Insertion velocities [mm/s] of the straight, rotation and template variants.
+    rotation_fractions : sequence of float
+        Depths of the one rotation, as fractions of the recorded depth.
+    template : bool
+        Whether the rig has a template (the template variants).
 
     Returns
     -------
@@ -449,6 +470,23 @@ def anchor_matrix(noise: NoiseModel, jacobians: Sequence[tuple[int, Mapping[str,
     ``jacobians``: per calibration condition its repeats ``m_c`` and stream -> (n, p) sensitivities of the
     prediction to the free tissue fields (log); ``wL_s = (n_eff,s / n_s) / sigma_s^2``, the likelihood's
     weight of a point (the refit's).
+
+    Parameters
+    ----------
+    noise : NoiseModel
+        The dataset's noise (its ``sigma`` and effective sample-size ratios per stream).
+    jacobians : sequence of (int, mapping)
+        Per calibration condition: its repeats and stream -> (n, p) sensitivity matrix.
+
+    Returns
+    -------
+    ndarray, shape (p, p)
+        The information matrix of the calibration insertions on the tissue fields.
+
+    Raises
+    ------
+    ValueError
+        When no stream of any condition has a known spread.
     """
     out = None
     for m_c, js in jacobians:
@@ -529,7 +567,8 @@ def _tissue_jacobian(model: ExtendedModel, c: Any, spec: ModelSpec, cond: Insert
     return np.column_stack(cols)
 
 
-def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Any, other: Any,
+def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: CandidateResult,
+                      other: CandidateResult,
                       noise: NoiseModel, menu: Sequence[tuple[InsertionCondition, str]], *, alpha: float = 0.01,
                       power: float = 0.8, grids: Mapping[tuple[str, str], NDArray] | None = None,
                       max_repeats: int = 200, models: dict[str, ExtendedModel] | None = None,

@@ -146,7 +146,18 @@ def load_fit(dataset: str | Path, fit_dir: str | Path, pipeline: str | Path | No
 
 def fx_window(depths_m: Any) -> tuple[float, float] | None:
     """Inserted lengths of the calibration insertions' Fx streams (``recorded_streams``' grid, 3 mm from
-    either end) at the median of their final depths ``depths_m``; ``None`` without one."""
+    either end) at the median of their final depths.
+
+    Parameters
+    ----------
+    depths_m : iterable of float
+        Final depths of the calibration insertions [m].
+
+    Returns
+    -------
+    (float, float) or None
+        ``(lo, hi)`` inserted lengths [m]; ``None`` without a depth or when the window is empty.
+    """
     d = [float(x) for x in depths_m]
     if not d:
         return None

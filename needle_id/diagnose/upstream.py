@@ -70,6 +70,20 @@ def excess_covariance(diff: tuple[float, float], noise: Matrix2, excess_sd: tupl
     semi-definite; 0 when either excess is 0.  A single discrepancy is one direction, so the
     correlation is typically near +-1: two lines that cross inside the velocity range disagree
     little there, which independent excesses would not see.
+
+    Parameters
+    ----------
+    diff : (float, float)
+        ``(d_C, d_v)``: friction-test line minus cutting-trials line [N/m, N s/m^2].
+    noise : ((float, float), (float, float))
+        Covariance of ``diff`` that the standard errors explain.
+    excess_sd : (float, float)
+        Per-level excess sds (the diagonal's square roots).
+
+    Returns
+    -------
+    ((float, float), (float, float))
+        The excess covariance, positive semi-definite.
     """
     ec, ev = (float(x) for x in excess_sd)
     rho = 0.0
@@ -145,7 +159,19 @@ class CuttingLevel:
         """From the cutting stage's result (``best_fit``, ``covariance_internal``, ``vmax_m_s``; the
         ``cutting`` stage's stored result or a :class:`~needle_id.identify.cutting.CuttingFit`'s fields) and
         the insertion model's ``F_0``.  ``None`` when any is missing or not finite (a fit without a
-        velocity-dependent law: ``V_l`` infinite, or no covariance)."""
+        velocity-dependent law: ``V_l`` infinite, or no covariance).
+
+        Parameters
+        ----------
+        cutting : mapping or None
+            The cutting stage's result.
+        axial_N_at_rest : float or None
+            The insertion model's axial cutting force at rest ``F_0`` [N].
+
+        Returns
+        -------
+        CuttingLevel or None
+        """
         if not cutting or axial_N_at_rest is None or not math.isfinite(axial_N_at_rest) or axial_N_at_rest <= 0:
             return None
         bf, cov, vmax = cutting.get("best_fit") or {}, cutting.get("covariance_internal"), cutting.get("vmax_m_s")
