@@ -66,6 +66,7 @@ from scipy import stats
 
 from ..identify.problem import DeflectionMeasurement, InsertionCondition
 from .effects import Effect
+from .evidence import pooled_floor
 from .model_adapter import ExtendedModel, ModelSpec
 
 if TYPE_CHECKING:  # attribution imports this module
@@ -150,8 +151,7 @@ def noise_model(measurements: Sequence[DeflectionMeasurement], streams: Sequence
     sig[DEFLECTION] = float(np.sqrt(np.mean(np.concatenate(stds) ** 2))) if stds else 0.0
     use = [x for x in streams if x.stream in weights and x.stream != DEFLECTION]
     for s_ in {x.stream for x in use}:
-        st = [x.std for x in use if x.stream == s_ and x.n_repeats >= 2]
-        sig[s_] = float(np.sqrt(np.mean(np.concatenate(st) ** 2))) if st else 0.0
+        sig[s_] = pooled_floor([x for x in use if x.stream == s_ and x.n_repeats >= 2])
     weights = {k: v for k, v in weights.items() if k == DEFLECTION or k in sig}
     rec = []
     for m in measurements:
@@ -411,57 +411,57 @@ def _grid_for(noise: NoiseModel, stream: str, condition: InsertionCondition,
     return None if g is None else g[g <= condition.depth_m + 1e-12]
 
 
+def _repeat_matrix(noise: NoiseModel, condition: InsertionCondition, order: Sequence[str],
+                   grids: Mapping[str, NDArray]) -> NDArray | None:
+    """``D`` with ``|D x|^2 = V1`` for the stacked difference ``x`` (streams in ``order``): the recorded
+    repeats' weighted deviations on the design grid (constant beyond their own range), of the conditions
+    of the same kind (else all), over ``sqrt(dof)``; None without repeats."""
+    w = noise.weights
+    same = [r for r in noise.recorded if _kind(r.condition) == _kind(condition)] or list(noise.recorded)
+    rows, dof = [], 0
+    for r in same:
+        if r.n_repeats < 2 or not any(s_ in r.streams for s_ in order):
+            continue
+        rows.append(np.hstack([w[s_] * np.array([np.interp(grids[s_], r.streams[s_][0], row)
+                                                 for row in r.streams[s_][1]])
+                               if s_ in r.streams else np.zeros((r.n_repeats, grids[s_].size)) for s_ in order]))
+        dof += r.n_repeats - 1
+    return np.vstack(rows) / math.sqrt(dof) if dof else None
+
+
+def _white_sd(noise: NoiseModel, order: Sequence[str], grids: Mapping[str, NDArray]) -> NDArray:
+    """Per stacked point, the white model's sd of its weighted residual, ``w sigma / sqrt(n_eff / n)``."""
+    w = noise.weights
+    return np.concatenate([np.full(grids[s_].size, w[s_] * noise.sigma.get(s_, 0.0)
+                                   / math.sqrt(max(noise.neff_ratio.get(s_, 1.0), 1e-12))) for s_ in order])
+
+
+def _score_parts(noise: NoiseModel, condition: InsertionCondition, diff: Mapping[str, NDArray],
+                 grids: Mapping[str, NDArray]) -> tuple[tuple[float, float, str, str, float], NDArray]:
+    """:func:`_score` and the noise matrix ``D`` it used (``|D x|^2 = V1``), which the refit count reuses."""
+    w = noise.weights
+    order = list(diff)
+    parts = {s_: w[s_] * float(diff[s_] @ diff[s_]) for s_ in order}
+    s_tot = sum(parts.values())
+    top = max(parts, key=parts.get) if parts else DEFLECTION
+    sd = _white_sd(noise, order, grids)
+    d_rep = _repeat_matrix(noise, condition, order, grids)
+    if not s_tot > 0:
+        return (0.0, 0.0, "repeats", top, 0.0), (d_rep if d_rep is not None else np.diag(sd))
+    x = np.concatenate([diff[s_] for s_ in order])
+    v_white = float(np.sum((sd * x) ** 2))
+    white = s_tot / (2.0 * math.sqrt(v_white)) if v_white > 0 else math.inf
+    if d_rep is not None:
+        v1 = float(np.sum((d_rep @ x) ** 2))
+        if v1 > 0:
+            return (s_tot / (2.0 * math.sqrt(v1)), white, "repeats", top, v1), d_rep
+    return (white, white, "white n_eff", top, v_white), np.diag(sd)
+
+
 def _score(noise: NoiseModel, condition: InsertionCondition, diff: Mapping[str, NDArray],
            grids: Mapping[str, NDArray]) -> tuple[float, float, str, str, float]:
     """(delta1, white delta1, noise used, stream of the largest share, V1) of one condition's differences."""
-    w = noise.weights
-    parts = {s_: w[s_] * float(diff[s_] @ diff[s_]) for s_ in diff}
-    s_tot = sum(parts.values())
-    top = max(parts, key=parts.get) if parts else DEFLECTION
-    if not s_tot > 0:
-        return 0.0, 0.0, "repeats", top, 0.0
-    v_white = sum(w[s_] ** 2 * noise.sigma.get(s_, 0.0) ** 2 * float(diff[s_] @ diff[s_])
-                  / max(noise.neff_ratio.get(s_, 1.0), 1e-12) for s_ in diff)
-    white = s_tot / (2.0 * math.sqrt(v_white)) if v_white > 0 else math.inf
-    same = [r for r in noise.recorded if _kind(r.condition) == _kind(condition)] or list(noise.recorded)
-    num, dof = 0.0, 0
-    for r in same:
-        proj = None
-        for s_, dv in diff.items():
-            if s_ not in r.streams:
-                continue
-            g_r, dev = r.streams[s_]
-            # the recorded repeats' deviations on the design grid (constant beyond their own range)
-            di = np.array([np.interp(grids[s_], g_r, row) for row in dev])
-            p_ = w[s_] * (di @ dv)
-            proj = p_ if proj is None else proj + p_
-        if proj is not None and proj.size >= 2:
-            num += float(proj @ proj)
-            dof += proj.size - 1
-    if dof and num > 0:
-        return s_tot / (2.0 * math.sqrt(num / dof)), white, "repeats", top, num / dof
-    return white, white, "white n_eff", top, v_white
-
-
-def _noise_matrix(noise: NoiseModel, condition: InsertionCondition, order: Sequence[str],
-                  grids: Mapping[str, NDArray], how: str) -> NDArray:
-    """``D`` with ``|D x|^2 = V1`` for the stacked difference ``x`` (streams in ``order``): the weighted
-    recorded deviations of :func:`_score` over ``sqrt(dof)``, or the white model's diagonal."""
-    w = noise.weights
-    if how == "repeats":
-        same = [r for r in noise.recorded if _kind(r.condition) == _kind(condition)] or list(noise.recorded)
-        rows, dof = [], 0
-        for r in same:
-            if r.n_repeats < 2 or not any(s_ in r.streams for s_ in order):
-                continue
-            rows.append(np.hstack([w[s_] * np.array([np.interp(grids[s_], r.streams[s_][0], row)
-                                                     for row in r.streams[s_][1]])
-                                   if s_ in r.streams else np.zeros((r.n_repeats, grids[s_].size)) for s_ in order]))
-            dof += r.n_repeats - 1
-        if dof:
-            return np.vstack(rows) / math.sqrt(dof)
-    return np.diag(np.concatenate([np.full(grids[s_].size, w[s_] * noise.sigma.get(s_, 0.0)
-                                           / math.sqrt(max(noise.neff_ratio.get(s_, 1.0), 1e-12))) for s_ in order]))
+    return _score_parts(noise, condition, diff, grids)[0]
 
 
 def anchor_matrix(noise: NoiseModel, jacobians: Sequence[tuple[int, Mapping[str, NDArray]]]) -> NDArray:
@@ -641,19 +641,18 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
             except Exception as exc:  # noqa: BLE001 -- the held score still stands
                 failed.append(f"{cond.name} (sensitivities): {type(exc).__name__}")
         dd = diff[DEFLECTION]
-        d1, white, how, top, v1 = _score(noise, cond, diff, g)
+        (d1, white, how, top, v1), dmat = _score_parts(noise, cond, diff, g)
         rms_d = float(np.sqrt(np.mean(dd ** 2)))
         n_held = repeats_needed(d1, alpha, power)
         n_req, d1_refit = n_held, None
         if jn is not None:
-            order = list(g)
+            order = list(diff)
             x0 = np.concatenate([diff[s_] for s_ in order])
             wl = np.concatenate([np.full(g[s_].size, noise.neff_ratio.get(s_, 1.0) / noise.sigma[s_] ** 2
                                          if noise.sigma.get(s_, 0.0) > 0 else 0.0) for s_ in order])
             wvec = np.concatenate([np.full(g[s_].size, noise.weights[s_]) for s_ in order])
             z = stats.norm.isf(alpha) + stats.norm.ppf(power)
-            n_req, d1_refit = _refit_repeats(x0, jn, wl, anchor, _noise_matrix(noise, cond, order, g, how), wvec,
-                                             z, max_repeats)
+            n_req, d1_refit = _refit_repeats(x0, jn, wl, anchor, dmat, wvec, z, max_repeats)
         g_rec, m_rec = _recorded_gain(noise, cond, chosen, other) if origin != "variant" else (None, 0)
         z_rec = g_rec / (2.0 * math.sqrt(v1 / m_rec)) if g_rec is not None and m_rec and v1 > 0 else None
         scored.append(DesignCondition(condition=cond, origin=origin, max_difference_m=float(np.max(np.abs(dd))),
