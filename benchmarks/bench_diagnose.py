@@ -58,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
         print("|---|---|---|")
         for c in (a.base, *a.singles, *a.pairs):
             print(f"| {c.name} | {c.n_calls} | {c.seconds:.1f} |")
+        print(f"| reference Jacobians (held-out and apart tests) | {a.jacobian_calls} | |")
+        if a.designs:
+            print(f"| separating designs | {sum(z.n_calls for z in a.designs)} | |")
         print(f"best single: {a.best_single}; best pair: {a.best_pair}")
         if a.streams:
             print("joint streams: base held-out gap in noise units "

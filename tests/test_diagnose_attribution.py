@@ -201,13 +201,29 @@ def test_candidates_on_a_dask_executor_give_the_in_process_answer():
         assert c.values == pytest.approx(r.values, rel=1e-12)
 
 
-def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie(tmp_path):
+def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie(tmp_path, monkeypatch):
     # two names for the same effect: both explain the withheld camera scale, fit and predict identically, so the
     # tie-break on calibration BIC is a coin flip; the answer must name both ("the data cannot tell them apart")
     spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=3)
     twin = dataclasses.replace(CATALOGUE["camera_scale"], name="camera_scale_twin")
+    # every simulator run of the diagnosis counted at the simulator itself (in process: workers=1)
+    from needle_id.identify.problem import TissueModel
+
+    runs = [0]
+    run0 = TissueModel.run
+
+    def counting_run(self, *args, **kw):
+        runs[0] += 1
+        return run0(self, *args, **kw)
+
+    monkeypatch.setattr(TissueModel, "run", counting_run)
     d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], twin], workers=1, n_second=0)
+    monkeypatch.setattr(TissueModel, "run", run0)
     a = d.attribution
+    # the reported total is every simulation: the refits, the reference Jacobians (the base's, the tied
+    # candidate's in the apart test, the best single's) and the separating design (the Jacobians were left out)
+    assert a.jacobian_calls > 0 and d.n_calls == runs[0], (d.n_calls, runs[0], a.jacobian_calls)
+    assert d.n_calls - a.n_calls == len(meas)           # the localisation: the fitted base once per condition
     assert {a.best_single, *a.tied} == {"camera_scale", "camera_scale_twin"}, d.to_pandas()
     other = a.tied[0]
     # identical predictions: no difference to test (None), else not significant

@@ -84,8 +84,8 @@ def run_diagnosis(spec: ModelSpec, values: Mapping[str, float], bounds: Mapping[
             att_msg = f"Attribution failed: {type(exc).__name__}: {exc}"
             msgs.append(att_msg)
     summary = plain_summary(table, gaps, struct, forces, subs, att, att_msg)
-    n_calls = base.n_calls + (sum(c.n_calls for c in (att.base, *att.singles, *att.pairs))
-                              + sum(z.n_calls for z in att.designs) if att else 0)
+    # the attribution's total counts its reference Jacobians and its discarded preliminary refit too
+    n_calls = base.n_calls + (att.n_calls if att else 0)
     return Diagnosis(dataset=name, fit_dir=Path(fit_dir) if fit_dir else Path("."), summary=summary, residuals=table,
                      gaps=gaps, slices=slices, residual_map=residual_map(table), structure=struct,
                      forces=forces, submodels=subs, attribution=att,

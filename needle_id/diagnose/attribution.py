@@ -31,7 +31,7 @@ from .localise import rms
 from .decision import UpstreamCheck, compare
 from .design import SeparatingDesign, anchor_matrix, design_menu, noise_model, separating_design
 from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
-from .model_adapter import ModelSpec, prediction_jacobian, refit
+from .model_adapter import ExtendedModel, ModelSpec, prediction_jacobian, refit
 from .replicate import candidate_blocks, combined_p, heldout_test, replicate_test
 from .upstream import upstream_rel_sd
 
@@ -223,6 +223,13 @@ class Attribution:
         Per stream (``"deflection"`` included when streams are used): pooled held-out
         repeat spread (SI), the base's held-out gap beyond the noise in units of that
         spread, and the effective number of independent calibration residuals.
+    n_calls : int
+        Every simulator call of the attribution: the refits of the base and the candidates (also the
+        preliminary base refit with streams, which is not kept), the reference Jacobians of the held-out
+        and apart tests (:func:`~needle_id.diagnose.model_adapter.prediction_jacobian`) and the separating
+        designs.
+    jacobian_calls : int
+        The reference Jacobians' part of ``n_calls``.
     """
 
     base: CandidateResult
@@ -241,6 +248,8 @@ class Attribution:
     stream_neff: dict[str, float] = field(default_factory=dict)
     tied: tuple[str, ...] = ()
     designs: tuple[SeparatingDesign, ...] = ()
+    n_calls: int = 0
+    jacobian_calls: int = 0
 
     def get(self, name: str | None) -> CandidateResult | None:
         """The candidate called ``name``."""
@@ -385,6 +394,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     # the others keep the given start: in a degenerate valley the refit stops by its tolerance, and from the
     # base optimum a camera scale stopped at 0.029 for 0.036 from the given start, a 6 % higher RSS.)
     base0 = run_all([()])[0]
+    pre_calls = 0       # the preliminary base refit's calls when it is not the one kept (streams)
     if base0.status != "ok":
         raise RuntimeError(f"the base model refit failed: {base0.message}")
     given = dict(start)
@@ -406,6 +416,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             weights[s_] *= math.sqrt(share)
         first = run_all([()] + [(e,) for e in effects])
         base, singles = first[0], first[1:]
+        pre_calls = base0.n_calls
     else:
         flat = [any(p.second_start is not None for p in e.parameters) for e in effects]
         base, singles = base0, run_all([(e,) for e in effects], [start if f else given for f in flat])
@@ -441,16 +452,21 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             if ns and joint.phi[s_] > 0:
                 hw[s_] = 1.0 / (ns * joint.phi[s_] ** 2)
 
+    jac_calls = [0]     # the reference Jacobians' simulations (counted also when one fails)
+
     def with_jacobian(ref: CandidateResult) -> CandidateResult:
         # the reference's sensitivities on every condition, for the held-out test's reference-error part
         # (docs/diagnosis.md, section 3): one simulation per free parameter and condition
+        effs = [by_name[n] for n in ref.effects]
+        model = ExtendedModel(spec, effs)
         try:
-            jd, js = prediction_jacobian(spec, [by_name[n] for n in ref.effects], ref.values, measurements, use,
-                                         depth_offset=True)
+            jd, js = prediction_jacobian(spec, effs, ref.values, measurements, use, depth_offset=True, model=model)
         except Exception as exc:  # noqa: BLE001 -- a failed simulation: the test falls back, and says so
             msgs.append(f"the held-out test against {ref.name!r} takes its prediction as exact (liberal): its "
                         f"Jacobian failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})")
             return ref
+        finally:
+            jac_calls[0] += model.n_calls
         return replace(ref, jacobian=jd, stream_jacobian=js)
 
     def hold(c: CandidateResult, ref: CandidateResult) -> Any:
@@ -580,7 +596,10 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     if joint:
         sg["deflection"] = gap / floor if floor > 0 else float("nan")
         sg.update({s_: _stream_gap(base, s_, joint.floors[s_]) / joint.phi[s_] for s_ in joint.streams})
+    n_calls = (pre_calls + sum(c.n_calls for c in (base, *ranked, *pairs)) + jac_calls[0]
+               + sum(z.n_calls for z in designs))
     return Attribution(base=base, singles=tuple(ranked), pairs=tuple(pairs), stats=stats_,
+                       n_calls=n_calls, jacobian_calls=jac_calls[0],
                        best_single=best_single, best_pair=best_pair, n_eff=n_eff, noise_floor_m=floor,
                        tied=tuple(tied), designs=tuple(designs),
                        heldout_gap_m=gap, messages=msgs, streams=joint.streams if joint else (),

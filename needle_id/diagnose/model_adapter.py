@@ -343,7 +343,7 @@ def refit(spec: ModelSpec, effects: Sequence[Effect], calibration: Sequence[Defl
 
 def prediction_jacobian(spec: ModelSpec, effects: Sequence[Effect], values: Mapping[str, float],
                         measurements: Sequence[DeflectionMeasurement], streams: Sequence[Any] = (),
-                        depth_offset: bool = False, step: float = 1e-3
+                        depth_offset: bool = False, step: float = 1e-3, model: ExtendedModel | None = None
                         ) -> tuple[dict[str, NDArray], dict[tuple[str, str], NDArray]]:
     """Sensitivities of a fitted model's predictions to its free parameters, by forward differences.
 
@@ -352,6 +352,14 @@ def prediction_jacobian(spec: ModelSpec, effects: Sequence[Effect], values: Mapp
     plus, with ``depth_offset``, the depth stream's nuisance offset (a column of -1 on that stream:
     the prediction is taken up to the offset).  The step is ``refit``'s (``step`` relative, at
     least ``step`` absolute in these coordinates): one simulation per parameter and condition.
+    ``model``: the :class:`ExtendedModel` of ``spec`` and ``effects`` to simulate with (its
+    ``n_calls`` then counts the simulations, also when one fails, and its cache keeps them);
+    default a new one.
+
+    Raises
+    ------
+    ValueError
+        When ``model`` is not of ``spec`` and ``effects``.
 
     Returns
     -------
@@ -359,7 +367,10 @@ def prediction_jacobian(spec: ModelSpec, effects: Sequence[Effect], values: Mapp
         condition name -> (n, p) of the deflection on ``depth_m``; (stream, condition name) -> (n, p)
         of each stream on its grid.
     """
-    model = ExtendedModel(spec, effects)
+    if model is None:
+        model = ExtendedModel(spec, effects)
+    elif model.spec != spec or model.effects != tuple(effects):
+        raise ValueError("prediction_jacobian: the model given is not of this spec and these effects")
     cont = [p for e in effects for p in e.parameters if not p.discrete]
     nt = len(spec.free)
     x0 = np.array([math.log(values[f]) for f in spec.free] + [values[p.name] / p.typical for p in cont], float)
