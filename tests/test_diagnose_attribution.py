@@ -252,3 +252,54 @@ def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie(tmp_path, m
     assert d2.attribution.best_single == "camera_scale" and d2.attribution.tied == (), d2.to_pandas()
     assert d2.attribution.designs == () and d2.to_dict()["which"]["separating_designs"] == []
     assert not any("to tell" in m or "no condition of the menu" in m for m in d2.messages)
+
+
+def test_tie_design_reports_numerical_failures_and_lets_programming_errors_through(monkeypatch):
+    """``_tie_designs``: a failure a design can really meet (a singular noise projection, a simulation's
+    ValueError, a floating-point error) leaves the tie standing with a message naming the pair (the other tied
+    candidate still gets its design); a programming error (TypeError, AttributeError, KeyError) propagates."""
+    from types import SimpleNamespace
+
+    from needle_id.diagnose import attribution as att
+    from needle_id.diagnose.attribution import CandidateResult
+    from needle_id.errors import ProfileError
+
+    spec = ModelSpec(None, None, FREE, SimulationSettings())
+    meas = [SimpleNamespace(condition=SimpleNamespace(name=n), depth_m=np.arange(3.0), n_repeats=3)
+            for n in ("c1", "h1")]
+    roles = {"c1": "calibration", "h1": "validation"}
+    cands = {n: CandidateResult(n, (n,), "ok") for n in ("chosen", "bad", "good")}
+    monkeypatch.setattr(att, "noise_model", lambda *a, **k: "noise")
+    monkeypatch.setattr(att, "design_menu", lambda *a, **k: [("menu", "recorded")])
+
+    def run(fail: BaseException) -> list[str]:
+        def design(spec_, by_name, chosen, c, *a, **k):
+            if c.name == "bad":
+                raise fail
+            return SimpleNamespace(sentence=lambda: f"design for {c.name}")
+
+        monkeypatch.setattr(att, "separating_design", design)
+        msgs: list[str] = []
+        out = att._tie_designs(spec, {}, cands["chosen"], cands["chosen"], [cands["bad"], cands["good"]], meas,
+                               roles, (), {}, 1.0, {}, 0.01, msgs)
+        assert len(out) == 1 and msgs[-1] == "design for good", msgs
+        return msgs
+
+    for exc in (np.linalg.LinAlgError("singular noise projection"), ProfileError("the profile never moves"),
+                FloatingPointError("overflow in the power"), ValueError("no repeats")):
+        msgs = run(exc)
+        assert msgs[0] == f"no separating experiment for 'chosen' ~ 'bad': {type(exc).__name__}: {exc}", msgs
+    for exc in (TypeError("unsupported operand"), AttributeError("no attribute 'sigma'"), KeyError("deflection")):
+        with pytest.raises(type(exc)):
+            run(exc)
+    # the noise model or the menu failing: no design for the tie, and the message says which step failed
+    monkeypatch.setattr(att, "noise_model", lambda *a, **k: (_ for _ in ()).throw(ValueError("no repeat spread")))
+    msgs = []
+    assert att._tie_designs(spec, {}, cands["chosen"], cands["chosen"], [cands["good"]], meas, roles, (), {}, 1.0,
+                            {}, 0.01, msgs) == []
+    assert msgs == ["no separating experiment for the tie: its noise model or menu failed: ValueError: "
+                    "no repeat spread"], msgs
+    monkeypatch.setattr(att, "noise_model", lambda *a, **k: (_ for _ in ()).throw(KeyError("Fx_N")))
+    with pytest.raises(KeyError):
+        att._tie_designs(spec, {}, cands["chosen"], cands["chosen"], [cands["good"]], meas, roles, (), {}, 1.0, {},
+                         0.01, [])

@@ -25,6 +25,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from ..errors import NeedleIdError
 from ..identify.problem import DeflectionMeasurement
 from .effects import Effect
 from .localise import rms
@@ -607,6 +608,13 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                        stream_neff=dict(joint.neff) if joint else {})
 
 
+#: the failures a tie's separating design can really meet, reported in its message while the tie stands: a
+#: simulation that fails on a menu condition (needle-id's ParameterError / ProfileError, both ValueError), a
+#: singular or non-finite noise projection (numpy's LinAlgError, a ValueError; FloatingPointError, overflow),
+#: needle-id's own errors.  Anything else (TypeError, AttributeError, KeyError: a programming error) propagates.
+DESIGN_FAILURES: tuple[type[BaseException], ...] = (ValueError, ArithmeticError, NeedleIdError)
+
+
 def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: CandidateResult, chosen: CandidateResult,
                  tied: Sequence[CandidateResult], measurements: Sequence[DeflectionMeasurement],
                  roles: Mapping[str, str], streams: Sequence[Any], weights: Mapping[str, float],
@@ -624,8 +632,9 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: Candidate
         grids = {("deflection", m.condition.name): np.asarray(m.depth_m, float) for m in measurements}
         grids.update({(x.stream, x.condition.name): np.asarray(x.grid_m, float) for x in streams})
         menu = design_menu([m.condition for m in measurements], roles, template=spec.template is not None)
-    except Exception as exc:  # noqa: BLE001 -- the tie stands; only its design is missing
-        msgs.append(f"no separating experiment for the tie: {type(exc).__name__}: {exc}")
+    except DESIGN_FAILURES as exc:  # the tie stands; only its design is missing (a programming error propagates)
+        msgs.append(f"no separating experiment for the tie: its noise model or menu failed: "
+                    f"{type(exc).__name__}: {exc}")
         return []
     nt = len(spec.free)
     anchor = None
@@ -644,7 +653,7 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: Candidate
         try:
             d = separating_design(spec, by_name, chosen, c, noise, menu, alpha=alpha, grids=grids, models=models,
                                   anchor=anchor)
-        except Exception as exc:  # noqa: BLE001
+        except DESIGN_FAILURES as exc:  # a failing simulation of a menu condition, a singular noise projection
             msgs.append(f"no separating experiment for {chosen.name!r} ~ {c.name!r}: {type(exc).__name__}: {exc}")
             continue
         out.append(d)
