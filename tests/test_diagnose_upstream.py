@@ -218,6 +218,41 @@ def test_uncorrelated_excess_reduces_to_the_independent_result():
     assert lvl_z.rel_sd(0.02) == pytest.approx(_old_rel_sd(lvl_z, 0.02), rel=1e-12)
 
 
+def test_the_excess_correlation_is_the_sign_of_the_disagreement_whatever_the_line_correlation():
+    """With both excesses positive the moment estimate always clips to +-1 with the sign of ``d_C d_v``
+    (``excess_covariance``'s docstring), so the cutting trials' line correlation ``line_corr`` cannot change
+    the level: a cutting stage stored before it existed (absent, read as 0) gives the same sd."""
+    rng = np.random.default_rng(11)
+    n_both = 0
+    for _ in range(2000):
+        line = dict(LINE, rel_sd=float(rng.uniform(0, 0.15)), coulomb_N_m=float(3.5 + rng.normal(0, 1)),
+                    viscous_Ns_m2=float(15 + rng.normal(0, 8)), coulomb_se_N_m=float(rng.uniform(0.01, 1)),
+                    viscous_se_Ns_m2=float(rng.uniform(0.2, 8)))
+        old = {k: v for k, v in line.items() if k != "line_corr"}
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")          # an old stage is read without a warning: nothing to warn of
+            lv = [FrictionLevel.from_stage(_table(), x) for x in (old, dict(old, line_corr=-1.0),
+                                                                   dict(old, line_corr=float(rng.uniform(-1, 1))),
+                                                                   dict(old, line_corr=1.0))]
+        ex_c, ex_v = lv[0].excess_sd
+        d = (3.5 - line["coulomb_N_m"]) * (15.0 - line["viscous_Ns_m2"])
+        if ex_c > 1e-6 and ex_v > 1e-6:
+            n_both += 1
+            assert lv[0].excess_cov[0][1] == pytest.approx(math.copysign(ex_c * ex_v, d), rel=1e-9)
+        for x in lv[1:]:
+            assert x.excess_cov[0][1] == pytest.approx(lv[0].excess_cov[0][1], rel=1e-9, abs=1e-6)  # ~0: an excess ~0
+            assert x.rel_sd([0.005, 0.02, 0.05]) == pytest.approx(lv[0].rel_sd([0.005, 0.02, 0.05]), rel=1e-7)
+    assert n_both > 300                                             # the property was exercised
+    # excess_covariance itself: any positive semi-definite noise consistent with the excesses gives sign(d_C d_v)
+    for _ in range(2000):
+        dd = rng.normal(0, 1, 2)
+        a = rng.normal(0, 1, (2, 3))
+        noise = a @ a.T * rng.uniform(0.01, 0.99) * min(dd[0] ** 2, dd[1] ** 2) / max(np.diag(a @ a.T))
+        ex = np.sqrt(dd**2 - np.diag(noise))
+        c = excess_covariance(tuple(dd), tuple(map(tuple, noise)), tuple(ex))
+        assert c[0][1] == pytest.approx(math.copysign(ex[0] * ex[1], dd[0] * dd[1]), rel=1e-9)
+
+
 def test_crossing_lines_disagree_little_where_they_cross():
     # the cutting trials' line: higher Coulomb, lower viscous (a tilt of the same data): d_C < 0 < d_v
     line = dict(LINE, coulomb_N_m=4.1, viscous_Ns_m2=-5.0, coulomb_se_N_m=0.01, viscous_se_Ns_m2=0.2,

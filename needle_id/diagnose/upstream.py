@@ -68,8 +68,12 @@ def excess_covariance(diff: tuple[float, float], noise: Matrix2, excess_sd: tupl
     same moment estimate, ``d_C d_v - noise_Cv`` (``E[d d^T] = Delta Delta^T + noise`` for a fixed
     discrepancy ``Delta``), as a correlation clipped to [-1, 1] so that the matrix is positive
     semi-definite; 0 when either excess is 0.  A single discrepancy is one direction, so the
-    correlation is typically near +-1: two lines that cross inside the velocity range disagree
-    little there, which independent excesses would not see.
+    correlation is +-1: two lines that cross inside the velocity range disagree little there,
+    which independent excesses would not see.  With ``excess_sd`` the excesses of this ``noise``
+    (``ex_k^2 = d_k^2 - noise_kk``, both positive) and ``noise`` positive semi-definite it is
+    exactly ``sign(d_C d_v)``, whatever ``noise_Cv``: ``|noise_Cv| <= sqrt(noise_CC noise_vv) <
+    |d_C d_v|`` fixes the sign, and ``(d_C d_v - noise_Cv)^2 - ex_C^2 ex_v^2 = det(noise)
+    (d^T noise^-1 d - 1) >= 0`` (as ``d^T noise^-1 d >= d_C^2 / noise_CC > 1``) the clipping.
 
     Parameters
     ----------
@@ -361,7 +365,11 @@ class FrictionLevel:
             # the noise the standard errors explain in the difference of the two lines (its off-diagonal):
             # the test's noise (with its correlation), the common scatter factor and the line's own errors
             se_b = (float(between["coulomb_se_N_m"]), float(between["viscous_se_Ns_m2"]))
-            line_c = float(between.get("line_corr", 0.0)) * se_b[0] * se_b[1]
+            # the line's own intercept-slope correlation (friction_between_trials' line_corr) enters only the
+            # noise's off-diagonal, which cannot change the excess covariance (excess_covariance: with both
+            # excesses positive the correlation is sign(d_C d_v) whatever that off-diagonal), so a cutting stage
+            # stored before line_corr existed gives the same level: read when present, else 0, with no warning
+            line_c = float(between["line_corr"]) * se_b[0] * se_b[1] if "line_corr" in between else 0.0
             n01 = cov[0][1] + scatter**2 * vals[0] * vals[1] + line_c
             noise: Matrix2 = ((ses[0] ** 2 + (scatter * vals[0]) ** 2 + se_b[0] ** 2, n01),
                               (n01, ses[1] ** 2 + (scatter * vals[1]) ** 2 + se_b[1] ** 2))
