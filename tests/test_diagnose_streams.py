@@ -231,3 +231,37 @@ def test_at_bounds_is_measured_in_the_parameters_typical_step_too(monkeypatch):
             flagged[b] = "stiffening_1_m2" in fit.at_bounds
     # the upper bound is not the null: held there within 1 % of the range (it disqualifies), as before
     assert flagged == {7.5e3: False, 50.0: True, 1e6 - 7.5e3: True}
+
+
+def test_the_friction_checks_upstream_sd_carries_the_transverse_share_of_the_base_fx():
+    """With Fx scored, insertion_friction's upstream check takes the cutting law's part with the transverse
+    cutting force's share of each calibration insertion's Fx, from the base's own simulation at its fit
+    (``upstream.transverse_share_N``), and the simulator-call total counts whatever that took."""
+    from needle_id.diagnose.attribution import attribute
+    from needle_id.diagnose.upstream import (CuttingLevel, FrictionLevel, model_axial_at_rest_N, transverse_share_N,
+                                             upstream_rel_sd)
+
+    spec, values, bounds, meas, roles, streams = synth({}, seed=4)
+    t = spec.tissue
+    cl = CuttingLevel(t.K_I0_Pa_sqrt_m, t.limiting_crack_speed_m_s, t.crack_exponent_m,
+                      (((0.02 * t.K_I0_Pa_sqrt_m) ** 2, 0, 0), (0, 0, 0), (0, 0, 0)), 0.05,
+                      model_axial_at_rest_N(t, spec.needle))
+    win = (3e-3, 0.047)
+    lvl = FrictionLevel(t.friction.coulomb_N_m, t.friction.viscous_Ns_m2, ((1e-4, 0), (0, 1e-2)), 0.0,
+                        ((0, 0), (0, 0)), "test", cl, win)
+    a = attribute(spec, [CATALOGUE["insertion_friction"]], meas, roles, values, bounds, workers=1, n_second=0,
+                  streams=streams, upstream={"friction": lvl}, design_ties=False)
+    (u,) = a.stats["insertion_friction"]["upstream"]
+    assert "with the transverse cutting force's share of Fx" in u["source"], u
+    base_vals = [a.base.values[f] for f in FREE]
+    model = ExtendedModel(spec)
+    cal = [m.condition for m in meas if roles[m.condition.name] == "calibration"]
+    shares = [transverse_share_N(model.simulate(base_vals, {}, c), win) for c in cal]
+    assert all(s > 0 for s in shares)
+    v = [c.velocity_m_s for c in cal]
+    want = upstream_rel_sd({"friction": lvl}, "friction", v, [True] * len(v), shares)[0]
+    assert u["upstream_sd"] == pytest.approx(want, rel=1e-9)
+    assert u["upstream_sd"] > upstream_rel_sd({"friction": lvl}, "friction", v, [True] * len(v))[0]
+    # the shares are the base Jacobian's own simulations at its fit: no call beyond its 1 + 2 per condition
+    assert a.best_single is None and a.jacobian_calls == (1 + len(FREE)) * len(meas), (a.best_single,
+                                                                                     a.jacobian_calls)

@@ -22,7 +22,7 @@ from needle_id.diagnose.fitdir import fx_window as upstream_fx_window
 from needle_id.diagnose.fitdir import upstream_uncertainty
 from needle_id.diagnose.model_adapter import ExtendedModel, ModelSpec
 from needle_id.diagnose.upstream import (CuttingLevel, FrictionLevel, excess_covariance, model_axial_at_rest_N,
-                                         upstream_rel_sd)
+                                         transverse_share_N, upstream_rel_sd)
 from needle_id.errors import ParameterError
 from needle_id.identify.cutting import axial_cutting_force_N
 from needle_id.identify.chain import vl_from_u
@@ -340,8 +340,9 @@ def test_cutting_log_gradient_against_finite_differences():
         assert np.allclose(cl.log_gradient(v)[:, j], (lf[0] - lf[1]) / (2 * h), rtol=1e-6, atol=1e-12)
 
 
-def _dk_through_the_simulator(bevel_deg: float) -> tuple[float, float]:
-    """``(dk simulated, dk projected)`` for a cutting force 2 % higher in the data than in the model."""
+def _dk_through_the_simulator(bevel_deg: float) -> tuple[float, float, float]:
+    """``(dk simulated, dk projected, dk projected with the transverse share)`` for a cutting force 2 % higher
+    in the data than in the model."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         needle = dataclasses.replace(needle_preset("brachytherapy-18G"), bevel_angle_deg=bevel_deg)
@@ -353,12 +354,15 @@ def _dk_through_the_simulator(bevel_deg: float) -> tuple[float, float]:
     fx_model = ExtendedModel(spec, (CATALOGUE["insertion_friction"],))
     fx_true = ExtendedModel(true, (CATALOGUE["insertion_friction"],))
     depth, velocities = 0.04, (0.005, 0.02)
-    grid = np.arange(3e-3, depth - 3e-3 + 1e-12, 1e-3)
+    # a fine grid: the projection's window is continuous in L (on a 1 mm grid mean(L^2) is 1.1 % larger here,
+    # which read dk_sim 1.1 % low)
+    grid = np.arange(3e-3, depth - 3e-3 + 1e-12, 1e-4)
     h = 0.05
-    a, r = [], []
+    a, r, shares = [], [], []
     for v in velocities:
         c = InsertionCondition(f"v{v}", v, depth)
         f0 = fx_model.predict_stream(vals, {"friction_scale": 1.0}, c, "Fx_N", grid)
+        shares.append(transverse_share_N(fx_model.simulate(vals, {"friction_scale": 1.0}, c), (3e-3, depth - 3e-3)))
         a.append((fx_model.predict_stream(vals, {"friction_scale": 1.0 + h}, c, "Fx_N", grid) - f0) / h)
         r.append(fx_true.predict_stream(vals, {"friction_scale": 1.0}, c, "Fx_N", grid) - f0)
     a, r = np.concatenate(a), np.concatenate(r)
@@ -374,17 +378,48 @@ def _dk_through_the_simulator(bevel_deg: float) -> tuple[float, float]:
     dk_proj = lvl.window_lever_1_m() * float(q @ (cl.axial_N(v) * (1.01**2 - 1))) / float(q @ q)
     # the sd of the projection at sd(K_I0) = 1 %: that dk over 2.01 / 2 (linear in the coordinates)
     assert lvl.cutting_sd(v) == pytest.approx(dk_proj * 0.02 / (1.01**2 - 1), rel=1e-9)
-    return dk_sim, dk_proj
+    # with the transverse share: F_ax + T in the projection (T = 2 mean(L F_eta w') / mean(L) of the model's run)
+    sd_t = lvl.cutting_sd(v, None, shares)
+    assert sd_t > lvl.cutting_sd(v) and lvl.cutting_sd(v, None, [0.0, 0.0]) == lvl.cutting_sd(v)
+    return dk_sim, dk_proj, sd_t / lvl.cutting_sd(v) * dk_proj
 
 
 def test_cutting_error_projects_onto_k_through_the_simulator():
     """A cutting force 2 % higher in the data than in the model: the friction scale the least squares fits
     on the simulated Fx is the projected dk (K_s held: the refit's Fx alone)."""
     # a steep bevel: the transverse cutting force's share of the base's axial force (F_eta w'(l)) is small
-    dk_sim, dk_proj = _dk_through_the_simulator(70.0)
+    dk_sim, dk_proj, dk_t = _dk_through_the_simulator(70.0)
     assert dk_sim > 0.003                                      # the data's larger cutting force raises k
     assert dk_sim == pytest.approx(dk_proj, rel=0.02)
-    # the 20 degree bevel: F_eta w'(l) = cot(alpha) w'(l) F_ax adds up to ~15 % of F_ax to the base's axial
-    # force and grows with the cutting force (twice over with K_s held); the projection leaves it out
-    dk_sim, dk_proj = _dk_through_the_simulator(20.0)
+    assert dk_sim == pytest.approx(dk_t, rel=2e-3)            # with the share: to the grid (0.1 %); 0.3 % without
+    # the 20 degree bevel: F_eta w'(l) = cot(alpha) w'(l) F_ax adds up to ~3 % of F_ax to the base's axial
+    # force and grows with the cutting force twice over (F_eta and w'(l)); without it the projection reads low
+    dk_sim, dk_proj, dk_t = _dk_through_the_simulator(20.0)
     assert dk_proj < dk_sim < 1.08 * dk_proj
+    assert dk_sim == pytest.approx(dk_t, rel=2e-3)            # 4.8 % low without the share
+
+
+def test_transverse_share_is_the_weighted_mean_of_the_simulated_tip_force_share():
+    """``transverse_share_N``: 2 mean(L F_eta w'(l)) / mean(L) over the window, read at the first arrival."""
+    depth = np.array([0.0, 0.01, 0.02, 0.02, 0.015, 0.03, 0.04])     # a retraction: its samples are skipped
+    run = SimpleNamespace(depth_m=depth, cutting_transverse_N=np.full(depth.size, 0.5),
+                          tip_slope_rad=np.array([0.0, 0.01, 0.02, 9.0, 9.0, 0.03, 0.04]))
+    # F_eta w' = 0.5 * L (rad per m: w' = L) on the forward samples: 2 mean(0.5 L^2) / mean(L) over [a, b]
+    a, b = 0.005, 0.035
+    want = 2 * 0.5 * ((b**3 - a**3) / (3 * (b - a))) / ((a + b) / 2)
+    assert transverse_share_N(run, (a, b)) == pytest.approx(want, rel=2e-3)        # a 401-point window grid
+    assert transverse_share_N(SimpleNamespace(depth_m=depth, cutting_transverse_N=np.zeros(depth.size),
+                                              tip_slope_rad=run.tip_slope_rad), (a, b)) == 0.0
+    with pytest.raises(ValueError, match="Fx window"):
+        transverse_share_N(run, (0.02, 0.01))
+    lvl = FrictionLevel(3.5, 15.0, ((0, 0), (0, 0)), 0.0, ((0, 0), (0, 0)), "test",
+                        CuttingLevel(2000.0, 0.3, 1.2, ((1e4, 0, 0), (0, 0, 0), (0, 0, 0)), 0.05, 0.2), (a, b))
+    with pytest.raises(ValueError, match="transverse shares"):
+        lvl.cutting_sd([0.01, 0.02], None, [0.01])
+    # the share adds to F_ax in the projection: dF/F times (F_ax + T)
+    f_ax = float(lvl.cutting.axial_N(0.01)[0])
+    assert lvl.cutting_sd([0.01], None, [0.02]) == pytest.approx(lvl.cutting_sd([0.01]) * (f_ax + 0.02) / f_ax,
+                                                                 rel=1e-12)
+    src = upstream_rel_sd({"friction": lvl}, "friction", [0.01], True, [0.02])[1]
+    assert "with the transverse cutting force's share" in src
+    assert "without the transverse" in upstream_rel_sd({"friction": lvl}, "friction", [0.01])[1]

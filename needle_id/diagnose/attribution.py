@@ -34,7 +34,7 @@ from .design import SeparatingDesign, anchor_matrix, design_menu, noise_model, s
 from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
 from .model_adapter import ExtendedModel, ModelSpec, prediction_jacobian, refit
 from .replicate import candidate_blocks, combined_p, heldout_test, replicate_test
-from .upstream import upstream_rel_sd
+from .upstream import transverse_share_N, upstream_rel_sd
 
 __all__ = ["CandidateResult", "Attribution", "fit_candidate", "attribute", "heldout_gap", "held_at_bounds",
            "joint_gap", "joint_score", "IDENTIFY_HINTS"]
@@ -230,7 +230,8 @@ class Attribution:
         and apart tests (:func:`~needle_id.diagnose.model_adapter.prediction_jacobian`) and the separating
         designs.
     jacobian_calls : int
-        The reference Jacobians' part of ``n_calls``.
+        The reference Jacobians' part of ``n_calls`` (with any base simulation the upstream check's
+        transverse cutting share needed beyond them: :func:`~needle_id.diagnose.upstream.transverse_share_N`).
     """
 
     base: CandidateResult
@@ -455,11 +456,11 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 
     jac_calls = [0]     # the reference Jacobians' simulations (counted also when one fails)
 
-    def with_jacobian(ref: CandidateResult) -> CandidateResult:
+    def with_jacobian(ref: CandidateResult, model: ExtendedModel | None = None) -> CandidateResult:
         # the reference's sensitivities on every condition, for the held-out test's reference-error part
         # (docs/diagnosis.md, section 3): one simulation per free parameter and condition
         effs = [by_name[n] for n in ref.effects]
-        model = ExtendedModel(spec, effs)
+        model = model if model is not None else ExtendedModel(spec, effs)
         try:
             jd, js = prediction_jacobian(spec, effs, ref.values, measurements, use, depth_offset=True, model=model)
         except Exception as exc:  # noqa: BLE001 -- a failed simulation: the test falls back, and says so
@@ -480,6 +481,27 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     cal_v = [m.condition.velocity_m_s for m in measurements if m.condition.name in cal_names]
     cal_law = [m.condition.cutting_force_N is None for m in measurements if m.condition.name in cal_names]
 
+    base_model = ExtendedModel(spec)      # the base's Jacobian model: its simulations give the transverse share
+    shares: dict[str, list[float] | None] = {}
+
+    def transverse(stage: str) -> list[float] | None:
+        # the transverse cutting force's share of each calibration insertion's Fx (upstream.transverse_share_N),
+        # from the base's simulations at its fit (those of its Jacobian, so no new simulation; any is counted)
+        if stage not in shares:
+            win = getattr((upstream or {}).get(stage), "fx_window_m", None)
+            shares[stage] = None
+            if win is not None:
+                n0 = base_model.n_calls
+                vals = [base.values[f] for f in spec.free]
+                try:
+                    shares[stage] = [transverse_share_N(base_model.simulate(vals, {}, m.condition), win)
+                                     for m in measurements if m.condition.name in cal_names]
+                except DESIGN_FAILURES as exc:
+                    msgs.append(f"the {stage} stage's upstream sd leaves out the transverse cutting force's share "
+                                f"of Fx (reads it low): the base's simulation failed ({type(exc).__name__}: {exc})")
+                jac_calls[0] += base_model.n_calls - n0
+        return shares[stage]
+
     def up_checks(c: CandidateResult, ref: CandidateResult) -> tuple[UpstreamCheck, ...]:
         # the rescales of an upstream stage's value that c adds to ref: the scale is relative (null 1, or a
         # relative error with null 0), so its upstream sd is the stage's relative sd at the calibration velocities
@@ -491,7 +513,9 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             p = next(q for q in e.parameters if not q.discrete)
             se = c.stderr.get(p.name)
             # the cutting law's error reaches the scale only through Fx, and only where the law sets the force
-            sd_u, src = upstream_rel_sd(upstream, e.upstream, cal_v, cal_law if "Fx_N" in weights else False)
+            fx = "Fx_N" in weights
+            sd_u, src = upstream_rel_sd(upstream, e.upstream, cal_v, cal_law if fx else False,
+                                        transverse(e.upstream) if fx else None)
             out.append(UpstreamCheck(p.name, e.upstream, float(c.values[p.name]), p.null,
                                      inflate * se if se is not None and math.isfinite(se) else None, sd_u, src))
         return tuple(out)
@@ -506,7 +530,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 
     tied: list[str] = []
     designs: list[SeparatingDesign] = []
-    base = with_jacobian(base)
+    base = with_jacobian(base, base_model)
 
     for c in singles:
         if c.status != "ok":

@@ -28,6 +28,9 @@ of the cutting stage's axial cutting force ``F_ax(V_i)`` move it by (first order
 
 with ``e_i`` the stage's ``q`` minus the truth and ``dF_i`` the truth minus the stage's ``F_ax``
 (a cutting force read low raises ``k``; a friction level read high lowers it; only the sd is used).
+The cutting law's error moves the transverse tip force's share of Fx too, ``F_eta w'(l)`` (twice: the
+tip slope follows the transverse force), so ``F_ax`` stands for ``F_ax + 2 mean(L F_eta w'(l)) / mean(L)``
+when that share is given (:func:`transverse_share_N`, from the base's simulation).
 
 :meth:`FrictionLevel.rel_sd` is the sd of that ``dk``: the friction part (a weighted mean of the
 relative errors ``e_i / q_i``, weights ``q_i^2``) and, with a :class:`CuttingLevel` and the Fx
@@ -49,7 +52,8 @@ from numpy.typing import NDArray
 
 from ..identify.trial_friction import ONE_TRIAL_NOTE, friction_interval_sd
 
-__all__ = ["CuttingLevel", "FrictionLevel", "excess_covariance", "model_axial_at_rest_N", "upstream_rel_sd"]
+__all__ = ["CuttingLevel", "FrictionLevel", "excess_covariance", "model_axial_at_rest_N", "transverse_share_N",
+           "upstream_rel_sd"]
 
 Matrix2 = tuple[tuple[float, float], tuple[float, float]]
 
@@ -273,14 +277,18 @@ class FrictionLevel:
         return 0.5 * (a + b) / ((a * a + a * b + b * b) / 3.0)
 
     def cutting_sd(self, velocity_m_s: float | Sequence[float],
-                   from_law: Sequence[bool] | None = None) -> float | None:
-        """Sd of the ``k`` a refit fits from the cutting stage's error of ``F_ax`` alone.
+                   from_law: Sequence[bool] | None = None,
+                   transverse_N: Sequence[float] | None = None) -> float | None:
+        """Sd of the ``k`` a refit fits from the cutting stage's error of the cutting force alone.
 
         ``dk = (S1 / S2) sum_i q_i dF_i / sum q^2`` (module docstring); ``None`` without the cutting
         level or the Fx window; ``inf`` at a velocity at or beyond the law's ``V_l``.  ``from_law``:
         per velocity, whether that condition's cutting force comes from the law (default all); a
         condition with a measured cutting force carries none of the law's error (its own measurement
-        error is left out).
+        error is left out).  ``transverse_N``: per velocity, the transverse cutting force's share of
+        that condition's Fx as an equivalent axial force (:func:`transverse_share_N`; the law's relative
+        error moves ``F_ax + T`` in the fit of ``k``); default none (``dF_i`` of ``F_ax`` alone, which
+        reads the sd low by the share: 4.8 % with a 20 degree bevel, ``tests/test_diagnose_upstream.py``).
         """
         lever, a = self.window_lever_1_m(), self._weights(velocity_m_s)
         if self.cutting is None or lever is None or a is None:
@@ -289,25 +297,29 @@ class FrictionLevel:
         mask = np.ones(v.size, bool) if from_law is None else np.asarray(from_law, bool).reshape(-1)
         if mask.size != v.size:
             raise ValueError(f"cutting_sd: {mask.size} from_law flags for {v.size} velocities")
+        tr = np.zeros(v.size) if transverse_N is None else np.asarray(transverse_N, float).reshape(-1)
+        if tr.size != v.size or not np.all(np.isfinite(tr)):
+            raise ValueError(f"cutting_sd: {tr.size} transverse shares (finite) needed for {v.size} velocities")
         if not mask.any():
             return 0.0
         if np.any(np.abs(v[mask]) >= self.cutting.limiting_crack_speed_m_s):
             return math.inf                                      # the law is singular there
         vl = np.where(mask, v, 0.0)                              # masked entries: any valid velocity (zeroed below)
-        b = lever * a * self.cutting.axial_N(vl) * mask         # dk = b . (dF / F)
+        b = lever * a * (self.cutting.axial_N(vl) + tr) * mask   # dk = b . (dF / F)
         return float(math.sqrt(max(float(b @ self.cutting.rel_cov(vl) @ b), 0.0)))
 
-    def rel_sd(self, velocity_m_s: float | Sequence[float], cutting: bool | Sequence[bool] = True) -> float:
+    def rel_sd(self, velocity_m_s: float | Sequence[float], cutting: bool | Sequence[bool] = True,
+               transverse_N: Sequence[float] | None = None) -> float:
         """Sd of the friction scale ``k`` the refit fits at the calibration velocities ``velocity_m_s`` [m/s]
         with no effect present: the friction and (when known) the cutting parts in quadrature.
 
         ``cutting``: ``False`` leaves the cutting part out (``k`` is not fitted in Fx, so the law's
         error does not reach it); a sequence gives, per velocity, whether that condition's cutting
-        force comes from the law (:meth:`cutting_sd`)."""
+        force comes from the law (:meth:`cutting_sd`, as ``transverse_N``)."""
         f = self.friction_sd(velocity_m_s)
         if cutting is False:
             return f
-        c = self.cutting_sd(velocity_m_s, None if cutting is True else cutting)
+        c = self.cutting_sd(velocity_m_s, None if cutting is True else cutting, transverse_N)
         return math.hypot(f, c) if c is not None else f
 
     def with_cutting(self, cutting: CuttingLevel | None, fx_window_m: tuple[float, float] | None) -> FrictionLevel:
@@ -385,28 +397,70 @@ _SEP = "; "     # between the friction stage's part of ``source`` and the cuttin
 _NO_CUTTING = "the cutting law's uncertainty (absorbed by k in Fx) is not known: left out"
 
 
+def transverse_share_N(result: Any, fx_window_m: tuple[float, float]) -> float:
+    """The transverse cutting force's share of a simulated insertion's Fx, as the equivalent axial force the
+    cutting law's error moves in the fit of ``k`` [N].
+
+    The carrier's Fx holds the tip force's axial component ``F_xi + F_eta w'(l)``
+    (:func:`~needle_id.model.base_forces.base_forces`; MODEL-NOTES point 3).  The law's relative error
+    ``eps`` moves ``F_xi`` and ``F_eta`` by ``eps`` and the tip slope ``w'(l)`` by ``eps`` too (the base
+    model's deflection is linear in the transverse tip load), so the share ``T(L) = F_eta w'(l)`` moves by
+    ``2 eps T(L)`` to first order and Fx by ``eps (F_ax + 2 T(L))``.  In the least-squares ``k`` over the Fx
+    window (uniform in ``L``; module docstring) that is ``F_ax + 2 mean(L T) / mean(L)``: returned is
+    ``2 mean(L T) / mean(L)``, the values at ``L`` read from the simulation at the tip's first arrival
+    (held beyond its final depth).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        The base model's simulation of one calibration condition (``depth_m``, ``cutting_transverse_N``,
+        ``tip_slope_rad``).
+    fx_window_m : (float, float)
+        Inserted lengths ``[L_0, L_1]`` of the Fx fit [m].
+
+    Returns
+    -------
+    float
+        The equivalent axial force [N] (0 for a straight needle).
+    """
+    a, b = (float(x) for x in fx_window_m)
+    if not (0 <= a < b):
+        raise ValueError(f"transverse_share_N: the Fx window {fx_window_m!r} must have 0 <= L_0 < L_1")
+    x = np.maximum.accumulate(np.asarray(result.depth_m, float))
+    keep = np.concatenate([[True], np.diff(x) > 0])
+    share = np.asarray(result.cutting_transverse_N, float) * np.asarray(result.tip_slope_rad, float)
+    L = np.linspace(a, b, 401)
+    t = np.interp(L, x[keep], share[keep])
+    return float(2.0 * np.mean(L * t) / np.mean(L))
+
+
 def upstream_rel_sd(upstream: Mapping[str, Any] | None, stage: str, velocities_m_s: Sequence[float],
-                    cutting: bool | Sequence[bool] = True) -> tuple[float | None, str]:
+                    cutting: bool | Sequence[bool] = True,
+                    transverse_N: Sequence[float] | None = None) -> tuple[float | None, str]:
     """``(relative sd, source)`` of upstream stage ``stage`` at the calibration velocities (one per
     calibration condition); ``(None, why)`` when it is not known.  With a cutting part the source
     names the two parts' sds.  ``cutting`` (the friction stage): whether the refit fits the scale in
     Fx (``False``: the cutting law's error does not reach it) or, per condition, whether its
-    cutting force comes from the law (:meth:`FrictionLevel.rel_sd`)."""
+    cutting force comes from the law (:meth:`FrictionLevel.rel_sd`); ``transverse_N``: per condition,
+    the transverse cutting force's share of its Fx (:func:`transverse_share_N`; default left out, and
+    the source says so)."""
     u = (upstream or {}).get(stage)
     if u is None:
         return None, f"the {stage} stage's uncertainty is not known"
     if not hasattr(u, "cutting_sd"):
         sd = u.rel_sd(velocities_m_s)
         return (sd, u.source) if math.isfinite(sd) else (None, f"the {stage} stage's uncertainty is not finite")
-    sd = u.rel_sd(velocities_m_s, cutting)
+    sd = u.rel_sd(velocities_m_s, cutting, transverse_N)
     if not math.isfinite(sd):
         return None, f"the {stage} stage's uncertainty is not finite"
     if cutting is False:
         return sd, (f"{u.source.split(_SEP)[0]}{_SEP}the cutting law's error left out: the scale is not fitted "
                     f"in Fx (no Fx stream scored)")
-    cut = u.cutting_sd(velocities_m_s, None if cutting is True else cutting)
+    cut = u.cutting_sd(velocities_m_s, None if cutting is True else cutting, transverse_N)
     if cut is not None:
         note = ("" if cutting is True or all(cutting) else
                 "; conditions with a measured cutting force carry none of the law's error")
+        note += ("; with the transverse cutting force's share of Fx" if transverse_N is not None else
+                 "; without the transverse cutting force's share of Fx (reads it low)")
         return sd, f"{u.source} (sd {u.friction_sd(velocities_m_s):.3g} friction, {cut:.3g} cutting{note})"
     return sd, u.source
