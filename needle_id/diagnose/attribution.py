@@ -481,11 +481,17 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 
     def _apart_p(x: CandidateResult, y: CandidateResult) -> float | None:
         # one-sided: x fits (calibration, deviance of the likelihood's weights) and predicts (held out) better than
-        # y; y comes with its Jacobian, so the held-out half counts y's own prediction error (the calibration half
-        # still takes y's in-sample fit as exact)
+        # y; y comes with its Jacobian, so the held-out half counts y's own prediction error.  The calibration half
+        # takes both in-sample fits as exact (right to first order: at the least-squares optimum the deviance does
+        # not move with the fitted parameters).  x is the better of the two by the BIC, so the one-sided p is
+        # selected; on exchangeable candidates (benchmarks/tie_level.py) the held-out half with y's prediction error
+        # is conservative enough to absorb that (0.4-0.7 % at 1 %), the fallbacks are not (y's held-out prediction
+        # taken as exact, Jacobian failed: 0.9-1.3 %; no held-out half: the calibration half alone, up to 1.7 %):
+        # there the p is doubled (_selected_p; docs/diagnosis.md, section 3)
         ct = heldout_test(candidate_blocks(x, y, measurements, roles, use, n_eff, joint))
         ht = hold(x, y)
-        return combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None)
+        p = combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None)
+        return p if ht is not None and ht.reference_variance is not None else _selected_p(p)
 
     tied: list[str] = []
     designs: list[SeparatingDesign] = []
@@ -631,6 +637,19 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: Candidate
         out.append(d)
         msgs.append(d.sentence())
     return out
+
+
+def _selected_p(p: float | None) -> float | None:
+    """The tie test's p once the order of the pair was picked by the data: ``min(1, 2 p)`` (None stays None).
+
+    ``p`` is the one-sided p of "the chosen candidate fits and predicts better than the other", but the
+    chosen one is the better of the two by the calibration data (the BIC).  Under the null that both are
+    equally good, the smaller of the two orderings' one-sided p-values is below ``a`` with probability up to
+    ``2 a``; doubling is the Bonferroni bound over the two orderings, valid whatever picked the order.
+    Applied where the tie test has no held-out half with the other's prediction error (benchmarks/tie_level.py;
+    docs/diagnosis.md, section 3).
+    """
+    return None if p is None else min(1.0, 2.0 * float(p))
 
 
 def _fmt_p(p: float | None) -> str:
