@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import stats
 
 import test_diagnose_replicate as model
 
@@ -126,7 +127,6 @@ def test_selected_p_doubles_and_caps():
     # the Bonferroni bound it stands for: the smaller of two exchangeable one-sided p-values, doubled, holds alpha
     rng = np.random.default_rng(2)
     z = rng.normal(size=20000)
-    from scipy import stats
     p_min = np.minimum(stats.norm.sf(z), stats.norm.cdf(z))
     assert np.mean(p_min < 0.05) > 0.09                                   # selected one-sided: twice its level
     assert abs(np.mean(np.array([_selected_p(p) for p in p_min]) < 0.05) - 0.05) < 0.006
