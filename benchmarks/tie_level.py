@@ -1,0 +1,125 @@
+"""Level and power of the diagnosis' tie test (chosen candidate told apart from another) on pure noise.
+
+    nice -n 10 python benchmarks/tie_level.py [--repeats 4,5] [--trials 8000] [--pair symmetric|step]
+
+The pure-noise model of ``tests/test_diagnose_replicate.py`` (6 calibration and 4 held-out
+conditions, each repeat bent by a random smooth curve along ``x`` and ``x^2`` plus white noise,
+the base one common scale of ``(1 + 0.3 c) x^1.5``) with ``--repeats`` repeats per condition,
+and two nested one-parameter candidates, each a common smooth shape added to the base, both
+orthogonal to ``x^1.5`` on the grid (``tests/test_diagnose_tie.py``): ``symmetric`` (default),
+``a, b = n +- 0.6 m`` with ``n`` from ``x^2`` and ``m`` from ``sin(2 pi x)`` orthogonal to the
+repeats' bends, so that the reflection ``m -> -m`` swaps the two candidates and leaves the base,
+the noise and the "equal" effect unchanged: under the nulls they are exchangeable, exactly;
+``step``: ``x^2`` against a smooth step at 60 % of the depth, not exchangeable (the bends'
+noise lies 3x more along ``x^2``: its coefficient is the noisier and its held-out prediction
+the worse in expectation, so under its "equal" null of small size a "told apart" is partly
+right).
+
+The pipeline is the diagnosis' (``needle_id.diagnose.attribution``, mirrored with the library
+functions by ``tests/test_diagnose_tie.py::tie_trial``): each candidate's decision test
+against the base (``both sig.``: both pass it at 1 %, where the diagnosis runs the tie test);
+``chosen`` is the one with the smaller delta-BIC (``dk log N - T^2`` at equal ``dk``: the
+larger replicate ``T^2``); then ``_apart_p(chosen, other)``: the calibration deviance test
+(``heldout_test`` on the calibration blocks of ``chosen`` against ``other``; both in-sample fits
+taken as exact) Fisher-combined with the held-out test of ``chosen`` against ``other`` (with
+the other's prediction error through its Jacobian ``[x0, its shape]``, as the diagnosis runs it;
+``other exact``: without, the diagnosis' fallback where the Jacobian is not available; and
+``calibration half alone``: the fallback without held-out conditions).  "Told apart" is
+``p < alpha``.  ``old -> new``: the one-sided p -> ``min(1, 2 p)`` (``_selected_p``, the
+Bonferroni bound over the two orderings: ``chosen`` is the better of the two by the
+calibration data, so its one-sided p is selected), which the diagnosis applies in the
+fallbacks only.  ``calibration half with the other's Jacobian``: ``heldout_test(cal, cal)``,
+for comparison (it double-counts: at the least-squares optimum the in-sample deviance does not
+move with the fitted parameters to first order).
+
+Nulls (both candidates equally good, so a "told apart" is false): ``base`` (the truth is the
+base, both candidates at their null) and ``equal s`` (the truth is the base plus ``s`` times
+``a/|a| + b/|b|`` at peak 1: it leaves the base scale unmoved and each candidate's misfit the
+same vector in every condition, calibration and held out).  Power: the truth is the base plus
+``s a``; the rate of ``chosen = a`` and told apart at 1 %.  Binomial sd of a rate ``a`` over
+``n`` trials: ``sqrt(a (1 - a) / n)``, 0.24 % at 5 % and 0.11 % at 1 % over 8000.  About 4
+minutes for the default (2 counts x 4 nulls x 8000 trials), one core.  docs/diagnosis.md,
+section 3 (the tie).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import test_diagnose_replicate as model  # noqa: E402  (the pure-noise model of the level tests)
+import test_diagnose_tie as tie  # noqa: E402  (the candidate pairs and the tie pipeline)
+
+from needle_id.diagnose.attribution import _selected_p  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", default="4,5", help="comma-separated repeats per condition")
+    ap.add_argument("--trials", type=int, default=8000, help="trials per null and count")
+    ap.add_argument("--equal", default="0.01,0.02,0.05", help="comma-separated sizes of the 'equal' null's effect")
+    ap.add_argument("--power", default="0.02,0.05,0.2,0.5", help="comma-separated sizes of candidate a (power)")
+    ap.add_argument("--power-trials", type=int, default=400, help="trials per power case and count")
+    ap.add_argument("--pair", choices=sorted(tie.PAIRS), default="symmetric", help="the candidate pair")
+    args = ap.parse_args(argv)
+    a, b = tie.PAIRS[args.pair]
+    shape_equal = tie.equal_effect(a, b)
+    corr = a @ b / np.linalg.norm(a) / np.linalg.norm(b)
+    print(f"pair {args.pair!r} (corr(a, b) {corr:.2f}), {args.trials} trials per row; rates in % at 5 % / 1 %; "
+          f"'old -> new': the one-sided p -> doubled (_selected_p)")
+    print("| repeats | null | both sig. | BIC pick = calibration-better | tie test (the diagnosis', unchanged) "
+          "| doubled (not applied) | both sig.: tie test | other exact, old -> new (applied) "
+          "| calibration half alone, old -> new (applied) | held-out half alone "
+          "| calibration half with the other's Jacobian |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+
+    def one(p: np.ndarray) -> str:
+        return f"{100 * np.mean(p < .05):.2f} / {100 * np.mean(p < .01):.2f}" if p.size else "-"
+
+    def new(p: np.ndarray) -> np.ndarray:
+        return np.array([_selected_p(x) for x in p])
+
+    def col(t: list[dict], k: str, mask: np.ndarray | None = None) -> np.ndarray:
+        v = np.array([x[k] for x in t])
+        return v if mask is None else v[mask]
+
+    for n_rep in (int(x) for x in args.repeats.split(",")):
+        model.N_REP = n_rep
+        nulls = [("base", None)] + [(f"equal {s_}", float(s_) * shape_equal) for s_ in args.equal.split(",")]
+        for k, (name, eff) in enumerate(nulls):
+            rng = np.random.default_rng(31 + k)
+            t = [tie.tie_trial(rng, (a, b), eff) for _ in range(args.trials)]
+            both = col(t, "both_sig") > 0
+            p, pe, pc = col(t, "p"), col(t, "p_exact"), col(t, "p_cal")
+            print(f"| {n_rep} | {name} | {100 * both.mean():.1f} | {100 * col(t, 'cal_better').mean():.1f} | "
+                  f"{one(p)} | {one(new(p))} | {one(p[both])} (n {int(both.sum())}) | {one(pe)} -> {one(new(pe))} | "
+                  f"{one(pc)} -> {one(new(pc))} | {one(col(t, 'p_ho'))} | {one(col(t, 'p_cal_jac'))} |", flush=True)
+    print()
+    print(f"power: truth = base + s a, {args.power_trials} trials; the rate of chosen = a and told apart at 1 %")
+    print("| repeats | s | chosen = a | tie test (the diagnosis') | doubled (not applied) | other exact, old -> new |")
+    print("|---|---|---|---|---|---|")
+    for n_rep in (int(x) for x in args.repeats.split(",")):
+        model.N_REP = n_rep
+        for k, s_ in enumerate(args.power.split(",")):
+            rng = np.random.default_rng(61 + k)
+            t = [tie.tie_trial(rng, (a, b), float(s_) * a, decision=False) for _ in range(args.power_trials)]
+            right = col(t, "chose_a") > 0
+            p, pe = col(t, "p"), col(t, "p_exact")
+
+            def pw(x: np.ndarray) -> str:
+                return f"{100 * np.mean(right & (x < .01)):.1f}"
+
+            print(f"| {n_rep} | {s_} | {100 * right.mean():.1f} | {pw(p)} | {pw(new(p))} | {pw(pe)} -> {pw(new(pe))} |",
+                  flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
