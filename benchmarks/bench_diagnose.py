@@ -59,8 +59,13 @@ def main(argv: list[str] | None = None) -> int:
         for c in (a.base, *a.singles, *a.pairs):
             print(f"| {c.name} | {c.n_calls} | {c.seconds:.1f} |")
         print(f"| reference Jacobians (held-out and apart tests) | {a.jacobian_calls} | |")
+        listed = sum(c.n_calls for c in (a.base, *a.singles, *a.pairs)) + a.jacobian_calls
         if a.designs:
+            listed += sum(z.n_calls for z in a.designs)
             print(f"| separating designs | {sum(z.n_calls for z in a.designs)} | |")
+        # the rest of the total: the localisation (the fitted base once per condition), the preliminary base
+        # refit that the joint streams discard, a failed design's simulations
+        print(f"| localisation, discarded preliminary refit, failed designs | {d.n_calls - listed} | |")
         print(f"best single: {a.best_single}; best pair: {a.best_pair}")
         if a.streams:
             print("joint streams: base held-out gap in noise units "

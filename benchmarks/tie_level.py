@@ -15,9 +15,10 @@ noise lies 3x more along ``x^2``: its coefficient is the noisier and its held-ou
 the worse in expectation, so under its "equal" null of small size a "told apart" is partly
 right).
 
-The pipeline is the diagnosis' (``needle_id.diagnose.attribution``, mirrored with the library
+The pipeline is a stand-in for the diagnosis' (``needle_id.diagnose.attribution``, mirrored with the library
 functions by ``tests/test_diagnose_tie.py::tie_trial``): each candidate's decision test
-against the base (``both sig.``: both pass it at 1 %, where the diagnosis runs the tie test);
+against the base (``both sig.``: both pass it at 1 %, the stand-in for where the diagnosis runs
+the tie test, which also asks for the gap closure, bounds and upstream checks);
 ``chosen`` is the one with the smaller delta-BIC (``dk log N - T^2`` at equal ``dk``: the
 larger replicate ``T^2``); then ``_apart_p(chosen, other)``: the calibration deviance test
 (``heldout_test`` on the calibration blocks of ``chosen`` against ``other``; both in-sample fits
@@ -27,8 +28,9 @@ the other's prediction error through its Jacobian ``[x0, its shape]``, as the di
 ``calibration half alone``: the fallback without held-out conditions).  "Told apart" is
 ``p < alpha``.  ``old -> new``: the one-sided p -> ``min(1, 2 p)`` (``_selected_p``, the
 Bonferroni bound over the two orderings: ``chosen`` is the better of the two by the
-calibration data, so its one-sided p is selected), which the diagnosis applies in the
-fallbacks only.  ``calibration half with the other's Jacobian``: ``heldout_test(cal, cal)``,
+calibration data, so its one-sided p is selected), which the diagnosis applies on
+every path (first in the fallbacks only; on every path since the eighth session's review: the
+``step`` pair is liberal even with the held-out half).  ``calibration half with the other's Jacobian``: ``heldout_test(cal, cal)``,
 for comparison (it double-counts: at the least-squares optimum the in-sample deviance does not
 move with the fitted parameters to first order).
 
@@ -74,9 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     corr = a @ b / np.linalg.norm(a) / np.linalg.norm(b)
     print(f"pair {args.pair!r} (corr(a, b) {corr:.2f}), {args.trials} trials per row; rates in % at 5 % / 1 %; "
           f"'old -> new': the one-sided p -> doubled (_selected_p)")
-    print("| repeats | null | both sig. | BIC pick = calibration-better | tie test (the diagnosis', unchanged) "
-          "| doubled (not applied) | both sig.: tie test | other exact, old -> new (applied) "
-          "| calibration half alone, old -> new (applied) | held-out half alone "
+    print("| repeats | null | both sig. | BIC pick = calibration-better | tie test, one-sided (before) "
+          "| doubled (the diagnosis') | both sig.: tie test, one-sided | other exact, old -> new (the diagnosis') "
+          "| calibration half alone, old -> new (the diagnosis') | held-out half alone "
           "| calibration half with the other's Jacobian |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
 
@@ -103,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{one(pc)} -> {one(new(pc))} | {one(col(t, 'p_ho'))} | {one(col(t, 'p_cal_jac'))} |", flush=True)
     print()
     print(f"power: truth = base + s a, {args.power_trials} trials; the rate of chosen = a and told apart at 1 %")
-    print("| repeats | s | chosen = a | tie test (the diagnosis') | doubled (not applied) | other exact, old -> new |")
+    print("| repeats | s | chosen = a | tie test, one-sided (before) | doubled (the diagnosis') | other exact, old -> new |")
     print("|---|---|---|---|---|---|")
     for n_rep in (int(x) for x in args.repeats.split(",")):
         model.N_REP = n_rep

@@ -303,3 +303,61 @@ def test_tie_design_reports_numerical_failures_and_lets_programming_errors_throu
     with pytest.raises(KeyError):
         att._tie_designs(spec, {}, cands["chosen"], cands["chosen"], [cands["good"]], meas, roles, (), {}, 1.0, {},
                          0.01, [])
+
+
+@pytest.mark.parametrize("p_one_sided, tied", [(0.004, False), (0.006, True)])
+def test_tie_test_p_is_doubled_for_the_selection_on_the_default_path(monkeypatch, p_one_sided, tied):
+    """The chosen candidate is the better of the pair by the BIC on the same data, so the tie test's one-sided p
+    is doubled (``min(1, 2 p)``) on every path, here the default one (the other's Jacobian available): a
+    one-sided 0.004 is 0.008 (told apart at 1 %), 0.006 is 0.012 (a tie).  The Fisher combination of the two
+    halves is replaced by a constant so that only the selection step is tested; the decision rule's own
+    combination (``decision.compare``) is not touched."""
+    from needle_id.diagnose import attribution as att
+
+    spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=3)
+    twin = dataclasses.replace(CATALOGUE["camera_scale"], name="camera_scale_twin")
+    seen: list[tuple[float | None, ...]] = []
+
+    def fixed(*ps):
+        seen.append(ps)
+        return p_one_sided
+
+    monkeypatch.setattr(att, "combined_p", fixed)
+    d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], twin], workers=1, n_second=0)
+    a = d.attribution
+    other = next(n for n in ("camera_scale", "camera_scale_twin") if n != a.best_single)
+    assert len(seen) == 1                                   # one tie test: chosen against the other twin
+    assert a.stats[other]["apart_p"] == pytest.approx(2 * p_one_sided)
+    assert (other in a.tied) is tied, (a.tied, a.stats[other]["apart_p"])
+    # the other's Jacobian was there (the default path): no fallback message
+    assert not any("take its prediction as exact" in m for m in d.messages)
+
+
+def test_tie_designs_count_the_simulations_of_a_failed_design(monkeypatch):
+    """``_tie_designs`` adds every design's simulations to its ``calls`` accumulator, those of a design that
+    failed half-way too (they share the candidates' models)."""
+    from types import SimpleNamespace
+
+    from needle_id.diagnose import attribution as att
+    from needle_id.diagnose.attribution import CandidateResult
+
+    spec = ModelSpec(None, None, FREE, SimulationSettings())
+    meas = [SimpleNamespace(condition=SimpleNamespace(name=n), depth_m=np.arange(3.0), n_repeats=3)
+            for n in ("c1", "h1")]
+    roles = {"c1": "calibration", "h1": "validation"}
+    cands = {n: CandidateResult(n, (n,), "ok") for n in ("chosen", "bad", "good")}
+    monkeypatch.setattr(att, "noise_model", lambda *a, **k: "noise")
+    monkeypatch.setattr(att, "design_menu", lambda *a, **k: [("menu", "recorded")])
+
+    def design(spec_, by_name, chosen, c, *a, models=None, **k):
+        for n in (chosen.name, c.name):
+            models.setdefault(n, SimpleNamespace(n_calls=0)).n_calls += 5    # 5 simulations per fit and design
+        if c.name == "bad":
+            raise ValueError("the menu condition failed to simulate")
+        return SimpleNamespace(sentence=lambda: f"design for {c.name}")
+
+    monkeypatch.setattr(att, "separating_design", design)
+    calls, msgs = [0], []
+    out = att._tie_designs(spec, {}, cands["chosen"], cands["chosen"], [cands["bad"], cands["good"]], meas, roles,
+                           (), {}, 1.0, {}, 0.01, msgs, calls)
+    assert len(out) == 1 and calls[0] == 20, (calls, msgs)

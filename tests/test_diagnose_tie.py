@@ -7,7 +7,7 @@ equal ``dk`` the larger replicate ``T^2`` against the base), then ``_apart_p(cho
 the calibration deviance test (``heldout_test`` on the calibration blocks of ``chosen``
 against ``other``) Fisher-combined with the held-out test of ``chosen`` against ``other``,
 with the other's prediction error through its Jacobian or, where that is not available,
-taken as exact and the p doubled for the selection (``_selected_p``).  ``benchmarks/tie_level.py``
+taken as exact; the diagnosis doubles the p for the selection on every path (``_selected_p``).  ``benchmarks/tie_level.py``
 measures the same over 8000 trials; docs/diagnosis.md, section 3.
 """
 
@@ -134,8 +134,8 @@ def test_selected_p_doubles_and_caps():
 
 def test_tie_test_holds_its_level_when_both_candidates_explain_equally():
     # the symmetric pair under the "equal" null (both candidates explain the same effect equally, exchangeable),
-    # 5 repeats.  Measured over 8000 trials (benchmarks/tie_level.py), at 5 % / 1 %: the tie test as the diagnosis
-    # computes it 4.25 / 0.45 %; its calibration half alone 7.7 / 0.96 % (selected: the BIC picks the calibration
+    # 5 repeats.  Measured over 8000 trials (benchmarks/tie_level.py), at 5 % / 1 %: the one-sided tie test (the
+    # diagnosis' before it doubled on every path) 4.25 / 0.45 %, doubled (the diagnosis' now) 2.04 / 0.19 %; its calibration half alone 7.7 / 0.96 % (selected: the BIC picks the calibration
     # better one in 75 %); with the other's held-out prediction taken as exact 7.35 / 1.34 %, doubled 3.74 / 0.47 %.
     # Binomial sd over 1200 trials: 0.63 % at 5 %, so 6.3 % (2 sd) separates the liberal ones from the others
     old, model.N_REP = model.N_REP, 5
@@ -150,6 +150,7 @@ def test_tie_test_holds_its_level_when_both_candidates_explain_equally():
     p_cal = np.array([x["p_cal"] for x in t])
     assert np.mean(p < 0.05) <= 0.063, np.mean(p < 0.05)
     assert np.mean(p < 0.01) <= 0.016, np.mean(p < 0.01)
+    assert np.mean(np.array([_selected_p(x) for x in p]) < 0.05) <= 0.035      # the diagnosis' (doubled): ~2 %
     exact_new = np.array([_selected_p(x) for x in p_exact])
     assert np.mean(exact_new < 0.05) <= 0.063, np.mean(exact_new < 0.05)
     assert np.mean(np.array([_selected_p(x) for x in p_cal]) < 0.05) <= 0.063

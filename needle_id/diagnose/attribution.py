@@ -458,14 +458,15 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 
     def with_jacobian(ref: CandidateResult, model: ExtendedModel | None = None) -> CandidateResult:
         # the reference's sensitivities on every condition, for the held-out test's reference-error part
-        # (docs/diagnosis.md, section 3): one simulation per free parameter and condition
+        # (docs/diagnosis.md, section 3): 1 + (free parameters) simulations per condition
         effs = [by_name[n] for n in ref.effects]
         model = model if model is not None else ExtendedModel(spec, effs)
         try:
             jd, js = prediction_jacobian(spec, effs, ref.values, measurements, use, depth_offset=True, model=model)
         except Exception as exc:  # noqa: BLE001 -- a failed simulation: the test falls back, and says so
-            msgs.append(f"the held-out test against {ref.name!r} takes its prediction as exact (liberal): its "
-                        f"Jacobian failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})")
+            msgs.append(f"the held-out tests against {ref.name!r} take its prediction as exact (the decision rule's is "
+                        f"then liberal; a tie test's p is doubled for the selection on every path): its Jacobian "
+                        f"failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})")
             return ref
         finally:
             jac_calls[0] += model.n_calls
@@ -494,9 +495,12 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                 n0 = base_model.n_calls
                 vals = [base.values[f] for f in spec.free]
                 try:
-                    shares[stage] = [transverse_share_N(base_model.simulate(vals, {}, m.condition), win)
-                                     for m in measurements if m.condition.name in cal_names]
-                except DESIGN_FAILURES as exc:
+                    sh = [transverse_share_N(base_model.simulate(vals, {}, m.condition), win)
+                          for m in measurements if m.condition.name in cal_names]
+                    if not all(math.isfinite(x) for x in sh):
+                        raise ValueError("a transverse share is not finite (the base's tip slope or force)")
+                    shares[stage] = sh
+                except _DESIGN_FAILURES as exc:
                     msgs.append(f"the {stage} stage's upstream sd leaves out the transverse cutting force's share "
                                 f"of Fx (reads it low): the base's simulation failed ({type(exc).__name__}: {exc})")
                 jac_calls[0] += base_model.n_calls - n0
@@ -524,18 +528,19 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         # one-sided: x fits (calibration, deviance of the likelihood's weights) and predicts (held out) better than
         # y; y comes with its Jacobian, so the held-out half counts y's own prediction error.  The calibration half
         # takes both in-sample fits as exact (right to first order: at the least-squares optimum the deviance does
-        # not move with the fitted parameters).  x is the better of the two by the BIC, so the one-sided p is
-        # selected; on exchangeable candidates (benchmarks/tie_level.py) the held-out half with y's prediction error
-        # is conservative enough to absorb that (0.4-0.7 % at 1 %), the fallbacks are not (y's held-out prediction
-        # taken as exact, Jacobian failed: 0.9-1.3 %; no held-out half: the calibration half alone, up to 1.7 %):
-        # there the p is doubled (_selected_p; docs/diagnosis.md, section 3)
+        # not move with the fitted parameters).  x is the better of the two by the BIC, chosen on the same data, so
+        # the one-sided p is selected: it is doubled on every path, min(1, 2 p) (_selected_p, Bonferroni over the
+        # two orderings).  Measured (benchmarks/tie_level.py, docs/diagnosis.md section 3): undoubled, the
+        # exchangeable pair held its level with the held-out half (up to 1.02 % at 1 % where both pass) but the
+        # fallbacks did not (0.9-1.3 %, up to 1.7 % with the calibration half alone), and a non-exchangeable pair
+        # rejects 2.7 % at 1 % (a degenerate Vuong case, not the selection); doubled 1.9 %: still liberal there
         ct = heldout_test(candidate_blocks(x, y, measurements, roles, use, n_eff, joint))
         ht = hold(x, y)
-        p = combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None)
-        return p if ht is not None and ht.reference_variance is not None else _selected_p(p)
+        return _selected_p(combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None))
 
     tied: list[str] = []
     designs: list[SeparatingDesign] = []
+    design_calls = [0]
     base = with_jacobian(base, base_model)
 
     for c in singles:
@@ -596,7 +601,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             if design_ties:
                 designs = _tie_designs(spec, by_name, base, chosen, [c for c in near if c.name in tied], measurements,
                                        roles, use, hw, n_eff / base.n_points,
-                                       {s_: ne[s_] / max(base0.stream_n.get(s_, 1), 1) for s_ in ne}, alpha, msgs)
+                                       {s_: ne[s_] / max(base0.stream_n.get(s_, 1), 1) for s_ in ne}, alpha, msgs,
+                                       design_calls)
     best_single = sig[0].name if sig else None
     pairs: list[CandidateResult] = []
     best_pair = None
@@ -628,7 +634,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         sg["deflection"] = gap / floor if floor > 0 else float("nan")
         sg.update({s_: _stream_gap(base, s_, joint.floors[s_]) / joint.phi[s_] for s_ in joint.streams})
     n_calls = (pre_calls + sum(c.n_calls for c in (base, *ranked, *pairs)) + jac_calls[0]
-               + sum(z.n_calls for z in designs))
+               + design_calls[0])
     return Attribution(base=base, singles=tuple(ranked), pairs=tuple(pairs), stats=stats_,
                        n_calls=n_calls, jacobian_calls=jac_calls[0],
                        best_single=best_single, best_pair=best_pair, n_eff=n_eff, noise_floor_m=floor,
@@ -642,27 +648,28 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 #: simulation that fails on a menu condition (needle-id's ParameterError / ProfileError, both ValueError), a
 #: singular or non-finite noise projection (numpy's LinAlgError, a ValueError; FloatingPointError, overflow),
 #: needle-id's own errors.  Anything else (TypeError, AttributeError, KeyError: a programming error) propagates.
-DESIGN_FAILURES: tuple[type[BaseException], ...] = (ValueError, ArithmeticError, NeedleIdError)
+_DESIGN_FAILURES: tuple[type[BaseException], ...] = (ValueError, ArithmeticError, NeedleIdError)
 
 
 def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: CandidateResult, chosen: CandidateResult,
                  tied: Sequence[CandidateResult], measurements: Sequence[DeflectionMeasurement],
                  roles: Mapping[str, str], streams: Sequence[Any], weights: Mapping[str, float],
                  defl_ratio: float, stream_ratio: Mapping[str, float], alpha: float,
-                 msgs: list[str]) -> list[SeparatingDesign]:
+                 msgs: list[str], calls: list[int] | None = None) -> list[SeparatingDesign]:
     """The separating experiment of each tied candidate against ``chosen`` (its sentence into ``msgs``).
 
     The noise is the diagnosis': the pooled repeat spreads and the repeats' deviations of every recorded
     condition, each stream weighted as the held-out test weighs it (``weights``), the effective sample-size
     ratios of the likelihood for the white fallback; the calibration insertions anchor the wrong fit's refit
-    of its tissue fields on the new ones through the base's sensitivities (``base.jacobian``)."""
+    of its tissue fields on the new ones through the base's sensitivities (``base.jacobian``).  ``calls``:
+    a one-element accumulator that gets every simulation the designs ran, a failed design's too."""
     try:
         w = dict(weights) if weights else {"deflection": 1.0}
         noise = noise_model(measurements, streams, w, {"deflection": defl_ratio, **stream_ratio})
         grids = {("deflection", m.condition.name): np.asarray(m.depth_m, float) for m in measurements}
         grids.update({(x.stream, x.condition.name): np.asarray(x.grid_m, float) for x in streams})
         menu = design_menu([m.condition for m in measurements], roles, template=spec.template is not None)
-    except DESIGN_FAILURES as exc:  # the tie stands; only its design is missing (a programming error propagates)
+    except _DESIGN_FAILURES as exc:  # the tie stands; only its design is missing (a programming error propagates)
         msgs.append(f"no separating experiment for the tie: its noise model or menu failed: "
                     f"{type(exc).__name__}: {exc}")
         return []
@@ -678,16 +685,22 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: Candidate
             anchor = anchor_matrix(noise, js)
         except ValueError:
             anchor = None
-    out, models = [], {}
-    for c in tied:
-        try:
-            d = separating_design(spec, by_name, chosen, c, noise, menu, alpha=alpha, grids=grids, models=models,
-                                  anchor=anchor)
-        except DESIGN_FAILURES as exc:  # a failing simulation of a menu condition, a singular noise projection
-            msgs.append(f"no separating experiment for {chosen.name!r} ~ {c.name!r}: {type(exc).__name__}: {exc}")
-            continue
-        out.append(d)
-        msgs.append(d.sentence())
+    out: list[SeparatingDesign] = []
+    models: dict[str, ExtendedModel] = {}
+    try:
+        for c in tied:
+            try:
+                d = separating_design(spec, by_name, chosen, c, noise, menu, alpha=alpha, grids=grids,
+                                      models=models, anchor=anchor)
+            except _DESIGN_FAILURES as exc:  # a failing simulation of a menu condition, a singular noise projection
+                msgs.append(f"no separating experiment for {chosen.name!r} ~ {c.name!r}: {type(exc).__name__}: "
+                            f"{exc}")
+                continue
+            out.append(d)
+            msgs.append(d.sentence())
+    finally:
+        if calls is not None:       # every design's simulations (they share the models), a failed one's too
+            calls[0] += sum(m.n_calls for m in models.values())
     return out
 
 
@@ -698,8 +711,7 @@ def _selected_p(p: float | None) -> float | None:
     chosen one is the better of the two by the calibration data (the BIC).  Under the null that both are
     equally good, the smaller of the two orderings' one-sided p-values is below ``a`` with probability up to
     ``2 a``; doubling is the Bonferroni bound over the two orderings, valid whatever picked the order.
-    Applied where the tie test has no held-out half with the other's prediction error (benchmarks/tie_level.py;
-    docs/diagnosis.md, section 3).
+    Applied to every tie test (benchmarks/tie_level.py; docs/diagnosis.md, section 3).
     """
     return None if p is None else min(1.0, 2.0 * float(p))
 

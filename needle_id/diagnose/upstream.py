@@ -77,7 +77,9 @@ def excess_covariance(diff: tuple[float, float], noise: Matrix2, excess_sd: tupl
     (``ex_k^2 = d_k^2 - noise_kk``, both positive) and ``noise`` positive semi-definite it is
     exactly ``sign(d_C d_v)``, whatever ``noise_Cv``: ``|noise_Cv| <= sqrt(noise_CC noise_vv) <
     |d_C d_v|`` fixes the sign, and ``(d_C d_v - noise_Cv)^2 - ex_C^2 ex_v^2 = det(noise)
-    (d^T noise^-1 d - 1) >= 0`` (as ``d^T noise^-1 d >= d_C^2 / noise_CC > 1``) the clipping.
+    (d^T noise^-1 d - 1) >= 0`` (as ``d^T noise^-1 d >= d_C^2 / noise_CC > 1``) the clipping;
+    for a singular ``noise`` by continuity.  This needs ``noise_kk`` to be exactly the variances the
+    excesses were taken against (as :meth:`FrictionLevel.from_stage` builds them).
 
     Parameters
     ----------
@@ -298,8 +300,10 @@ class FrictionLevel:
         if mask.size != v.size:
             raise ValueError(f"cutting_sd: {mask.size} from_law flags for {v.size} velocities")
         tr = np.zeros(v.size) if transverse_N is None else np.asarray(transverse_N, float).reshape(-1)
-        if tr.size != v.size or not np.all(np.isfinite(tr)):
-            raise ValueError(f"cutting_sd: {tr.size} transverse shares (finite) needed for {v.size} velocities")
+        if tr.size != v.size:
+            raise ValueError(f"cutting_sd: {tr.size} transverse shares for {v.size} velocities")
+        if not np.all(np.isfinite(tr)):
+            raise ValueError(f"cutting_sd: a transverse share is not finite ({tr.tolist()})")
         if not mask.any():
             return 0.0
         if np.any(np.abs(v[mask]) >= self.cutting.limiting_crack_speed_m_s):
@@ -380,7 +384,8 @@ class FrictionLevel:
             # the line's own intercept-slope correlation (friction_between_trials' line_corr) enters only the
             # noise's off-diagonal, which cannot change the excess covariance (excess_covariance: with both
             # excesses positive the correlation is sign(d_C d_v) whatever that off-diagonal), so a cutting stage
-            # stored before line_corr existed gives the same level: read when present, else 0, with no warning
+            # stored before line_corr existed gives the same level: read when present (kept for the record, in
+            # the noise matrix), else 0, with no warning
             line_c = float(between["line_corr"]) * se_b[0] * se_b[1] if "line_corr" in between else 0.0
             n01 = cov[0][1] + scatter**2 * vals[0] * vals[1] + line_c
             noise: Matrix2 = ((ses[0] ** 2 + (scatter * vals[0]) ** 2 + se_b[0] ** 2, n01),
@@ -403,9 +408,12 @@ def transverse_share_N(result: Any, fx_window_m: tuple[float, float]) -> float:
 
     The carrier's Fx holds the tip force's axial component ``F_xi + F_eta w'(l)``
     (:func:`~needle_id.model.base_forces.base_forces`; MODEL-NOTES point 3).  The law's relative error
-    ``eps`` moves ``F_xi`` and ``F_eta`` by ``eps`` and the tip slope ``w'(l)`` by ``eps`` too (the base
-    model's deflection is linear in the transverse tip load), so the share ``T(L) = F_eta w'(l)`` moves by
-    ``2 eps T(L)`` to first order and Fx by ``eps (F_ax + 2 T(L))``.  In the least-squares ``k`` over the Fx
+    ``eps`` moves ``F_xi`` and ``F_eta`` by ``eps`` and, with the tissue's K_s and C_s held, the tip slope
+    ``w'(l)`` by about ``eps`` too (to first order), so the share ``T(L) = F_eta w'(l)`` moves by
+    ``2 eps T(L)`` and Fx by ``eps (F_ax + 2 T(L))``.  The diagnosis refits K_s and C_s to the deflection,
+    which takes back part of the slope's move (a check with them refitted found a factor about 1.4, not 2):
+    the doubled share is an upper bound, so the sd errs on the safe side (by about 1 % there;
+    docs/diagnosis.md).  In the least-squares ``k`` over the Fx
     window (uniform in ``L``; module docstring) that is ``F_ax + 2 mean(L T) / mean(L)``: returned is
     ``2 mean(L T) / mean(L)``, the values at ``L`` read from the simulation at the tip's first arrival
     (held beyond its final depth).
