@@ -349,7 +349,10 @@ def test_tie_designs_count_the_simulations_of_a_failed_design(monkeypatch):
     monkeypatch.setattr(att, "noise_model", lambda *a, **k: "noise")
     monkeypatch.setattr(att, "design_menu", lambda *a, **k: [("menu", "recorded")])
 
+    levels: list[float] = []
+
     def design(spec_, by_name, chosen, c, *a, models=None, **k):
+        levels.append(k["alpha"])
         for n in (chosen.name, c.name):
             models.setdefault(n, SimpleNamespace(n_calls=0)).n_calls += 5    # 5 simulations per fit and design
         if c.name == "bad":
@@ -361,3 +364,5 @@ def test_tie_designs_count_the_simulations_of_a_failed_design(monkeypatch):
     out = att._tie_designs(spec, {}, cands["chosen"], cands["chosen"], [cands["bad"], cands["good"]], meas, roles,
                            (), {}, 1.0, {}, 0.01, msgs, calls)
     assert len(out) == 1 and calls[0] == 20, (calls, msgs)
+    # the tie test doubles its one-sided p: at 1 % it tells a pair apart at a one-sided 0.5 %, the designs' level
+    assert levels == [pytest.approx(0.005)] * 2, levels

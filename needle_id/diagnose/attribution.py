@@ -661,7 +661,8 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: Candidate
     The noise is the diagnosis': the pooled repeat spreads and the repeats' deviations of every recorded
     condition, each stream weighted as the held-out test weighs it (``weights``), the effective sample-size
     ratios of the likelihood for the white fallback; the calibration insertions anchor the wrong fit's refit
-    of its tissue fields on the new ones through the base's sensitivities (``base.jacobian``).  ``calls``:
+    of its tissue fields on the new ones through the base's sensitivities (``base.jacobian``).  ``alpha``: the
+    tie test's level; the designs are for the one-sided ``alpha / 2`` its doubled p implies.  ``calls``:
     a one-element accumulator that gets every simulation the designs ran, a failed design's too."""
     try:
         w = dict(weights) if weights else {"deflection": 1.0}
@@ -690,7 +691,9 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: Candidate
     try:
         for c in tied:
             try:
-                d = separating_design(spec, by_name, chosen, c, noise, menu, alpha=alpha, grids=grids,
+                # the tie test doubles its one-sided p for the selection (_selected_p): it tells the pair apart
+                # at alpha when the one-sided p is below alpha / 2, so the design is for that level
+                d = separating_design(spec, by_name, chosen, c, noise, menu, alpha=alpha / 2, grids=grids,
                                       models=models, anchor=anchor)
             except _DESIGN_FAILURES as exc:  # a failing simulation of a menu condition, a singular noise projection
                 msgs.append(f"no separating experiment for {chosen.name!r} ~ {c.name!r}: {type(exc).__name__}: "

@@ -385,7 +385,7 @@ class SeparatingDesign:
         return (f"to tell {self.chosen!r} from {self.other!r}: {b.repeats} insertions of {b.condition.label} "
                 f"({where}): the fits differ there by up to {1e3 * b.max_difference_m:.3f} mm in the deflection "
                 f"({b.difference_noise_units:.2g}x the repeat spread RMS), {per}; noise: {b.noise}, most in "
-                f"{b.stream}; alpha {self.alpha:g}, {100 * self.power:.0f} % power; approximate and likely "
+                f"{b.stream}; one-sided alpha {self.alpha:g}, {100 * self.power:.0f} % power; approximate and likely "
                 f"optimistic (linearised, normal approximation, the other fit's effect parameters held and the "
                 f"chosen fit not refitted): plan for more"
                 + (f"; its {b.origin} insertions show z = {b.recorded_z:.2g} where either fit as the truth gives "
