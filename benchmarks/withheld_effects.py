@@ -61,11 +61,14 @@ replicate test's Welch-Satterthwaite dof in a smooth candidate's direction were
 3-5 of 12 -- one condition carries most of its variance -- and the withheld
 torsion lag, one standard error in the deflection, sat on alpha: combined p
 0.0104, calibration 0.016 at T^2 = 32.5 on 5.2 dof, 7e-4 on the over-counted 12.
-At 4 its calibration p is 0.0019, at 5 7e-5.  5 is not taken: on the pure-noise
-model of tests/test_diagnose_replicate.py the decision test's level at 1 % is
-0.96 / 1.23 / 1.81 % at 3 / 4 / 5 repeats, 8000 trials -- the held-out half
-treats the reference's prediction as exact, which more dof unmask; 5 repeats
-want that error in the held-out variance first, docs/diagnosis.md.  Cost: the
+At 4 its calibration p is 0.0019, at 5 7e-5.  5 was first not taken: on the
+pure-noise model of tests/test_diagnose_replicate.py the decision test's level
+at 1 % was 0.96 / 1.23 / 1.81 % at 3 / 4 / 5 repeats, 8000 trials, with the
+held-out half treating the reference's prediction as exact.  With that error in
+its variance (seventh session) it is 0.19 / 0.27 % at 4 / 5
+(benchmarks/decision_level.py), and one full run at 5 (eighth session, README)
+gave 12/15 as at 4, with other misses at the detection limit (torsion_lag right,
+tissue_layer "not explained", sls_springs "no gap"), so 4 is kept.  Cost: the
 refits fit the means, so only the data stage grows, ~linearly in the repeats.
 More power also sees real model errors of the fit's upstream values: at 4,
 phantom 1's identified friction (7-15 % low) is claimed as insertion_friction
