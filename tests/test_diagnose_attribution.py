@@ -254,15 +254,14 @@ def test_candidates_the_data_cannot_tell_apart_are_reported_as_a_tie(tmp_path, m
     assert not any("to tell" in m or "no condition of the menu" in m for m in d2.messages)
 
 
-def test_tie_design_reports_numerical_failures_and_lets_programming_errors_through(monkeypatch):
-    """``_tie_designs``: a failure a design can really meet (a singular noise projection, a simulation's
-    ValueError, a floating-point error) leaves the tie standing with a message naming the pair (the other tied
-    candidate still gets its design); a programming error (TypeError, AttributeError, KeyError) propagates."""
+
+def _design_stage(monkeypatch):
+    """A two-condition stage for ``_tie_designs`` with its noise model and menu stubbed: (spec, measurements,
+    roles, candidates ``chosen``, ``bad``, ``good``)."""
     from types import SimpleNamespace
 
     from needle_id.diagnose import attribution as att
     from needle_id.diagnose.attribution import CandidateResult
-    from needle_id.errors import ProfileError
 
     spec = ModelSpec(None, None, FREE, SimulationSettings())
     meas = [SimpleNamespace(condition=SimpleNamespace(name=n), depth_m=np.arange(3.0), n_repeats=3)
@@ -271,6 +270,18 @@ def test_tie_design_reports_numerical_failures_and_lets_programming_errors_throu
     cands = {n: CandidateResult(n, (n,), "ok") for n in ("chosen", "bad", "good")}
     monkeypatch.setattr(att, "noise_model", lambda *a, **k: "noise")
     monkeypatch.setattr(att, "design_menu", lambda *a, **k: [("menu", "recorded")])
+    return spec, meas, roles, cands
+
+def test_tie_design_reports_numerical_failures_and_lets_programming_errors_through(monkeypatch):
+    """``_tie_designs``: a failure a design can really meet (a singular noise projection, a simulation's
+    ValueError, a floating-point error) leaves the tie standing with a message naming the pair (the other tied
+    candidate still gets its design); a programming error (TypeError, AttributeError, KeyError) propagates."""
+    from types import SimpleNamespace
+
+    from needle_id.diagnose import attribution as att
+    from needle_id.errors import ProfileError
+
+    spec, meas, roles, cands = _design_stage(monkeypatch)
 
     def run(fail: BaseException) -> list[str]:
         def design(spec_, by_name, chosen, c, *a, **k):
@@ -339,15 +350,8 @@ def test_tie_designs_count_the_simulations_of_a_failed_design(monkeypatch):
     from types import SimpleNamespace
 
     from needle_id.diagnose import attribution as att
-    from needle_id.diagnose.attribution import CandidateResult
 
-    spec = ModelSpec(None, None, FREE, SimulationSettings())
-    meas = [SimpleNamespace(condition=SimpleNamespace(name=n), depth_m=np.arange(3.0), n_repeats=3)
-            for n in ("c1", "h1")]
-    roles = {"c1": "calibration", "h1": "validation"}
-    cands = {n: CandidateResult(n, (n,), "ok") for n in ("chosen", "bad", "good")}
-    monkeypatch.setattr(att, "noise_model", lambda *a, **k: "noise")
-    monkeypatch.setattr(att, "design_menu", lambda *a, **k: [("menu", "recorded")])
+    spec, meas, roles, cands = _design_stage(monkeypatch)
 
     levels: list[float] = []
 
