@@ -123,7 +123,7 @@ def test_noncentrality_is_the_heldout_gain_over_its_repeat_noise():
     reps = draw(2000)
     meas = DeflectionMeasurement(cond, grid, reps.mean(0), reps.std(0, ddof=1), reps.shape[0], reps)
     noise = noise_model([meas], neff_ratio={"deflection": 0.1})
-    d1, white, how, top, v1_est = _score(noise, cond, {"deflection": delta}, {"deflection": grid})
+    d1, white, how, top, v1_est = _score(noise, cond, {"deflection": delta}, {"deflection": grid})[0]
     v1 = s1 ** 2 * (f1 @ delta) ** 2 + s2 ** 2 * (f2 @ delta) ** 2 + sw ** 2 * (delta @ delta)
     assert how == "repeats" and top == "deflection"
     assert v1_est == pytest.approx(v1, rel=0.12)
@@ -153,7 +153,7 @@ def test_no_repeats_falls_back_on_the_white_neff_model():
                                 np.full(grid.size, 1e-4), 2, np.zeros((2, grid.size)))
     noise = noise_model([one, two], neff_ratio={"deflection": 0.25})
     delta = np.full(grid.size, 5e-5)
-    d1, white, how, _, _ = _score(noise, cond, {"deflection": delta}, {"deflection": grid})
+    d1, white, how, _, _ = _score(noise, cond, {"deflection": delta}, {"deflection": grid})[0]
     # sigma 1e-4 pooled over the repeated condition; V1 = sigma^2 |Delta|^2 / (n_eff / n)
     assert how == "white n_eff"
     assert d1 == white == pytest.approx((delta @ delta) / (2 * 1e-4 * math.sqrt(delta @ delta / 0.25)))

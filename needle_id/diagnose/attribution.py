@@ -529,11 +529,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         # y; y comes with its Jacobian, so the held-out half counts y's own prediction error.  The calibration half
         # takes both in-sample fits as exact (right to first order: at the least-squares optimum the deviance does
         # not move with the fitted parameters).  x is the better of the two by the BIC, chosen on the same data, so
-        # the one-sided p is selected: it is doubled on every path, min(1, 2 p) (_selected_p, Bonferroni over the
-        # two orderings).  Measured (benchmarks/tie_level.py, docs/diagnosis.md section 3): undoubled, the
-        # exchangeable pair held its level with the held-out half (up to 1.02 % at 1 % where both pass) but the
-        # fallbacks did not (0.9-1.3 %, up to 1.7 % with the calibration half alone), and a non-exchangeable pair
-        # rejects 2.7 % at 1 % (a degenerate Vuong case, not the selection); doubled 1.9 %: still liberal there
+        # the one-sided p is selected: it is doubled on every path (_selected_p; its level measured by
+        # benchmarks/tie_level.py, docs/diagnosis.md section 3, "Level of the tie test")
         ct = heldout_test(candidate_blocks(x, y, measurements, roles, use, n_eff, joint))
         ht = hold(x, y)
         return _selected_p(combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None))

@@ -436,9 +436,10 @@ def _white_sd(noise: NoiseModel, order: Sequence[str], grids: Mapping[str, NDArr
                                    / math.sqrt(max(noise.neff_ratio.get(s_, 1.0), 1e-12))) for s_ in order])
 
 
-def _score_parts(noise: NoiseModel, condition: InsertionCondition, diff: Mapping[str, NDArray],
-                 grids: Mapping[str, NDArray]) -> tuple[tuple[float, float, str, str, float], NDArray]:
-    """:func:`_score` and the noise matrix ``D`` it used (``|D x|^2 = V1``), which the refit count reuses."""
+def _score(noise: NoiseModel, condition: InsertionCondition, diff: Mapping[str, NDArray],
+           grids: Mapping[str, NDArray]) -> tuple[tuple[float, float, str, str, float], NDArray]:
+    """((delta1, white delta1, noise used, stream of the largest share, V1), D) of one condition's differences:
+    the score and the noise matrix ``D`` it used (``|D x|^2 = V1``), which the refit count reuses."""
     w = noise.weights
     order = list(diff)
     parts = {s_: w[s_] * float(diff[s_] @ diff[s_]) for s_ in order}
@@ -456,12 +457,6 @@ def _score_parts(noise: NoiseModel, condition: InsertionCondition, diff: Mapping
         if v1 > 0:
             return (s_tot / (2.0 * math.sqrt(v1)), white, "repeats", top, v1), d_rep
     return (white, white, "white n_eff", top, v_white), np.diag(sd)
-
-
-def _score(noise: NoiseModel, condition: InsertionCondition, diff: Mapping[str, NDArray],
-           grids: Mapping[str, NDArray]) -> tuple[float, float, str, str, float]:
-    """(delta1, white delta1, noise used, stream of the largest share, V1) of one condition's differences."""
-    return _score_parts(noise, condition, diff, grids)[0]
 
 
 def anchor_matrix(noise: NoiseModel, jacobians: Sequence[tuple[int, Mapping[str, NDArray]]]) -> NDArray:
@@ -641,7 +636,7 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
             except Exception as exc:  # noqa: BLE001 -- the held score still stands
                 failed.append(f"{cond.name} (sensitivities): {type(exc).__name__}")
         dd = diff[DEFLECTION]
-        (d1, white, how, top, v1), dmat = _score_parts(noise, cond, diff, g)
+        (d1, white, how, top, v1), dmat = _score(noise, cond, diff, g)
         rms_d = float(np.sqrt(np.mean(dd ** 2)))
         n_held = repeats_needed(d1, alpha, power)
         n_req, d1_refit = n_held, None

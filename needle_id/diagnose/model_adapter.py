@@ -351,7 +351,7 @@ def prediction_jacobian(spec: ModelSpec, effects: Sequence[Effect], values: Mapp
     effects' continuous parameters (in units of their ``typical``; switches stay at ``values``),
     plus, with ``depth_offset``, the depth stream's nuisance offset (a column of -1 on that stream:
     the prediction is taken up to the offset).  The step is ``refit``'s (``step`` relative, at
-    least ``step`` absolute in these coordinates): one simulation per parameter and condition.
+    least ``step`` absolute in these coordinates): 1 + (parameters) simulations per condition.
     ``model``: the :class:`ExtendedModel` of ``spec`` and ``effects`` to simulate with (its
     ``n_calls`` then counts the simulations, also when one fails, and its cache keeps them);
     default a new one.

@@ -28,9 +28,10 @@ of the cutting stage's axial cutting force ``F_ax(V_i)`` move it by (first order
 
 with ``e_i`` the stage's ``q`` minus the truth and ``dF_i`` the truth minus the stage's ``F_ax``
 (a cutting force read low raises ``k``; a friction level read high lowers it; only the sd is used).
-The cutting law's error moves the transverse tip force's share of Fx too, ``F_eta w'(l)`` (twice: the
-tip slope follows the transverse force), so ``F_ax`` stands for ``F_ax + 2 mean(L F_eta w'(l)) / mean(L)``
-when that share is given (:func:`transverse_share_N`, from the base's simulation).
+The cutting law's error moves the transverse tip force's share of Fx too, ``F_eta w'(l)`` (twice with
+the tissue held: the tip slope follows the transverse force; an upper bound once K_s and C_s are refitted,
+:func:`transverse_share_N`), so ``F_ax`` stands for ``F_ax + 2 mean(L F_eta w'(l)) / mean(L)`` when that
+share is given (from the base's simulation).
 
 :meth:`FrictionLevel.rel_sd` is the sd of that ``dk``: the friction part (a weighted mean of the
 relative errors ``e_i / q_i``, weights ``q_i^2``) and, with a :class:`CuttingLevel` and the Fx
