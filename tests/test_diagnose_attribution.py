@@ -370,3 +370,32 @@ def test_tie_designs_count_the_simulations_of_a_failed_design(monkeypatch):
     assert len(out) == 1 and calls[0] == 20, (calls, msgs)
     # the tie test doubles its one-sided p: at 1 % it tells a pair apart at a one-sided 0.5 %, the designs' level
     assert levels == [pytest.approx(0.005)] * 2, levels
+
+
+def test_a_failed_reference_jacobian_falls_back_with_a_message_and_a_programming_error_propagates(monkeypatch):
+    """``with_jacobian``: a Jacobian that fails the way a simulation can (needle-id's ProfileError, a ValueError,
+    a floating-point error) leaves the held-out tests taking the reference's prediction as exact, and the
+    diagnosis says so; a programming error (TypeError) is not swallowed into that message."""
+    from needle_id.diagnose import attribution as att
+    from needle_id.errors import ProfileError
+
+    spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=3)
+
+    def failing(exc: BaseException):
+        def jac(*a, **k):
+            raise exc
+        return jac
+
+    for exc in (ProfileError("the profile never moves"), FloatingPointError("overflow")):
+        monkeypatch.setattr(att, "prediction_jacobian", failing(exc))
+        d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"]], workers=1, n_second=0)
+        msg = [m for m in d.messages if "take its prediction as exact" in m]
+        assert msg and f"its Jacobian failed ({type(exc).__name__}: {exc})" in msg[0], d.messages
+        assert not d.attribution.base.jacobian
+    monkeypatch.setattr(att, "prediction_jacobian", failing(TypeError("unsupported operand")))
+    with pytest.raises(TypeError, match="unsupported operand"):
+        att.attribute(spec, [CATALOGUE["camera_scale"]], meas, roles, values, bounds, workers=1, n_second=0)
+    # the report's own guard (needle_id.diagnose.api) then names it as the attribution's failure
+    d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"]], workers=1, n_second=0)
+    assert "Attribution failed: TypeError: unsupported operand" in d.messages, d.messages
+    assert d.attribution is None and not any("take its prediction as exact" in m for m in d.messages)

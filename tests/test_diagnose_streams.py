@@ -265,3 +265,29 @@ def test_the_friction_checks_upstream_sd_carries_the_transverse_share_of_the_bas
     # the shares are the base Jacobian's own simulations at its fit: no call beyond its 1 + 2 per condition
     assert a.best_single is None and a.jacobian_calls == (1 + len(FREE)) * len(meas), (a.best_single,
                                                                                      a.jacobian_calls)
+
+
+def test_a_non_finite_transverse_share_falls_back_to_the_sd_without_it_and_says_so(monkeypatch):
+    """A transverse share that is not finite (a base simulation whose tip slope or force is NaN) does not lose
+    the friction check: its upstream sd is the one without the share (low by the share, as the message says)
+    and the attribution runs to its end."""
+    from needle_id.diagnose import attribution as att
+    from needle_id.diagnose.upstream import CuttingLevel, FrictionLevel, model_axial_at_rest_N, upstream_rel_sd
+
+    spec, values, bounds, meas, roles, streams = synth({}, seed=4)
+    t = spec.tissue
+    cl = CuttingLevel(t.K_I0_Pa_sqrt_m, t.limiting_crack_speed_m_s, t.crack_exponent_m,
+                      (((0.02 * t.K_I0_Pa_sqrt_m) ** 2, 0, 0), (0, 0, 0), (0, 0, 0)), 0.05,
+                      model_axial_at_rest_N(t, spec.needle))
+    lvl = FrictionLevel(t.friction.coulomb_N_m, t.friction.viscous_Ns_m2, ((1e-4, 0), (0, 1e-2)), 0.0,
+                        ((0, 0), (0, 0)), "test", cl, (3e-3, 0.047))
+    monkeypatch.setattr(att, "transverse_share_N", lambda result, win: float("nan"))
+    a = att.attribute(spec, [CATALOGUE["insertion_friction"]], meas, roles, values, bounds, workers=1,
+                      n_second=0, streams=streams, upstream={"friction": lvl}, design_ties=False)
+    msg = [m for m in a.messages if "leaves out the transverse cutting force's share" in m]
+    assert len(msg) == 1 and "ValueError: a transverse share is not finite" in msg[0], a.messages
+    (u,) = a.stats["insertion_friction"]["upstream"]
+    assert "without the transverse cutting force's share of Fx" in u["source"], u
+    v = [m.condition.velocity_m_s for m in meas if roles[m.condition.name] == "calibration"]
+    assert u["upstream_sd"] == pytest.approx(upstream_rel_sd({"friction": lvl}, "friction", v, [True] * len(v))[0],
+                                             rel=1e-9)

@@ -463,7 +463,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         model = model if model is not None else ExtendedModel(spec, effs)
         try:
             jd, js = prediction_jacobian(spec, effs, ref.values, measurements, use, depth_offset=True, model=model)
-        except Exception as exc:  # noqa: BLE001 -- a failed simulation: the test falls back, and says so
+        except _DESIGN_FAILURES as exc:   # a failed simulation: the test falls back, and says so
             msgs.append(f"the held-out tests against {ref.name!r} take its prediction as exact (the decision rule's is "
                         f"then liberal; a tie test's p is doubled for the selection on every path): its Jacobian "
                         f"failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})")
@@ -641,7 +641,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
                        stream_neff=dict(joint.neff) if joint else {})
 
 
-#: the failures a tie's separating design can really meet, reported in its message while the tie stands: a
+#: the failures a tie's separating design (and a reference's Jacobian, whose fallback is said in a message) can
+#: really meet, reported in its message while the tie stands: a
 #: simulation that fails on a menu condition (needle-id's ParameterError / ProfileError, both ValueError), a
 #: singular or non-finite noise projection (numpy's LinAlgError, a ValueError; FloatingPointError, overflow),
 #: needle-id's own errors.  Anything else (TypeError, AttributeError, KeyError: a programming error) propagates.

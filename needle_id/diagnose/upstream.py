@@ -292,6 +292,12 @@ class FrictionLevel:
         that condition's Fx as an equivalent axial force (:func:`transverse_share_N`; the law's relative
         error moves ``F_ax + T`` in the fit of ``k``); default none (``dF_i`` of ``F_ax`` alone, which
         reads the sd low by the share: 4.8 % with a 20 degree bevel, ``tests/test_diagnose_upstream.py``).
+
+        Raises
+        ------
+        ValueError
+            ``from_law`` or ``transverse_N`` does not hold one entry per velocity, or a transverse share is
+            not finite (the diagnosis then falls back to the sd without the share, and says so).
         """
         lever, a = self.window_lever_1_m(), self._weights(velocity_m_s)
         if self.cutting is None or lever is None or a is None:
@@ -430,7 +436,13 @@ def transverse_share_N(result: Any, fx_window_m: tuple[float, float]) -> float:
     Returns
     -------
     float
-        The equivalent axial force [N] (0 for a straight needle).
+        The equivalent axial force [N] (0 for a straight needle); not finite when the simulation's tip
+        slope or transverse force is (the caller checks: ``cutting_sd`` refuses it).
+
+    Raises
+    ------
+    ValueError
+        The window is not ``0 <= L_0 < L_1``.
     """
     a, b = (float(x) for x in fx_window_m)
     if not (0 <= a < b):
