@@ -318,8 +318,9 @@ def test_tie_design_reports_numerical_failures_and_lets_programming_errors_throu
 
 @pytest.mark.parametrize("p_one_sided, tied", [(0.004, False), (0.006, True)])
 def test_tie_test_p_is_doubled_for_the_selection_on_the_default_path(monkeypatch, p_one_sided, tied):
-    """The chosen candidate is the better of the pair by the BIC on the same data, so the tie test's one-sided p
-    is doubled (``min(1, 2 p)``) on every path, here the default one (the other's Jacobian available): a
+    """The chosen candidate is the better of the pair by the same data (the pairwise tests' smaller one-sided
+    p, their exact tie by the BIC), so the tie test's one-sided p is doubled (``min(1, 2 p)``) on every path,
+    here the default one (the other's Jacobian available): a
     one-sided 0.004 is 0.008 (told apart at 1 %), 0.006 is 0.012 (a tie).  The Fisher combination of the two
     halves is replaced by a constant so that only the selection step is tested; the decision rule's own
     combination (``decision.compare``) is not touched."""
@@ -337,11 +338,92 @@ def test_tie_test_p_is_doubled_for_the_selection_on_the_default_path(monkeypatch
     d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], twin], workers=1, n_second=0)
     a = d.attribution
     other = next(n for n in ("camera_scale", "camera_scale_twin") if n != a.best_single)
-    assert len(seen) == 1                                   # one tie test: chosen against the other twin
+    # one one-sided test per ordering of the pair (the choice among held-out-equivalent candidates is made by
+    # them; equal here, so the BIC breaks the tie); was one, chosen (by the BIC) against the other
+    assert len(seen) == 2
     assert a.stats[other]["apart_p"] == pytest.approx(2 * p_one_sided)
     assert (other in a.tied) is tied, (a.tied, a.stats[other]["apart_p"])
     # the other's Jacobian was there (the default path): no fallback message
     assert not any("take its prediction as exact" in m for m in d.messages)
+
+
+def _bic_against_test(monkeypatch, bic_pick: str, p_by_order: dict[tuple[str, str], float]):
+    """Stubs for ``attribute``: ``bic_pick``'s delta-BIC 5 lower than the decision rule's, and the tie test's
+    Fisher combination replaced by ``p_by_order[(x, y)]`` for the pair ``_apart_p(x, y)`` tests (the last
+    ``candidate_blocks`` of ``_apart_p`` is its held-out half, ``x`` against ``y``).  Returns the ordered pairs
+    tested."""
+    from needle_id.diagnose import attribution as att
+
+    compare0, blocks0 = att.compare, att.candidate_blocks
+    last: list[tuple[str, str]] = []
+    tested: list[tuple[str, str]] = []
+
+    def compare(c, *a, **k):
+        st = compare0(c, *a, **k)
+        if c.name == bic_pick:
+            st["delta_bic"] -= 5.0
+        return st
+
+    def blocks(c, ref, *a, **k):
+        last[:] = [(c.name, ref.name)]
+        return blocks0(c, ref, *a, **k)
+
+    def fixed(*ps):
+        tested.append(last[0])
+        return p_by_order[last[0]]
+
+    monkeypatch.setattr(att, "compare", compare)
+    monkeypatch.setattr(att, "candidate_blocks", blocks)
+    monkeypatch.setattr(att, "combined_p", fixed)
+    return tested
+
+
+def test_choice_among_held_out_equivalent_candidates_follows_the_pairwise_test_not_the_bic(monkeypatch):
+    """Two held-out-equivalent candidates where the BIC takes one and the pairwise tests the other: the
+    chosen one is the test's (the one-sided p that it fits and predicts better, 0.001, against 0.3 the other
+    way), told apart at 1 % (doubled 0.002), and the message says the BIC would have taken the other.  (Before,
+    the BIC's pick was chosen and its doubled p 0.6 made a tie.)  Each candidate's Jacobian once."""
+    spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=3)
+    twin = dataclasses.replace(CATALOGUE["camera_scale"], name="camera_scale_twin")
+    tested = _bic_against_test(monkeypatch, "camera_scale_twin", {("camera_scale", "camera_scale_twin"): 0.001,
+                                                                  ("camera_scale_twin", "camera_scale"): 0.3})
+    from needle_id.diagnose import attribution as att
+
+    jac = []
+    wj0 = att.prediction_jacobian
+
+    def counted(spec_, effs, *a, **k):
+        jac.append(tuple(e.name for e in effs))
+        return wj0(spec_, effs, *a, **k)
+
+    monkeypatch.setattr(att, "prediction_jacobian", counted)
+    d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], twin], workers=1, n_second=0)
+    a = d.attribution
+    assert sorted(tested) == [("camera_scale", "camera_scale_twin"), ("camera_scale_twin", "camera_scale")]
+    assert a.stats["camera_scale_twin"]["delta_bic"] < a.stats["camera_scale"]["delta_bic"]     # the BIC's pick
+    assert a.best_single == "camera_scale" and a.tied == (), (a.best_single, a.tied, d.messages)
+    assert a.stats["camera_scale_twin"]["apart_from"] == "camera_scale"
+    assert a.stats["camera_scale_twin"]["apart_p"] == pytest.approx(0.002)
+    assert a.stats["camera_scale_twin"]["apart_p_reverse"] == pytest.approx(0.6)
+    why = [m for m in d.messages if "pairwise tests put best" in m]
+    assert len(why) == 1 and "at most 0.001" in why[0] and "BIC on the calibration insertions would take " \
+        "'camera_scale_twin'" in why[0], d.messages
+    # the Jacobians: the base's, then each of the pair's once (the best single's reused for the second step)
+    assert sorted(jac) == [(), ("camera_scale",), ("camera_scale_twin",)], jac
+
+
+def test_a_single_held_out_equivalent_candidate_is_chosen_without_a_pairwise_test(monkeypatch):
+    """One candidate in ``near`` (a clear winner): no pairwise test runs, no tie, no message about the choice;
+    the best single is the first-ranked as before."""
+    spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=3)
+    tested = _bic_against_test(monkeypatch, "clock_offset", {})
+    d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], CATALOGUE["clock_offset"]],
+                      workers=1, n_second=0)
+    a = d.attribution
+    assert tested == [] and a.best_single == "camera_scale" and a.tied == (), (tested, a.best_single, a.tied)
+    assert a.singles[0].name == "camera_scale"
+    assert not any("apart_p" in st for st in a.stats.values())
+    assert not any("about equally" in m or "pairwise tests" in m for m in d.messages), d.messages
 
 
 def test_tie_designs_count_the_simulations_of_a_failed_design(monkeypatch):

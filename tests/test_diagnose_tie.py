@@ -2,13 +2,14 @@
 
 The pure-noise model of ``tests/test_diagnose_replicate.py`` with two nested one-parameter
 candidates (a common smooth shape added to the base) and the diagnosis' tie pipeline
-(``needle_id.diagnose.attribution``): ``chosen`` is the one with the smaller delta-BIC (at
-equal ``dk`` the larger replicate ``T^2`` against the base), then ``_apart_p(chosen, other)``,
-the calibration deviance test (``heldout_test`` on the calibration blocks of ``chosen``
-against ``other``) Fisher-combined with the held-out test of ``chosen`` against ``other``,
-with the other's prediction error through its Jacobian or, where that is not available,
-taken as exact; the diagnosis doubles the p for the selection on every path (``_selected_p``).  ``benchmarks/tie_level.py``
-measures the same over 8000 trials; docs/diagnosis.md, section 3.
+(``needle_id.diagnose.attribution``): both orderings' ``_apart_p(x, y)``, the calibration
+deviance test (``heldout_test`` on the calibration blocks of ``x`` against ``y``)
+Fisher-combined with the held-out test of ``x`` against ``y``, with ``y``'s prediction error
+through its Jacobian or, where that is not available, taken as exact; ``chosen`` is the order
+with the smaller one-sided p (``_choose_among``; was: the smaller delta-BIC, at equal ``dk``
+the larger replicate ``T^2`` against the base, kept as ``*_bic`` for comparison), and the
+diagnosis doubles its p for the choice on every path (``_selected_p``).
+``benchmarks/tie_level.py`` measures the same over 8000 trials; docs/diagnosis.md, section 3.
 """
 
 from __future__ import annotations
@@ -92,13 +93,35 @@ def _blocks(data, x, y) -> list[list[Block]]:
     return out
 
 
+def _ordered(cal, held, x, y) -> dict[str, float]:
+    """The one-sided tests of ``x`` better than ``y`` (``y`` with its Jacobian), as ``attribution._apart_p``."""
+    cb = _blocks(cal, x, y)
+    ct = heldout_test(cb)
+    hb = _blocks(held, x, y)
+    hj, hx = heldout_test(hb, cb), heldout_test(hb)
+    assert hj.reference_variance is not None and hx.reference_variance is None
+    return dict(p=combined_p(ct.p, hj.p), p_exact=combined_p(ct.p, hx.p), p_cal=ct.p, p_ho=hj.p,
+                p_cal_jac=heldout_test(cb, cb).p, gain=ct.gain)
+
+
+def _one(p: float | None) -> float:
+    return 1.0 if p is None or not np.isfinite(p) else float(p)
+
+
 def tie_trial(rng: np.random.Generator, pair: tuple[np.ndarray, np.ndarray], effect: np.ndarray | None,
               decision: bool = True) -> dict[str, float]:
-    """One draw of the tie pipeline.  Keys: ``p`` (the tie p as the diagnosis computes it, the held-out half with
-    the other's prediction error), ``p_exact`` (the other's prediction taken as exact, before the selection's
-    doubling), ``p_cal``, ``p_ho`` (the halves), ``p_cal_jac`` (the calibration half with the other's refit
-    error through its Jacobian), ``both_sig`` (both candidates pass the decision test at 1 %; only with
-    ``decision``), ``chose_a``, ``cal_better`` (the pick is the better by the calibration deviance)."""
+    """One draw of the tie pipeline, both orderings of the pair tested (``attribution._choose_among``).
+
+    The diagnosis' choice (now): the order with the smaller one-sided p (``max_y p_xy`` minimised over two
+    candidates; exact ties by the BIC), made on each path by that path's own p.  Keys: ``p`` (the tie p of
+    that choice as the diagnosis computes it, one-sided before the doubling, the held-out half with the
+    other's prediction error), ``p_exact`` (the other's prediction taken as exact, the order chosen by these
+    p), ``p_cal`` (the calibration half alone, chosen by it), ``p_ho``, ``p_cal_jac`` (the held-out half and
+    the calibration half with the other's refit error through its Jacobian, in the order of ``p``),
+    ``chose_a``; the same with the suffix ``_bic`` for the BIC's choice (before: the smaller delta-BIC, the
+    larger replicate ``T^2``); ``both_sig`` (both candidates pass the decision test at 1 %; only with
+    ``decision``), ``cal_better`` (the BIC's pick is the better by the calibration deviance), ``agree`` (the
+    two choices agree)."""
     cal, held = _data(rng, effect)
     base = _fit(cal, None)
     fa, fb = _fit(cal, pair[0]), _fit(cal, pair[1])
@@ -108,16 +131,20 @@ def tie_trial(rng: np.random.Generator, pair: tuple[np.ndarray, np.ndarray], eff
         ps = [combined_p(r.p, heldout_test(_blocks(held, f, base), _blocks(cal, f, base)).p)
               for r, f in zip(rt, (fa, fb))]
         both = float(max(ps) < 0.01)
-    chose_a = rt[0].t2 >= rt[1].t2                     # the smaller delta-BIC = dk log N - T^2 at equal dk
-    chosen, other = (fa, fb) if chose_a else (fb, fa)
-    cb = _blocks(cal, chosen, other)
-    ct = heldout_test(cb)
-    hb = _blocks(held, chosen, other)
-    hj, hx = heldout_test(hb, cb), heldout_test(hb)
-    assert hj.reference_variance is not None and hx.reference_variance is None
-    return dict(p=combined_p(ct.p, hj.p), p_exact=combined_p(ct.p, hx.p), p_cal=ct.p, p_ho=hj.p,
-                p_cal_jac=heldout_test(cb, cb).p, both_sig=both, chose_a=float(chose_a),
-                cal_better=float(ct.gain > 0))
+    ab, ba = _ordered(cal, held, fa, fb), _ordered(cal, held, fb, fa)
+    bic_a = rt[0].t2 >= rt[1].t2                       # the smaller delta-BIC = dk log N - T^2 at equal dk
+    out = dict(both_sig=both, chose_a_bic=float(bic_a), cal_better=float((ab if bic_a else ba)["gain"] > 0))
+    for k in ("p", "p_exact", "p_cal", "p_ho", "p_cal_jac"):
+        out[k + "_bic"] = (ab if bic_a else ba)[k]
+    for k in ("p", "p_exact", "p_cal"):
+        pa, pb = _one(ab[k]), _one(ba[k])
+        test_a = pa < pb or (pa == pb and bic_a)         # the smaller one-sided p; exact ties by the BIC
+        out[k] = min(pa, pb)
+        if k == "p":
+            out["chose_a"] = float(test_a)
+            out["agree"] = float(test_a == bic_a)
+            out["p_ho"], out["p_cal_jac"] = (ab if test_a else ba)["p_ho"], (ab if test_a else ba)["p_cal_jac"]
+    return out
 
 
 def test_selected_p_doubles_and_caps():
@@ -134,9 +161,11 @@ def test_selected_p_doubles_and_caps():
 
 def test_tie_test_holds_its_level_when_both_candidates_explain_equally():
     # the symmetric pair under the "equal" null (both candidates explain the same effect equally, exchangeable),
-    # 5 repeats.  Measured over 8000 trials (benchmarks/tie_level.py), at 5 % / 1 %: the one-sided tie test (the
-    # diagnosis' before it doubled on every path) 4.25 / 0.45 %, doubled (the diagnosis' now) 2.04 / 0.19 %; its calibration half alone 7.7 / 0.96 % (selected: the BIC picks the calibration
-    # better one in 75 %); with the other's held-out prediction taken as exact 7.35 / 1.34 %, doubled 3.74 / 0.47 %.
+    # 5 repeats.  Measured over 8000 trials (benchmarks/tie_level.py), at 5 % / 1 %, the order picked by the BIC
+    # (before): the one-sided tie test 4.25 / 0.45 %, doubled 2.04 / 0.19 %; its calibration half alone 7.7 /
+    # 0.96 % (selected: the BIC picks the calibration better one in 75 %); with the other's held-out prediction
+    # taken as exact 7.35 / 1.34 %, doubled 3.74 / 0.47 %.  The diagnosis now picks the order by the tests' own
+    # smaller one-sided p and doubles it (the two-sided test): held to the same bounds as the BIC's doubled p.
     # Binomial sd over 1200 trials: 0.63 % at 5 %, so 6.3 % (2 sd) separates the liberal ones from the others
     old, model.N_REP = model.N_REP, 5
     try:
@@ -145,15 +174,26 @@ def test_tie_test_holds_its_level_when_both_candidates_explain_equally():
         t = [tie_trial(rng, (a, b), 0.02 * equal_effect(a, b), decision=False) for _ in range(1200)]
     finally:
         model.N_REP = old
-    p = np.array([x["p"] for x in t])
-    p_exact = np.array([x["p_exact"] for x in t])
-    p_cal = np.array([x["p_cal"] for x in t])
-    assert np.mean(p < 0.05) <= 0.063, np.mean(p < 0.05)
-    assert np.mean(p < 0.01) <= 0.016, np.mean(p < 0.01)
-    assert np.mean(np.array([_selected_p(x) for x in p]) < 0.05) <= 0.035      # the diagnosis' (doubled): ~2 %
-    exact_new = np.array([_selected_p(x) for x in p_exact])
-    assert np.mean(exact_new < 0.05) <= 0.063, np.mean(exact_new < 0.05)
-    assert np.mean(np.array([_selected_p(x) for x in p_cal]) < 0.05) <= 0.063
+
+    def col(k: str) -> np.ndarray:
+        return np.array([x[k] for x in t])
+
+    def doubled(k: str) -> np.ndarray:
+        return np.array([_selected_p(x) for x in col(k)])
+
+    # the BIC's order (before): the one-sided test held its level on this exchangeable pair
+    assert np.mean(col("p_bic") < 0.05) <= 0.063, np.mean(col("p_bic") < 0.05)
+    assert np.mean(col("p_bic") < 0.01) <= 0.016, np.mean(col("p_bic") < 0.01)
+    assert np.mean(doubled("p_bic") < 0.05) <= 0.035                            # ~2 %
+    # the diagnosis' now: the order by the tests, doubled (~2 %), and its fallbacks
+    assert np.mean(doubled("p") < 0.05) <= 0.035, np.mean(doubled("p") < 0.05)
+    assert np.mean(doubled("p") < 0.01) <= 0.016, np.mean(doubled("p") < 0.01)
+    assert np.mean(doubled("p_exact") < 0.05) <= 0.063, np.mean(doubled("p_exact") < 0.05)
+    assert np.mean(doubled("p_cal") < 0.05) <= 0.063, np.mean(doubled("p_cal") < 0.05)
+    for k in ("p_exact_bic", "p_cal_bic"):
+        assert np.mean(doubled(k) < 0.05) <= 0.063, (k, np.mean(doubled(k) < 0.05))
     # the mechanism the doubling guards against: the selected one-sided p without the other's prediction error
-    assert np.mean(p_exact < 0.05) > 0.055, np.mean(p_exact < 0.05)
-    assert np.mean(p_cal < 0.05) > 0.055, np.mean(p_cal < 0.05)
+    assert np.mean(col("p_exact_bic") < 0.05) > 0.055, np.mean(col("p_exact_bic") < 0.05)
+    assert np.mean(col("p_cal_bic") < 0.05) > 0.055, np.mean(col("p_cal_bic") < 0.05)
+    # the test's order is its own smaller one-sided p: never above the BIC order's
+    assert np.all(col("p") <= col("p_bic") + 1e-15)

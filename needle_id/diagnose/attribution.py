@@ -325,7 +325,9 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         How many of the best other singles are tried as the second effect.
     equivalent_gap : float
         Significant candidates closing at least the first-ranked one's fraction of the held-out gap minus
-        this are held-out equivalent to it; among them the best BIC (calibration evidence) is the best single.
+        this are held-out equivalent to it; among them the one the pairwise tie tests put best (the smallest
+        largest one-sided p of "it fits and predicts better than the other"; exact ties by the BIC) is the best
+        single (was: the best BIC), and the others it is not told apart from are ``tied``.
     streams : sequence of StreamSeries, optional
         Other evidence of the same conditions (:mod:`~needle_id.diagnose.evidence`: the depth stream,
         base forces).  Then every candidate is refitted on all streams jointly (each weighted by its
@@ -525,15 +527,15 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         return tuple(out)
 
     def _apart_p(x: CandidateResult, y: CandidateResult) -> float | None:
-        # one-sided: x fits (calibration, deviance of the likelihood's weights) and predicts (held out) better than
-        # y; y comes with its Jacobian, so the held-out half counts y's own prediction error.  The calibration half
-        # takes both in-sample fits as exact (right to first order: at the least-squares optimum the deviance does
-        # not move with the fitted parameters).  x is the better of the two by the BIC, chosen on the same data, so
-        # the one-sided p is selected: it is doubled on every path (_selected_p; its level measured by
+        # one-sided, before any selection: x fits (calibration, deviance of the likelihood's weights) and predicts
+        # (held out) better than y; y comes with its Jacobian, so the held-out half counts y's own prediction error.
+        # The calibration half takes both in-sample fits as exact (right to first order: at the least-squares
+        # optimum the deviance does not move with the fitted parameters).  The chosen candidate is picked by these
+        # p-values themselves (_choose_among), so the reported p is doubled (_selected_p; its level measured by
         # benchmarks/tie_level.py, docs/diagnosis.md section 3, "Level of the tie test")
         ct = heldout_test(candidate_blocks(x, y, measurements, roles, use, n_eff, joint))
         ht = hold(x, y)
-        return _selected_p(combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None))
+        return combined_p(ct.p if ct is not None else None, ht.p if ht is not None else None)
 
     tied: list[str] = []
     designs: list[SeparatingDesign] = []
@@ -568,25 +570,35 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         # the held-out closure saturates once the rest is inside the noise, so the calibration evidence decides
         top = stats_[sig[0].name]["gap_closed"]
         near = [c for c in sig if stats_[c.name]["gap_closed"] >= top - equivalent_gap]
-        chosen = min(near, key=lambda c: stats_[c.name]["delta_bic"])
-        if chosen is not sig[0]:
-            msgs.append(f"{chosen.name!r} and {sig[0].name!r} close the held-out gap about equally "
-                        f"({100 * stats_[chosen.name]['gap_closed']:.0f} % vs {100 * stats_[sig[0].name]['gap_closed']:.0f} %); "
-                        f"{chosen.name!r} is taken for its better BIC on the calibration insertions "
-                        f"({stats_[chosen.name]['delta_bic']:.1f} vs {stats_[sig[0].name]['delta_bic']:.1f})")
+        jac: dict[str, CandidateResult] = {}
+        chosen, p_one = _choose_among(near, stats_, _apart_p, jac, with_jacobian)
+        by_bic = min(near, key=lambda c: stats_[c.name]["delta_bic"])
+        if len(near) > 1:
+            worst = _worst_p(chosen, near, p_one)
+            why = (f"{chosen.name!r} is taken as the one the pairwise tests put best (the one-sided p that it fits "
+                   f"and predicts better than each other one, at most {_fmt_p(worst)}, doubled in the tie test below)")
+            if by_bic is not chosen:
+                why += (f"; the BIC on the calibration insertions would take {by_bic.name!r} "
+                        f"({stats_[by_bic.name]['delta_bic']:.1f} vs {stats_[chosen.name]['delta_bic']:.1f}), but "
+                        f"it measures each against the base, in the repeats' noise along its own direction, not one "
+                        f"against the other")
+            else:
+                why += f", as the BIC on the calibration insertions ({stats_[chosen.name]['delta_bic']:.1f})"
+            closed = ", ".join(f"{100 * stats_[c.name]['gap_closed']:.0f} %" for c in near)
+            msgs.append(f"{' and '.join(repr(c.name) for c in near)} close the held-out gap about equally "
+                        f"({closed}); " + why)
         sig = [chosen] + [c for c in sig if c is not chosen]
-        # the BIC only orders the held-out equivalent candidates: whether the data tell the chosen one apart from
-        # each of them is its own test, of the chosen one's predictions against the other's (non-nested, same
-        # repeat noise as the decision rule: a calibration deviance test a la Vuong and the held-out test, Fisher
-        # combined).  Not told apart at alpha: the answer is a tie, every tied candidate is named
+        # whether the data tell the chosen one apart from each held-out-equivalent other is its own test, of the
+        # chosen one's predictions against the other's (non-nested, same repeat noise as the decision rule: a
+        # calibration deviance test a la Vuong and the held-out test, Fisher combined), doubled for the choice
+        # (_selected_p).  Not told apart at alpha: the answer is a tie, every tied candidate is named
         for c in near:
             if c is chosen:
                 continue
-            # the other's held-out prediction carries its calibration noise too (its Jacobian: the held-out
-            # half of the apart test is then the same honest test as the decision rule's, not liberal)
-            pa = _apart_p(chosen, with_jacobian(c))
+            pa = _selected_p(p_one[(chosen.name, c.name)])
             stats_[c.name]["apart_from"] = chosen.name
             stats_[c.name]["apart_p"] = pa
+            stats_[c.name]["apart_p_reverse"] = _selected_p(p_one[(c.name, chosen.name)])
             if pa is None or pa >= alpha:
                 tied.append(c.name)
         if tied:
@@ -604,7 +616,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     pairs: list[CandidateResult] = []
     best_pair = None
     if sig:
-        b = with_jacobian(sig[0])
+        b = jac[sig[0].name] if sig[0].name in jac else with_jacobian(sig[0])
         others = [c for c in ranked if c.status == "ok" and c.name != b.name][:n_second]
         groups = [(by_name[b.name], by_name[o.name]) for o in others]
         # warm start from the best single's refit: its tissue fields and effect parameters (the second effect
@@ -704,14 +716,56 @@ def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: Candidate
     return out
 
 
+def _choose_among(near: Sequence[CandidateResult], stats_: Mapping[str, Mapping[str, Any]],
+                  apart: Callable[[CandidateResult, CandidateResult], float | None],
+                  jac: dict[str, CandidateResult], with_jacobian: Callable[[CandidateResult], CandidateResult]
+                  ) -> tuple[CandidateResult, dict[tuple[str, str], float | None]]:
+    """The held-out-equivalent candidate the pairwise tests put best, and every ordered pair's one-sided p.
+
+    For each ordered pair ``(x, y)`` of ``near``, ``p[(x, y)] = apart(x, y)``, the one-sided p that ``x``
+    fits and predicts better than ``y`` (``y`` with its Jacobian, computed once per candidate into ``jac``).
+    The chosen one minimises ``max_y p[(x, y)]`` (a p that cannot be computed counts 1: no evidence); exact
+    ties of that, and a single candidate, by the smaller ``delta_bic``.  The BIC (``dk log N - T^2``) measures
+    each candidate against the base, in the repeats' noise along that candidate's own direction, not one
+    candidate against the other; where the noise is not the same along the two (a whole curve bending with its
+    insertion's scatter more along one shape) its pick can contradict the pairwise test's direction (the
+    ``step`` pair of ``benchmarks/tie_level.py``), so the choice follows the test.  Choosing the order by the
+    test's own smaller p and doubling it (:func:`_selected_p`) is the two-sided test; for every pair of
+    ``near`` the doubled p holds the level whatever picked the chosen one (docs/diagnosis.md, section 3).
+    """
+    p: dict[tuple[str, str], float | None] = {}
+    if len(near) < 2:
+        return near[0], p
+    for c in near:
+        if c.name not in jac:
+            jac[c.name] = with_jacobian(c)
+    for x in near:
+        for y in near:
+            if x is not y:
+                p[(x.name, y.name)] = apart(x, jac[y.name])
+
+    def crit(x: CandidateResult) -> tuple[float, float]:
+        return _worst_p(x, near, p), float(stats_[x.name]["delta_bic"])
+
+    chosen = min(near, key=crit)
+    return chosen, p
+
+
+def _worst_p(x: CandidateResult, near: Sequence[CandidateResult], p: Mapping[tuple[str, str], float | None]) -> float:
+    """``max_y p[(x, y)]`` over the others of ``near`` (a missing p counts 1)."""
+    vals = [p.get((x.name, y.name)) for y in near if y is not x]
+    return max((1.0 if v is None or not math.isfinite(v) else float(v)) for v in vals) if vals else 0.0
+
+
 def _selected_p(p: float | None) -> float | None:
     """The tie test's p once the order of the pair was picked by the data: ``min(1, 2 p)`` (None stays None).
 
-    ``p`` is the one-sided p of "the chosen candidate fits and predicts better than the other", but the
-    chosen one is the better of the two by the calibration data (the BIC).  Under the null that both are
-    equally good, the smaller of the two orderings' one-sided p-values is below ``a`` with probability up to
-    ``2 a``; doubling is the Bonferroni bound over the two orderings, valid whatever picked the order.
-    Applied to every tie test (benchmarks/tie_level.py; docs/diagnosis.md, section 3).
+    ``p`` is the one-sided p of "the chosen candidate fits and predicts better than the other", and the
+    chosen one was picked by these tests themselves (:func:`_choose_among`: with two candidates, the order
+    with the smaller one-sided p; was: by the BIC).  Under the null that both are equally good, the smaller
+    of the two orderings' one-sided p-values is below ``a`` with probability up to ``2 a``; doubling is the
+    Bonferroni bound over the two orderings (the two-sided test), valid whatever picked the order.  Applied
+    to every tie test (benchmarks/tie_level.py; docs/diagnosis.md, section 3).
     """
     return None if p is None else min(1.0, 2.0 * float(p))
 
