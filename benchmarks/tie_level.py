@@ -18,27 +18,28 @@ right).
 The pipeline is a stand-in for the diagnosis' (``needle_id.diagnose.attribution``, mirrored with the library
 functions by ``tests/test_diagnose_tie.py::tie_trial``): each candidate's decision test
 against the base (``both sig.``: both pass it at 1 %, the stand-in for where the diagnosis runs
-the tie test, which also asks for the gap closure, bounds and upstream checks);
-``chosen`` is the one with the smaller delta-BIC (``dk log N - T^2`` at equal ``dk``: the
-larger replicate ``T^2``); then ``_apart_p(chosen, other)``: the calibration deviance test
-(``heldout_test`` on the calibration blocks of ``chosen`` against ``other``; both in-sample fits
-taken as exact) Fisher-combined with the held-out test of ``chosen`` against ``other`` (with
-the other's prediction error through its Jacobian ``[x0, its shape]``, as the diagnosis runs it;
-``other exact``: without, the diagnosis' fallback where the Jacobian is not available; and
-``calibration half alone``: the fallback without held-out conditions).  "Told apart" is
-``p < alpha``.  ``old -> new``: the one-sided p -> ``min(1, 2 p)`` (``_selected_p``, the
-Bonferroni bound over the two orderings: ``chosen`` is the better of the two by the
-calibration data, so its one-sided p is selected), which the diagnosis applies on
-every path (first in the fallbacks only; on every path since the eighth session's review: the
-``step`` pair is liberal even with the held-out half).  ``calibration half with the other's Jacobian``: ``heldout_test(cal, cal)``,
-for comparison (it double-counts: at the least-squares optimum the in-sample deviance does not
-move with the fitted parameters to first order).
+the tie test, which also asks for the gap closure, bounds and upstream checks); both orderings'
+one-sided ``_apart_p(x, y)``: the calibration deviance test (``heldout_test`` on the calibration
+blocks of ``x`` against ``y``; both in-sample fits taken as exact) Fisher-combined with the
+held-out test of ``x`` against ``y`` (with ``y``'s prediction error through its Jacobian
+``[x0, its shape]``, as the diagnosis runs it; ``other exact``: without, the diagnosis' fallback
+where the Jacobian is not available; and ``calibration half alone``: the fallback without
+held-out conditions).  ``chosen``: ``test pick`` (the diagnosis' now,
+``attribution._choose_among``), the order with the smaller one-sided p, on each path by that
+path's own p; ``BIC pick`` (before, kept for comparison), the smaller delta-BIC (``dk log N -
+T^2`` at equal ``dk``: the larger replicate ``T^2``).  "Told apart" is ``min(1, 2 p) < alpha``
+(``_selected_p``, the Bonferroni bound over the two orderings; with the test pick the textbook
+two-sided test of the smaller one-sided p); ``BIC pick: one-sided`` is the undoubled p (the
+diagnosis' before the eighth session).  ``calibration half with the other's Jacobian``:
+``heldout_test(cal, cal)``, for comparison (it double-counts: at the least-squares optimum the
+in-sample deviance does not move with the fitted parameters to first order).
 
 Nulls (both candidates equally good, so a "told apart" is false): ``base`` (the truth is the
 base, both candidates at their null) and ``equal s`` (the truth is the base plus ``s`` times
 ``a/|a| + b/|b|`` at peak 1: it leaves the base scale unmoved and each candidate's misfit the
 same vector in every condition, calibration and held out).  Power: the truth is the base plus
-``s a``; the rate of ``chosen = a`` and told apart at 1 %.  Binomial sd of a rate ``a`` over
+``s a``; the rate of ``chosen = a`` (its complement the wrong pick), of ``chosen = a`` and told
+apart at 1 %, and of the wrong pick told apart at 1 % (a confident wrong answer).  Binomial sd of a rate ``a`` over
 ``n`` trials: ``sqrt(a (1 - a) / n)``, 0.24 % at 5 % and 0.11 % at 1 % over 8000.  About 4
 minutes for the default (2 counts x 4 nulls x 8000 trials), one core.  docs/diagnosis.md,
 section 3 (the tie).
@@ -75,12 +76,14 @@ def main(argv: list[str] | None = None) -> int:
     shape_equal = tie.equal_effect(a, b)
     corr = a @ b / np.linalg.norm(a) / np.linalg.norm(b)
     print(f"pair {args.pair!r} (corr(a, b) {corr:.2f}), {args.trials} trials per row; rates in % at 5 % / 1 %; "
-          f"'old -> new': the one-sided p -> doubled (_selected_p)")
-    print("| repeats | null | both sig. | BIC pick = calibration-better | tie test, one-sided (before) "
-          "| doubled (the diagnosis') | both sig.: tie test, one-sided | other exact, old -> new (the diagnosis') "
-          "| calibration half alone, old -> new (the diagnosis') | held-out half alone "
-          "| calibration half with the other's Jacobian |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          f"'BIC -> test': the pair's order picked by the BIC (before) -> by the tests' smaller one-sided p (the "
+          f"diagnosis' now), both doubled (_selected_p)")
+    print("| repeats | null | both sig. | BIC pick = calibration-better | picks agree (BIC, test) "
+          "| BIC pick: one-sided | BIC pick: doubled (before) | test pick: doubled (the diagnosis' now) "
+          "| both sig.: doubled, BIC -> test | other exact: doubled, BIC -> test "
+          "| calibration half alone: doubled, BIC -> test | held-out half alone (test pick) "
+          "| calibration half with the other's Jacobian (test pick) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
     def one(p: np.ndarray) -> str:
         return f"{100 * np.mean(p < .05):.2f} / {100 * np.mean(p < .01):.2f}" if p.size else "-"
@@ -99,27 +102,33 @@ def main(argv: list[str] | None = None) -> int:
             rng = np.random.default_rng(31 + k)
             t = [tie.tie_trial(rng, (a, b), eff) for _ in range(args.trials)]
             both = col(t, "both_sig") > 0
-            p, pe, pc = col(t, "p"), col(t, "p_exact"), col(t, "p_cal")
+            pb, p = col(t, "p_bic"), col(t, "p")
             print(f"| {n_rep} | {name} | {100 * both.mean():.1f} | {100 * col(t, 'cal_better').mean():.1f} | "
-                  f"{one(p)} | {one(new(p))} | {one(p[both])} (n {int(both.sum())}) | {one(pe)} -> {one(new(pe))} | "
-                  f"{one(pc)} -> {one(new(pc))} | {one(col(t, 'p_ho'))} | {one(col(t, 'p_cal_jac'))} |", flush=True)
+                  f"{100 * col(t, 'agree').mean():.1f} | {one(pb)} | {one(new(pb))} | {one(new(p))} | "
+                  f"{one(new(pb[both]))} -> {one(new(p[both]))} (n {int(both.sum())}) | "
+                  f"{one(new(col(t, 'p_exact_bic')))} -> {one(new(col(t, 'p_exact')))} | "
+                  f"{one(new(col(t, 'p_cal_bic')))} -> {one(new(col(t, 'p_cal')))} | {one(col(t, 'p_ho'))} | "
+                  f"{one(col(t, 'p_cal_jac'))} |", flush=True)
     print()
-    print(f"power: truth = base + s a, {args.power_trials} trials; the rate of chosen = a and told apart at 1 %")
-    print("| repeats | s | chosen = a | tie test, one-sided (before) | doubled (the diagnosis') | other exact, old -> new |")
-    print("|---|---|---|---|---|---|")
+    print(f"power: truth = base + s a, {args.power_trials} trials; 'right': chosen = a, 'right, apart': and told "
+          f"apart at 1 % (doubled), 'wrong, apart': chosen = b and told apart at 1 % (doubled); BIC -> test pick")
+    print("| repeats | s | chosen = a: BIC -> test | right, apart: BIC -> test | wrong, apart: BIC -> test "
+          "| BIC pick, one-sided: right, apart | other exact, doubled: right, apart BIC -> test |")
+    print("|---|---|---|---|---|---|---|")
     for n_rep in (int(x) for x in args.repeats.split(",")):
         model.N_REP = n_rep
         for k, s_ in enumerate(args.power.split(",")):
             rng = np.random.default_rng(61 + k)
             t = [tie.tie_trial(rng, (a, b), float(s_) * a, decision=False) for _ in range(args.power_trials)]
-            right = col(t, "chose_a") > 0
-            p, pe = col(t, "p"), col(t, "p_exact")
+            rb, rt = col(t, "chose_a_bic") > 0, col(t, "chose_a") > 0
 
-            def pw(x: np.ndarray) -> str:
+            def pw(right: np.ndarray, x: np.ndarray) -> str:
                 return f"{100 * np.mean(right & (x < .01)):.1f}"
 
-            print(f"| {n_rep} | {s_} | {100 * right.mean():.1f} | {pw(p)} | {pw(new(p))} | {pw(pe)} -> {pw(new(pe))} |",
-                  flush=True)
+            pb, p = new(col(t, "p_bic")), new(col(t, "p"))
+            print(f"| {n_rep} | {s_} | {100 * rb.mean():.1f} -> {100 * rt.mean():.1f} | {pw(rb, pb)} -> {pw(rt, p)} | "
+                  f"{pw(~rb, pb)} -> {pw(~rt, p)} | {pw(rb, col(t, 'p_bic'))} | "
+                  f"{pw(rb, new(col(t, 'p_exact_bic')))} -> {pw(rt, new(col(t, 'p_exact')))} |", flush=True)
     return 0
 
 

@@ -230,7 +230,8 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                 stats={n: {k: a.stats[n].get(k) for k in ("p", "lr_p", "replicate_p", "heldout_p", "heldout_variance",
                                                            "heldout_reference_variance", "replicate_t2", "delta_bic",
                                                            "gap_closed", "joint_gap_closed", "closed_stream",
-                                                           "stream_gaps", "reason", "apart_p", "upstream")}
+                                                           "stream_gaps", "reason", "apart_p", "apart_p_reverse",
+                                                           "apart_from", "upstream")}
                        for n in ranked},
                 values={n: {k: float(v) for k, v in a.get(n).values.items()} for n in ranked[:2]},
                 cost={c.name: (round(c.seconds, 1), c.n_calls) for c in (a.base, *a.singles, *a.pairs)},

@@ -399,9 +399,9 @@ def test_choice_among_held_out_equivalent_candidates_follows_the_pairwise_test_n
     monkeypatch.setattr(att, "prediction_jacobian", counted)
     d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], twin], workers=1, n_second=0)
     a = d.attribution
-    assert sorted(tested) == [("camera_scale", "camera_scale_twin"), ("camera_scale_twin", "camera_scale")]
     assert a.stats["camera_scale_twin"]["delta_bic"] < a.stats["camera_scale"]["delta_bic"]     # the BIC's pick
     assert a.best_single == "camera_scale" and a.tied == (), (a.best_single, a.tied, d.messages)
+    assert sorted(tested) == [("camera_scale", "camera_scale_twin"), ("camera_scale_twin", "camera_scale")]
     assert a.stats["camera_scale_twin"]["apart_from"] == "camera_scale"
     assert a.stats["camera_scale_twin"]["apart_p"] == pytest.approx(0.002)
     assert a.stats["camera_scale_twin"]["apart_p_reverse"] == pytest.approx(0.6)
