@@ -39,10 +39,11 @@ base, both candidates at their null) and ``equal s`` (the truth is the base plus
 ``a/|a| + b/|b|`` at peak 1: it leaves the base scale unmoved and each candidate's misfit the
 same vector in every condition, calibration and held out).  Power: the truth is the base plus
 ``s a``; the rate of ``chosen = a`` (its complement the wrong pick), of ``chosen = a`` and told
-apart at 1 %, and of the wrong pick told apart at 1 % (a confident wrong answer).  Binomial sd of a rate ``a`` over
-``n`` trials: ``sqrt(a (1 - a) / n)``, 0.24 % at 5 % and 0.11 % at 1 % over 8000.  About 4
-minutes for the default (2 counts x 4 nulls x 8000 trials), one core.  docs/diagnosis.md,
-section 3 (the tie).
+apart at 1 %, and of the wrong pick told apart at 1 % (a confident wrong answer).  Binomial sd
+of a rate ``a`` over ``n`` trials: ``sqrt(a (1 - a) / n)``, 0.24 % at 5 % and 0.11 % at 1 % over
+8000.  About 4 minutes per repeat count (4 nulls x 8000 trials, both orderings, and the power
+rows), one core under load (issue 11c; was about 4 minutes for both counts with one ordering).
+docs/diagnosis.md, section 3 (the tie).
 """
 
 from __future__ import annotations
