@@ -28,7 +28,8 @@ longer held-out equivalent or significant), whether the pair is told apart (exac
 answer), whether the answer is the right effect, the verdict; and the new condition alone, scored as the design
 assumes: the held-out deviance gain of its mean, the chosen fit against the other (held-out weights and repeat
 noise of the recorded data, :mod:`needle_id.diagnose.design`), in units of its predicted sd,
-``z = G / (2 sqrt(V1 / N))``, and ``G / S`` (S: its predicted mean when the chosen fit is the truth).
+``z = G / (2 sqrt(V1 / N))`` (sd 1 over the draws when the pooled noise ``V1`` is right), and ``G / S`` (S: its
+predicted mean when the chosen fit is the truth).
 Printed per design: claimed N (with the other fit refitted, and held), the claimed power at N, the empirical
 rate of "told apart" with a Wilson 95 % interval, the rate of "right and told apart", the rate of the new
 condition's own z above ``z_{1-alpha/2}``, and the mean of ``G / S``.
@@ -374,8 +375,8 @@ def report(res: dict[str, Any]) -> str:
     lines = [f"design_power: code {res['commit']}, alpha {res['alpha']} (one-sided alpha/2 = {res['alpha'] / 2}, "
              f"z = {z_crit:.3f}), {res['draws']} draws per design and variant",
              "| case | pair | condition | N (held) | claimed power | variant | draws | told apart [95 % CI] | "
-             "right and told apart | new condition z > z_crit | mean z (claimed) | mean G/S | apart p median | "
-             "s per draw | answers |", "|---" * 15 + "|"]
+             "right and told apart | new condition z > z_crit | mean z (claimed) | sd z (claimed 1) | mean G/S | "
+             "apart p median | s per draw | answers |", "|---" * 16 + "|"]
     for cname, rec in res["cases"].items():
         for g in rec["groups"]:
             for p in g["pairs"]:
@@ -395,6 +396,7 @@ def report(res: dict[str, Any]) -> str:
                         f"{100 * p['claimed_power']:.0f} % | {v} | {n} | {k}/{n} = {100 * k / n:.0f} % "
                         f"[{100 * lo:.0f}, {100 * hi:.0f}] | {kr}/{n} | {int(np.sum(zs > z_crit))}/{n} | "
                         f"{np.nanmean(zs):.2f} ({np.nanmean([o['z_expected'] for o in os_]):.2f}) | "
+                        f"{np.nanstd(zs, ddof=1) if n > 1 else math.nan:.2f} | "
                         f"{np.nanmean(gs):.2f} | {_f(float(np.median(ps)) if ps else None)} ({len(ps)}/{n} tested) | "
                         f"{np.mean([d['seconds'] for d in ds]):.0f} | {_answers(ds)} |")
     return "\n".join(lines)
