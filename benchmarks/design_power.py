@@ -80,11 +80,9 @@ def _capture(*args, **kwargs):
     from needle_id.diagnose import run_diagnosis
 
     d = run_diagnosis(*args, **kwargs)
-    _LAST.update(diagnosis=d, measurements=list(args[3]), roles=dict(args[4]), streams=list(kwargs.get("streams") or ()))
+    _LAST.update(diagnosis=d, measurements=list(args[3]), roles=dict(args[4]),
+                 streams=list(kwargs.get("streams") or ()))
     return d
-
-
-we.run_diagnosis = _capture
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -230,6 +228,7 @@ def run(cases: list[str], draws: int, variants: list[str], cache_dir: str, full_
     """Every case's recorded run, then the draws of each design group and variant (results rewritten to
     ``json_path`` after every draw)."""
     warnings.simplefilter("ignore")
+    we.run_diagnosis = _capture      # this process only: run_case's diagnosis kept for the draws' scoring
     cache = StageCache(Path(cache_dir))
     by_name = {e.name: e for e in implemented_effects()}
     full = {r["case"]: r for r in json.loads(Path(full_json).read_text())} if full_json else {}

@@ -52,6 +52,12 @@ evidence of the tie, ``apart_p``, only adds); the depth stream's difference is
 taken up to a constant (its tracker offset, a nuisance of every fit).  Cost:
 one simulation per menu condition and candidate, and one per free tissue field
 and condition for the sensitivities (shared by the chosen fit's pairs).
+
+Measured over many draws on the withheld-effects harness's ties (``benchmarks/design_power.py``;
+docs/diagnosis.md, "Checking the separating experiment's count"): the count's z holds where one fit is the
+truth, its sd over the draws is 1.9-2.7 (not 1) at a velocity no recorded condition of its kind has, and the
+ties rarely resolve to the right effect at the suggested count (a third form, the held parameters of the chosen
+fit, the refit the held-out insertions do not make, the recorded evidence pooled in).
 """
 
 from __future__ import annotations
