@@ -224,9 +224,10 @@ def claimed_power(z: dict[str, Any]) -> float:
 
 
 def run(cases: list[str], draws: int, variants: list[str], cache_dir: str, full_json: str | None,
-        json_path: str | None) -> dict[str, Any]:
+        json_path: str | None, full_draws: int = 0) -> dict[str, Any]:
     """Every case's recorded run, then the draws of each design group and variant (results rewritten to
-    ``json_path`` after every draw)."""
+    ``json_path`` after every draw).  ``full_draws``: the first draws of the ``truth`` variant are also
+    rediagnosed with the full catalogue (a second effect as in the harness), to check the restriction."""
     warnings.simplefilter("ignore")
     we.run_diagnosis = _capture      # this process only: run_case's diagnosis kept for the draws' scoring
     cache = StageCache(Path(cache_dir))
@@ -317,6 +318,22 @@ def run(cases: list[str], draws: int, variants: list[str], cache_dir: str, full_
                             o = pair_outcome(a, chosen, p["other"], case.expect)
                             o.update(new_condition_z(a, meas0, roles0, series0, chosen, p["other"], m_new, s_new))
                             dr["pairs"][p["other"]] = o
+                        if v == "truth" and j < full_draws:   # the same draw with the full catalogue
+                            t2 = time.perf_counter()
+                            _attribution._tie_designs = _no_designs
+                            try:
+                                rf = we.run_case(case, tissue, truth, workers=2, cache=cache, upstream=unc,
+                                                 extra=((m_new, s_new),), extra_role="validation")
+                            finally:
+                                _attribution._tie_designs = _ORIG_TIE_DESIGNS
+                            af = _LAST["diagnosis"].attribution
+                            dr["full"] = dict(verdict=rf["verdict"], seconds=time.perf_counter() - t2,
+                                              pairs={p["other"]: pair_outcome(af, chosen, p["other"], case.expect)
+                                                     for p in grec["pairs"]})
+                            print(f"    full catalogue, same draw: {rf['verdict']} ("
+                                  + "; ".join(f"{k}: p {_f(o['apart_p'])} apart {o['told_apart']}"
+                                              for k, o in dr["full"]["pairs"].items())
+                                  + f") {dr['full']['seconds']:.0f} s", flush=True)
                         grec["draws"][v].append(dr)
                         print(f"  {g['condition']} x {g['repeats']} [{v}] draw {j}: {rr['verdict']} "
                               + "; ".join(f"{k}: p {_f(o['apart_p'])} apart {o['told_apart']} z {o['z']:.2f} "
@@ -409,6 +426,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", default=str(we.DEFAULT_CACHE), help="the withheld-effects harness's stage cache")
     ap.add_argument("--full-json", default=None, help="withheld_effects.py --json of the same cases (full catalogue)")
     ap.add_argument("--json", default=None, help="write every draw here (rewritten after each)")
+    ap.add_argument("--full-draws", type=int, default=0,
+                    help="rediagnose the first N draws of the truth variant with the full catalogue too")
     ap.add_argument("--report", default=None, help="print the table of earlier --json files (comma-separated), "
                                                    "run nothing")
     args = ap.parse_args(argv)
@@ -421,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         ap.error(f"unknown variant(s) {sorted(bad)}")
     res = run([c.strip() for c in args.cases.split(",") if c.strip()], args.draws, variants, args.cache,
-              args.full_json, args.json)
+              args.full_json, args.json, args.full_draws)
     print()
     print(report(res))
     print(f"\n{time.perf_counter() - t0:.0f} s (sequential, 2 candidate processes; under load of other jobs)")
