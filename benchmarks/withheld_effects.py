@@ -245,7 +245,10 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                               repeats=z.best.repeats if z.best else None,
                               max_difference_mm=1e3 * z.best.max_difference_m if z.best else None,
                               noncentrality=z.best.noncentrality if z.best else None,
-                              refit_noncentrality=z.best.refit_noncentrality if z.best else None, n_calls=z.n_calls)
+                              refit_noncentrality=z.best.refit_noncentrality if z.best else None,
+                              repeats_held=z.best.repeats_held if z.best else None,
+                              repeats_refit=z.best.repeats_refit if z.best else None,
+                              extrapolated=z.best.extrapolated if z.best else None, n_calls=z.n_calls)
                          for z in a.designs],
                 worst_window=worst_window, location_right=location_right, summary=d.summary, messages=d.messages,
                 n_calls=d.n_calls, seconds=time.perf_counter() - t0, data_seconds=t_data, fit_seconds=t_fit,
@@ -391,12 +394,15 @@ def designs_table(results: list[dict[str, Any]]) -> str:
     rows = [(r["case"], z) for r in results for z in r.get("designs") or []]
     if not rows:
         return ""
-    out = ["| dataset | tied pair | suggested experiment | insertions for alpha at 80 % power | fits differ by "
-           "up to [mm] | noise units per insertion (other fit refitted) |", "|---|---|---|---|---|---|"]
+    out = ["| dataset | tied pair | suggested experiment | insertions for alpha at 80 % power (held out / "
+           "fitted) | noise extrapolated | fits differ by up to [mm] | noise units per insertion (held out) |",
+           "|---|---|---|---|---|---|---|"]
     for case, z in rows:
-        out.append(f"| {case} | {z['pair']} | {z['label'] or 'none on the menu'} | {z['repeats'] or '-'} | "
-                   + (f"{z['max_difference_mm']:.3f} | "
-                      f"{z.get('refit_noncentrality') or z['noncentrality']:.2g} |" if z["label"] else "- | - |"))
+        counts = (f"{z['repeats']} ({z.get('repeats_held') or '-'} / {z.get('repeats_refit') or '-'})"
+                  if z["repeats"] else "-")
+        out.append(f"| {case} | {z['pair']} | {z['label'] or 'none on the menu'} | {counts} | "
+                   + (f"{'yes' if z.get('extrapolated') else 'no'} | {z['max_difference_mm']:.3f} | "
+                      f"{z['noncentrality']:.2g} |" if z["label"] else "- | - | - |"))
     return "\n".join(out)
 
 

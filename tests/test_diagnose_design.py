@@ -186,3 +186,52 @@ def test_a_difference_the_wrong_fit_can_refit_away_needs_the_calibration_anchor(
     for a, h in zip(sorted(anchored.scored, key=lambda s: s.condition.name),
                     sorted(held.scored, key=lambda s: s.condition.name)):
         assert a.repeats is None or a.repeats >= h.repeats        # the refit only takes difference away here
+
+
+def test_extrapolated_is_a_velocity_outside_the_recorded_ones_of_its_kind():
+    from needle_id.diagnose.design import extrapolated
+
+    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v30", 0.030, 0.06),
+           InsertionCondition("v05-rot30", 0.005, 0.06, (0.03,)), InsertionCondition("v20-rot30", 0.020, 0.06, (0.03,)))
+    assert not extrapolated(InsertionCondition("v20", 0.020, 0.06), rec)           # inside 10-30 mm/s
+    assert not extrapolated(InsertionCondition("v30", 0.030, 0.05), rec)           # at the edge
+    assert extrapolated(InsertionCondition("v50", 0.050, 0.06), rec)               # beyond
+    assert not extrapolated(InsertionCondition("v10-rot40", 0.010, 0.06, (0.04,)), rec)
+    assert extrapolated(InsertionCondition("v50-rot40", 0.050, 0.06, (0.04,)), rec)  # rotations only at 5-20
+    assert extrapolated(InsertionCondition("v10-tpl", 0.010, 0.06, (), True), rec)   # no template recorded
+
+
+def test_a_condition_the_recorded_noise_backs_ranks_before_an_extrapolated_one_and_the_count_fits_both_uses():
+    # two fits differing in K_s (5 %): recorded straight insertions at 10 and 20 mm/s; a variant inside that range
+    # is the design whenever it separates within max_repeats, even where one outside needs fewer insertions, and
+    # an extrapolated best (nothing inside on the menu) asks for a pilot; with an anchor the count is the larger of
+    # the held-out and the refitted ones
+    from needle_id.diagnose.design import anchor_matrix
+    from needle_id.diagnose.model_adapter import prediction_jacobian
+
+    spec = _spec()
+    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06))
+    meas = _recorded(spec, rec)
+    values = {f: getattr(spec.tissue, f) for f in FREE}
+    x = CandidateResult("base", (), "ok", values=dict(values))
+    y = CandidateResult("stiffer", (), "ok", values={**values, FREE[0]: 1.05 * values[FREE[0]]})
+    noise = noise_model(meas)
+    inside, outside = InsertionCondition("v15", 0.015, 0.06), InsertionCondition("v05", 0.005, 0.06)
+    both = separating_design(spec, {}, x, y, noise, [(outside, "variant"), (inside, "variant")])
+    by = {s.condition.name: s for s in both.scored}
+    assert by["v05"].extrapolated and not by["v15"].extrapolated
+    assert by["v15"].repeats is not None and both.best.condition.name == "v15", both.scored
+    assert "pilot" not in both.sentence() and "if one of the two fits is the truth" in both.sentence()
+    alone = separating_design(spec, {}, x, y, noise, [(outside, "variant")])
+    assert alone.best is not None and alone.best.extrapolated
+    assert "extrapolated" in alone.sentence() and "pilot of 2-3 insertions" in alone.sentence()
+    assert alone.to_dict()["best"]["extrapolated"] is True
+    jd, _ = prediction_jacobian(spec, [], values, meas)
+    anchored = separating_design(spec, {}, x, y, noise, [(outside, "variant"), (inside, "variant")],
+                                 anchor=anchor_matrix(noise, [(m.n_repeats, {"deflection": jd[m.condition.name]})
+                                                              for m in meas]))
+    for s in anchored.scored:
+        if s.repeats_refit is not None and s.repeats_held is not None:
+            assert s.repeats == max(s.repeats_held, s.repeats_refit)
+        else:
+            assert s.repeats is None

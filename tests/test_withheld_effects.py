@@ -183,10 +183,10 @@ def test_the_suggested_experiment_of_a_tie_is_listed_and_rendered_with_new_seeds
     h = harness
     z = dict(pair="strain_stiffening ~ tissue_gradient", sentence="...", condition="v30", label="V=30 mm/s",
              rotations_mm=[], velocity_mm_s=30.0, template=False, repeats=2, max_difference_mm=0.09,
-             noncentrality=1.7, n_calls=38)
+             noncentrality=1.7, repeats_held=2, repeats_refit=2, extrapolated=False, n_calls=38)
     tab = h.designs_table([dict(case="strain_stiffening", designs=[z]), dict(case="none-a1", designs=[])])
-    assert tab.splitlines()[-1] == ("| strain_stiffening | strain_stiffening ~ tissue_gradient | V=30 mm/s | 2 | "
-                                    "0.090 | 1.7 |")
+    assert tab.splitlines()[-1] == ("| strain_stiffening | strain_stiffening ~ tissue_gradient | V=30 mm/s | "
+                                    "2 (2 / 2) | no | 0.090 | 1.7 |")
     assert h.designs_table([dict(case="none-a1", designs=[])]) == ""     # no tie: nothing added
     # --resolve-ties: the suggested condition rendered as generate() makes one, its insertions seeded from index
     # 101 on, so a recorded condition's name (v30 is held out) gets new insertions under a new name

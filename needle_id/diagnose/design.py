@@ -57,7 +57,13 @@ Measured over many draws on the withheld-effects harness's ties (``benchmarks/de
 docs/diagnosis.md, "Checking the separating experiment's count"): the count's z holds where one fit is the
 truth, its sd over the draws is 1.9-2.7 (not 1) at a velocity no recorded condition of its kind has, and the
 ties rarely resolve to the right effect at the suggested count (a third form, the held parameters of the chosen
-fit, the refit the held-out insertions do not make, the recorded evidence pooled in).
+fit, the refit the held-out insertions do not make, the recorded evidence pooled in).  Since then (the ninth
+session): the count is the larger of the held and the refit counts (the new insertions may be held out, which
+refit nothing, or fitted); a condition whose velocity lies outside the recorded velocities of its kind (with
+or without template, with or without rotations) is ``extrapolated``: its noise is not the recorded one there,
+so it ranks after every condition inside (``best`` is the best inside when any separates), and its sentence
+asks for a pilot of a few insertions to measure the noise before the count is trusted; every sentence says
+the count assumes one of the two fits is the truth and points at the measured shortfall.
 """
 
 from __future__ import annotations
@@ -79,7 +85,7 @@ if TYPE_CHECKING:  # attribution imports this module
     from .attribution import CandidateResult
 
 __all__ = ["NoiseModel", "DesignCondition", "SeparatingDesign", "noise_model", "design_menu",
-           "repeats_needed", "anchor_matrix", "separating_design"]
+           "repeats_needed", "anchor_matrix", "separating_design", "extrapolated"]
 
 DEFLECTION = "deflection"
 
@@ -189,6 +195,19 @@ def _kind(c: InsertionCondition) -> tuple[bool, bool]:
     return bool(c.template), bool(c.rotation_depths_m)
 
 
+def extrapolated(condition: InsertionCondition, recorded: Sequence[InsertionCondition]) -> bool:
+    """Whether the repeat noise of ``condition`` is an extrapolation of the recorded one: no recorded condition
+    of its kind (with or without template, with or without rotations: the noise model pools by kind), or its
+    velocity outside their velocity range (the per-insertion scatter grows with the velocity: on the
+    withheld-effects harness the design's z had an sd of 1.9-2.7, not 1, at 50 mm/s with rotations recorded
+    only at 5-20 mm/s; ``benchmarks/design_power.py``)."""
+    v = [r.velocity_m_s for r in recorded if _kind(r) == _kind(condition)]
+    if not v:
+        return True
+    tol = 1e-9 + 1e-6 * max(v)
+    return not (min(v) - tol <= condition.velocity_m_s <= max(v) + tol)
+
+
 def _signature(c: InsertionCondition) -> tuple:
     return (round(c.velocity_m_s, 6), round(c.depth_m, 6), tuple(round(r, 6) for r in c.rotation_depths_m),
             bool(c.template))
@@ -294,13 +313,19 @@ class DesignCondition:
         The stream carrying most of the difference (largest share of ``S``).
     repeats : int or None
         Insertions of this condition for the apart test to reach alpha with the power asked
-        (``None``: the fits do not differ there, or not within ``max_repeats``); with the other
-        fit's tissue fields refitted on them when an anchor is given (:func:`separating_design`),
-        else ``repeats_held``.
+        (``None``: the fits do not differ there, or not within ``max_repeats``): the larger of
+        ``repeats_held`` and, when an anchor is given (:func:`separating_design`), ``repeats_refit``, so
+        that it holds whether the new insertions are held out or fitted.
     repeats_held : int or None
-        The same with both fits held at their values (from ``noncentrality``).
+        The count with both fits held at their values (from ``noncentrality``): held-out insertions.
     refit_noncentrality : float or None
-        ``delta1`` of the difference left after that refit, at ``repeats`` insertions (``None``: no anchor).
+        ``delta1`` of the difference left after the other fit's tissue refit, at ``repeats_refit``
+        insertions (``None``: no anchor).
+    repeats_refit : int or None
+        The count with the other fit's tissue fields refitted on the new insertions (fitted ones;
+        ``None``: no anchor, or not within ``max_repeats``).
+    extrapolated : bool
+        Its noise is extrapolated (:func:`extrapolated`): the count is not backed by recorded repeats.
     recorded_z, expected_z : float or None
         A recorded condition only: the held-out deviance gain of its recorded mean, the chosen
         candidate against the other (> 0 favours the chosen one), over the design's noise of its ``m``
@@ -324,6 +349,8 @@ class DesignCondition:
     expected_z: float | None = None
     repeats_held: int | None = None
     refit_noncentrality: float | None = None
+    repeats_refit: int | None = None
+    extrapolated: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (SI)."""
@@ -334,7 +361,8 @@ class DesignCondition:
                     difference_noise_units=self.difference_noise_units, noncentrality=self.noncentrality,
                     white_noncentrality=self.white_noncentrality, noise=self.noise, stream=self.stream,
                     repeats=self.repeats, recorded_z=self.recorded_z, expected_z=self.expected_z,
-                    repeats_held=self.repeats_held, refit_noncentrality=self.refit_noncentrality)
+                    repeats_held=self.repeats_held, refit_noncentrality=self.refit_noncentrality,
+                    repeats_refit=self.repeats_refit, extrapolated=self.extrapolated)
 
 
 @dataclass(frozen=True)
@@ -348,10 +376,10 @@ class SeparatingDesign:
     alpha, power : float
         Level of the apart test and the power asked for.
     best : DesignCondition or None
-        The menu condition needing the fewest insertions (``None``: no condition of the menu
-        separates the two fits).
+        The menu condition needing the fewest insertions among those whose noise the recorded repeats
+        back, else among the extrapolated ones (``None``: no condition of the menu separates the two fits).
     scored : tuple of DesignCondition
-        Every menu condition, best first.
+        Every menu condition, best first (those not extrapolated first).
     n_calls : int
         Simulations run.
     message : str
@@ -381,19 +409,22 @@ class SeparatingDesign:
         where = {"variant": "a new condition", "validation": "a held-out condition"}.get(b.origin,
                                                                                     f"a {b.origin} condition")
         if b.refit_noncentrality is not None:
-            per = (f"{b.refit_noncentrality:.2g} noise units per insertion in the apart test's direction once the "
-                   f"other fit's tissue fields refit on them ({b.noncentrality:.2g} and "
-                   f"{b.repeats_held if b.repeats_held is not None else 'no number of'} insertions with both fits "
-                   f"held at their values)")
+            per = (f"{b.noncentrality:.2g} noise units per insertion in the apart test's direction held out "
+                   f"({b.repeats_held if b.repeats_held is not None else 'no number of'} insertions), "
+                   f"{b.refit_noncentrality:.2g} once the other fit's tissue fields refit on them when they are "
+                   f"fitted ({b.repeats_refit if b.repeats_refit is not None else 'no number of'} insertions)")
         else:
             per = (f"{b.noncentrality:.2g} noise units per insertion in the apart test's direction (both fits held "
                    f"at their values)")
         return (f"to tell {self.chosen!r} from {self.other!r}: {b.repeats} insertions of {b.condition.label} "
                 f"({where}): the fits differ there by up to {1e3 * b.max_difference_m:.3f} mm in the deflection "
                 f"({b.difference_noise_units:.2g}x the repeat spread RMS), {per}; noise: {b.noise}, most in "
-                f"{b.stream}; one-sided alpha {self.alpha:g}, {100 * self.power:.0f} % power; approximate and likely "
-                f"optimistic (linearised, normal approximation, the other fit's effect parameters held and the "
-                f"chosen fit not refitted): plan for more"
+                f"{b.stream}; one-sided alpha {self.alpha:g}, {100 * self.power:.0f} % power if one of the two fits "
+                f"is the truth (linearised, normal approximation, the effect parameters held at their estimates, "
+                f"the chosen fit not refitted; a truth of a third form is not covered); optimistic: on the "
+                f"withheld-effects harness such counts rarely resolved a tie (docs/diagnosis.md), plan for more"
+                + (f"; the noise there is extrapolated (no recorded condition of its kind at this velocity): run a "
+                   f"pilot of 2-3 insertions to measure it before trusting the count" if b.extrapolated else "")
                 + (f"; its {b.origin} insertions show z = {b.recorded_z:.2g} where either fit as the truth gives "
                    f"+-{b.expected_z:.2g}" + (": neither fit predicts it as assumed, the design is optimistic"
                                               if b.origin == "validation" and abs(b.recorded_z) < 0.5 * b.expected_z
@@ -608,6 +639,7 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
     Never raises for a condition that fails to simulate: it is left out and named in ``message``.
     """
     grids = dict(grids or {})
+    recorded = [r.condition for r in noise.recorded] or [c for c, o in menu if o != "variant"]
     shared = {} if models is None else models
     models_ = [(shared.setdefault(c.name, ExtendedModel(spec, [effects[n] for n in c.effects])), c)
                for c in (chosen, other)]
@@ -645,7 +677,7 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
         (d1, white, how, top, v1), dmat = _score(noise, cond, diff, g)
         rms_d = float(np.sqrt(np.mean(dd ** 2)))
         n_held = repeats_needed(d1, alpha, power)
-        n_req, d1_refit = n_held, None
+        n_refit, d1_refit = None, None
         if jn is not None:
             order = list(diff)
             x0 = np.concatenate([diff[s_] for s_ in order])
@@ -653,7 +685,9 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
                                          if noise.sigma.get(s_, 0.0) > 0 else 0.0) for s_ in order])
             wvec = np.concatenate([np.full(g[s_].size, noise.weights[s_]) for s_ in order])
             z = stats.norm.isf(alpha) + stats.norm.ppf(power)
-            n_req, d1_refit = _refit_repeats(x0, jn, wl, anchor, dmat, wvec, z, max_repeats)
+            n_refit, d1_refit = _refit_repeats(x0, jn, wl, anchor, dmat, wvec, z, max_repeats)
+        # the count holds whether the new insertions are held out (nothing refits) or fitted (the refit count)
+        n_req = n_held if jn is None else (None if n_refit is None or n_held is None else max(n_held, n_refit))
         g_rec, m_rec = _recorded_gain(noise, cond, chosen, other) if origin != "variant" else (None, 0)
         z_rec = g_rec / (2.0 * math.sqrt(v1 / m_rec)) if g_rec is not None and m_rec and v1 > 0 else None
         scored.append(DesignCondition(condition=cond, origin=origin, max_difference_m=float(np.max(np.abs(dd))),
@@ -662,8 +696,10 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
                                       noncentrality=d1, white_noncentrality=white, noise=how, stream=top,
                                       repeats=n_req, recorded_z=z_rec,
                                       expected_z=math.sqrt(m_rec) * d1 if z_rec is not None else None,
-                                      repeats_held=n_held, refit_noncentrality=d1_refit))
-    scored.sort(key=lambda d: (d.repeats is None, d.repeats or 0, -d.noncentrality))
+                                      repeats_held=n_held, refit_noncentrality=d1_refit, repeats_refit=n_refit,
+                                      extrapolated=origin == "variant" and extrapolated(cond, recorded)))
+    # a condition whose noise the recorded repeats back before any extrapolated one (its count is not backed)
+    scored.sort(key=lambda d: (d.repeats is None, d.extrapolated, d.repeats or 0, -d.noncentrality))
     best = scored[0] if scored and scored[0].repeats is not None and scored[0].repeats <= max_repeats else None
     msg = ("condition(s) not simulated: " + "; ".join(failed)) if failed else ""
     return SeparatingDesign(chosen=chosen.name, other=other.name, alpha=alpha, power=power, best=best,
