@@ -218,8 +218,11 @@ def _groups(r: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def claimed_power(z: dict[str, Any]) -> float:
-    """The design's own power at its count: ``Phi(sqrt(N) delta1(N) - z_{1-alpha/2})``."""
-    d1 = z.get("refit_noncentrality") or z["noncentrality"]
+    """The design's own power at its count for held-out insertions (what this benchmark adds; nothing refits):
+    ``Phi(sqrt(N) delta1 - z_{1-alpha/2})`` with the held ``delta1`` (``noncentrality``).  (Before the
+    count became the larger of the held and refit counts, this read the refit ``delta1`` at the refit count:
+    the 89-100 % of docs/diagnosis.md's first table.)"""
+    d1 = z["noncentrality"]
     return float(stats.norm.cdf(math.sqrt(z["repeats"]) * d1 - stats.norm.isf(ALPHA / 2)))
 
 

@@ -28,8 +28,8 @@ held-out conditions).  ``chosen``: ``test pick`` (the diagnosis' now,
 ``attribution._choose_among``), the order with the smaller one-sided p, on each path by that
 path's own p; ``BIC pick`` (before, kept for comparison), the smaller delta-BIC (``dk log N -
 T^2`` at equal ``dk``: the larger replicate ``T^2``).  "Told apart" is ``min(1, 2 p) < alpha``
-(``_selected_p``, the Bonferroni bound over the two orderings; with the test pick the textbook
-two-sided test of the smaller one-sided p); ``BIC pick: one-sided`` is the undoubled p (the
+(``_selected_p``, the Bonferroni bound over the two orderings' one-sided tests, two different tests,
+not the complements of one); ``BIC pick: one-sided`` is the undoubled p (the
 diagnosis' before the eighth session).  ``calibration half with the other's Jacobian``:
 ``heldout_test(cal, cal)``, for comparison (it double-counts: at the least-squares optimum the
 in-sample deviance does not move with the fitted parameters to first order).

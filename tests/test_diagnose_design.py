@@ -189,7 +189,7 @@ def test_a_difference_the_wrong_fit_can_refit_away_needs_the_calibration_anchor(
 
 
 def test_extrapolated_is_a_velocity_outside_the_recorded_ones_of_its_kind():
-    from needle_id.diagnose.design import extrapolated
+    from needle_id.diagnose.design import is_extrapolated as extrapolated
 
     rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v30", 0.030, 0.06),
            InsertionCondition("v05-rot30", 0.005, 0.06, (0.03,)), InsertionCondition("v20-rot30", 0.020, 0.06, (0.03,)))
@@ -235,3 +235,37 @@ def test_a_condition_the_recorded_noise_backs_ranks_before_an_extrapolated_one_a
             assert s.repeats == max(s.repeats_held, s.repeats_refit)
         else:
             assert s.repeats is None
+
+
+def test_the_count_is_the_larger_of_held_and_refit_and_an_over_limit_condition_is_no_design(monkeypatch):
+    # a refit that needs fewer insertions than the held-out use (it can raise delta1: pre_curvature ~ sls_springs
+    # on the harness) does not lower the count; an in-envelope condition needing more than max_repeats is no
+    # design, so an extrapolated one within the limit is the best (was: the over-limit one sorted first, best None)
+    from needle_id.diagnose import design as dz
+    from needle_id.diagnose.design import anchor_matrix
+    from needle_id.diagnose.model_adapter import prediction_jacobian
+
+    spec = _spec()
+    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06))
+    meas = _recorded(spec, rec)
+    values = {f: getattr(spec.tissue, f) for f in FREE}
+    x = CandidateResult("base", (), "ok", values=dict(values))
+    y = CandidateResult("stiffer", (), "ok", values={**values, FREE[0]: 1.05 * values[FREE[0]]})
+    noise = noise_model(meas)
+    inside, outside = InsertionCondition("v15", 0.015, 0.06), InsertionCondition("v05", 0.005, 0.06)
+    menu = [(outside, "variant"), (inside, "variant")]
+    jd, _ = prediction_jacobian(spec, [], values, meas)
+    anchor = anchor_matrix(noise, [(m.n_repeats, {"deflection": jd[m.condition.name]}) for m in meas])
+    monkeypatch.setattr(dz, "_refit_repeats", lambda *a, **k: (2, 9.9))
+    d = separating_design(spec, {}, x, y, noise, menu, anchor=anchor)
+    for s in d.scored:
+        assert s.repeats_refit == 2 and s.repeats_held is not None and s.repeats_held > 2
+        assert s.repeats == s.repeats_held
+    held = separating_design(spec, {}, x, y, noise, menu)
+    n_in = next(s.repeats for s in held.scored if s.condition.name == "v15")
+    n_out = next(s.repeats for s in held.scored if s.condition.name == "v05")
+    assert n_in > n_out, (n_in, n_out)           # the extrapolated one needs fewer here
+    capped = separating_design(spec, {}, x, y, noise, menu, max_repeats=n_in - 1)
+    by = {s.condition.name: s for s in capped.scored}
+    assert by["v15"].repeats is None and by["v05"].repeats == n_out
+    assert capped.best is not None and capped.best.condition.name == "v05" and capped.best.extrapolated

@@ -215,7 +215,11 @@ class Attribution:
     tied : tuple of str
         Significant candidates the data cannot tell apart from ``best_single`` (held-out equivalent,
         and ``best_single`` neither fits nor predicts them significantly better; ``stats[name]["apart_p"]``):
-        the answer is then all of them, not ``best_single`` alone.
+        the answer is then all of them, not ``best_single`` alone.  For every held-out-equivalent other
+        ``name``: ``stats[name]["apart_from"]`` is ``best_single``, ``stats[name]["apart_p"]`` the doubled
+        one-sided p that ``best_single`` fits and predicts better than it, ``stats[name]["apart_p_reverse"]``
+        the doubled p of the reverse ordering (it against ``best_single``); both orderings below alpha is a
+        contradiction of the two halves (said in a message, and the pair stays tied).
     designs : tuple of SeparatingDesign
         Per tied candidate, the experiment that would tell it from ``best_single``: the menu condition
         (:func:`~needle_id.diagnose.design.design_menu`) whose insertions separate the two fits best, the
@@ -576,7 +580,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         if len(near) > 1:
             worst = _worst_p(chosen, near, p_one)
             why = (f"{chosen.name!r} is taken as the one the pairwise tests put best (the one-sided p that it fits "
-                   f"and predicts better than each other one, at most {_fmt_p(worst)}, doubled in the tie test below)")
+                   f"and predicts better than each other one, at most {_fmt_p(worst)} one-sided; the tie test doubles it)")
             if by_bic is not chosen:
                 why += (f"; the BIC on the calibration insertions would take {by_bic.name!r} "
                         f"({stats_[by_bic.name]['delta_bic']:.1f} vs {stats_[chosen.name]['delta_bic']:.1f}), but "
@@ -598,8 +602,17 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             pa = _selected_p(p_one[(chosen.name, c.name)])
             stats_[c.name]["apart_from"] = chosen.name
             stats_[c.name]["apart_p"] = pa
-            stats_[c.name]["apart_p_reverse"] = _selected_p(p_one[(c.name, chosen.name)])
-            if pa is None or pa >= alpha:
+            rev = _selected_p(p_one[(c.name, chosen.name)])
+            stats_[c.name]["apart_p_reverse"] = rev
+            if pa is not None and pa < alpha and rev is not None and rev < alpha:
+                # each ordering "told apart": the calibration and held-out halves (or the pairs of three) point
+                # opposite ways, a sign that neither form is the truth: no pick is backed
+                msgs.append(f"the apart tests of {chosen.name!r} and {c.name!r} contradict each other (p = "
+                            f"{_fmt_p(pa)} for {chosen.name!r}, {_fmt_p(rev)} for {c.name!r}: their calibration "
+                            f"and held-out halves, or their pairs with a third candidate, point opposite ways; "
+                            f"perhaps neither form is the truth): they are kept tied")
+                tied.append(c.name)
+            elif pa is None or pa >= alpha:
                 tied.append(c.name)
         if tied:
             msgs.append(f"the data cannot tell {' and '.join(repr(n) for n in (chosen.name, *tied))} apart: each is "
@@ -730,9 +743,11 @@ def _choose_among(near: Sequence[CandidateResult], stats_: Mapping[str, Mapping[
     each candidate against the base, in the repeats' noise along that candidate's own direction, not one
     candidate against the other; where the noise is not the same along the two (a whole curve bending with its
     insertion's scatter more along one shape) its pick can contradict the pairwise test's direction (the
-    ``step`` pair of ``benchmarks/tie_level.py``), so the choice follows the test.  Choosing the order by the
-    test's own smaller p and doubling it (:func:`_selected_p`) is the two-sided test; for every pair of
-    ``near`` the doubled p holds the level whatever picked the chosen one (docs/diagnosis.md, section 3).
+    ``step`` pair of ``benchmarks/tie_level.py``), so the choice follows the test.  The doubled p
+    (:func:`_selected_p`) is a Bonferroni bound over the two orderings' one-sided tests (two different tests,
+    each a Fisher combination with the other candidate's Jacobian, not complements of one another): for every
+    pair of ``near`` it holds the level whatever picked the chosen one, provided each one-sided test holds its
+    level at a fixed order (the ``step`` pair's does not quite: docs/diagnosis.md, section 3).
     """
     p: dict[tuple[str, str], float | None] = {}
     if len(near) < 2:
@@ -764,8 +779,9 @@ def _selected_p(p: float | None) -> float | None:
     ``p`` is the one-sided p of "the chosen candidate fits and predicts better than the other", and the
     chosen one was picked by these tests themselves (:func:`_choose_among`: with two candidates, the order
     with the smaller one-sided p; was: by the BIC).  Under the null that both are equally good, the smaller
-    of the two orderings' one-sided p-values is below ``a`` with probability up to ``2 a``; doubling is the
-    Bonferroni bound over the two orderings (the two-sided test), valid whatever picked the order.  Applied
+    of the two orderings' one-sided p-values is below ``a`` with probability up to ``2 a`` when each holds its
+    level; doubling is the Bonferroni bound over the two orderings (two different one-sided tests, not the
+    complements of one test), valid whatever picked the order.  Applied
     to every tie test (benchmarks/tie_level.py; docs/diagnosis.md, section 3).
     """
     return None if p is None else min(1.0, 2.0 * float(p))

@@ -76,6 +76,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
+from ..errors import NeedleIdError
 from ..identify.problem import DeflectionMeasurement, InsertionCondition
 from .effects import Effect
 from .evidence import pooled_floor
@@ -85,9 +86,12 @@ if TYPE_CHECKING:  # attribution imports this module
     from .attribution import CandidateResult
 
 __all__ = ["NoiseModel", "DesignCondition", "SeparatingDesign", "noise_model", "design_menu",
-           "repeats_needed", "anchor_matrix", "separating_design", "extrapolated"]
+           "repeats_needed", "anchor_matrix", "separating_design", "is_extrapolated"]
 
 DEFLECTION = "deflection"
+#: what a simulation of a menu condition can really raise (the simulator's ParameterError / ProfileError are
+#: ValueErrors; overflow, a singular solve): the condition is then left out; anything else propagates
+_SIMULATION_FAILURES: tuple[type[BaseException], ...] = (ValueError, ArithmeticError, NeedleIdError)
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,12 +199,28 @@ def _kind(c: InsertionCondition) -> tuple[bool, bool]:
     return bool(c.template), bool(c.rotation_depths_m)
 
 
-def extrapolated(condition: InsertionCondition, recorded: Sequence[InsertionCondition]) -> bool:
-    """Whether the repeat noise of ``condition`` is an extrapolation of the recorded one: no recorded condition
-    of its kind (with or without template, with or without rotations: the noise model pools by kind), or its
-    velocity outside their velocity range (the per-insertion scatter grows with the velocity: on the
-    withheld-effects harness the design's z had an sd of 1.9-2.7, not 1, at 50 mm/s with rotations recorded
-    only at 5-20 mm/s; ``benchmarks/design_power.py``)."""
+def is_extrapolated(condition: InsertionCondition, recorded: Sequence[InsertionCondition]) -> bool:
+    """Whether the repeat noise of ``condition`` is an extrapolation of the recorded one.
+
+    It is when no recorded condition with repeats is of its kind (with or without template, with or
+    without rotations: the noise model pools by kind), or its velocity lies outside their velocity range.
+    On the withheld-effects harness the design's z had an sd of 1.9-4.3 over the draws (2.4-2.7 where one
+    fit is the truth), not 1, at 50 mm/s with rotations recorded only at 5-20 mm/s, and 1.0-1.2 at a
+    recorded velocity (``benchmarks/design_power.py``); likely the per-insertion scatter moves a fast
+    insertion more (not checked further).
+
+    Parameters
+    ----------
+    condition : InsertionCondition
+        The menu condition.
+    recorded : sequence of InsertionCondition
+        The recorded conditions whose repeats the noise model pools.
+
+    Returns
+    -------
+    bool
+        True when the noise of ``condition`` is not backed by recorded repeats of its kind and velocity.
+    """
     v = [r.velocity_m_s for r in recorded if _kind(r) == _kind(condition)]
     if not v:
         return True
@@ -325,7 +345,7 @@ class DesignCondition:
         The count with the other fit's tissue fields refitted on the new insertions (fitted ones;
         ``None``: no anchor, or not within ``max_repeats``).
     extrapolated : bool
-        Its noise is extrapolated (:func:`extrapolated`): the count is not backed by recorded repeats.
+        Its noise is extrapolated (:func:`is_extrapolated`): the count is not backed by recorded repeats.
     recorded_z, expected_z : float or None
         A recorded condition only: the held-out deviance gain of its recorded mean, the chosen
         candidate against the other (> 0 favours the chosen one), over the design's noise of its ``m``
@@ -630,16 +650,18 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
         candidate name -> its ExtendedModel, shared between calls (the chosen candidate's
         simulations of the menu are then reused for its every tied pair); filled in as needed.
     anchor : ndarray, optional
-        :func:`anchor_matrix` of the calibration insertions.  Given, ``repeats`` lets the wrong fit
-        answer the new insertions: its free tissue fields refit on them (linearised, with the
+        :func:`anchor_matrix` of the calibration insertions.  Given, ``repeats_refit`` lets the wrong
+        fit answer the new insertions: its free tissue fields refit on them (linearised, with the
         chosen fit's sensitivities on the menu condition, one more simulation per field and
         condition; the effects' own parameters are held), anchored by the calibration insertions,
-        and only the difference left counts.
+        and only the difference left counts; ``repeats`` is then the larger of it and ``repeats_held``.
 
-    Never raises for a condition that fails to simulate: it is left out and named in ``message``.
+    Never raises for a condition that fails to simulate (a ValueError such as needle-id's ParameterError or
+    ProfileError, an ArithmeticError, a NeedleIdError): it is left out and named in ``message``; any other
+    exception (a programming error) propagates.
     """
     grids = dict(grids or {})
-    recorded = [r.condition for r in noise.recorded] or [c for c, o in menu if o != "variant"]
+    recorded = [r.condition for r in noise.recorded]     # with >= 2 repeats (none: no count is backed)
     shared = {} if models is None else models
     models_ = [(shared.setdefault(c.name, ExtendedModel(spec, [effects[n] for n in c.effects])), c)
                for c in (chosen, other)]
@@ -661,7 +683,7 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
                     if s_ != DEFLECTION:
                         p[s_] = model.predict_stream(vals, c.values, cond, s_, g[s_])
                 pred.append(p)
-        except Exception as exc:  # noqa: BLE001 -- one condition the simulator refuses: the others still count
+        except _SIMULATION_FAILURES as exc:  # one condition the simulator refuses: the others still count
             failed.append(f"{cond.name}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
             continue
         diff = {s_: np.asarray(pred[0][s_] - pred[1][s_], float) for s_ in g}
@@ -671,12 +693,14 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
         if anchor is not None and any(float(v @ v) > 0 for v in diff.values()):
             try:
                 jn = _tissue_jacobian(models_[0][0], chosen, spec, cond, g, pred[0])
-            except Exception as exc:  # noqa: BLE001 -- the held score still stands
+            except _SIMULATION_FAILURES as exc:  # the held score still stands
                 failed.append(f"{cond.name} (sensitivities): {type(exc).__name__}")
         dd = diff[DEFLECTION]
         (d1, white, how, top, v1), dmat = _score(noise, cond, diff, g)
         rms_d = float(np.sqrt(np.mean(dd ** 2)))
         n_held = repeats_needed(d1, alpha, power)
+        if n_held is not None and n_held > max_repeats:
+            n_held = None                          # not within max_repeats
         n_refit, d1_refit = None, None
         if jn is not None:
             order = list(diff)
@@ -697,7 +721,7 @@ def separating_design(spec: ModelSpec, effects: Mapping[str, Effect], chosen: Ca
                                       repeats=n_req, recorded_z=z_rec,
                                       expected_z=math.sqrt(m_rec) * d1 if z_rec is not None else None,
                                       repeats_held=n_held, refit_noncentrality=d1_refit, repeats_refit=n_refit,
-                                      extrapolated=origin == "variant" and extrapolated(cond, recorded)))
+                                      extrapolated=is_extrapolated(cond, recorded)))
     # a condition whose noise the recorded repeats back before any extrapolated one (its count is not backed)
     scored.sort(key=lambda d: (d.repeats is None, d.extrapolated, d.repeats or 0, -d.noncentrality))
     best = scored[0] if scored and scored[0].repeats is not None and scored[0].repeats <= max_repeats else None
