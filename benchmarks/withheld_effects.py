@@ -223,6 +223,7 @@ def run_case(case: Case, base_tissue, truth: Truth | None = None, *, workers: An
                 excess=excess, stream_gaps=dict(a.stream_gaps),
                 expect=list(case.expect), form=case.form, differs=case.differs,
                 verdict=verdict, right=bool(right), tied=list(a.tied), tied_with_right=tied_with_right,
+                best_single=a.best_single,
                 ranked=ranked[:4], first=ranked[0] if ranked else None,
                 best_pair=a.best_pair, gap_mm=1e3 * a.heldout_gap_m, floor_mm=1e3 * a.noise_floor_m,
                 closed_pct=max(closed.values()) if closed else None,
@@ -290,6 +291,11 @@ def scores(results: list[dict[str, Any]]) -> dict[str, Any]:
                 invisible=[r["case"] for r in eff if not r["visible"]],
                 # ties that name the right effect beside a wrong one: reported, not counted as right
                 tied_with_right=[(r["case"], r["verdict"]) for r in eff if r.get("tied_with_right")],
+                # the diagnosis' own first-named effect (a tie's chosen one: the pairwise apart tests' pick) is
+                # an accepted answer, ties included: reported beside effect_right, which counts a tie as right
+                # only when every tied effect is accepted (the harness' headline)
+                effect_named_first=f"{sum(bool(r.get('best_single')) and r['best_single'] in r['expect'] for r in eff)}"
+                                   f"/{len(eff)}",
                 none_right=f"{sum(r['right'] for r in none)}/{len(none)}",
                 mean_closed_pct=float(np.mean(closed)) if closed else float("nan"),
                 ooc=[(r["case"], r["verdict"], r["worst_window"], r.get("location_right")) for r in ooc])

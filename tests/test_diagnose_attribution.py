@@ -331,16 +331,18 @@ def test_tie_test_p_is_doubled_for_the_selection_on_the_default_path(monkeypatch
     seen: list[tuple[float | None, ...]] = []
 
     def fixed(*ps):
+        # the first ordering tested gets the p under test, the reverse one no evidence (0.5)
         seen.append(ps)
-        return p_one_sided
+        return p_one_sided if len(seen) == 1 else 0.5
 
     monkeypatch.setattr(att, "combined_p", fixed)
     d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], twin], workers=1, n_second=0)
     a = d.attribution
     other = next(n for n in ("camera_scale", "camera_scale_twin") if n != a.best_single)
     # one one-sided test per ordering of the pair (the choice among held-out-equivalent candidates is made by
-    # them; equal here, so the BIC breaks the tie); was one, chosen (by the BIC) against the other
+    # them: the one with the smaller p); was one, chosen (by the BIC) against the other
     assert len(seen) == 2
+    assert a.stats[other]["apart_p_reverse"] == pytest.approx(1.0)
     assert a.stats[other]["apart_p"] == pytest.approx(2 * p_one_sided)
     assert (other in a.tied) is tied, (a.tied, a.stats[other]["apart_p"])
     # the other's Jacobian was there (the default path): no fallback message
@@ -481,3 +483,20 @@ def test_a_failed_reference_jacobian_falls_back_with_a_message_and_a_programming
     d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"]], workers=1, n_second=0)
     assert "Attribution failed: TypeError: unsupported operand" in d.messages, d.messages
     assert d.attribution is None and not any("take its prediction as exact" in m for m in d.messages)
+
+
+def test_both_orderings_told_apart_is_a_contradiction_kept_tied(monkeypatch):
+    """When the one-sided tests of both orderings say "told apart" (0.004 each, 0.008 doubled, below 1 %), the
+    two halves (or the pairs with a third candidate) point opposite ways: no pick is backed, so the pair is
+    kept tied and a message says why (on the old code: told apart, the BIC's pick reported alone)."""
+    from needle_id.diagnose import attribution as att
+
+    spec, values, bounds, meas, roles = synth({"camera_scale": {"camera_scale_error": 0.04}}, seed=3)
+    twin = dataclasses.replace(CATALOGUE["camera_scale"], name="camera_scale_twin")
+    monkeypatch.setattr(att, "combined_p", lambda *ps: 0.004)
+    d = run_diagnosis(spec, values, bounds, meas, roles, [CATALOGUE["camera_scale"], twin], workers=1, n_second=0)
+    a = d.attribution
+    other = next(n for n in ("camera_scale", "camera_scale_twin") if n != a.best_single)
+    assert a.stats[other]["apart_p"] == pytest.approx(0.008) and a.stats[other]["apart_p_reverse"] == pytest.approx(0.008)
+    assert a.tied == (other,)
+    assert any("contradict each other" in m for m in d.messages), d.messages
