@@ -159,6 +159,17 @@ def test_no_repeats_falls_back_on_the_white_neff_model():
     assert d1 == white == pytest.approx((delta @ delta) / (2 * 1e-4 * math.sqrt(delta @ delta / 0.25)))
 
 
+def _ks_pair():
+    """Two fits that differ only in K_s (5 %), and recorded straight insertions at 10 and 20 mm/s (4 repeats)."""
+    spec = _spec()
+    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06))
+    meas = _recorded(spec, rec)
+    values = {f: getattr(spec.tissue, f) for f in FREE}
+    x = CandidateResult("base", (), "ok", values=dict(values))
+    y = CandidateResult("stiffer", (), "ok", values={**values, FREE[0]: 1.05 * values[FREE[0]]})
+    return spec, meas, values, x, y, noise_model(meas)
+
+
 def test_a_difference_the_wrong_fit_can_refit_away_needs_the_calibration_anchor():
     # two fits that differ only in K_s (5 %): held at their values any straight condition separates them; when
     # the wrong one may refit K_s and C_s on the new insertions (linearised) with nothing holding it (a zero
@@ -166,13 +177,7 @@ def test_a_difference_the_wrong_fit_can_refit_away_needs_the_calibration_anchor(
     from needle_id.diagnose.design import anchor_matrix
     from needle_id.diagnose.model_adapter import prediction_jacobian
 
-    spec = _spec()
-    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06))
-    meas = _recorded(spec, rec)
-    values = {f: getattr(spec.tissue, f) for f in FREE}
-    x = CandidateResult("base", (), "ok", values=dict(values))
-    y = CandidateResult("stiffer", (), "ok", values={**values, FREE[0]: 1.05 * values[FREE[0]]})
-    noise = noise_model(meas)
+    spec, meas, values, x, y, noise = _ks_pair()
     menu = [(c, "variant") for c in (InsertionCondition("v05", 0.005, 0.06), InsertionCondition("v50", 0.05, 0.06))]
     held = separating_design(spec, {}, x, y, noise, menu)
     assert held.best is not None and all(s.refit_noncentrality is None for s in held.scored)
@@ -209,13 +214,7 @@ def test_a_condition_the_recorded_noise_backs_ranks_before_an_extrapolated_one_a
     from needle_id.diagnose.design import anchor_matrix
     from needle_id.diagnose.model_adapter import prediction_jacobian
 
-    spec = _spec()
-    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06))
-    meas = _recorded(spec, rec)
-    values = {f: getattr(spec.tissue, f) for f in FREE}
-    x = CandidateResult("base", (), "ok", values=dict(values))
-    y = CandidateResult("stiffer", (), "ok", values={**values, FREE[0]: 1.05 * values[FREE[0]]})
-    noise = noise_model(meas)
+    spec, meas, values, x, y, noise = _ks_pair()
     inside, outside = InsertionCondition("v15", 0.015, 0.06), InsertionCondition("v05", 0.005, 0.06)
     both = separating_design(spec, {}, x, y, noise, [(outside, "variant"), (inside, "variant")])
     by = {s.condition.name: s for s in both.scored}
@@ -245,13 +244,7 @@ def test_the_count_is_the_larger_of_held_and_refit_and_an_over_limit_condition_i
     from needle_id.diagnose.design import anchor_matrix
     from needle_id.diagnose.model_adapter import prediction_jacobian
 
-    spec = _spec()
-    rec = (InsertionCondition("v10", 0.010, 0.06), InsertionCondition("v20", 0.020, 0.06))
-    meas = _recorded(spec, rec)
-    values = {f: getattr(spec.tissue, f) for f in FREE}
-    x = CandidateResult("base", (), "ok", values=dict(values))
-    y = CandidateResult("stiffer", (), "ok", values={**values, FREE[0]: 1.05 * values[FREE[0]]})
-    noise = noise_model(meas)
+    spec, meas, values, x, y, noise = _ks_pair()
     inside, outside = InsertionCondition("v15", 0.015, 0.06), InsertionCondition("v05", 0.005, 0.06)
     menu = [(outside, "variant"), (inside, "variant")]
     jd, _ = prediction_jacobian(spec, [], values, meas)
