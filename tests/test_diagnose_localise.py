@@ -131,3 +131,31 @@ def test_summary_without_repeat_spread_says_so_instead_of_dividing_by_zero():
     t = _table(r, sigma=0.0)
     txt = plain_summary(t, noise_floor_gap(t), residual_structure(t), pd.DataFrame(), pd.DataFrame(), None)
     assert "no repeat spread there to judge it by" in txt
+
+
+def test_the_summary_of_a_tie_states_the_designs_assumption_and_asks_for_a_pilot_where_noise_is_extrapolated():
+    """The plain-language summary gives a tie's separating experiment with its assumption (one of the two fits
+    is the truth; optimistic otherwise: benchmarks/design_power.py) and, for extrapolated noise, a pilot."""
+    from types import SimpleNamespace
+
+    from needle_id.diagnose.design import DesignCondition, SeparatingDesign
+    from needle_id.identify.problem import InsertionCondition
+
+    def r(d, v, rot, rng):
+        return 1e-5 * rng.standard_normal(d.size)
+
+    t = _table(r, sigma=1e-4)
+    st = residual_structure(t)
+
+    def att(extrapolated: bool):
+        b = DesignCondition(InsertionCondition("v05-rot30", 0.005, 0.1, (0.03,)), "variant", 7e-4, 3e-4, 1.1, 4.2,
+                            4.0, "repeats", "deflection", 2, repeats_held=2, extrapolated=extrapolated)
+        return SimpleNamespace(best_single="torsion_lag", tied=("tissue_layer",), best_pair=None,
+                               stats={"torsion_lag": dict(gap_closed=0.5, p=1e-3, delta_bic=-30.0)},
+                               designs=(SeparatingDesign("torsion_lag", "tissue_layer", 0.005, 0.8, b),))
+
+    txt = plain_summary(t, noise_floor_gap(t), st, pd.DataFrame(), pd.DataFrame(), att(False))
+    assert "2 insertions of" in txt and "if one of the two is the truth" in txt and "4.2 noise units" in txt
+    assert "optimistic for a truth of another form" in txt and "pilot" not in txt
+    txt = plain_summary(t, noise_floor_gap(t), st, pd.DataFrame(), pd.DataFrame(), att(True))
+    assert "the noise there is extrapolated: run a pilot of 2-3 insertions first" in txt

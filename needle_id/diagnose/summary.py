@@ -115,10 +115,11 @@ def plain_summary(table: pd.DataFrame, gaps: pd.DataFrame, structure: ResidualSt
                     f"and {att.best_single} neither fits nor predicts significantly better")
             for dz in att.designs:
                 b = dz.best
-                txt += (f"; {b.repeats} insertions of {b.condition.label} would tell {dz.other} from it (the fits "
-                        f"differ there by up to {_mm(b.max_difference_m)}, "
-                        f"{b.noncentrality if b.refit_noncentrality is None else b.refit_noncentrality:.2g} noise "
-                        f"units per insertion; approximate and likely optimistic)" if b is not None else
+                txt += (f"; {b.repeats} insertions of {b.condition.label} would tell {dz.other} from it if one of "
+                        f"the two is the truth (the fits differ there by up to {_mm(b.max_difference_m)}, "
+                        f"{b.noncentrality:.2g} noise units per held-out insertion; optimistic for a truth of another "
+                        f"form" + ("; the noise there is extrapolated: run a pilot of 2-3 insertions first"
+                                   if b.extrapolated else "") + ")" if b is not None else
                         f"; no condition of the menu tells {dz.other} from it within {dz.max_repeats} insertions")
         if att.best_pair:
             txt += f"; adding a second effect, {att.best_pair}, closes {100 * att.stats[att.best_pair]['gap_closed']:.0f} % of what is left"
