@@ -38,6 +38,7 @@ condition's own z above ``z_{1-alpha/2}``, and the mean of ``G / S``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -61,7 +62,6 @@ from needle_id.diagnose import attribution as _attribution  # noqa: E402
 from needle_id.diagnose import design as _design  # noqa: E402
 from needle_id.diagnose import implemented_effects  # noqa: E402
 from needle_id.diagnose.effects import _same_tissue  # noqa: E402
-from needle_id.diagnose.evidence import by_stream, pooled_floor  # noqa: E402
 from needle_id.model import SimulationSettings  # noqa: E402
 from needle_id.params import TissueParams  # noqa: E402
 from withheld_data import CASES, Case, StageCache, _null_case, phantom_truth, upstream_stages  # noqa: E402
@@ -141,28 +141,13 @@ def pair_outcome(a, x: str, y: str, expect: tuple[str, ...]) -> dict[str, Any]:
                 reason={n: (a.stats.get(n) or {}).get("reason") for n in (x, y)})
 
 
-def _heldout_weights(meas, roles, series) -> dict[str, float]:
-    """The held-out test's weight of a squared residual per stream (as ``attribute`` sets them, joint streams)."""
-    val = [m for m in meas if roles[m.condition.name] == "validation"]
-    vn = {m.condition.name for m in val}
-    floor = float(np.sqrt(np.mean(np.concatenate([m.std_m for m in val]) ** 2)))
-    w = {"deflection": 1.0 / (sum(m.depth_m.size for m in val) * floor ** 2)}
-    for s_, xs in by_stream(series).items():
-        phi = pooled_floor(xs, vn)
-        ns = sum(x.grid_m.size for x in xs if x.condition.name in vn)
-        if phi > 0 and ns:
-            w[s_] = 1.0 / (ns * phi ** 2)
-    return w
-
-
-def new_condition_z(a, meas, roles, series, x: str, y: str, m_new, s_new) -> dict[str, float]:
+def new_condition_z(a, noise, x: str, y: str, m_new, s_new) -> dict[str, float]:
     """The new condition alone, as the design scores it: ``z = G / (2 sqrt(V1 / N))`` and ``G / S``.
 
     ``G``: its mean's held-out deviance gain of the chosen fit ``x`` over ``y`` (the rerun's stored predictions and
     residuals); ``S = sum w |Delta|^2`` its mean when ``x`` is the truth; ``V1`` the recorded repeats' noise
-    (design.noise_model with the recorded data's held-out weights)."""
-    hw = _heldout_weights(meas, roles, series)
-    noise = _design.noise_model(meas, series, hw)
+    (``noise``: design.noise_model of the recorded data with its attribution's held-out weights)."""
+    hw = noise.weights
     cx, cy = a.get(x), a.get(y)
     nm = m_new.condition.name
     if cx is None or cy is None or nm not in cx.predictions:
@@ -190,8 +175,14 @@ def new_condition_z(a, meas, roles, series, x: str, y: str, m_new, s_new) -> dic
                 delta1=d1)
 
 
-def _no_designs(*args, **kwargs):
-    return []
+@contextlib.contextmanager
+def _designs_off():
+    """The reruns' attribution without separating designs (this process only): they are not scored here."""
+    _attribution._tie_designs = lambda *args, **kwargs: []
+    try:
+        yield
+    finally:
+        _attribution._tie_designs = _ORIG_TIE_DESIGNS
 
 
 def _commit() -> str:
@@ -283,7 +274,9 @@ def run(cases: list[str], draws: int, variants: list[str], cache_dir: str, full_
             save()
             if not a0.tied:
                 continue
-            meas0, roles0, series0 = _recorded()
+            meas0, _, series0 = _recorded()
+            # the recorded data's repeat noise, weighted as its attribution weighed the held-out streams: once
+            noise0 = _design.noise_model(meas0, series0, a0.heldout_weights)
             names = {m.condition.name for m in meas0}
             chosen = a0.best_single
             for g in _groups(r0):
@@ -302,12 +295,9 @@ def run(cases: list[str], draws: int, variants: list[str], cache_dir: str, full_
                     for j in range(draws):
                         t1 = time.perf_counter()
                         m_new, s_new = we.extra_condition(rcase, rtruth, g["design"], names, k0=1000 + 100 * j)
-                        _attribution._tie_designs = _no_designs
-                        try:
+                        with _designs_off():
                             rr = we.run_case(case, tissue, truth, workers=2, effects=effs, n_second=0, cache=cache,
                                              upstream=unc, extra=((m_new, s_new),), extra_role="validation")
-                        finally:
-                            _attribution._tie_designs = _ORIG_TIE_DESIGNS
                         a = _LAST["diagnosis"].attribution
                         dr = dict(draw=j, verdict=rr["verdict"], right=rr["right"],
                                   seconds=time.perf_counter() - t1, pairs={},
@@ -319,16 +309,13 @@ def run(cases: list[str], draws: int, variants: list[str], cache_dir: str, full_
                                               for n in tie_set})
                         for p in grec["pairs"]:
                             o = pair_outcome(a, chosen, p["other"], case.expect)
-                            o.update(new_condition_z(a, meas0, roles0, series0, chosen, p["other"], m_new, s_new))
+                            o.update(new_condition_z(a, noise0, chosen, p["other"], m_new, s_new))
                             dr["pairs"][p["other"]] = o
                         if v == "truth" and j < full_draws:   # the same draw with the full catalogue
                             t2 = time.perf_counter()
-                            _attribution._tie_designs = _no_designs
-                            try:
+                            with _designs_off():
                                 rf = we.run_case(case, tissue, truth, workers=2, cache=cache, upstream=unc,
                                                  extra=((m_new, s_new),), extra_role="validation")
-                            finally:
-                                _attribution._tie_designs = _ORIG_TIE_DESIGNS
                             af = _LAST["diagnosis"].attribution
                             dr["full"] = dict(verdict=rf["verdict"], seconds=time.perf_counter() - t2,
                                               pairs={p["other"]: pair_outcome(af, chosen, p["other"], case.expect)

@@ -25,12 +25,12 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from ..errors import NeedleIdError
 from ..identify.problem import DeflectionMeasurement
 from .effects import Effect
 from .localise import rms
 from .decision import UpstreamCheck, compare
-from .design import SeparatingDesign, anchor_matrix, design_menu, noise_model, separating_design
+from .design import (_SIMULATION_FAILURES, SeparatingDesign, anchor_matrix, design_menu, noise_model,
+                     separating_design)
 from .joint import _Joint, _stream_gap, heldout_gap, joint_gap, joint_score
 from .model_adapter import ExtendedModel, ModelSpec, prediction_jacobian, refit
 from .replicate import candidate_blocks, combined_p, heldout_test, replicate_test
@@ -236,6 +236,10 @@ class Attribution:
     jacobian_calls : int
         The reference Jacobians' part of ``n_calls`` (with any base simulation the upstream check's
         transverse cutting share needed beyond them: :func:`~needle_id.diagnose.upstream.transverse_share_N`).
+    heldout_weights : dict
+        stream -> the weight of one squared held-out residual in the held-out and apart tests and the ranking
+        score (``1 / (n_s phi_s^2)``, ``phi_s`` the stream's pooled held-out repeat spread), which the
+        separating designs score against too.
     """
 
     base: CandidateResult
@@ -256,6 +260,7 @@ class Attribution:
     designs: tuple[SeparatingDesign, ...] = ()
     n_calls: int = 0
     jacobian_calls: int = 0
+    heldout_weights: dict[str, float] = field(default_factory=dict)
 
     def get(self, name: str | None) -> CandidateResult | None:
         """The candidate called ``name``."""
@@ -576,8 +581,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
         near = [c for c in sig if stats_[c.name]["gap_closed"] >= top - equivalent_gap]
         jac: dict[str, CandidateResult] = {}
         chosen, p_one = _choose_among(near, stats_, _apart_p, jac, with_jacobian)
-        by_bic = min(near, key=lambda c: stats_[c.name]["delta_bic"])
         if len(near) > 1:
+            by_bic = min(near, key=lambda c: stats_[c.name]["delta_bic"])
             worst = _worst_p(chosen, near, p_one)
             why = (f"{chosen.name!r} is taken as the one the pairwise tests put best (the one-sided p that it fits "
                    f"and predicts better than each other one, at most {_fmt_p(worst)} one-sided; the tie test doubles it)")
@@ -604,15 +609,16 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
             stats_[c.name]["apart_p"] = pa
             rev = _selected_p(p_one[(c.name, chosen.name)])
             stats_[c.name]["apart_p_reverse"] = rev
-            if pa is not None and pa < alpha and rev is not None and rev < alpha:
+            apart = pa is not None and pa < alpha
+            if apart and rev is not None and rev < alpha:
                 # each ordering "told apart": the calibration and held-out halves (or the pairs of three) point
                 # opposite ways, a sign that neither form is the truth: no pick is backed
                 msgs.append(f"the apart tests of {chosen.name!r} and {c.name!r} contradict each other (p = "
                             f"{_fmt_p(pa)} for {chosen.name!r}, {_fmt_p(rev)} for {c.name!r}: their calibration "
                             f"and held-out halves, or their pairs with a third candidate, point opposite ways; "
                             f"perhaps neither form is the truth): they are kept tied")
-                tied.append(c.name)
-            elif pa is None or pa >= alpha:
+                apart = False
+            if not apart:
                 tied.append(c.name)
         if tied:
             msgs.append(f"the data cannot tell {' and '.join(repr(n) for n in (chosen.name, *tied))} apart: each is "
@@ -658,7 +664,7 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
     n_calls = (pre_calls + sum(c.n_calls for c in (base, *ranked, *pairs)) + jac_calls[0]
                + design_calls[0])
     return Attribution(base=base, singles=tuple(ranked), pairs=tuple(pairs), stats=stats_,
-                       n_calls=n_calls, jacobian_calls=jac_calls[0],
+                       n_calls=n_calls, jacobian_calls=jac_calls[0], heldout_weights=dict(hw),
                        best_single=best_single, best_pair=best_pair, n_eff=n_eff, noise_floor_m=floor,
                        tied=tuple(tied), designs=tuple(designs),
                        heldout_gap_m=gap, messages=msgs, streams=joint.streams if joint else (),
@@ -671,7 +677,8 @@ def attribute(spec: ModelSpec, effects: Sequence[Effect], measurements: Sequence
 #: simulation that fails on a menu condition (needle-id's ParameterError / ProfileError, both ValueError), a
 #: singular or non-finite noise projection (numpy's LinAlgError, a ValueError; FloatingPointError, overflow),
 #: needle-id's own errors.  Anything else (TypeError, AttributeError, KeyError: a programming error) propagates.
-_DESIGN_FAILURES: tuple[type[BaseException], ...] = (ValueError, ArithmeticError, NeedleIdError)
+#: The design module's own tuple, which it catches per menu condition.
+_DESIGN_FAILURES: tuple[type[BaseException], ...] = _SIMULATION_FAILURES
 
 
 def _tie_designs(spec: ModelSpec, by_name: Mapping[str, Effect], base: CandidateResult, chosen: CandidateResult,

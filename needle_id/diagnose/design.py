@@ -55,7 +55,8 @@ and condition for the sensitivities (shared by the chosen fit's pairs).
 
 Measured over many draws on the withheld-effects harness's ties (``benchmarks/design_power.py``;
 docs/diagnosis.md, "Checking the separating experiment's count"): the count's z holds where one fit is the
-truth, its sd over the draws is 1.9-2.7 (not 1) at a velocity no recorded condition of its kind has, and the
+truth, its sd over the draws is 1.9-4.3 (not 1; 2.4-2.7 where one fit is the truth) at a velocity no recorded
+condition of its kind has, and the
 ties rarely resolve to the right effect at the suggested count (a third form, the held parameters of the chosen
 fit, the refit the held-out insertions do not make, the recorded evidence pooled in).  Since then (the ninth
 session): the count is the larger of the held and the refit counts (the new insertions may be held out, which
